@@ -1,0 +1,20 @@
+"""Fused kernels of AAUformer: window attention, row attention and Sinkhorn (SPEC §1).
+
+Each op has a pure-PyTorch ``torch`` backend (the definition) and fused backends
+registered in :mod:`aau_kernels.dispatch`.
+"""
+from .dispatch import available_backends, get_backend, set_backend, use_backend
+from .row_attention import row_attention, row_logits
+from .sinkhorn import sinkhorn
+from .window_attention import window_attention
+
+__all__ = [
+    "window_attention",
+    "row_attention",
+    "row_logits",
+    "sinkhorn",
+    "available_backends",
+    "set_backend",
+    "get_backend",
+    "use_backend",
+]

@@ -1,0 +1,70 @@
+"""Checkpoints as one safetensors file: weights plus the config as JSON metadata (no pickle)."""
+from __future__ import annotations
+
+import json
+import os
+from pathlib import Path
+from typing import Union
+
+import torch
+from safetensors import safe_open
+from safetensors.torch import save_file
+
+from .config import AAUformerConfig
+
+CONFIG_KEY = "aauformer_config"
+FORMAT_KEY = "aauformer_format"
+FORMAT = "1"
+
+
+def save_checkpoint(model: torch.nn.Module, path: Union[str, os.PathLike], overwrite: bool = False,
+                    metadata: dict | None = None) -> Path:
+    """Write ``model``'s weights and config to ``path`` (``.safetensors``).
+
+    Refuses to replace an existing file unless ``overwrite``; writes to a temporary file
+    first so an interrupted save never leaves a truncated checkpoint.
+    """
+    path = Path(path)
+    if path.exists() and not overwrite:
+        raise FileExistsError(f"{path} exists; pass overwrite=True to replace it")
+    path.parent.mkdir(parents=True, exist_ok=True)
+    tensors = {k: v.detach().contiguous().cpu() for k, v in model.state_dict().items()}
+    meta = {str(k): str(v) for k, v in (metadata or {}).items()}
+    meta.update({CONFIG_KEY: json.dumps(model.cfg.to_dict()), FORMAT_KEY: FORMAT})
+    tmp = path.with_name(path.name + ".tmp")
+    save_file(tensors, str(tmp), metadata=meta)
+    os.replace(tmp, path)
+    return path
+
+
+def read_checkpoint(path: Union[str, os.PathLike]) -> tuple[AAUformerConfig, dict, dict]:
+    """(config, state_dict, metadata) of a checkpoint written by :func:`save_checkpoint`."""
+    path = Path(path)
+    if not path.is_file():
+        raise FileNotFoundError(f"checkpoint {path} does not exist")
+    try:
+        with safe_open(str(path), framework="pt") as f:
+            meta = f.metadata() or {}
+            state = {k: f.get_tensor(k) for k in f.keys()}
+    except Exception as err:  # safetensors raises its own error types for corrupt headers
+        raise ValueError(f"{path} is not a readable safetensors checkpoint: {err}") from err
+    if CONFIG_KEY not in meta:
+        raise ValueError(f"{path} has no AAUformer config in its metadata (not written by save_checkpoint)")
+    return AAUformerConfig.from_dict(json.loads(meta[CONFIG_KEY])), state, meta
+
+
+def load_checkpoint(path: Union[str, os.PathLike], map_location: Union[str, torch.device] = "cpu", **overrides):
+    """Build the model a checkpoint describes and load its weights.
+
+    ``overrides`` change config fields that do not affect the weights (e.g. ``backend``).
+    """
+    from .model import AAUformer
+
+    cfg, state, _ = read_checkpoint(path)
+    for key, value in overrides.items():
+        if not hasattr(cfg, key):
+            raise ValueError(f"unknown AAUformerConfig field {key!r}")
+        setattr(cfg, key, value)
+    model = AAUformer(cfg)
+    model.load_state_dict(state)
+    return model.to(map_location)

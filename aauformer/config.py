@@ -1,0 +1,87 @@
+"""Model configuration (SPEC §2) and the three named sizes of the paper."""
+from __future__ import annotations
+
+import dataclasses
+from dataclasses import dataclass
+from typing import Optional
+
+SKIP_POSITIONS = ("before_cross", "after_cross")
+RSTB_CONVS = ("1conv", "3conv")
+STRIDES = (1, 2, 3, 4)
+LEVELS = 4
+
+
+@dataclass
+class AAUformerConfig:
+    """Hyper-parameters of AAUformer; the defaults are the ``base`` model.
+
+    Channels at level ℓ are ``embed_dim · 2^ℓ`` with ``num_heads[ℓ]`` heads (head dim 16 at
+    the defaults). ``blocks_per_rstb`` Swin blocks per RSTB is the only difference between
+    ``base`` (2), ``middle`` (4) and ``large`` (6).
+    """
+
+    embed_dim: int = 48
+    num_heads: tuple = (3, 6, 12, 24)
+    blocks_per_rstb: int = 2
+    window: int = 7
+    mlp_ratio: float = 2.0
+    rstb_conv: str = "3conv"
+    ape: bool = True
+    ape_grid: tuple = (32, 64)
+    rpe: bool = True
+    skips: int = 3
+    skip_position: str = "before_cross"
+    stride: int = 3
+    temperature: float = 10000.0
+    sinkhorn_iters: int = 10
+    cal_blocks: int = 8
+    cal_features: int = 16
+    cal_expansion: int = 4
+    backend: Optional[str] = None
+
+    def __post_init__(self):
+        self.num_heads = tuple(int(h) for h in self.num_heads)
+        self.ape_grid = tuple(int(g) for g in self.ape_grid)
+        if len(self.num_heads) != LEVELS:
+            raise ValueError(f"num_heads needs one entry per level ({LEVELS}), got {self.num_heads}")
+        for level, heads in enumerate(self.num_heads):
+            channels = self.embed_dim * 2**level
+            if heads < 1 or channels % heads:
+                raise ValueError(f"level {level}: {channels} channels do not split into {heads} heads")
+        if self.embed_dim % 2:
+            raise ValueError(f"embed_dim must be even (sin/cos pairs), got {self.embed_dim}")
+        if self.blocks_per_rstb < 1 or self.window < 1:
+            raise ValueError("blocks_per_rstb and window must be >= 1")
+        if self.rstb_conv not in RSTB_CONVS:
+            raise ValueError(f"rstb_conv must be one of {RSTB_CONVS}, got {self.rstb_conv!r}")
+        if not 0 <= self.skips <= 3:
+            raise ValueError(f"skips must be 0..3, got {self.skips}")
+        if self.skip_position not in SKIP_POSITIONS:
+            raise ValueError(f"skip_position must be one of {SKIP_POSITIONS}, got {self.skip_position!r}")
+        if self.stride not in STRIDES:
+            raise ValueError(f"stride must be one of {STRIDES}, got {self.stride}")
+
+    def to_dict(self) -> dict:
+        return dataclasses.asdict(self)
+
+    @classmethod
+    def from_dict(cls, values: dict) -> "AAUformerConfig":
+        known = {f.name for f in dataclasses.fields(cls)}
+        unknown = set(values) - known
+        if unknown:
+            raise ValueError(f"unknown AAUformerConfig fields: {sorted(unknown)}")
+        return cls(**values)
+
+
+PRESETS = {
+    "base": dict(blocks_per_rstb=2),
+    "middle": dict(blocks_per_rstb=4),
+    "large": dict(blocks_per_rstb=6),
+}
+PAPER_PARAMETERS_M = {"base": 10.8, "middle": 20.3, "large": 29.8}
+
+
+def preset(name: str, **overrides) -> AAUformerConfig:
+    if name not in PRESETS:
+        raise ValueError(f"model name must be one of {tuple(PRESETS)}, got {name!r}")
+    return AAUformerConfig(**{**PRESETS[name], **overrides})

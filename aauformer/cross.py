@@ -1,0 +1,83 @@
+"""Epipolar cross-attention between the left and right halves of a feature batch."""
+from __future__ import annotations
+
+from typing import Optional
+
+import torch
+import torch.nn as nn
+import torch.nn.functional as F
+
+import aau_kernels as ak
+
+
+def sinusoidal_table(offsets: torch.Tensor, channels: int, temperature: float) -> torch.Tensor:
+    """[len, channels]: sin/cos of ``offsets`` (full-resolution pixels), interleaved per frequency."""
+    freq = temperature ** (-torch.arange(0, channels, 2, dtype=torch.float32, device=offsets.device) / channels)
+    angles = offsets.float()[:, None] * freq[None, :]
+    return torch.stack([angles.sin(), angles.cos()], dim=-1).flatten(1)
+
+
+def _rows(x: torch.Tensor, parts: int, heads: int) -> list[torch.Tensor]:
+    """[N, H, W, parts·C] -> ``parts`` views [N·H, heads, W, d] (no copy)."""
+    n, h, w, c = x.shape
+    x = x.view(n, h, w, parts, heads, c // (parts * heads)).flatten(0, 1)
+    return [t.transpose(1, 2) for t in x.unbind(dim=2)]
+
+
+def _unrows(x: torch.Tensor, n: int) -> torch.Tensor:
+    """[N·H, heads, W, d] -> [N, H, W, heads·d]."""
+    r, heads, w, d = x.shape
+    return x.transpose(1, 2).reshape(n, r // n, w, heads * d)
+
+
+class CrossAttention(nn.Module):
+    """Right attends to left, then left to the updated right, along image rows (paper eqs.).
+
+    One LayerNorm, one qkv Linear and one output projection serve both directions. The
+    position tables are the sinusoidal encoding of the relative offset in full-resolution
+    pixels passed through the q and k parts of the qkv Linear; the right-query pass uses
+    them reversed so that both passes see the same function of the disparity x_L − x_R.
+    """
+
+    def __init__(self, dim: int, heads: int, rpe: bool = True, temperature: float = 10000.0, backend=None):
+        super().__init__()
+        self.dim, self.heads, self.rpe, self.temperature, self.backend = dim, heads, rpe, temperature, backend
+        self.norm = nn.LayerNorm(dim)
+        self.qkv = nn.Linear(dim, 3 * dim)
+        self.proj = nn.Linear(dim, dim)
+
+    def _project(self, x: torch.Tensor, part: slice) -> torch.Tensor:
+        c = self.dim
+        bias = None if self.qkv.bias is None else self.qkv.bias[part.start * c : part.stop * c]
+        return F.linear(x, self.qkv.weight[part.start * c : part.stop * c], bias)
+
+    def position_tables(self, width: int, pixels_per_step: int, like: torch.Tensor):
+        """pq, pk: [heads, 2·width−1, d]; row t is the low-res offset t − (width−1)."""
+        d = self.dim // self.heads
+        if not self.rpe:
+            zeros = like.new_zeros(self.heads, 2 * width - 1, d)
+            return zeros, zeros
+        offsets = torch.arange(-(width - 1), width, device=like.device) * pixels_per_step
+        table = sinusoidal_table(offsets, self.dim, self.temperature)
+        pq_pk = self._project(table, slice(0, 2)).view(2 * width - 1, 2, self.heads, d)
+        return pq_pk[:, 0].transpose(0, 1), pq_pk[:, 1].transpose(0, 1)
+
+    def forward(self, x: torch.Tensor, pixels_per_step: int, kv_len: Optional[int], return_scores: bool = False):
+        """x: [2N, H, W, C], left images first. Returns the updated x, or with ``return_scores``
+        the matching scores ``row_logits(Q_L, K_R)`` [N·H, W, W] (mask "lower")."""
+        n, w = x.shape[0] // 2, x.shape[2]
+        left, right = x[:n], x[n:]
+        ln_left, ln_right = self.norm(left), self.norm(right)
+        q_l, k_l, v_l = _rows(self.qkv(ln_left), 3, self.heads)
+        (q_r,) = _rows(self._project(ln_right, slice(0, 1)), 1, self.heads)
+        pq, pk = self.position_tables(w, pixels_per_step, q_l)
+
+        r_hat = ak.row_attention(q_r, k_l, v_l, pq.flip(1), pk.flip(1), kv_len=kv_len, backend=self.backend)
+        r_hat = self.proj(_unrows(r_hat, n))
+        k_r, v_r = _rows(self._project(r_hat, slice(1, 3)), 2, self.heads)
+        if return_scores:
+            return ak.row_logits(q_l, k_r, pq, pk, kv_len=kv_len, mask="lower", backend=self.backend)
+
+        l_hat = ak.row_attention(q_l, k_r, v_r, pq, pk, kv_len=kv_len, backend=self.backend)
+        l_hat = self.proj(_unrows(l_hat, n))
+        return torch.cat([left + l_hat, right + r_hat], dim=0)

@@ -1,0 +1,106 @@
+"""Regression head (STTR's design, SPEC §2): optimal transport, raw regression, context adjustment."""
+from __future__ import annotations
+
+import torch
+import torch.nn as nn
+from torch.nn.utils.parametrizations import weight_norm
+
+import aau_kernels as ak
+
+MASS_EPS = 1e-6
+
+
+def raw_regression(plan: torch.Tensor, stride: int) -> tuple[torch.Tensor, torch.Tensor]:
+    """Disparity and occlusion per left pixel from a transport plan T [R, n+1, m+1].
+
+    Takes the 3 columns around argmax_j T[i, j<m], renormalises their mass m_i (guarded by
+    ``MASS_EPS``), and returns d = stride · Σ_J T_ij/m_i · max(i − j, 0) and occlusion 1 − m_i.
+    """
+    match = plan[:, :-1, :-1]
+    r, n, m = match.shape
+    best = match.argmax(dim=-1, keepdim=True)
+    cols = best + torch.arange(-1, 2, device=plan.device)  # [R, n, 3]
+    inside = (cols >= 0) & (cols < m)
+    taps = match.gather(-1, cols.clamp(0, m - 1)) * inside
+    mass = taps.sum(dim=-1)
+    rows = torch.arange(n, device=plan.device)[:, None]
+    offset = (rows - cols).clamp(min=0).to(plan.dtype)
+    disparity = (taps * offset).sum(dim=-1) / mass.clamp(min=MASS_EPS) * stride
+    return disparity, (1.0 - mass).clamp(0.0, 1.0)
+
+
+class ResBlock(nn.Module):
+    """WDSR-style residual block that sees the normalised disparity at its input."""
+
+    def __init__(self, features: int, expansion: int):
+        super().__init__()
+        self.conv1 = weight_norm(nn.Conv2d(features + 1, features * expansion, 3, padding=1))
+        self.conv2 = weight_norm(nn.Conv2d(features * expansion, features, 3, padding=1))
+        self.act = nn.ReLU(inplace=True)
+
+    def forward(self, x: torch.Tensor, disparity: torch.Tensor) -> torch.Tensor:
+        return x + self.conv2(self.act(self.conv1(torch.cat([disparity, x], dim=1))))
+
+
+class ContextAdjustmentLayer(nn.Module):
+    """Refines the upsampled raw disparity with the left image; predicts occlusion probability.
+
+    Disparity is normalised by the mean and std of each sample (not of the whole batch).
+    """
+
+    def __init__(self, blocks: int = 8, features: int = 16, expansion: int = 4):
+        super().__init__()
+        self.disp_in = nn.Conv2d(4, features, 3, padding=1)
+        self.disp_blocks = nn.ModuleList(ResBlock(features, expansion) for _ in range(blocks))
+        self.disp_out = nn.Conv2d(features, 1, 3, padding=1)
+
+        def wn(cin, cout):
+            return weight_norm(nn.Conv2d(cin, cout, 3, padding=1))
+
+        self.occ = nn.Sequential(
+            wn(4, features), wn(features, features), nn.ReLU(inplace=True),
+            wn(features, features), wn(features, features), nn.ReLU(inplace=True),
+            nn.Conv2d(features, 1, 3, padding=1),
+        )
+
+    def forward(self, disparity, occlusion, image):
+        """disparity, occlusion: [N, 1, H, W]; image: normalised left [N, 3, H, W]."""
+        mean = disparity.mean(dim=(1, 2, 3), keepdim=True)
+        std = disparity.std(dim=(1, 2, 3), keepdim=True, correction=0)
+        d = (disparity - mean) / (std + 1e-6)
+        x = self.disp_in(torch.cat([d, image], dim=1))
+        for block in self.disp_blocks:
+            x = block(x, d)
+        refined = (d + self.disp_out(x)) * std + mean
+        occ = torch.sigmoid(self.occ(torch.cat([(occlusion - 0.5) / 0.5, image], dim=1)))
+        return refined, occ
+
+
+class RegressionHead(nn.Module):
+    def __init__(self, iters: int, cal_blocks: int, cal_features: int, cal_expansion: int, backend=None):
+        super().__init__()
+        self.iters, self.backend = iters, backend
+        self.phi = nn.Parameter(torch.zeros(()))
+        self.cal = ContextAdjustmentLayer(cal_blocks, cal_features, cal_expansion)
+
+    def forward(self, scores: torch.Tensor, image: torch.Tensor, stride: int) -> dict:
+        """scores: [N, h, w, w] matching scores of the valid low-res grid; image: [N, 3, H, W]."""
+        n, h, w, _ = scores.shape
+        big_h, big_w = image.shape[-2:]
+        log_plan = ak.sinkhorn(scores.reshape(n * h, w, w).float(), self.phi, iters=self.iters, backend=self.backend)
+        disp_low, occ_low = raw_regression(log_plan.exp(), stride)
+        disp_low, occ_low = disp_low.view(n, 1, h, w), occ_low.view(n, 1, h, w)
+
+        def upsample(t):
+            t = t.repeat_interleave(stride, dim=2).repeat_interleave(stride, dim=3)
+            return t[:, :, :big_h, :big_w]
+
+        disp, occ = self.cal(upsample(disp_low), upsample(occ_low), image.float())
+        return {
+            "disp": disp[:, 0],
+            "occ": occ[:, 0],
+            "disp_low": disp_low[:, 0],
+            "occ_low": occ_low[:, 0],
+            "log_plan": log_plan.view(n, h, w + 1, w + 1),
+            "stride": stride,
+        }

@@ -1,0 +1,125 @@
+"""Training loss (paper appendix A, SPEC §2) and occlusion ground truth from disparities."""
+from __future__ import annotations
+
+from dataclasses import dataclass
+from typing import Optional
+
+import torch
+import torch.nn as nn
+import torch.nn.functional as F
+
+PROB_EPS = 1e-6
+
+
+def valid_disparity(disp: torch.Tensor) -> torch.Tensor:
+    """Ground truth is valid where finite and positive (0 and inf mark "no data" in the formats)."""
+    return torch.isfinite(disp) & (disp > 0)
+
+
+def occlusion_from_disparity(
+    disp_left: torch.Tensor, disp_right: Optional[torch.Tensor] = None, threshold: float = 1.0
+) -> torch.Tensor:
+    """Left-view occlusion mask [..., H, W] (bool) from ground-truth disparity.
+
+    A valid left pixel x with disparity d is occluded if x − d falls outside the right image,
+    or if its match is inconsistent: with ``disp_right``, |d_R(round(x − d)) − d| > threshold
+    (where d_R is valid); without it, another left pixel of larger disparity (by more than
+    ``threshold``) lands on the same right column (z-buffer). Invalid pixels are not marked.
+    """
+    valid = valid_disparity(disp_left)
+    d = torch.where(valid, disp_left, torch.zeros_like(disp_left))
+    w = d.shape[-1]
+    x = torch.arange(w, device=d.device, dtype=d.dtype)
+    target = x - d
+    out_of_frame = valid & (target < 0)
+    column = target.round().clamp(0, w - 1).long()
+    in_frame = valid & ~out_of_frame
+    if disp_right is not None:
+        if disp_right.shape != disp_left.shape:
+            raise ValueError(
+                f"disp_right must match disp_left, got {tuple(disp_right.shape)} and {tuple(disp_left.shape)}"
+            )
+        d_r = disp_right.gather(-1, column)
+        inconsistent = valid_disparity(d_r) & ((d_r - d).abs() > threshold)
+    else:
+        nearest = torch.zeros_like(d).scatter_reduce(
+            -1, column, torch.where(in_frame, d, torch.zeros_like(d)), reduce="amax", include_self=True
+        )
+        inconsistent = nearest.gather(-1, column) > d + threshold
+    return out_of_frame | (in_frame & inconsistent)
+
+
+@dataclass
+class LossWeights:
+    rr: float = 1.0
+    l1_raw: float = 1.0
+    l1: float = 1.0
+    occ_bce: float = 1.0
+
+
+def _masked_mean(values: torch.Tensor, mask: torch.Tensor) -> torch.Tensor:
+    if bool(mask.any()):
+        return values[mask].mean()
+    return values.sum() * 0.0
+
+
+class AAUformerLoss(nn.Module):
+    """w1·L_rr + w2·SmoothL1(disp_low) + w3·SmoothL1(disp) + w4·BCE(occ).
+
+    ``L_rr`` is the paper's two-part mean: −log of T linearly interpolated at the sub-pixel
+    target column x − d/s over matched low-res pixels, plus −log T[x, dustbin] over occluded
+    ones. Low-res ground truth is the full-resolution pixel (s·y + ⌊s/2⌋, s·x + ⌊s/2⌋).
+    Disparity terms use valid, non-occluded pixels; the BCE uses occluded and matched pixels.
+    """
+
+    def __init__(self, weights: Optional[LossWeights] = None):
+        super().__init__()
+        self.weights = weights or LossWeights()
+
+    def forward(self, outputs: dict, disp: torch.Tensor, occ: Optional[torch.Tensor] = None,
+                valid: Optional[torch.Tensor] = None) -> dict:
+        """outputs: the model's dict; disp [N, H, W] ground truth (invalid: ≤ 0 or non-finite);
+        occ [N, H, W] occlusion (derived from ``disp`` when None); valid: extra mask."""
+        if disp.shape != outputs["disp"].shape:
+            raise ValueError(f"disp must have shape {tuple(outputs['disp'].shape)}, got {tuple(disp.shape)}")
+        disp = disp.float()
+        is_valid = valid_disparity(disp) if valid is None else valid_disparity(disp) & valid.bool()
+        occ = occlusion_from_disparity(disp) if occ is None else occ.bool()
+        matched = is_valid & ~occ
+
+        s = outputs["stride"]
+        log_plan = outputs["log_plan"].float()
+        n, h, w = outputs["disp_low"].shape
+        big_h, big_w = disp.shape[-2:]
+        ys = torch.arange(h, device=disp.device) * s + s // 2
+        xs = torch.arange(w, device=disp.device) * s + s // 2
+        inside = (ys < big_h)[:, None] & (xs < big_w)[None, :]
+        rows, cols = ys.clamp(max=big_h - 1), xs.clamp(max=big_w - 1)
+
+        def low(t):
+            return t[:, rows][:, :, cols]
+
+        disp_low = torch.where(low(matched), low(disp), torch.zeros(()))
+        target = torch.arange(w, device=disp.device) - disp_low / s
+        matched_low = low(matched) & inside & (target >= 0)
+        occ_low = low(occ) & inside
+
+        left_tap = target.floor().clamp(0, w - 1)
+        frac = (target - left_tap).clamp(0, 1)
+        right_tap = (left_tap + 1).clamp(max=w - 1)
+        plan = log_plan[:, :, :w, :]
+        log_t = torch.logaddexp(
+            plan.gather(-1, left_tap.long()[..., None])[..., 0] + torch.log1p(-frac),
+            plan.gather(-1, right_tap.long()[..., None])[..., 0] + torch.log(frac),
+        )
+        rr = _masked_mean(-log_t, matched_low) + _masked_mean(-log_plan[:, :, :w, w], occ_low)
+
+        l1_raw = _masked_mean(F.smooth_l1_loss(outputs["disp_low"].float(), disp_low, reduction="none"), matched_low)
+        gt = torch.where(matched, disp, torch.zeros(()))
+        l1 = _masked_mean(F.smooth_l1_loss(outputs["disp"].float(), gt, reduction="none"), matched)
+        prob = outputs["occ"].float().clamp(PROB_EPS, 1 - PROB_EPS)
+        bce = _masked_mean(F.binary_cross_entropy(prob, occ.float(), reduction="none"), occ | matched)
+
+        wt = self.weights
+        total = wt.rr * rr + wt.l1_raw * l1_raw + wt.l1 * l1 + wt.occ_bce * bce
+        return {"total": total, "rr": rr, "l1_raw": l1_raw, "l1": l1, "occ_bce": bce}

@@ -1,0 +1,161 @@
+"""AAUformer: a Swin-Unet of alternating window self-attention and row cross-attention (SPEC §2)."""
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+from typing import Optional
+
+import numpy as np
+import torch
+import torch.nn as nn
+import torch.nn.functional as F
+
+from .config import LEVELS, STRIDES, AAUformerConfig, preset
+from .cross import CrossAttention
+from .head import RegressionHead
+from .imaging import normalize, to_batch
+from .swin import RSTB, PatchEmbed, PatchExpand, PatchMerging
+
+MIN_SIZE = 16
+
+
+class Stage(nn.Module):
+    """One level of the U: an RSTB shared by both views, then a cross-attention block."""
+
+    def __init__(self, cfg: AAUformerConfig, level: int):
+        super().__init__()
+        dim, heads = cfg.embed_dim * 2**level, cfg.num_heads[level]
+        self.rstb = RSTB(dim, heads, cfg.blocks_per_rstb, cfg.window, cfg.mlp_ratio, cfg.rstb_conv, cfg.backend)
+        self.cross = CrossAttention(dim, heads, cfg.rpe, cfg.temperature, cfg.backend)
+
+
+@dataclass
+class Prediction:
+    """Full-resolution outputs of :meth:`AAUformer.predict` (left view, pixels)."""
+
+    disparity: np.ndarray
+    occlusion: np.ndarray
+
+
+def _init_weights(module: nn.Module) -> None:
+    if isinstance(module, nn.Linear):
+        nn.init.trunc_normal_(module.weight, std=0.02)
+        if module.bias is not None:
+            nn.init.zeros_(module.bias)
+    elif isinstance(module, nn.LayerNorm):
+        nn.init.ones_(module.weight)
+        nn.init.zeros_(module.bias)
+
+
+class AAUformer(nn.Module):
+    """Stereo matcher: left/right RGB (ImageNet-normalised) -> disparity and occlusion.
+
+    Encoder stages at levels 0, 1, 2 (PatchMerging after each), two bottleneck stages at
+    level 3, decoder stages at levels 2, 1, 0 (PatchExpand before each): eight cross-attention
+    blocks, the last of which gives the matching scores for the regression head.
+    """
+
+    def __init__(self, cfg: Optional[AAUformerConfig] = None):
+        super().__init__()
+        self.cfg = cfg = cfg or AAUformerConfig()
+        dims = [cfg.embed_dim * 2**level for level in range(LEVELS)]
+        self.patch_embed = PatchEmbed(3, cfg.embed_dim, cfg.stride)
+        self.ape = nn.Parameter(torch.zeros(1, cfg.embed_dim, *cfg.ape_grid)) if cfg.ape else None
+        self.encoder = nn.ModuleList(Stage(cfg, level) for level in range(LEVELS - 1))
+        self.merges = nn.ModuleList(PatchMerging(dims[level]) for level in range(LEVELS - 1))
+        self.bottleneck = nn.ModuleList(Stage(cfg, LEVELS - 1) for _ in range(2))
+        self.decoder_levels = tuple(range(LEVELS - 2, -1, -1))  # 2, 1, 0
+        self.expands = nn.ModuleList(PatchExpand(dims[level + 1]) for level in self.decoder_levels)
+        self.decoder = nn.ModuleList(Stage(cfg, level) for level in self.decoder_levels)
+        # The deepest levels get skips first: skips=1 -> level 2, skips=3 -> levels 2, 1, 0.
+        self.skip_levels = self.decoder_levels[: cfg.skips]
+        self.skip_fuse = nn.ModuleDict({str(lv): nn.Linear(2 * dims[lv], dims[lv]) for lv in self.skip_levels})
+        self.head = RegressionHead(cfg.sinkhorn_iters, cfg.cal_blocks, cfg.cal_features, cfg.cal_expansion, cfg.backend)
+        self.apply(_init_weights)
+        if self.ape is not None:
+            nn.init.trunc_normal_(self.ape, std=0.02)
+
+    def _check_inputs(self, left, right, stride):
+        for name, t in (("left", left), ("right", right)):
+            if not isinstance(t, torch.Tensor) or t.dim() != 4 or t.shape[1] != 3:
+                shape = tuple(t.shape) if isinstance(t, torch.Tensor) else type(t).__name__
+                raise ValueError(f"{name} must be a [N, 3, H, W] tensor, got {shape}")
+            if not t.is_floating_point():
+                raise TypeError(f"{name} must be a floating tensor (ImageNet-normalised), got {t.dtype}")
+        if left.shape != right.shape:
+            raise ValueError(f"left and right must have the same shape, got {tuple(left.shape)} and {tuple(right.shape)}")
+        if min(left.shape[-2:]) < MIN_SIZE:
+            raise ValueError(f"images must be at least {MIN_SIZE}×{MIN_SIZE}, got {tuple(left.shape[-2:])}")
+        if stride not in STRIDES:
+            raise ValueError(f"stride must be one of {STRIDES}, got {stride!r}")
+
+    def _ape(self, valid_h: int, valid_w: int, grid_h: int, grid_w: int) -> torch.Tensor:
+        """APE resized to the valid low-res region, replicated over the padding, channels-last."""
+        ape = F.interpolate(self.ape, size=(valid_h, valid_w), mode="bilinear", align_corners=False)
+        ape = F.pad(ape, (0, grid_w - valid_w, 0, grid_h - valid_h), mode="replicate")
+        return ape.permute(0, 2, 3, 1)
+
+    def forward(self, left: torch.Tensor, right: torch.Tensor, stride: Optional[int] = None) -> dict:
+        """left, right: [N, 3, H, W] ImageNet-normalised. Returns the outputs dict of SPEC §2."""
+        s = self.cfg.stride if stride is None else stride
+        self._check_inputs(left, right, s)
+        n, _, h, w = left.shape
+        unit = s * 2 ** (LEVELS - 1)  # pad so every level has whole pixels
+        pad_h, pad_w = math.ceil(h / unit) * unit, math.ceil(w / unit) * unit
+        valid_h, valid_w = math.ceil(h / s), math.ceil(w / s)
+
+        x = torch.cat([left, right], dim=0)
+        x = F.pad(x, (0, pad_w - w, 0, pad_h - h), mode="replicate")
+        x = self.patch_embed(x, s)  # [2N, pad_h/s, pad_w/s, C]
+        if self.ape is not None:
+            x = x + self._ape(valid_h, valid_w, x.shape[1], x.shape[2])
+
+        def cross_args(level):
+            return s * 2**level, math.ceil(valid_w / 2**level)
+
+        skips = {}
+        for level, (stage, merge) in enumerate(zip(self.encoder, self.merges)):
+            x = stage.rstb(x)
+            if self.cfg.skip_position == "before_cross":
+                skips[level] = x
+            x = stage.cross(x, *cross_args(level))
+            if self.cfg.skip_position == "after_cross":
+                skips[level] = x
+            x = merge(x)
+        for stage in self.bottleneck:
+            x = stage.cross(stage.rstb(x), *cross_args(LEVELS - 1))
+        for level, expand, stage in zip(self.decoder_levels, self.expands, self.decoder):
+            x = expand(x)
+            if level in self.skip_levels:
+                x = self.skip_fuse[str(level)](torch.cat([x, skips[level]], dim=-1))
+            x = stage.rstb(x)
+            if level > 0:
+                x = stage.cross(x, *cross_args(level))
+        scores = self.decoder[-1].cross(x, *cross_args(0), return_scores=True)  # Cross 7: [N·H0, W0, W0]
+
+        scores = scores.view(n, x.shape[1], x.shape[2], x.shape[2])[:, :valid_h, :valid_w, :valid_w]
+        with torch.autocast(device_type=left.device.type, enabled=False):
+            return self.head(scores, left, s)
+
+    @torch.no_grad()
+    def predict(self, left, right, stride: Optional[int] = None) -> Prediction:
+        """Disparity and occlusion for images in [0, 255] (numpy HWC, PIL, or tensors CHW/NCHW).
+
+        A single pair gives [H, W] arrays; a batch gives [N, H, W].
+        """
+        device = next(self.parameters()).device
+        left_t, single = to_batch(left, "left")
+        right_t, _ = to_batch(right, "right")
+        was_training = self.training
+        self.eval()
+        try:
+            out = self(normalize(left_t.to(device)), normalize(right_t.to(device)), stride)
+        finally:
+            self.train(was_training)
+        disp, occ = out["disp"].float().cpu().numpy(), out["occ"].float().cpu().numpy()
+        return Prediction(disp[0], occ[0]) if single else Prediction(disp, occ)
+
+
+def build_model(name: str = "base", **overrides) -> AAUformer:
+    """``build_model("base"|"middle"|"large", **config_overrides)``."""
+    return AAUformer(preset(name, **overrides))

@@ -1,0 +1,148 @@
+"""Single-view layers: patch embedding, Swin blocks, RSTB, patch merging and expanding.
+
+Feature maps are channels-last ``[B, H, W, C]`` throughout, the layout the window
+attention op reads directly.
+"""
+from __future__ import annotations
+
+from typing import Optional
+
+import torch
+import torch.nn as nn
+import torch.nn.functional as F
+
+import aau_kernels as ak
+
+from .config import STRIDES
+
+
+def _resize_matrix(source: int, target: int) -> torch.Tensor:
+    """Matrix B with vec(resize_{source→target}(x)) = B · vec(x) (bilinear, antialiased)."""
+    basis = torch.eye(source * source, dtype=torch.float64).reshape(-1, 1, source, source)
+    resized = F.interpolate(basis, size=(target, target), mode="bilinear", align_corners=False, antialias=True)
+    return resized.reshape(source * source, target * target).T
+
+
+class PatchEmbed(nn.Module):
+    """Non-overlapping s×s patches -> Linear -> LayerNorm, for any run-time stride s.
+
+    The kernel is stored at the training stride ``kernel``. For another stride it is mapped
+    with FlexiViT's pseudo-inverse resize (w_s = w · pinv(B), B the bilinear patch resize),
+    so that a patch and its resized version give the same embedding where that is possible.
+    """
+
+    def __init__(self, in_channels: int, dim: int, kernel: int):
+        super().__init__()
+        self.kernel = kernel
+        self.weight = nn.Parameter(torch.empty(dim, in_channels, kernel * kernel))
+        self.bias = nn.Parameter(torch.zeros(dim))
+        nn.init.kaiming_uniform_(self.weight.view(dim, -1), a=5**0.5)
+        self.norm = nn.LayerNorm(dim)
+        for s in STRIDES:
+            pinv = torch.linalg.pinv(_resize_matrix(kernel, s))  # [kernel², s²]
+            self.register_buffer(f"resize_{s}", pinv.float(), persistent=False)
+
+    def forward(self, image: torch.Tensor, stride: int) -> torch.Tensor:
+        weight = self.weight if stride == self.kernel else self.weight @ getattr(self, f"resize_{stride}")
+        weight = weight.reshape(weight.shape[0], weight.shape[1], stride, stride)
+        x = F.conv2d(image, weight, self.bias, stride=stride)
+        return self.norm(x.permute(0, 2, 3, 1))
+
+
+class WindowAttention(nn.Module):
+    """(Shifted) window multi-head self-attention with a learnable relative-position bias."""
+
+    def __init__(self, dim: int, heads: int, window: int, backend: Optional[str] = None):
+        super().__init__()
+        self.heads, self.window, self.backend = heads, window, backend
+        self.qkv = nn.Linear(dim, 3 * dim)
+        self.proj = nn.Linear(dim, dim)
+        self.table = nn.Parameter(torch.empty((2 * window - 1) ** 2, heads))
+        nn.init.trunc_normal_(self.table, std=0.02)
+
+    def forward(self, x: torch.Tensor, shift: int) -> torch.Tensor:
+        b, h, w, c = x.shape
+        qkv = self.qkv(x).view(b, h, w, 3, self.heads, c // self.heads)
+        q, k, v = qkv.unbind(dim=3)
+        out = ak.window_attention(q, k, v, self.table, window=self.window, shift=shift, backend=self.backend)
+        return self.proj(out.reshape(b, h, w, c))
+
+
+class Mlp(nn.Sequential):
+    def __init__(self, dim: int, hidden: int):
+        super().__init__(nn.Linear(dim, hidden), nn.GELU(), nn.Linear(hidden, dim))
+
+
+class SwinBlock(nn.Module):
+    """Pre-LN Swin block: x + WSA(LN(x)), then x + MLP(LN(x))."""
+
+    def __init__(self, dim: int, heads: int, window: int, shift: int, mlp_ratio: float, backend=None):
+        super().__init__()
+        self.shift = shift
+        self.norm1 = nn.LayerNorm(dim)
+        self.attn = WindowAttention(dim, heads, window, backend)
+        self.norm2 = nn.LayerNorm(dim)
+        self.mlp = Mlp(dim, int(round(dim * mlp_ratio)))
+
+    def forward(self, x: torch.Tensor) -> torch.Tensor:
+        x = x + self.attn(self.norm1(x), self.shift)
+        return x + self.mlp(self.norm2(x))
+
+
+def rstb_conv(dim: int, kind: str) -> nn.Module:
+    """SwinIR's convolution at the end of an RSTB: one 3×3, or the light 3×3-1×1-3×3 bottleneck."""
+    if kind == "1conv":
+        return nn.Conv2d(dim, dim, 3, padding=1)
+    return nn.Sequential(
+        nn.Conv2d(dim, dim // 4, 3, padding=1),
+        nn.LeakyReLU(0.2, inplace=True),
+        nn.Conv2d(dim // 4, dim // 4, 1),
+        nn.LeakyReLU(0.2, inplace=True),
+        nn.Conv2d(dim // 4, dim, 3, padding=1),
+    )
+
+
+class RSTB(nn.Module):
+    """Residual Swin transformer block: Swin blocks alternating shift 0 and M//2, a conv, a residual."""
+
+    def __init__(self, dim, heads, depth, window, mlp_ratio, conv: str, backend=None):
+        super().__init__()
+        self.blocks = nn.ModuleList(
+            SwinBlock(dim, heads, window, 0 if i % 2 == 0 else window // 2, mlp_ratio, backend) for i in range(depth)
+        )
+        self.conv = rstb_conv(dim, conv)
+
+    def forward(self, x: torch.Tensor) -> torch.Tensor:
+        y = x
+        for block in self.blocks:
+            y = block(y)
+        y = self.conv(y.permute(0, 3, 1, 2)).permute(0, 2, 3, 1)
+        return x + y
+
+
+class PatchMerging(nn.Module):
+    """2×2 neighbourhood -> LayerNorm(4C) -> Linear(4C → 2C): half resolution, twice the channels."""
+
+    def __init__(self, dim: int):
+        super().__init__()
+        self.norm = nn.LayerNorm(4 * dim)
+        self.reduction = nn.Linear(4 * dim, 2 * dim, bias=False)
+
+    def forward(self, x: torch.Tensor) -> torch.Tensor:
+        x = torch.cat([x[:, 0::2, 0::2], x[:, 1::2, 0::2], x[:, 0::2, 1::2], x[:, 1::2, 1::2]], dim=-1)
+        return self.reduction(self.norm(x))
+
+
+class PatchExpand(nn.Module):
+    """Linear(C → 2C) -> 2×2 pixel split -> LayerNorm(C/2): twice the resolution, half the channels."""
+
+    def __init__(self, dim: int):
+        super().__init__()
+        self.expand = nn.Linear(dim, 2 * dim, bias=False)
+        self.norm = nn.LayerNorm(dim // 2)
+
+    def forward(self, x: torch.Tensor) -> torch.Tensor:
+        b, h, w, c = x.shape
+        x = self.expand(x).view(b, h, w, 2, 2, c // 2)
+        x = x.permute(0, 1, 3, 2, 4, 5).reshape(b, 2 * h, 2 * w, c // 2)
+        return self.norm(x)

@@ -1,0 +1,19 @@
+import pytest
+import torch
+
+
+def pytest_collection_modifyitems(config, items):
+    if torch.cuda.is_available():
+        return
+    skip = pytest.mark.skip(reason="needs a CUDA device")
+    for item in items:
+        if "gpu" in item.keywords:
+            item.add_marker(skip)
+
+
+@pytest.fixture
+def rng():
+    """A fresh generator per test: new random inputs on every run, printed seed on failure."""
+    seed = torch.randint(0, 2**31 - 1, ()).item()
+    print(f"seed {seed}")
+    return torch.Generator().manual_seed(seed)

@@ -1,0 +1,93 @@
+"""sinkhorn (torch backend) against a per-row numpy float64 loop."""
+import math
+
+import numpy as np
+import pytest
+import torch
+
+import aau_kernels as ak
+
+
+def lse(a, axis):
+    top = np.max(a, axis=axis, keepdims=True)
+    return np.squeeze(top, axis) + np.log(np.sum(np.exp(a - top), axis=axis))
+
+
+def naive_sinkhorn(scores, phi, iters):
+    """One row at a time, Z and the marginals written out by hand."""
+    out = []
+    for s in np.asarray(scores, dtype=np.float64):
+        n, m = s.shape
+        z = np.full((n + 1, m + 1), float(phi))
+        z[:n, :m] = s
+        mu = np.array([1.0 / (n + m)] * n + [m / (n + m)])
+        nu = np.array([1.0 / (n + m)] * m + [n / (n + m)])
+        u, v = np.zeros(n + 1), np.zeros(m + 1)
+        for _ in range(iters):
+            v = np.log(nu) - lse(z + u[:, None], axis=0)
+            u = np.log(mu) - lse(z + v[None, :], axis=1)
+        out.append(z + u[:, None] + v[None, :] + math.log(n + m))
+    return torch.from_numpy(np.stack(out))
+
+
+@pytest.mark.parametrize("r,n,m,iters", [(3, 5, 5, 10), (2, 4, 7, 3), (1, 1, 1, 5), (2, 9, 2, 0)])
+def test_matches_naive(rng, r, n, m, iters):
+    scores = torch.randn(r, n, m, generator=rng, dtype=torch.float64) * 3
+    phi = torch.randn((), generator=rng, dtype=torch.float64)
+    out = ak.sinkhorn(scores, phi, iters=iters, backend="torch")
+    torch.testing.assert_close(out, naive_sinkhorn(scores, phi, iters), rtol=1e-10, atol=1e-10)
+
+
+def test_real_rows_sum_to_one_with_triangular_mask(rng):
+    r, n = 4, 11
+    scores = torch.randn(r, n, n, generator=rng) * 4
+    scores = scores.masked_fill(torch.ones(n, n, dtype=torch.bool).triu(1), float("-inf"))
+    plan = ak.sinkhorn(scores, torch.tensor(0.5), iters=10).exp()
+    assert plan.dtype == torch.float32
+    torch.testing.assert_close(plan[:, :n].sum(-1), torch.ones(r, n), rtol=1e-5, atol=1e-5)
+    assert torch.all(plan[:, :n, :n][:, torch.ones(n, n, dtype=torch.bool).triu(1)] == 0)
+
+
+def test_all_inf_rows_and_columns_go_to_the_dustbin(rng):
+    scores = torch.randn(2, 5, 6, generator=rng, dtype=torch.float64)
+    scores[:, 2, :] = float("-inf")
+    scores[:, :, 4] = float("-inf")
+    scores.requires_grad_(True)
+    phi = torch.tensor(0.3, dtype=torch.float64, requires_grad=True)
+    out = ak.sinkhorn(scores, phi, iters=10)
+    plan = out.exp()
+    assert torch.isfinite(out[:, 2, 6]).all() and torch.allclose(plan[:, 2, 6], torch.ones(2, dtype=torch.float64))
+    (plan[..., :-1, :-1] * torch.randn(plan[..., :-1, :-1].shape, dtype=torch.float64)).sum().backward()
+    assert torch.isfinite(scores.grad).all() and torch.isfinite(phi.grad)
+
+
+def test_gradcheck(rng):
+    scores = torch.randn(2, 3, 4, generator=rng, dtype=torch.float64, requires_grad=True)
+    phi = torch.tensor(0.2, dtype=torch.float64, requires_grad=True)
+    assert torch.autograd.gradcheck(lambda s, p: ak.sinkhorn(s, p, iters=4, backend="torch"), (scores, phi))
+
+
+def test_inf_equals_very_negative(rng):
+    """−inf entries act exactly like a score so low its exp underflows; gradients agree too."""
+    base = torch.randn(2, 6, 6, generator=rng, dtype=torch.float64)
+    tri = torch.ones(6, 6, dtype=torch.bool).triu(1)
+    weights = torch.randn(2, 7, 7, generator=rng, dtype=torch.float64)
+    grads = []
+    for fill in (float("-inf"), -1e30):
+        s = base.masked_fill(tri, fill).requires_grad_(True)
+        phi = torch.tensor(-0.4, dtype=torch.float64, requires_grad=True)
+        out = ak.sinkhorn(s, phi, iters=6)
+        (out.exp() * weights).sum().backward()
+        grads.append((out.exp(), s.grad, phi.grad))
+    for a, b in zip(*grads):
+        torch.testing.assert_close(a, b)
+
+
+def test_bad_arguments():
+    s = torch.randn(2, 3, 3)
+    with pytest.raises(ValueError, match="phi must be a scalar"):
+        ak.sinkhorn(s, torch.zeros(2))
+    with pytest.raises(ValueError, match=r"scores must have shape \[R, n, m\]"):
+        ak.sinkhorn(s[0], torch.tensor(0.0))
+    with pytest.raises(ValueError, match="iters must be >= 0"):
+        ak.sinkhorn(s, torch.tensor(0.0), iters=-1)

@@ -1,0 +1,80 @@
+"""Backend selection and the fall-back-with-one-warning rule (SPEC §1)."""
+import warnings
+
+import pytest
+import torch
+
+import aau_kernels as ak
+from aau_kernels import dispatch
+
+
+@pytest.fixture
+def fake_cpp(monkeypatch):
+    """A cpp backend for sinkhorn that records calls and refuses iters > 5."""
+    calls = []
+    registry = {op: dict(impls) for op, impls in dispatch._registry.items()}
+    monkeypatch.setattr(dispatch, "_registry", registry)
+    monkeypatch.setattr(dispatch, "_warned", set())
+
+    def fn(scores, phi, *, iters):
+        calls.append(iters)
+        return torch.zeros(())
+
+    dispatch.register("sinkhorn", "cpp", fn, lambda scores, phi, *, iters: "iters > 5" if iters > 5 else None)
+    return calls
+
+
+@pytest.fixture(autouse=True)
+def clean_default(monkeypatch):
+    monkeypatch.delenv(dispatch.ENV_VAR, raising=False)
+    ak.set_backend(None)
+    yield
+    ak.set_backend(None)
+
+
+def test_default_is_auto_and_torch_always_present():
+    assert ak.get_backend() == "auto"
+    assert "torch" in ak.available_backends()
+
+
+def test_set_use_and_env(monkeypatch):
+    monkeypatch.setenv(dispatch.ENV_VAR, "torch")
+    assert ak.get_backend() == "torch"
+    ak.set_backend("cpp")
+    assert ak.get_backend() == "cpp"
+    with ak.use_backend("triton"):
+        assert ak.get_backend() == "triton"
+    assert ak.get_backend() == "cpp"
+    ak.set_backend(None)
+    monkeypatch.setenv(dispatch.ENV_VAR, "gpu")
+    with pytest.raises(ValueError, match="AAU_BACKEND environment variable must be one of"):
+        ak.get_backend()
+    with pytest.raises(ValueError, match="backend must be one of"):
+        ak.set_backend("cuda")
+
+
+def test_auto_picks_cpp_on_cpu_when_present(fake_cpp):
+    s = torch.randn(1, 2, 2)
+    ak.sinkhorn(s, torch.tensor(0.0), iters=3)
+    assert fake_cpp == [3]
+    with ak.use_backend("torch"):
+        assert ak.sinkhorn(s, torch.tensor(0.0), iters=3).shape == (1, 3, 3)
+    assert fake_cpp == [3]
+
+
+def test_unsupported_call_falls_back_with_one_warning(fake_cpp):
+    s = torch.randn(1, 2, 2)
+    with pytest.warns(RuntimeWarning, match=r"backend 'cpp' cannot serve this call \(iters > 5\); using 'torch'"):
+        out = ak.sinkhorn(s, torch.tensor(0.0), iters=6, backend="cpp")
+    assert out.shape == (1, 3, 3) and fake_cpp == []
+    with warnings.catch_warnings():
+        warnings.simplefilter("error")
+        ak.sinkhorn(s, torch.tensor(0.0), iters=6, backend="cpp")
+
+
+def test_missing_backend_falls_back(monkeypatch):
+    monkeypatch.setattr(dispatch, "_warned", set())
+    registry = {op: {"torch": impls["torch"]} for op, impls in dispatch._registry.items()}
+    monkeypatch.setattr(dispatch, "_registry", registry)
+    with pytest.warns(RuntimeWarning, match="triton backend is not installed"):
+        ak.sinkhorn(torch.randn(1, 2, 2), torch.tensor(0.0), backend="triton")

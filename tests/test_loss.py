@@ -1,0 +1,113 @@
+"""Loss terms and occlusion derivation."""
+import math
+
+import pytest
+import torch
+
+import aauformer as a
+from aauformer.data import SyntheticConfig, synthetic_pair
+from aauformer.imaging import normalize
+
+
+def step_scene():
+    """Background at disparity 2, a foreground bar at disparity 6 on x in [10, 20)."""
+    disp = torch.full((1, 3, 32), 2.0)
+    disp[..., 10:20] = 6.0
+    return disp
+
+
+def test_occlusion_z_buffer_and_left_border():
+    occ = a.occlusion_from_disparity(step_scene())
+    expected = torch.zeros(32, dtype=torch.bool)
+    expected[:2] = True  # x − 2 < 0
+    expected[6:10] = True  # background behind the bar in the right view
+    assert torch.equal(occ[0, 0], expected)
+
+
+def test_occlusion_left_right_consistency():
+    left = step_scene()
+    right = torch.full_like(left, 2.0)
+    right[..., 4:14] = 6.0  # the bar seen from the right camera
+    occ = a.occlusion_from_disparity(left, right)
+    assert torch.equal(occ, a.occlusion_from_disparity(left))
+    left[0, 0, 5] = float("inf")
+    assert not a.occlusion_from_disparity(left, right)[0, 0, 5]  # no ground truth: not marked
+
+
+def test_occlusion_matches_exact_synthetic_mask():
+    p = synthetic_pair(SyntheticConfig(64, 96, layers=3), seed=5)
+    derived = a.occlusion_from_disparity(torch.from_numpy(p["disp_left"]), torch.from_numpy(p["disp_right"]))
+    assert (derived.numpy() == p["occ_left"]).mean() > 0.98
+
+
+def fake_outputs(n=1, h=2, w=6, stride=2, occluded=1):
+    """Outputs whose plan puts all mass of pixel x on column x − 1 (disparity 1 low-res),
+    and that of the first ``occluded`` pixels on the dustbin."""
+    plan = torch.full((n, h, w + 1, w + 1), 1e-12)
+    for x in range(w):
+        plan[..., x, w if x < occluded else x - 1] = 1.0
+    return {
+        "log_plan": plan.log().requires_grad_(True),
+        "disp_low": torch.full((n, h, w), 2.0, requires_grad=True),
+        "disp": torch.full((n, h * stride, w * stride), 2.0, requires_grad=True),
+        "occ": torch.full((n, h * stride, w * stride), 0.5, requires_grad=True),
+        "stride": stride,
+    }
+
+
+def test_relative_response_is_zero_at_a_perfect_plan():
+    out = fake_outputs()
+    disp = torch.full(out["disp"].shape, 2.0)
+    occ = torch.zeros(disp.shape, dtype=torch.bool)
+    occ[..., :2] = True  # full-res columns of low-res pixel 0
+    loss = a.AAUformerLoss()(out, disp, occ)
+    assert loss["rr"].item() == pytest.approx(0.0, abs=1e-6)
+    assert loss["l1_raw"].item() == 0 and loss["l1"].item() == 0
+    assert loss["occ_bce"].item() == pytest.approx(math.log(2), rel=1e-5)
+
+
+def test_relative_response_interpolates_between_columns():
+    out = fake_outputs(occluded=2)
+    disp = torch.full(out["disp"].shape, 3.0)  # 1.5 low-res pixels: halfway between two columns
+    occ = torch.zeros(disp.shape, dtype=torch.bool)
+    occ[..., :4] = True
+    loss = a.AAUformerLoss()(out, disp, occ)
+    assert loss["rr"].item() == pytest.approx(math.log(2), rel=1e-4)
+
+
+def test_weights_and_gradients():
+    out = fake_outputs()
+    disp = torch.full(out["disp"].shape, 5.0)
+    only_l1 = a.AAUformerLoss(a.LossWeights(rr=0, l1_raw=0, l1=1, occ_bce=0))(out, disp)
+    assert only_l1["total"].item() == pytest.approx(only_l1["l1"].item())
+    only_l1["total"].backward()
+    assert out["disp"].grad.abs().sum() > 0 and out["log_plan"].grad.abs().sum() == 0
+
+
+def test_shape_mismatch_is_reported():
+    out = fake_outputs()
+    with pytest.raises(ValueError, match="disp must have shape"):
+        a.AAUformerLoss()(out, torch.zeros(1, 5, 5))
+
+
+def test_overfits_a_synthetic_pair():
+    """On one pair of known disparity the full loss halves within a bounded number of CPU steps."""
+    torch.manual_seed(0)
+    pair = synthetic_pair(SyntheticConfig(48, 96, 2.0, 12.0, layers=2), seed=3)
+
+    def image(x):
+        return normalize(torch.from_numpy(x).permute(2, 0, 1)[None].float())
+
+    left, right = image(pair["left"]), image(pair["right"])
+    disp, occ = torch.from_numpy(pair["disp_left"])[None], torch.from_numpy(pair["occ_left"])[None]
+    model = a.build_model("base", embed_dim=16, num_heads=(1, 2, 4, 8), cal_blocks=2)
+    opt = torch.optim.AdamW(model.parameters(), lr=2e-3)
+    criterion = a.AAUformerLoss()
+    history = []
+    for _ in range(100):
+        loss = criterion(model(left, right, stride=2), disp, occ)["total"]
+        opt.zero_grad()
+        loss.backward()
+        opt.step()
+        history.append(loss.item())
+    assert min(history[-5:]) <= 0.5 * history[0], history

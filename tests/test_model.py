@@ -1,0 +1,117 @@
+"""The AAUformer model: shapes, finiteness, gradients, topology, predict()."""
+import numpy as np
+import pytest
+import torch
+
+import aauformer as a
+from aauformer.config import PAPER_PARAMETERS_M
+from aauformer.imaging import normalize
+
+
+@pytest.fixture(scope="module")
+def base():
+    torch.manual_seed(0)
+    return a.build_model("base").eval()
+
+
+@pytest.mark.parametrize("size", [(37, 53), (75, 100)])
+@pytest.mark.parametrize("stride", [1, 2, 3, 4])
+def test_output_shapes_and_finite(base, rng, size, stride):
+    h, w = size
+    left, right = (torch.randn(2, 3, h, w, generator=rng) for _ in range(2))
+    with torch.no_grad():
+        out = base(left, right, stride=stride)
+    lh, lw = -(-h // stride), -(-w // stride)
+    assert out["disp"].shape == out["occ"].shape == (2, h, w)
+    assert out["disp_low"].shape == out["occ_low"].shape == (2, lh, lw)
+    assert out["log_plan"].shape == (2, lh, lw + 1, lw + 1)
+    for key in ("disp", "occ", "disp_low", "occ_low"):
+        assert torch.isfinite(out[key]).all(), key
+    assert (out["disp_low"] >= 0).all()
+    assert ((out["occ"] >= 0) & (out["occ"] <= 1)).all()
+    rows = out["log_plan"].exp()[..., :lw, :].sum(-1)
+    torch.testing.assert_close(rows, torch.ones_like(rows), rtol=1e-4, atol=1e-4)
+
+
+def test_batch_items_are_independent(base, rng):
+    """Sample 0 of a batch of two equals the same sample alone (no batch-global statistics)."""
+    left, right = (torch.randn(2, 3, 40, 48, generator=rng) for _ in range(2))
+    with torch.no_grad():
+        pair = base(left, right, stride=2)
+        single = base(left[:1], right[:1], stride=2)
+    torch.testing.assert_close(pair["disp"][:1], single["disp"], rtol=1e-4, atol=1e-4)
+
+
+def test_every_parameter_gets_a_finite_gradient(rng):
+    torch.manual_seed(1)
+    model = a.build_model("base")
+    left, right = (torch.randn(2, 3, 33, 47, generator=rng) for _ in range(2))
+    disp = torch.rand(2, 33, 47, generator=rng) * 8 + 1
+    out = model(left, right, stride=3)
+    a.AAUformerLoss()(out, disp)["total"].backward()
+    for name, p in model.named_parameters():
+        assert p.grad is not None, name
+        assert torch.isfinite(p.grad).all(), name
+
+
+def test_parameter_counts_and_sizes():
+    counts = {n: sum(p.numel() for p in a.build_model(n).parameters()) for n in ("base", "middle", "large")}
+    assert abs(counts["base"] / 1e6 - PAPER_PARAMETERS_M["base"]) <= 0.05 * PAPER_PARAMETERS_M["base"]
+    # middle and large add 2 and 4 Swin blocks in each of the 8 RSTBs, nothing else
+    assert counts["middle"] - counts["base"] == (counts["large"] - counts["base"]) // 2
+
+
+def test_eight_cross_blocks_and_skips():
+    model = a.build_model("base")
+    crosses = [m for m in model.modules() if isinstance(m, a.model.CrossAttention)]
+    assert len(crosses) == 8
+    assert set(model.skip_fuse) == {"2", "1", "0"}
+    assert set(a.build_model("base", skips=1).skip_fuse) == {"2"}
+
+
+@pytest.mark.parametrize("overrides", [dict(ape=False), dict(rpe=False), dict(skips=0), dict(skip_position="after_cross")])
+def test_ablation_switches_run(rng, overrides):
+    model = a.build_model("base", **overrides).eval()
+    left, right = (torch.randn(1, 3, 32, 40, generator=rng) for _ in range(2))
+    with torch.no_grad():
+        out = model(left, right, stride=2)
+    assert torch.isfinite(out["disp"]).all()
+
+
+def test_rpe_changes_scores(rng):
+    torch.manual_seed(3)
+    with_rpe = a.build_model("base").eval()
+    without = a.build_model("base", rpe=False).eval()
+    without.load_state_dict(with_rpe.state_dict())
+    left, right = (torch.randn(1, 3, 32, 40, generator=rng) for _ in range(2))
+    with torch.no_grad():
+        assert not torch.allclose(with_rpe(left, right, 2)["log_plan"], without(left, right, 2)["log_plan"])
+
+
+def test_bad_inputs(base):
+    x = torch.zeros(1, 3, 32, 32)
+    with pytest.raises(ValueError, match="same shape"):
+        base(x, torch.zeros(1, 3, 32, 40))
+    with pytest.raises(ValueError, match="at least 16"):
+        base(torch.zeros(1, 3, 8, 32), torch.zeros(1, 3, 8, 32))
+    with pytest.raises(ValueError, match="stride must be one of"):
+        base(x, x, stride=5)
+    with pytest.raises(ValueError, match=r"\[N, 3, H, W\]"):
+        base(torch.zeros(1, 1, 32, 32), torch.zeros(1, 1, 32, 32))
+    with pytest.raises(ValueError, match="model name"):
+        a.build_model("huge")
+
+
+def test_predict_accepts_numpy_gray_and_tensors(base, rng):
+    left = (torch.rand(30, 41, 3, generator=rng) * 255).numpy().astype(np.uint8)
+    right = np.roll(left, -2, axis=1)
+    pred = base.predict(left, right, stride=4)
+    assert pred.disparity.shape == pred.occlusion.shape == (30, 41)
+    gray = base.predict(left[..., 0], right[..., 0], stride=4)
+    assert gray.disparity.shape == (30, 41)
+    t = base.predict(torch.from_numpy(left).permute(2, 0, 1), torch.from_numpy(right).permute(2, 0, 1), stride=4)
+    np.testing.assert_allclose(t.disparity, pred.disparity, rtol=1e-5, atol=1e-4)
+    with torch.no_grad():
+        out = base(normalize(torch.from_numpy(left).permute(2, 0, 1)[None].float()),
+                   normalize(torch.from_numpy(right).permute(2, 0, 1)[None].float()), 4)
+    np.testing.assert_allclose(pred.disparity, out["disp"][0].numpy(), rtol=1e-5, atol=1e-4)
