@@ -12,6 +12,7 @@ reported once through :mod:`warnings`. ``torch`` serves every call.
 from __future__ import annotations
 
 import contextlib
+import importlib
 import os
 import warnings
 from dataclasses import dataclass
@@ -49,6 +50,25 @@ def register(op: str, backend: str, fn: Callable, unsupported: Optional[Callable
     if backend not in FALLBACK_ORDER:
         raise ValueError(f"backend must be one of {FALLBACK_ORDER}, got {backend!r}")
     _registry.setdefault(op, {})[backend] = Implementation(fn, unsupported or _always_supported)
+
+
+# Modules whose absence only means "this backend is not installed here".
+OPTIONAL_MODULES = ("triton", "aau_kernels._C")
+
+
+def load_backends(package: str) -> None:
+    """Import ``<package>.triton`` and ``<package>.cpp``, which register those backends.
+
+    A backend whose module, or whose dependency (Triton, the built extension), is missing is
+    skipped; any other import error propagates.
+    """
+    for backend in ("triton", "cpp"):
+        module = f"{package}.{backend}"
+        try:
+            importlib.import_module(module)
+        except ModuleNotFoundError as err:
+            if err.name not in OPTIONAL_MODULES + (module,):
+                raise
 
 
 def _check_name(name: str, what: str) -> str:

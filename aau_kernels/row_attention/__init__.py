@@ -11,6 +11,7 @@ from . import reference
 MASKS = (None, "lower", "upper")
 dispatch.register("row_attention", "torch", reference.row_attention)
 dispatch.register("row_logits", "torch", reference.row_logits)
+dispatch.load_backends(__name__)
 
 
 def _validate(q, k, v, pq, pk, scale, kv_len, mask):

@@ -10,6 +10,7 @@ from . import reference
 
 OP = "sinkhorn"
 dispatch.register(OP, "torch", reference.sinkhorn)
+dispatch.load_backends(__name__)
 
 
 def sinkhorn(scores: torch.Tensor, phi: torch.Tensor, *, iters: int = 10, backend: Optional[str] = None) -> torch.Tensor:

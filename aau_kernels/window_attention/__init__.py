@@ -10,6 +10,7 @@ from . import reference
 
 OP = "window_attention"
 dispatch.register(OP, "torch", reference.window_attention)
+dispatch.load_backends(__name__)
 
 
 def window_attention(

@@ -4,35 +4,7 @@ import torch
 
 import aau_kernels as ak
 
-
-def naive_logits(q, k, pq, pk, scale, kv_len, mask):
-    """[R, heads, Wq, Wk] logits and keep-mask, one (i, j) pair at a time."""
-    r, heads, wq, d = q.shape
-    wk = k.shape[2]
-    p = (pq.shape[1] + 1) // 2
-    logits = torch.empty(r, heads, wq, wk, dtype=q.dtype)
-    keep = torch.zeros(wq, wk, dtype=torch.bool)
-    for i in range(wq):
-        for j in range(wk):
-            data = (q[:, :, i] * k[:, :, j]).sum(-1)
-            data_pos = (q[:, :, i] * pk[:, j - i + p - 1]).sum(-1)
-            pos_data = (pq[:, i - j + p - 1] * k[:, :, j]).sum(-1)
-            logits[:, :, i, j] = scale * (data + data_pos + pos_data)
-            keep[i, j] = (kv_len is None or j < kv_len) and (
-                mask is None or (mask == "lower" and j <= i) or (mask == "upper" and j >= i)
-            )
-    return logits, keep
-
-
-def naive_row_attention(q, k, v, pq, pk, scale, kv_len, mask):
-    logits, keep = naive_logits(q, k, pq, pk, scale, kv_len, mask)
-    out = torch.zeros(q.shape[:3] + (v.shape[3],), dtype=q.dtype)
-    for i in range(q.shape[2]):
-        cols = keep[i].nonzero()[:, 0]
-        if len(cols):
-            p = torch.softmax(logits[:, :, i, cols], dim=-1)
-            out[:, :, i] = (p[..., None] * v[:, :, cols]).sum(2)
-    return out
+from .naive import naive_logits, naive_row_attention
 
 
 def inputs(rng, r, heads, wq, wk, d, p, dtype=torch.float64):

@@ -1,33 +1,10 @@
 """sinkhorn (torch backend) against a per-row numpy float64 loop."""
-import math
-
-import numpy as np
 import pytest
 import torch
 
 import aau_kernels as ak
 
-
-def lse(a, axis):
-    top = np.max(a, axis=axis, keepdims=True)
-    return np.squeeze(top, axis) + np.log(np.sum(np.exp(a - top), axis=axis))
-
-
-def naive_sinkhorn(scores, phi, iters):
-    """One row at a time, Z and the marginals written out by hand."""
-    out = []
-    for s in np.asarray(scores, dtype=np.float64):
-        n, m = s.shape
-        z = np.full((n + 1, m + 1), float(phi))
-        z[:n, :m] = s
-        mu = np.array([1.0 / (n + m)] * n + [m / (n + m)])
-        nu = np.array([1.0 / (n + m)] * m + [n / (n + m)])
-        u, v = np.zeros(n + 1), np.zeros(m + 1)
-        for _ in range(iters):
-            v = np.log(nu) - lse(z + u[:, None], axis=0)
-            u = np.log(mu) - lse(z + v[None, :], axis=1)
-        out.append(z + u[:, None] + v[None, :] + math.log(n + m))
-    return torch.from_numpy(np.stack(out))
+from .naive import naive_sinkhorn
 
 
 @pytest.mark.parametrize("r,n,m,iters", [(3, 5, 5, 10), (2, 4, 7, 3), (1, 1, 1, 5), (2, 9, 2, 0)])

@@ -1,0 +1,85 @@
+"""Shared benchmark helpers: environment record, timing with peak memory, result files.
+
+GPU timings are medians of ``triton.testing.do_bench``; peak memory is the allocator's peak
+during one call minus what was allocated before it ("extra" memory: outputs and gradients
+included, inputs excluded).
+"""
+from __future__ import annotations
+
+import datetime
+import json
+import platform
+from pathlib import Path
+from typing import Callable, Optional
+
+import torch
+
+RESULTS = Path(__file__).resolve().parent / "results"
+
+
+def environment() -> dict:
+    env = {
+        "date": datetime.datetime.now(datetime.timezone.utc).isoformat(timespec="seconds"),
+        "torch": torch.__version__,
+        "python": platform.python_version(),
+        "cpu": platform.processor() or platform.machine(),
+    }
+    try:
+        import triton
+
+        env["triton"] = triton.__version__
+    except ImportError:
+        pass
+    if torch.cuda.is_available():
+        props = torch.cuda.get_device_properties(0)
+        env.update(card=props.name, sms=props.multi_processor_count, memory_gb=round(props.total_memory / 2**30, 1),
+                   cuda=torch.version.cuda)
+    return env
+
+
+def measure_cuda(fn: Callable[[], object], warmup_ms: int = 50, rep_ms: int = 200) -> dict:
+    """Median ms (``do_bench``) and peak extra MB of one call of ``fn``."""
+    import triton.testing
+
+    fn()  # compile / autotune outside the measurement
+    torch.cuda.synchronize()
+    torch.cuda.empty_cache()
+    base = torch.cuda.memory_allocated()
+    torch.cuda.reset_peak_memory_stats()
+    fn()
+    torch.cuda.synchronize()
+    peak_mb = (torch.cuda.max_memory_allocated() - base) / 2**20
+    ms = triton.testing.do_bench(fn, warmup=warmup_ms, rep=rep_ms, return_mode="median")
+    return {"ms": ms, "peak_mb": peak_mb}
+
+
+def try_measure(fn: Callable[[], object], **kwargs) -> dict:
+    """:func:`measure_cuda`, recording an error (OOM, unsupported) instead of raising."""
+    try:
+        return measure_cuda(fn, **kwargs)
+    except Exception as err:  # a failing competitor is a result, not a crash of the benchmark
+        torch.cuda.empty_cache()
+        return {"error": f"{type(err).__name__}: {str(err).splitlines()[0][:200] if str(err) else ''}"}
+
+
+def markdown_table(rows: list[dict], columns: list[str]) -> str:
+    def fmt(v):
+        if isinstance(v, float):
+            return f"{v:.3g}" if abs(v) < 1000 else f"{v:.0f}"
+        return "" if v is None else str(v)
+
+    lines = ["| " + " | ".join(columns) + " |", "|" + "---|" * len(columns)]
+    lines += ["| " + " | ".join(fmt(r.get(c)) for c in columns) + " |" for r in rows]
+    return "\n".join(lines)
+
+
+def write_results(name: str, rows: list[dict], columns: list[str], out_dir: Optional[Path] = None,
+                  notes: str = "") -> Path:
+    """``<name>.json`` (environment + rows) and ``<name>.md`` (a table) under ``out_dir``."""
+    out = Path(out_dir) if out_dir else RESULTS
+    out.mkdir(parents=True, exist_ok=True)
+    env = environment()
+    (out / f"{name}.json").write_text(json.dumps({"environment": env, "rows": rows}, indent=1))
+    header = f"# {name}\n\n{', '.join(f'{k} {v}' for k, v in env.items())}\n\n{notes}\n\n"
+    (out / f"{name}.md").write_text(header + markdown_table(rows, columns) + "\n")
+    return out / f"{name}.json"
