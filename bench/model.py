@@ -1,0 +1,171 @@
+"""Whole-model benchmark on one GPU (the paper's Table 7 setting: 960×540, batch 1).
+
+Inference latency (median of do_bench) and peak extra memory per stride, backend, compile
+mode and precision; parameters and FLOPs (torch.utils.flop_counter on the reference path);
+one training step (forward, loss, backward, AdamW) at stride 3 on a 384×768 crop and the
+largest crop that fits a 24 GB budget at strides 2 and 1; a profile of the fused model at
+stride 2 (share of GPU time per op).
+
+    python bench/model.py --out DIR                    # everything
+    python bench/model.py --strides 2 3 --no-train     # a subset
+"""
+from __future__ import annotations
+
+import argparse
+import gc
+import json
+import sys
+import time
+from pathlib import Path
+
+import torch
+
+sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
+
+import aauformer  # noqa: E402
+from bench.common import environment, try_measure, write_results  # noqa: E402
+
+HEIGHT, WIDTH = 540, 960
+BUDGET_GB = 24
+PAPER_TABLE7 = {2: (0.54, 12.9), 3: (0.21, 5.3), 4: (0.13, 3.3)}  # RTX 3090: seconds, GB
+
+
+def inputs(h, w, seed=0):
+    gen = torch.Generator(device="cuda").manual_seed(seed)
+    return [torch.randn(1, 3, h, w, generator=gen, device="cuda") for _ in range(2)]
+
+
+def build(backend):
+    torch.manual_seed(0)
+    return aauformer.build_model("base", backend=backend).cuda()
+
+
+def count_flops(model, left, right, stride):
+    from torch.utils.flop_counter import FlopCounterMode
+
+    with torch.no_grad(), FlopCounterMode(display=False) as counter:
+        model(left, right, stride)
+    return counter.get_total_flops()
+
+
+def inference_rows(args, left, right):
+    rows = []
+    for backend in args.backends:
+        model = build(backend).eval()
+        for compiled in (False, True):
+            if compiled and not args.compile:
+                continue
+            runner = torch.compile(model) if compiled else model
+            for stride in args.strides:
+                if compiled and stride not in args.compile_strides:
+                    continue
+                for precision in args.precisions:
+                    if compiled:
+                        torch._dynamo.reset()  # a fresh graph per shape and dtype (recompile limit)
+
+                    def fn():
+                        with torch.no_grad(), torch.autocast("cuda", torch.bfloat16, enabled=precision == "bf16"):
+                            return runner(left, right, stride)["disp"]
+
+                    start = time.perf_counter()
+                    result = try_measure(fn)
+                    row = dict(stride=stride, backend=backend, compiled=compiled, precision=precision, **result,
+                               wall_s=round(time.perf_counter() - start, 1))
+                    rows.append(row)
+                    print(json.dumps(row), flush=True)
+                    gc.collect()
+                    torch.cuda.empty_cache()
+        del model
+    return rows
+
+
+def training_step_fn(model, stride, h, w, precision):
+    left, right = inputs(h, w, seed=1)
+    disp = torch.rand(1, h, w, device="cuda") * 60 + 1
+    criterion = aauformer.AAUformerLoss()
+    opt = torch.optim.AdamW(model.parameters(), lr=1e-4, weight_decay=1e-4)
+
+    def step():
+        with torch.autocast("cuda", torch.bfloat16, enabled=precision == "bf16"):
+            out = model(left, right, stride)
+        loss = criterion(out, disp)["total"]
+        opt.zero_grad(set_to_none=True)
+        loss.backward()
+        opt.step()
+        return loss
+
+    return step
+
+
+def training_rows(args):
+    rows = []
+    crops = {3: [(384, 768)], 2: [(384, 768), (320, 640), (256, 512)], 1: [(256, 512), (192, 384), (128, 256)]}
+    for backend in args.backends:
+        model = build(backend).train()
+        for stride, sizes in crops.items():
+            for h, w in sizes:
+                result = try_measure(training_step_fn(model, stride, h, w, "bf16"), warmup_ms=25, rep_ms=100)
+                row = dict(stride=stride, crop=f"{h}x{w}", backend=backend, precision="bf16", **result)
+                row["fits_24gb"] = "error" not in result and result["peak_mb"] / 1024 < BUDGET_GB
+                rows.append(row)
+                print(json.dumps(row), flush=True)
+                if stride != 3 and row["fits_24gb"]:
+                    break  # the largest crop of the list that fits the budget
+                gc.collect()
+                torch.cuda.empty_cache()
+        del model
+    return rows
+
+
+def profile_rows(left, right, stride=2):
+    """Share of CUDA time per op for the fused model (bf16 inference)."""
+    from torch.profiler import ProfilerActivity, profile
+
+    model = build("triton").eval()
+    with torch.no_grad(), torch.autocast("cuda", torch.bfloat16):
+        for _ in range(3):
+            model(left, right, stride)
+        torch.cuda.synchronize()
+        with profile(activities=[ProfilerActivity.CUDA]) as prof:
+            model(left, right, stride)
+            torch.cuda.synchronize()
+    events = [e for e in prof.key_averages() if e.device_type.name == "CUDA" and e.self_device_time_total > 0]
+    total = sum(e.self_device_time_total for e in events)
+    rows = [{"kernel": e.key[:90], "calls": e.count, "ms": e.self_device_time_total / 1000,
+             "share_%": 100 * e.self_device_time_total / total} for e in events]
+    return sorted(rows, key=lambda r: -r["ms"])[:25]
+
+
+def main():
+    parser = argparse.ArgumentParser()
+    parser.add_argument("--out", default=None)
+    parser.add_argument("--strides", type=int, nargs="+", default=[1, 2, 3, 4])
+    parser.add_argument("--backends", nargs="+", default=["torch", "triton"])
+    parser.add_argument("--precisions", nargs="+", default=["fp32", "bf16"])
+    parser.add_argument("--compile-strides", type=int, nargs="+", default=[2, 3])
+    parser.add_argument("--no-compile", dest="compile", action="store_false")
+    parser.add_argument("--no-train", dest="train", action="store_false")
+    parser.add_argument("--no-profile", dest="profile", action="store_false")
+    args = parser.parse_args()
+    torch.backends.cuda.matmul.allow_tf32 = False
+
+    left, right = inputs(HEIGHT, WIDTH)
+    info = {"parameters": sum(p.numel() for p in build("torch").parameters())}
+    info["gflops"] = {s: count_flops(build("torch").eval(), left, right, s) / 1e9 for s in args.strides}
+    print(json.dumps(info), flush=True)
+
+    rows = inference_rows(args, left, right)
+    notes = f"parameters {info['parameters']}; GFLOPs per stride {info['gflops']}; paper Table 7 (RTX 3090) {PAPER_TABLE7}"
+    write_results("model_inference", rows, ["stride", "backend", "compiled", "precision", "ms", "peak_mb", "error"],
+                  args.out, notes)
+    if args.train:
+        write_results("model_training", training_rows(args),
+                      ["stride", "crop", "backend", "precision", "ms", "peak_mb", "fits_24gb", "error"], args.out)
+    if args.profile:
+        write_results("model_profile_s2", profile_rows(left, right), ["kernel", "calls", "ms", "share_%"], args.out)
+    out = Path(args.out) if args.out else Path(__file__).resolve().parent / "results"
+    (out / "model_info.json").write_text(json.dumps({"environment": environment(), **info}, indent=1))
+
+
+if __name__ == "__main__":
+    main()

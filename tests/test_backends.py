@@ -1,0 +1,96 @@
+"""The same weights give the same model under every backend (issue: drop-in fused model)."""
+import pytest
+import torch
+
+import aau_kernels as ak
+import aauformer as a
+
+FUSED = [b for b in ("cpp", "triton") if b in ak.available_backends()]
+TINY = dict(embed_dim=16, num_heads=(1, 2, 4, 8), cal_blocks=2)
+
+
+def run(model, left, right, stride, weights):
+    """Outputs and the gradients of a loss on the transport plan (independent of the argmax)."""
+    model.zero_grad()
+    out = model(left, right, stride=stride)
+    plan = out["log_plan"]
+    loss = (torch.where(torch.isfinite(plan), plan, 0) * weights[..., : plan.shape[-1], : plan.shape[-1]]).sum()
+    loss.backward()
+    grads = {n: p.grad.clone() for n, p in model.named_parameters() if p.grad is not None}
+    return out, grads
+
+
+@pytest.mark.skipif(not FUSED, reason="no fused backend available")
+@pytest.mark.parametrize("backend", FUSED)
+@pytest.mark.parametrize("stride", [1, 2, 3, 4])
+def test_fused_backend_matches_torch(rng, backend, stride):
+    torch.manual_seed(0)
+    reference = a.build_model("base", backend="torch", **TINY)
+    fused = a.build_model("base", backend=backend, **TINY)
+    fused.load_state_dict(reference.state_dict())
+    left, right = (torch.randn(1, 3, 26, 45, generator=rng) for _ in range(2))
+    weights = torch.randn(1, 26, 46, 46, generator=rng)
+    out_ref, grads_ref = run(reference, left, right, stride, weights)
+    out, grads = run(fused, left, right, stride, weights)
+    torch.testing.assert_close(out["log_plan"], out_ref["log_plan"], rtol=1e-3, atol=1e-3)
+    same_argmax = out["log_plan"][..., :-1, :-1].argmax(-1) == out_ref["log_plan"][..., :-1, :-1].argmax(-1)
+    assert same_argmax.float().mean() > 0.98
+    torch.testing.assert_close(out["disp_low"][same_argmax], out_ref["disp_low"][same_argmax], rtol=1e-3, atol=1e-3)
+    assert grads.keys() == grads_ref.keys()
+    for name in grads_ref:
+        torch.testing.assert_close(grads[name], grads_ref[name], rtol=2e-3, atol=1e-4, msg=name)
+
+
+def test_backend_field_does_not_change_the_weights():
+    keys = {b: set(a.build_model("base", backend=b, **TINY).state_dict()) for b in ("torch", "cpp", "triton")}
+    assert keys["torch"] == keys["cpp"] == keys["triton"]
+
+
+@pytest.mark.skipif("triton" not in ak.available_backends(), reason="triton backend not available")
+def test_compile_sees_custom_ops_without_graph_breaks(rng):
+    """torch.compile traces the model as one graph; each fused op appears as one node."""
+    torch.manual_seed(0)
+    model = a.build_model("base", backend="triton", **TINY).eval()
+    left, right = (torch.randn(1, 3, 24, 40, generator=rng) for _ in range(2))
+    explanation = torch._dynamo.explain(model)(left, right, 4)
+    assert explanation.graph_break_count == 0
+    targets = [str(n.target) for g in explanation.graphs for n in g.graph.nodes if n.op == "call_function"]
+    assert any("aau_kernels" in t for t in targets)
+    with torch.no_grad():
+        compiled = torch.compile(model, backend="aot_eager", fullgraph=True)
+        torch.testing.assert_close(compiled(left, right, 4)["log_plan"], model(left, right, 4)["log_plan"])
+
+
+@pytest.mark.gpu
+@pytest.mark.parametrize("precision", ["fp32", "bf16"])
+def test_triton_matches_torch_full_size_gpu(precision):
+    """960×540, stride 3. Tolerances: fp32 (TF32 dots in the kernels) 2e-2 on the log plan;
+    bf16 autocast 0.15 on the log plan and agreement of the argmax on 90 % of the pixels."""
+    torch.manual_seed(0)
+    reference = a.build_model("base", backend="torch").cuda().eval()
+    fused = a.build_model("base", backend="triton").cuda().eval()
+    fused.load_state_dict(reference.state_dict())
+    gen = torch.Generator(device="cuda").manual_seed(1)
+    left, right = (torch.randn(1, 3, 540, 960, generator=gen, device="cuda") for _ in range(2))
+    with torch.no_grad(), torch.autocast("cuda", dtype=torch.bfloat16, enabled=precision == "bf16"):
+        ref = reference(left, right, 3)["log_plan"]
+        out = fused(left, right, 3)["log_plan"]
+    tol = 2e-2 if precision == "fp32" else 0.15
+    finite = torch.isfinite(ref)
+    assert torch.equal(finite, torch.isfinite(out))
+    err = (out[finite] - ref[finite]).abs().max().item()
+    assert err < tol, err
+    agree = (out[..., :-1, :-1].argmax(-1) == ref[..., :-1, :-1].argmax(-1)).float().mean().item()
+    assert agree > (0.99 if precision == "fp32" else 0.9), agree
+
+
+@pytest.mark.gpu
+def test_compiled_triton_model_gpu():
+    torch.manual_seed(0)
+    model = a.build_model("base", backend="triton").cuda().eval()
+    left, right = (torch.randn(1, 3, 270, 480, device="cuda") for _ in range(2))
+    with torch.no_grad(), torch.autocast("cuda", dtype=torch.bfloat16):
+        eager = model(left, right, 3)["log_plan"]
+        compiled = torch.compile(model, fullgraph=True)(left, right, 3)["log_plan"]
+    finite = torch.isfinite(eager)
+    assert (compiled[finite] - eager[finite]).abs().max().item() < 0.1
