@@ -79,6 +79,31 @@ def inference_rows(args, left, right):
     return rows
 
 
+RESOLUTIONS = [(270, 480), (540, 960), (1080, 1920)]
+
+
+def resolution_rows(args):
+    """bf16 inference latency and memory vs input size at strides 2 and 3 (eager)."""
+    rows = []
+    for backend in args.backends:
+        model = build(backend).eval()
+        for h, w in RESOLUTIONS:
+            left, right = inputs(h, w, seed=2)
+            for stride in (2, 3):
+
+                def fn():
+                    with torch.no_grad(), torch.autocast("cuda", torch.bfloat16):
+                        return model(left, right, stride)["disp"]
+
+                row = dict(resolution=f"{w}x{h}", stride=stride, backend=backend, **try_measure(fn, rep_ms=100))
+                rows.append(row)
+                print(json.dumps(row), flush=True)
+                gc.collect()
+                torch.cuda.empty_cache()
+        del model
+    return rows
+
+
 def training_step_fn(model, stride, h, w, precision):
     left, right = inputs(h, w, seed=1)
     disp = torch.rand(1, h, w, device="cuda") * 60 + 1
@@ -146,6 +171,7 @@ def main():
     parser.add_argument("--no-compile", dest="compile", action="store_false")
     parser.add_argument("--no-train", dest="train", action="store_false")
     parser.add_argument("--no-profile", dest="profile", action="store_false")
+    parser.add_argument("--no-resolutions", dest="resolutions", action="store_false")
     args = parser.parse_args()
     torch.backends.cuda.matmul.allow_tf32 = False
 
@@ -158,6 +184,9 @@ def main():
     notes = f"parameters {info['parameters']}; GFLOPs per stride {info['gflops']}; paper Table 7 (RTX 3090) {PAPER_TABLE7}"
     write_results("model_inference", rows, ["stride", "backend", "compiled", "precision", "ms", "peak_mb", "error"],
                   args.out, notes)
+    if args.resolutions:
+        write_results("model_resolution", resolution_rows(args),
+                      ["resolution", "stride", "backend", "ms", "peak_mb", "error"], args.out)
     if args.train:
         write_results("model_training", training_rows(args),
                       ["stride", "crop", "backend", "precision", "ms", "peak_mb", "fits_24gb", "error"], args.out)
