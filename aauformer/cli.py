@@ -1,29 +1,59 @@
-"""Command-line entry point: ``aauformer <command>``."""
+"""Command-line entry point: ``aauformer {train,evaluate,predict,demo}`` (also
+``python -m aauformer ...``), and the argument types the commands share."""
 from __future__ import annotations
 
 import argparse
+import ast
+import importlib
 import sys
 
-from .config import STRIDES
+COMMANDS = {
+    "train": ("train", "train on a data set (synthetic needs no files); torchrun for several GPUs"),
+    "evaluate": ("evaluate", "EPE, bad-1/2/3, D1 and occlusion IoU on a data set"),
+    "predict": ("predict", "disparity, occlusion, depth and point clouds for your own pairs"),
+    "demo": ("demo", "the bundled Middlebury motorcycle pair, beside OpenCV SGBM"),
+}
+
+
+def parse_size(text: str) -> tuple[int, int]:
+    """``HxW`` -> (H, W)."""
+    try:
+        h, w = (int(v) for v in text.lower().split("x"))
+    except ValueError as err:
+        raise argparse.ArgumentTypeError(f"expected HxW, e.g. 256x512, got {text!r}") from err
+    return h, w
+
+
+def parse_range(text: str) -> tuple[float, float]:
+    """``MIN,MAX`` -> (MIN, MAX)."""
+    try:
+        lo, hi = (float(v) for v in text.split(","))
+    except ValueError as err:
+        raise argparse.ArgumentTypeError(f"expected MIN,MAX, got {text!r}") from err
+    return lo, hi
+
+
+def parse_override(text: str) -> tuple[str, object]:
+    """``KEY=VALUE`` with VALUE a Python literal (``1,2,4,8`` is a tuple) or else a string."""
+    if "=" not in text:
+        raise argparse.ArgumentTypeError(f"expected KEY=VALUE, got {text!r}")
+    key, value = text.split("=", 1)
+    try:
+        return key, ast.literal_eval(value)
+    except (ValueError, SyntaxError):
+        return key, value
 
 
 def main(argv=None) -> int:
     parser = argparse.ArgumentParser(prog="aauformer", description="AAUformer stereo matching")
     commands = parser.add_subparsers(dest="command", required=True)
-
-    demo = commands.add_parser("demo", help="run the model on the bundled motorcycle pair")
-    demo.add_argument("-o", "--output_dir", default="demo_output")
-    demo.add_argument("--checkpoint", default=None, help="safetensors checkpoint (default: untrained weights)")
-    demo.add_argument("--stride", type=int, default=3, choices=STRIDES)
-    demo.add_argument("--device", default="cpu")
-    demo.add_argument("--backend", default=None, choices=("auto", "torch", "cpp", "triton"))
-
+    modules = {}
+    for name, (module, help_text) in COMMANDS.items():
+        modules[name] = importlib.import_module(f"aauformer.{module}")
+        sub = commands.add_parser(name, help=help_text, description=modules[name].__doc__.split("\n\n")[0])
+        modules[name].add_arguments(sub)
     args = parser.parse_args(argv)
-    if args.command == "demo":
-        from .demo import run_demo
-
-        run_demo(args.output_dir, args.checkpoint, args.stride, args.device, args.backend)
-    return 0
+    return modules[args.command].run(args)
 
 
 if __name__ == "__main__":

@@ -1,4 +1,15 @@
-"""Stereo data: procedural synthetic pairs."""
+"""Stereo data: data sets over public layouts, your own folders, procedural synthetic pairs,
+and training augmentations. Every data set returns ``left``, ``right``, ``disp``, ``valid``,
+``occ`` and ``name`` (see :mod:`aauformer.data.datasets`)."""
+from .augment import ColorJitter, Compose, RandomCrop, RightImageJitter, mark_out_of_frame, sttr_augmentation
+from .datasets import (DATASETS, ETH3D, FileStereoDataset, FlyingThings3D, FlyingThings3DSubset, FolderStereo,
+                       Kitti2012, Kitti2015, MiddEval3, Middlebury2014, PairFiles, StereoDataset, SyntheticStereo,
+                       build_dataset, expand_paths)
 from .synthetic import SyntheticConfig, synthetic_pair
 
-__all__ = ["SyntheticConfig", "synthetic_pair"]
+__all__ = [
+    "DATASETS", "ETH3D", "ColorJitter", "Compose", "FileStereoDataset", "FlyingThings3D", "FlyingThings3DSubset",
+    "FolderStereo", "Kitti2012", "Kitti2015", "MiddEval3", "Middlebury2014", "PairFiles", "RandomCrop",
+    "RightImageJitter", "StereoDataset", "SyntheticConfig", "SyntheticStereo", "build_dataset", "expand_paths",
+    "mark_out_of_frame", "sttr_augmentation", "synthetic_pair",
+]

@@ -1,0 +1,203 @@
+"""``aauformer evaluate``: EPE, bad-1/2/3, KITTI D1 and occlusion IoU on a data set, with the
+masks each number is computed on stated in the output; a table and JSON.
+
+Per mask, the table gives the mean over images (each image weighs the same); the JSON adds
+the value pooled over all pixels and every image's numbers.
+"""
+from __future__ import annotations
+
+import argparse
+import json
+import math
+import sys
+import time
+from pathlib import Path
+from typing import Optional
+
+import numpy as np
+import torch
+
+from .cli import parse_range, parse_size
+from .config import STRIDES
+from .data import DATASETS, SyntheticConfig, build_dataset
+from .data.motorcycle import MotorcycleDataset
+from .inference import BACKENDS, PRECISIONS, Predictor, load_model, resolve_device
+from .metrics import MetricAccumulator
+from .sgbm import SGBMParams, fill_row_holes, sgbm_disparity
+
+# What "all" and "noc" mean for each data set, and the numbers its benchmark reports.
+ALL_NOC = {
+    "things": ("finite GT", "all, minus pixels failing the left/right disparity check (> 1 px)", "EPE, bad-1"),
+    "things_subset": ("finite GT", "all, minus disparity_occlusions/left/*.png", "EPE, bad-1"),
+    "kitti15": ("disp_occ_0 > 0", "disp_noc_0 > 0", "D1 (all, noc)"),
+    "kitti12": ("disp_occ > 0", "disp_noc > 0", "bad-3 = Out-All / Out-Noc (3 px)"),
+    **{f"middlebury_{r}": ("mask0nocc != 0 and finite disp0GT", "mask0nocc == 255", "bad-2 (noc)") for r in "QHF"},
+    "middlebury2014": ("finite disp0", "all, minus pixels failing the disp0/disp1 check (> 1 px)", "bad-2"),
+    "eth3d": ("mask0nocc != 0 and finite disp0GT", "mask0nocc == 255", "bad-1 (noc)"),
+    "folder": ("disparity > 0 and finite", "all, minus the occlusion files (or derived occlusion)", ""),
+    "synthetic": ("every pixel (exact GT)", "all, minus the exact occlusion mask", ""),
+    "motorcycle": ("finite GT (inf = none); the pair ships no occlusion mask", None, "EPE, bad-2, bad-3"),
+}
+DEFAULT_MAX_DISP = {"things": 192.0, "things_subset": 192.0}  # the usual SceneFlow evaluation range
+COLUMNS = ("images", "density", "epe", "bad1", "bad2", "bad3", "d1")
+
+
+def mask_descriptions(dataset: str, max_disp: Optional[float]) -> dict:
+    all_text, noc_text, _ = ALL_NOC[dataset]
+    limit = f" and GT < {max_disp:g} px" if max_disp else ""
+    masks = {"all": all_text + limit}
+    if noc_text:
+        masks["noc"] = noc_text + limit
+    return masks
+
+
+def _dataset(args):
+    if args.dataset == "motorcycle":
+        return MotorcycleDataset()
+    synthetic = SyntheticConfig(*args.synthetic_size, *args.synthetic_disparity)
+    return build_dataset(args.dataset, args.data_root, train=False, split=args.split, synthetic=synthetic,
+                         length=args.synthetic_length)
+
+
+def _image(t: torch.Tensor) -> np.ndarray:
+    return t.permute(1, 2, 0).round().clamp(0, 255).to(torch.uint8).numpy()
+
+
+def evaluate(args: argparse.Namespace) -> dict:
+    dataset = _dataset(args)
+    count = len(dataset) if args.limit is None else min(args.limit, len(dataset))
+    max_disp = args.max_disp if args.max_disp is not None else DEFAULT_MAX_DISP.get(args.dataset)
+    masks = mask_descriptions(args.dataset, max_disp)
+    info = {"dataset": args.dataset, "split": args.split, "images": count, "method": args.method,
+            "masks": masks, "max_disp": max_disp}
+    if args.method == "aauformer":
+        device = resolve_device(args.device)
+        model, trained = load_model(args.checkpoint, device, args.backend, args.model)
+        predictor = Predictor(model, args.stride, args.precision, args.scale, args.max_size)
+        info |= {"checkpoint": args.checkpoint, "trained": trained, "stride": args.stride,
+                 "precision": args.precision, "device": str(device), "backend": args.backend}
+    else:
+        sgbm = SGBMParams(num_disparities=args.sgbm_disparities, block_size=args.sgbm_block)
+        info |= {"sgbm": sgbm.describe(), "sgbm_scoring": "row-filled (dense)" if args.sgbm_fill else
+                 "predicted pixels only (see density)"}
+
+    scores = MetricAccumulator()
+    seconds = 0.0
+    for index in range(count):
+        sample = dataset[index]
+        left, right = _image(sample["left"]), _image(sample["right"])
+        start = time.perf_counter()
+        if args.method == "aauformer":
+            pred = predictor(left, right)
+            disparity, occ_prob = pred.disparity, pred.occlusion
+        else:
+            disparity, occ_prob = sgbm_disparity(left, right, sgbm), None
+            if args.sgbm_fill:
+                disparity = fill_row_holes(disparity)
+        seconds += time.perf_counter() - start
+        gt, valid, occ = sample["disp"].numpy(), sample["valid"].numpy(), sample["occ"].numpy()
+        if max_disp is not None:
+            valid = valid & (gt < max_disp)
+        image_masks = {"all": valid}
+        if "noc" in masks:
+            image_masks["noc"] = valid & ~occ
+        has_occ = "noc" in masks
+        record = scores.add(sample["name"], disparity, gt, image_masks, occ_prob if has_occ else None,
+                            occ if has_occ else None, valid)
+        if args.verbose:
+            print(f"{sample['name']}: " + ", ".join(f"{m} EPE {record[m]['epe']:.3f}" for m in image_masks),
+                  file=sys.stderr)
+    summary = scores.summary()
+    info |= {"seconds_per_image": seconds / max(count, 1), "results": summary, "per_image": scores.images}
+    return info
+
+
+def format_table(result: dict) -> str:
+    lines = [f"{result['dataset']} ({result['images']} images), method {result['method']}"]
+    if result["method"] == "aauformer":
+        lines[0] += (f", {'trained checkpoint ' + str(result['checkpoint']) if result['trained'] else 'UNTRAINED weights'}"
+                     f", stride {result['stride']}, {result['precision']}, {result['device']}")
+    else:
+        lines[0] += f", {result['sgbm_scoring']}"
+    lines.append("masks (pixels scored):")
+    lines += [f"  {name}: {text}" for name, text in result["masks"].items()]
+    _, _, official = ALL_NOC[result["dataset"]]
+    if official:
+        lines.append(f"benchmark metric: {official}")
+    header = ["mask", "images", "density %", "EPE px", "bad-1 %", "bad-2 %", "bad-3 %", "D1 %"]
+    rows = []
+    for name in result["masks"]:
+        mean = result["results"][name]["mean"]
+        rows.append([name] + [str(mean["images"])] + [f"{mean[k]:.2f}" for k in COLUMNS[1:]])
+    widths = [max(len(r[i]) for r in [header, *rows]) for i in range(len(header))]
+    lines.append("  ".join(h.rjust(w) for h, w in zip(header, widths)))
+    lines += ["  ".join(c.rjust(w) for c, w in zip(r, widths)) for r in rows]
+    if "occ_iou" in result["results"]:
+        iou = result["results"]["occ_iou"]
+        lines.append(f"occlusion IoU (prob > 0.5 against the occlusion GT, GT pixels): "
+                     f"{iou['mean']:.3f} mean, {iou['pooled']:.3f} pooled")
+    lines.append(f"time: {result['seconds_per_image'] * 1000:.0f} ms per image "
+                 f"({1 / result['seconds_per_image'] if result['seconds_per_image'] else math.inf:.2f} images/s)")
+    return "\n".join(lines)
+
+
+def _json_safe(value):
+    if isinstance(value, float) and not math.isfinite(value):
+        return None
+    if isinstance(value, dict):
+        return {k: _json_safe(v) for k, v in value.items()}
+    if isinstance(value, (list, tuple)):
+        return [_json_safe(v) for v in value]
+    return value
+
+
+def add_arguments(parser: argparse.ArgumentParser) -> None:
+    parser.add_argument("--dataset", required=True, choices=("synthetic", "motorcycle", *DATASETS))
+    parser.add_argument("--data_root", default=None)
+    parser.add_argument("--split", default=None, help="default: the data set's evaluation split")
+    parser.add_argument("--limit", type=int, default=None, help="evaluate the first N images only")
+    parser.add_argument("--max_disp", type=float, default=None,
+                        help="score only GT below this (default: 192 for SceneFlow, none otherwise)")
+    parser.add_argument("--method", default="aauformer", choices=("aauformer", "sgbm"))
+    parser.add_argument("--checkpoint", "--restore_ckpt", default=None)
+    parser.add_argument("--model", default="base", choices=("base", "middle", "large"))
+    parser.add_argument("--stride", type=int, default=3, choices=STRIDES)
+    parser.add_argument("--device", default="auto")
+    parser.add_argument("--backend", default="auto", choices=BACKENDS)
+    parser.add_argument("--precision", default="fp32", choices=tuple(PRECISIONS))
+    size = parser.add_mutually_exclusive_group()
+    size.add_argument("--scale", type=float, default=None)
+    size.add_argument("--max_size", type=int, default=None)
+    parser.add_argument("--sgbm_disparities", type=int, default=128, help="SGBM numDisparities (multiple of 16)")
+    parser.add_argument("--sgbm_block", type=int, default=3, help="SGBM blockSize")
+    parser.add_argument("--sgbm_sparse", dest="sgbm_fill", action="store_false",
+                        help="score SGBM on its own pixels only (default: fill holes along rows first)")
+    parser.add_argument("--synthetic_size", type=parse_size, default=(96, 160), metavar="HxW")
+    parser.add_argument("--synthetic_disparity", type=parse_range, default=(2.0, 24.0), metavar="MIN,MAX")
+    parser.add_argument("--synthetic_length", type=int, default=20)
+    parser.add_argument("--json", default=None, help="write the full result (per image too) to this file")
+    parser.add_argument("-v", "--verbose", action="store_true", help="print each image's EPE")
+
+
+def run(args: argparse.Namespace) -> int:
+    try:
+        result = evaluate(args)
+    except (OSError, ValueError) as err:
+        print(f"error: {err}", file=sys.stderr)
+        return 2
+    print(format_table(result))
+    if args.json:
+        Path(args.json).parent.mkdir(parents=True, exist_ok=True)
+        Path(args.json).write_text(json.dumps(_json_safe(result), indent=2))
+        print(f"wrote {args.json}")
+    return 0
+
+
+def main(argv=None) -> int:
+    parser = argparse.ArgumentParser(prog="aauformer evaluate", description=__doc__.split("\n\n")[0])
+    add_arguments(parser)
+    return run(parser.parse_args(argv))
+
+
+if __name__ == "__main__":
+    sys.exit(main())

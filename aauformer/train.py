@@ -1,0 +1,440 @@
+"""``aauformer train``: AdamW training with bf16 autocast, checkpoints with exact resume, CSV and
+TensorBoard logs, and DistributedDataParallel under ``torchrun``.
+
+    python -m aauformer.train --dataset synthetic --steps 1000 --out runs/synthetic
+    torchrun --nproc_per_node 8 -m aauformer.train --dataset things --data_root DATA/SceneFlow ...
+
+Reproducibility: sample ``p`` of the stream (``p = step · batch + i``) is index
+``perm_e[p mod n]`` of the data set (``perm_e`` a permutation seeded by ``(seed, e)``,
+``e = p // n``) augmented with random numbers seeded by ``(seed, p)``. With ``W`` processes,
+rank ``r`` takes samples ``r·B/W … (r+1)·B/W − 1`` of each step; DDP averages the gradients,
+and the loss is the mean of per-sample losses, so the update does not depend on ``W`` or on the
+number of loader workers, and a resumed run continues the same sequence.
+"""
+from __future__ import annotations
+
+import argparse
+import dataclasses
+import json
+import os
+import sys
+import time
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Optional
+
+import numpy as np
+import torch
+import torch.distributed as dist
+from safetensors import safe_open
+from safetensors.torch import save_file
+from torch.utils.data import DataLoader, Sampler
+
+from .checkpoint import read_checkpoint, save_checkpoint
+from .cli import parse_override, parse_range, parse_size
+from .config import STRIDES
+from .data import (ColorJitter, Compose, RandomCrop, RightImageJitter, SyntheticConfig, build_dataset)
+from .data.datasets import DATASETS
+from .imaging import normalize
+from .inference import BACKENDS, resolve_device
+from .loss import AAUformerLoss
+from .model import AAUformer, build_model
+from .runlog import CSVLog, EventWriter
+
+LOSS_TERMS = ("total", "rr", "l1_raw", "l1", "occ_bce")
+LOG_COLUMNS = ("step", *LOSS_TERMS, "grad_norm", "lr", "head_lr", "samples_per_s", "skipped")
+HEAD_PREFIX = "head."
+
+
+@dataclass
+class TrainConfig:
+    out: Optional[str] = None  # default: the resumed run's folder, else runs/train
+    model: str = "base"
+    model_overrides: dict = field(default_factory=dict)
+    init_checkpoint: Optional[str] = None  # start from these weights (fine-tuning)
+    resume: Optional[str] = None  # a run folder or a step_*.safetensors of one
+    dataset: str = "synthetic"
+    data_root: Optional[str] = None
+    split: Optional[str] = None
+    crop: Optional[tuple] = None  # (height, width)
+    augment: bool = True
+    synthetic_size: tuple = (96, 160)
+    synthetic_disparity: tuple = (2.0, 24.0)
+    synthetic_length: int = 10000
+    steps: int = 1000
+    batch_size: Optional[int] = None  # global; default one sample per process
+    lr: float = 1e-4  # everything outside the regression head
+    head_lr: float = 2e-4  # regression head (Sinkhorn phi, context adjustment layer)
+    weight_decay: float = 1e-4
+    clip: float = 0.1  # max gradient norm (STTR's value); 0 disables clipping
+    precision: str = "auto"  # bf16 on CUDA, fp32 on CPU
+    stride: int = 3
+    backend: str = "auto"
+    device: str = "auto"
+    seed: int = 0
+    workers: int = 2
+    save_every: int = 500
+    keep_checkpoints: int = 0  # keep only the newest N checkpoints; 0 keeps all
+    log_every: int = 1
+    progress: bool = True
+
+    def __post_init__(self):
+        if self.stride not in STRIDES:
+            raise ValueError(f"stride must be one of {STRIDES}, got {self.stride}")
+        if self.precision not in ("auto", "fp32", "bf16"):
+            raise ValueError(f"precision must be auto, fp32 or bf16, got {self.precision!r}")
+        if self.backend not in BACKENDS:
+            raise ValueError(f"backend must be one of {BACKENDS}, got {self.backend!r}")
+        if self.steps < 1 or self.save_every < 1 or self.log_every < 1:
+            raise ValueError("steps, save_every and log_every must be >= 1")
+
+
+# --- distributed setup -----------------------------------------------------------------------
+
+@dataclass
+class _Process:
+    rank: int
+    world: int
+    device: torch.device
+    owns_group: bool  # this call initialised the process group (and destroys it)
+
+
+def _process(device_name: str) -> _Process:
+    """Rank, world size and device from the ``torchrun`` environment (single process without)."""
+    world = int(os.environ.get("WORLD_SIZE", "1"))
+    rank = int(os.environ.get("RANK", "0"))
+    device = resolve_device(device_name)
+    if device.type == "cuda" and world > 1:
+        device = torch.device("cuda", int(os.environ.get("LOCAL_RANK", "0")))
+        torch.cuda.set_device(device)
+    owns = False
+    if world > 1 and not dist.is_initialized():
+        dist.init_process_group("nccl" if device.type == "cuda" else "gloo")
+        owns = True
+    return _Process(rank, world, device, owns)
+
+
+class StreamBatchSampler(Sampler):
+    """Batches of ``(index, (seed, position))`` for one rank, from ``start_step`` to ``steps``."""
+
+    def __init__(self, size: int, seed: int, batch_size: int, rank: int, world: int, start_step: int, steps: int):
+        self.size, self.seed, self.rank = size, seed, rank
+        self.local = batch_size // world
+        self.batch_size, self.start_step, self.steps = batch_size, start_step, steps
+        self._epoch, self._perm = -1, None
+
+    def position_item(self, position: int) -> tuple[int, tuple[int, int]]:
+        epoch, offset = divmod(position, self.size)
+        if epoch != self._epoch:
+            self._epoch, self._perm = epoch, np.random.default_rng([self.seed, epoch]).permutation(self.size)
+        return int(self._perm[offset]), (self.seed, position)
+
+    def __iter__(self):
+        for step in range(self.start_step, self.steps):
+            first = step * self.batch_size + self.rank * self.local
+            yield [self.position_item(p) for p in range(first, first + self.local)]
+
+    def __len__(self) -> int:
+        return self.steps - self.start_step
+
+
+# --- checkpoints ------------------------------------------------------------------------------
+
+def _param_groups(model: AAUformer, cfg: TrainConfig) -> list[dict]:
+    named = list(model.named_parameters())
+    head = [(n, p) for n, p in named if n.startswith(HEAD_PREFIX)]
+    body = [(n, p) for n, p in named if not n.startswith(HEAD_PREFIX)]
+    return [{"params": [p for _, p in group], "names": [n for n, _ in group], "lr": lr}
+            for group, lr in ((body, cfg.lr), (head, cfg.head_lr))]
+
+
+def _state_path(weights: Path) -> Path:
+    return weights.with_name(weights.name.replace(".safetensors", ".state.safetensors"))
+
+
+def save_training_checkpoint(path: Path, model: AAUformer, optimizer: torch.optim.Optimizer, step: int,
+                             cfg: TrainConfig) -> Path:
+    """``step_N.safetensors`` (weights + config, loadable by ``load_checkpoint``) and
+    ``step_N.state.safetensors`` (AdamW state, RNG states, step). The state is written first,
+    so a weights file always has its state next to it."""
+    state = optimizer.state_dict()
+    tensors = {f"optimizer.{index}.{key}": value.detach().cpu().contiguous()
+               for index, entries in state["state"].items() for key, value in entries.items()}
+    tensors["rng.torch"] = torch.get_rng_state()
+    if torch.cuda.is_available() and torch.cuda.is_initialized():
+        tensors["rng.cuda"] = torch.cuda.get_rng_state()
+    groups = [{k: v for k, v in g.items() if k != "params"} for g in state["param_groups"]]
+    meta = {"step": str(step), "param_groups": json.dumps(groups),
+            "train_config": json.dumps(dataclasses.asdict(cfg))}
+    path.parent.mkdir(parents=True, exist_ok=True)
+    tmp = _state_path(path).with_suffix(".tmp")
+    save_file(tensors, str(tmp), metadata=meta)
+    os.replace(tmp, _state_path(path))
+    return save_checkpoint(model, path, overwrite=True, metadata={"step": step})
+
+
+def _find_checkpoint(resume: str) -> Path:
+    path = Path(resume)
+    if path.is_file():
+        if not _state_path(path).is_file():
+            raise FileNotFoundError(f"{path} has no training state {_state_path(path).name} next to it; "
+                                    "use it with --init_checkpoint to fine-tune instead")
+        return path
+    folder = path / "checkpoints"
+    found = sorted(p for p in folder.glob("step_*.safetensors") if ".state." not in p.name and _state_path(p).is_file())
+    if not found:
+        raise FileNotFoundError(f"no checkpoint to resume in {folder}")
+    return found[-1]
+
+
+def load_training_state(path: Path, optimizer: torch.optim.Optimizer) -> int:
+    """Restore the optimizer and RNG states saved next to checkpoint ``path``; returns its step."""
+    with safe_open(str(_state_path(path)), framework="pt") as f:
+        meta = f.metadata()
+        tensors = {k: f.get_tensor(k) for k in f.keys()}
+    groups = json.loads(meta["param_groups"])
+    current = optimizer.state_dict()["param_groups"]
+    if [g["names"] for g in groups] != [g["names"] for g in current]:
+        raise ValueError(f"{path}: the optimizer's parameters do not match this model")
+    state = {}
+    for key, value in tensors.items():
+        if key.startswith("optimizer."):
+            _, index, name = key.split(".", 2)
+            state.setdefault(int(index), {})[name] = value
+    for group, saved in zip(current, groups):
+        saved["params"] = group["params"]
+        saved["betas"] = tuple(saved["betas"])
+    optimizer.load_state_dict({"state": state, "param_groups": groups})
+    torch.set_rng_state(tensors["rng.torch"])
+    if "rng.cuda" in tensors and torch.cuda.is_available():
+        torch.cuda.set_rng_state(tensors["rng.cuda"])
+    return int(meta["step"])
+
+
+def saved_train_config(resume: str) -> dict:
+    """The training settings stored with the checkpoint a ``resume`` path refers to."""
+    with safe_open(str(_state_path(_find_checkpoint(resume))), framework="pt") as f:
+        return json.loads(f.metadata()["train_config"])
+
+
+def _run_folder(cfg: TrainConfig) -> Path:
+    if cfg.out is not None:
+        return Path(cfg.out)
+    if cfg.resume is not None:
+        resume = Path(cfg.resume)
+        return resume.parent.parent if resume.is_file() else resume
+    return Path("runs/train")
+
+
+def _prune(folder: Path, keep: int) -> None:
+    weights = sorted(p for p in folder.glob("step_*.safetensors") if ".state." not in p.name)
+    for old in weights[:-keep] if keep else []:
+        old.unlink()
+        _state_path(old).unlink(missing_ok=True)
+
+
+# --- the loop ---------------------------------------------------------------------------------
+
+def _dataset(cfg: TrainConfig):
+    transforms = [RandomCrop(*cfg.crop)] if cfg.crop else []
+    if cfg.augment:
+        transforms += [RightImageJitter(), ColorJitter()]
+    synthetic = SyntheticConfig(height=cfg.synthetic_size[0], width=cfg.synthetic_size[1],
+                                min_disparity=cfg.synthetic_disparity[0], max_disparity=cfg.synthetic_disparity[1])
+    return build_dataset(cfg.dataset, cfg.data_root, train=True, split=cfg.split,
+                         transform=Compose(*transforms) if transforms else None, synthetic=synthetic,
+                         length=cfg.synthetic_length, seed=cfg.seed)
+
+
+def _per_sample_loss(criterion: AAUformerLoss, outputs: dict, batch: dict) -> dict:
+    """Mean over the batch of each sample's loss terms (so the update does not depend on how
+    the global batch is split over processes)."""
+    terms = []
+    for i in range(batch["disp"].shape[0]):
+        one = {k: v[i:i + 1] if torch.is_tensor(v) else v for k, v in outputs.items()}
+        terms.append(criterion(one, batch["disp"][i:i + 1], batch["occ"][i:i + 1], batch["valid"][i:i + 1]))
+    return {k: torch.stack([t[k] for t in terms]).mean() for k in LOSS_TERMS}
+
+
+def train(cfg: TrainConfig) -> dict:
+    """Run training; returns ``{"losses": [total per step run here], "checkpoint": last path}``."""
+    proc = _process(cfg.device)
+    try:
+        return _train(cfg, proc)
+    finally:
+        if proc.owns_group:
+            dist.destroy_process_group()
+
+
+def _train(cfg: TrainConfig, proc: _Process) -> dict:
+    batch_size = cfg.batch_size or proc.world
+    if batch_size % proc.world:
+        raise ValueError(f"batch size {batch_size} does not split over {proc.world} processes")
+    precision = cfg.precision if cfg.precision != "auto" else ("bf16" if proc.device.type == "cuda" else "fp32")
+    backend = None if cfg.backend == "auto" else cfg.backend
+    out = _run_folder(cfg)
+    ckpt_dir = out / "checkpoints"
+    if cfg.resume is None and any(ckpt_dir.glob("step_*.safetensors")):
+        raise FileExistsError(f"{out} already holds checkpoints; pass --resume {out} or another --out")
+
+    torch.manual_seed(cfg.seed)
+    resume_from = _find_checkpoint(cfg.resume) if cfg.resume is not None else None
+    if resume_from or cfg.init_checkpoint:
+        model_cfg, weights, _ = read_checkpoint(resume_from or cfg.init_checkpoint)
+        model_cfg.backend = backend
+        model = AAUformer(model_cfg)
+        model.load_state_dict(weights)
+    else:
+        model = build_model(cfg.model, **{**cfg.model_overrides, "backend": backend})
+    model.to(proc.device).train()
+    optimizer = torch.optim.AdamW(_param_groups(model, cfg), lr=cfg.lr, weight_decay=cfg.weight_decay)
+    start_step = load_training_state(resume_from, optimizer) if resume_from else 0
+    if start_step >= cfg.steps:
+        raise ValueError(f"the checkpoint is at step {start_step}; pass --steps larger than that to continue")
+    net = model
+    if proc.world > 1:
+        net = torch.nn.parallel.DistributedDataParallel(
+            model, device_ids=[proc.device.index] if proc.device.type == "cuda" else None)
+
+    dataset = _dataset(cfg)
+    sampler = StreamBatchSampler(len(dataset), cfg.seed, batch_size, proc.rank, proc.world, start_step, cfg.steps)
+    loader = DataLoader(dataset, batch_sampler=sampler, num_workers=cfg.workers,
+                        pin_memory=proc.device.type == "cuda", persistent_workers=False)
+    criterion = AAUformerLoss()
+    main = proc.rank == 0
+    log = events = bar = None
+    if main:
+        out.mkdir(parents=True, exist_ok=True)
+        (out / "config.json").write_text(json.dumps(dataclasses.asdict(cfg), indent=2))
+        log = CSVLog(out / "log.csv", LOG_COLUMNS, keep_until=start_step)
+        events = EventWriter(out)
+        from tqdm import tqdm
+
+        bar = tqdm(total=cfg.steps, initial=start_step, disable=not cfg.progress, desc="train", unit="step")
+        print(f"training {cfg.model} ({sum(p.numel() for p in model.parameters()) / 1e6:.2f} M parameters) on "
+              f"{cfg.dataset} ({len(dataset)} samples), {proc.world} process(es) on {proc.device}, batch {batch_size}, "
+              f"stride {cfg.stride}, {precision}, backend {cfg.backend}, steps {start_step + 1}..{cfg.steps} -> {out}",
+              file=sys.stderr)
+
+    losses, checkpoint = [], None
+    tick = time.perf_counter()
+    try:
+        for step, batch in zip(range(start_step + 1, cfg.steps + 1), loader):
+            batch = {k: v.to(proc.device, non_blocking=True) if torch.is_tensor(v) else v for k, v in batch.items()}
+            with torch.autocast(proc.device.type, dtype=torch.bfloat16, enabled=precision == "bf16"):
+                outputs = net(normalize(batch["left"]), normalize(batch["right"]), cfg.stride)
+            terms = _per_sample_loss(criterion, outputs, batch)
+            optimizer.zero_grad(set_to_none=True)
+            terms["total"].backward()
+            max_norm = cfg.clip if cfg.clip > 0 else float("inf")
+            grad_norm = torch.nn.utils.clip_grad_norm_(model.parameters(), max_norm)
+            # Gradients are all-reduced before this point, so every rank takes the same branch.
+            skipped = not bool(torch.isfinite(grad_norm))
+            if not skipped:
+                optimizer.step()
+            values = torch.stack([terms[k].detach().float() for k in LOSS_TERMS])
+            if proc.world > 1:
+                dist.all_reduce(values)
+                values /= proc.world
+            values = dict(zip(LOSS_TERMS, values.tolist()))
+            losses.append(values["total"])
+            if main and step % cfg.log_every == 0:
+                now = time.perf_counter()
+                row = {"step": step, **values, "grad_norm": float(grad_norm), "lr": optimizer.param_groups[0]["lr"],
+                       "head_lr": optimizer.param_groups[1]["lr"], "skipped": int(skipped),
+                       "samples_per_s": batch_size * cfg.log_every / max(now - tick, 1e-9)}
+                tick = now
+                log.write(row)
+                events.scalars(step, {f"loss/{k}": values[k] for k in LOSS_TERMS} | {
+                    "train/grad_norm": row["grad_norm"], "train/lr": row["lr"], "train/samples_per_s": row["samples_per_s"]})
+            if main:
+                bar.update(1)
+                bar.set_postfix(loss=f"{values['total']:.4f}")
+            if step % cfg.save_every == 0 or step == cfg.steps:
+                if main:
+                    checkpoint = save_training_checkpoint(ckpt_dir / f"step_{step:07d}.safetensors", model, optimizer,
+                                                          step, cfg)
+                    _prune(ckpt_dir, cfg.keep_checkpoints)
+                if proc.world > 1:
+                    dist.barrier()
+                tick = time.perf_counter()  # throughput excludes checkpoint writing
+    finally:
+        if main:
+            bar.close()
+            log.close()
+            events.close()
+    return {"losses": losses, "checkpoint": checkpoint, "out": out}
+
+
+# --- command line -----------------------------------------------------------------------------
+
+def add_arguments(parser: argparse.ArgumentParser) -> None:
+    """Options of ``aauformer train``. Only options given on the command line are set on the
+    namespace; the rest come from :class:`TrainConfig`, or with ``--resume`` from the run."""
+    d = TrainConfig()
+
+    def option(*names, **kwargs):
+        parser.add_argument(*names, default=argparse.SUPPRESS, **kwargs)
+
+    option("--out", help="run folder: checkpoints/, log.csv, TensorBoard events (default: the resumed run's, "
+                         "else runs/train)")
+    option("--model", choices=("base", "middle", "large"), help=f"model size (default {d.model})")
+    option("--set", dest="model_overrides", action="append", type=parse_override, metavar="KEY=VALUE",
+           help="model config override, e.g. --set embed_dim=16 --set num_heads=1,2,4,8 (repeatable)")
+    option("--init_checkpoint", help="start from these weights (fine-tuning; fresh optimizer)")
+    option("--resume", help="run folder or checkpoints/step_N.safetensors to continue exactly; the run's "
+                            "settings are reused, options given here override them (e.g. --steps)")
+    option("--dataset", choices=("synthetic", *DATASETS), help=f"default {d.dataset} (needs no files)")
+    option("--data_root", help="data set folder")
+    option("--split", help="data set split (default: its training split)")
+    option("--crop", type=parse_size, metavar="HxW", help="random crop (STTR pretraining: 360x640)")
+    option("--no_augment", dest="augment", action="store_false", help="no colour or right-image jitter")
+    option("--synthetic_size", type=parse_size, metavar="HxW", help="synthetic image size (default 96x160)")
+    option("--synthetic_disparity", type=parse_range, metavar="MIN,MAX", help="synthetic disparity range (default 2,24)")
+    option("--synthetic_length", type=int, help=f"synthetic pairs per epoch (default {d.synthetic_length})")
+    option("--steps", type=int, help=f"total optimizer steps (default {d.steps})")
+    option("--batch_size", type=int, help="global batch, split over the processes (default: 1 per process)")
+    option("--lr", type=float, help=f"AdamW learning rate outside the regression head (default {d.lr:g})")
+    option("--head_lr", type=float, help=f"learning rate of head.* (default {d.head_lr:g})")
+    option("--weight_decay", type=float, help=f"default {d.weight_decay:g}")
+    option("--clip", type=float, help=f"max gradient norm, 0 = off (default {d.clip:g})")
+    option("--precision", choices=("auto", "fp32", "bf16"), help="auto: bf16 autocast on CUDA, fp32 on CPU")
+    option("--stride", type=int, choices=STRIDES, help=f"attention stride (default {d.stride})")
+    option("--backend", choices=BACKENDS, help="kernel backend (default auto: triton on CUDA, cpp/torch on CPU)")
+    option("--device", help="auto, cpu or cuda (under torchrun each rank takes cuda:LOCAL_RANK)")
+    option("--seed", type=int, help="model init, data order and augmentation (default 0)")
+    option("--workers", type=int, help=f"data loader processes per rank (default {d.workers})")
+    option("--save_every", type=int, help=f"checkpoint interval in steps (default {d.save_every})")
+    option("--keep_checkpoints", type=int, help="keep only the newest N checkpoints (default: all)")
+    option("--log_every", type=int, help="CSV/TensorBoard interval in steps (default 1)")
+    option("--no_progress", dest="progress", action="store_false", help="no tqdm progress bar")
+
+
+def config_from_args(args: argparse.Namespace) -> TrainConfig:
+    """Defaults, then (with ``--resume``) the resumed run's settings, then the given options."""
+    given = {f.name: getattr(args, f.name) for f in dataclasses.fields(TrainConfig) if hasattr(args, f.name)}
+    if "model_overrides" in given:
+        given["model_overrides"] = dict(given["model_overrides"])
+    values = {}
+    if "resume" in given:
+        values = saved_train_config(given["resume"])
+        values.pop("out", None)  # a copied run folder resumes in place
+        values["crop"] = tuple(values["crop"]) if values.get("crop") else None
+    return TrainConfig(**{**values, **given})
+
+
+def run(args: argparse.Namespace) -> int:
+    result = train(config_from_args(args))
+    if result["checkpoint"] is not None:
+        print(f"last checkpoint: {result['checkpoint']}")
+    return 0
+
+
+def main(argv=None) -> int:
+    parser = argparse.ArgumentParser(prog="aauformer train", description=__doc__.split("\n\n")[0])
+    add_arguments(parser)
+    return run(parser.parse_args(argv))
+
+
+if __name__ == "__main__":
+    sys.exit(main())
