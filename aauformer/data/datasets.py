@@ -172,7 +172,7 @@ class FlyingThings3D(FileStereoDataset):
         super().__init__(pairs, transform, description=f"under {frames}")
 
     def read_disparity(self, path: Path) -> np.ndarray:
-        return np.abs(super().read_disparity(path))  # right-view maps are stored negative in some packs
+        return np.abs(super().read_disparity(path))  # as torchvision does: a guard against signed maps
 
 
 class FlyingThings3DSubset(FileStereoDataset):

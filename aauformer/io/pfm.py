@@ -46,9 +46,10 @@ def read_pfm(path: PathLike) -> np.ndarray:
         channels = 3 if magic == "PF" else 1
         dtype = np.dtype("<f4" if scale < 0 else ">f4")
         count = width * height * channels
-        data = np.frombuffer(f.read(count * 4), dtype=dtype)
-    if data.size != count:
-        raise ValueError(f"{path} is truncated: {data.size} of {count} float32 values")
+        raw = f.read(count * 4)
+    if len(raw) != count * 4:
+        raise ValueError(f"{path} is truncated: {len(raw)} of {count * 4} data bytes")
+    data = np.frombuffer(raw, dtype=dtype)
     shape = (height, width, 3) if channels == 3 else (height, width)
     return np.flipud(data.reshape(shape)).astype(np.float32)
 

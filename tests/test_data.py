@@ -1,0 +1,273 @@
+"""Data set loaders on tiny trees in the real on-disk layouts, augmentations, synthetic data set."""
+import numpy as np
+import pytest
+import torch
+
+from aauformer import data
+from aauformer.loss import occlusion_from_disparity
+from tests.stereo_files import TINY, kitti_png, pair, sparse, write_pfm, write_png
+
+
+def out_of_frame(disp, valid):
+    x = np.arange(disp.shape[1])[None, :]
+    return valid & (x - disp < 0)
+
+
+def derived_occlusion(disp, disp_right=None):
+    right = None if disp_right is None else torch.from_numpy(np.asarray(disp_right, np.float32))
+    return occlusion_from_disparity(torch.from_numpy(np.asarray(disp, np.float32)), right).numpy()
+
+
+def check_sample(sample, left, right, disp, valid, occ, name):
+    """The loader's sample equals what was written (images as float, disparity 0 where invalid)."""
+    assert sample["name"] == name
+    assert sample["left"].shape == (3, *disp.shape) and sample["left"].dtype == torch.float32
+    np.testing.assert_array_equal(sample["left"].permute(1, 2, 0).numpy(), left)
+    np.testing.assert_array_equal(sample["right"].permute(1, 2, 0).numpy(), right)
+    np.testing.assert_array_equal(sample["valid"].numpy(), valid)
+    np.testing.assert_allclose(sample["disp"].numpy(), np.where(valid, disp, 0), rtol=0, atol=1e-6)
+    np.testing.assert_array_equal(sample["occ"].numpy(), occ | out_of_frame(np.where(valid, disp, 0), valid))
+
+
+def test_flyingthings3d(tmp_path):
+    scenes = [("A", "0000", "0006"), ("A", "0000", "0007"), ("B", "0001", "0006")]
+    written = {}
+    for i, (letter, seq, frame) in enumerate(scenes):
+        p = pair(i)
+        frames = tmp_path / "frames_cleanpass" / "TRAIN" / letter / seq
+        write_png(frames / "left" / f"{frame}.png", p["left"])
+        write_png(frames / "right" / f"{frame}.png", p["right"])
+        disp = tmp_path / "disparity" / "TRAIN" / letter / seq
+        write_pfm(disp / "left" / f"{frame}.pfm", p["disp_left"], little_endian=False)
+        write_pfm(disp / "right" / f"{frame}.pfm", -p["disp_right"])  # stored signed: the loader takes abs
+        written[f"{letter}_{seq}_{frame}"] = p
+    ds = data.FlyingThings3D(tmp_path, "train")
+    assert len(ds) == 3
+    for i, name in enumerate(sorted(written)):
+        p = written[name]
+        valid = np.ones(p["disp_left"].shape, bool)
+        check_sample(ds[i], p["left"], p["right"], p["disp_left"], valid,
+                     derived_occlusion(p["disp_left"], p["disp_right"]), name)
+    with pytest.raises(ValueError, match="no samples found under .*frames_finalpass"):
+        data.FlyingThings3D(tmp_path, "train", image_pass="final")
+
+
+def test_flyingthings3d_subset_ships_occlusion(tmp_path):
+    for split, seeds in (("train", (0, 1)), ("val", (2,))):
+        for n, seed in enumerate(seeds):
+            p = pair(seed)
+            base = tmp_path / split
+            write_png(base / "image_clean" / "left" / f"{n:07d}.png", p["left"])
+            write_png(base / "image_clean" / "right" / f"{n:07d}.png", p["right"])
+            write_pfm(base / "disparity" / "left" / f"{n:07d}.pfm", p["disp_left"])
+            write_png(base / "disparity_occlusions" / "left" / f"{n:07d}.png", p["occ_left"].astype(np.uint8) * 255)
+    ds = data.build_dataset("things_subset", tmp_path, train=False)
+    assert len(ds) == 1
+    p = pair(2)
+    check_sample(ds[0], p["left"], p["right"], p["disp_left"], np.ones(p["disp_left"].shape, bool), p["occ_left"],
+                 "0000000")
+    assert len(data.build_dataset("things_subset", tmp_path, train=True)) == 2
+
+
+@pytest.mark.parametrize("year", [2015, 2012])
+def test_kitti(tmp_path, year):
+    left_dir, right_dir, occ_dir, noc_dir = (("image_2", "image_3", "disp_occ_0", "disp_noc_0") if year == 2015
+                                             else ("colored_0", "colored_1", "disp_occ", "disp_noc"))
+    expected = []
+    for n in range(2):
+        p = pair(10 + n)
+        name = f"{n:06d}_10"
+        base = tmp_path / "training"
+        write_png(base / left_dir / f"{name}.png", p["left"])
+        write_png(base / left_dir / f"{n:06d}_11.png", p["left"])  # the second frame: not a sample
+        write_png(base / right_dir / f"{name}.png", p["right"])
+        disp = sparse(p["disp_left"], n)
+        write_png(base / occ_dir / f"{name}.png", kitti_png(disp))
+        write_png(base / noc_dir / f"{name}.png", kitti_png(np.where(p["occ_left"], 0, disp)))
+        quantised = kitti_png(disp).astype(np.float32) / 256
+        valid = quantised > 0
+        expected.append((p, quantised, valid, valid & p["occ_left"], name))
+        write_png(tmp_path / "testing" / left_dir / f"{name}.png", p["left"])
+        write_png(tmp_path / "testing" / right_dir / f"{name}.png", p["right"])
+    ds = data.build_dataset(f"kitti{year % 100}", tmp_path, train=True)
+    assert len(ds) == 2
+    for i, (p, disp, valid, occ, name) in enumerate(expected):
+        check_sample(ds[i], p["left"], p["right"], disp, valid, occ, name)
+    test = (data.Kitti2015 if year == 2015 else data.Kitti2012)(tmp_path, "testing")
+    sample = test[1]
+    assert not sample["valid"].any() and not sample["occ"].any() and (sample["disp"] == 0).all()
+
+
+def middlebury_gt(p, seed):
+    """disp0GT with inf holes and mask0nocc (255 matched, 128 occluded, 0 no GT)."""
+    disp = sparse(p["disp_left"], seed)
+    disp[disp == 0] = np.inf
+    mask = np.where(p["occ_left"], 128, 255).astype(np.uint8)
+    mask[~np.isfinite(disp)] = 0
+    return disp, mask
+
+
+def test_middeval3(tmp_path):
+    scenes = ["Adirondack", "Jadeplant"]
+    expected = {}
+    for i, scene in enumerate(scenes):
+        p = pair(20 + i)
+        folder = tmp_path / "trainingH" / scene
+        write_png(folder / "im0.png", p["left"])
+        write_png(folder / "im1.png", p["right"])
+        (folder / "calib.txt").write_text("cam0=[1 0 0; 0 1 0; 0 0 1]\nbaseline=1\n")
+        disp, mask = middlebury_gt(p, i)
+        write_pfm(folder / "disp0GT.pfm", disp)
+        write_png(folder / "mask0nocc.png", mask)
+        expected[scene] = (p, disp, mask)
+    ds = data.build_dataset("middlebury_H", tmp_path, train=False)
+    for i, scene in enumerate(scenes):
+        p, disp, mask = expected[scene]
+        valid = np.isfinite(disp) & (mask != 0)
+        check_sample(ds[i], p["left"], p["right"], disp, valid, valid & (mask == 128), scene)
+    with pytest.raises(ValueError, match="no samples found under .*trainingQ"):
+        data.build_dataset("middlebury_Q", tmp_path, train=False)
+
+
+def test_middlebury2014_derives_occlusion_from_both_views(tmp_path):
+    p = pair(30)
+    folder = tmp_path / "Motorcycle-perfect"
+    write_png(folder / "im0.png", p["left"])
+    write_png(folder / "im1.png", p["right"])
+    write_png(folder / "im1E.png", 255 - p["right"])
+    disp = p["disp_left"].copy()
+    disp[:3, :5] = np.inf
+    write_pfm(folder / "disp0.pfm", disp)
+    write_pfm(folder / "disp1.pfm", p["disp_right"])
+    valid = np.isfinite(disp)
+    occ = derived_occlusion(np.where(valid, disp, 0), p["disp_right"])
+    check_sample(data.Middlebury2014(tmp_path)[0], p["left"], p["right"], disp, valid, occ, "Motorcycle-perfect")
+    exposure = data.Middlebury2014(tmp_path, right_image="im1E.png")[0]
+    np.testing.assert_array_equal(exposure["right"].permute(1, 2, 0).numpy(), 255 - p["right"])
+
+
+def test_eth3d_gray_images_and_separate_gt(tmp_path):
+    p = pair(40)
+    gray_left, gray_right = p["left"][..., 0], p["right"][..., 0]
+    write_png(tmp_path / "two_view_training" / "delivery_area_1l" / "im0.png", gray_left)
+    write_png(tmp_path / "two_view_training" / "delivery_area_1l" / "im1.png", gray_right)
+    disp, mask = middlebury_gt(p, 4)
+    write_pfm(tmp_path / "two_view_training_gt" / "delivery_area_1l" / "disp0GT.pfm", disp)
+    write_png(tmp_path / "two_view_training_gt" / "delivery_area_1l" / "mask0nocc.png", mask)
+    valid = np.isfinite(disp) & (mask != 0)
+    check_sample(data.build_dataset("eth3d", tmp_path, train=True)[0], np.repeat(gray_left[..., None], 3, 2),
+                 np.repeat(gray_right[..., None], 3, 2), disp, valid, valid & (mask == 128), "delivery_area_1l")
+
+
+def test_folder_and_file_list(tmp_path):
+    pairs = [pair(50 + i) for i in range(3)]
+    (tmp_path / "disparity").mkdir()
+    for i, p in enumerate(pairs):
+        write_png(tmp_path / "left" / f"frame{i}.png", p["left"])
+        write_png(tmp_path / "right" / f"frame{i}.png", p["right"])
+        np.save(tmp_path / "disparity" / f"frame{i}.npy", p["disp_left"])
+        write_png(tmp_path / "occlusion" / f"frame{i}.png", p["occ_left"].astype(np.uint8))
+    full = np.ones(pairs[0]["disp_left"].shape, bool)
+    ds = data.build_dataset("folder", tmp_path, train=True)
+    for i, p in enumerate(pairs):
+        check_sample(ds[i], p["left"], p["right"], p["disp_left"], full, p["occ_left"], f"frame{i}")
+    listing = tmp_path / "list.txt"
+    listing.write_text("# left right disparity\nleft/frame2.png right/frame2.png disparity/frame2.npy\n"
+                       "left/frame0.png right/frame0.png disparity/frame0.npy\n")
+    ds = data.build_dataset("folder", listing, train=True)
+    assert [s["name"] for s in ds] == ["frame2", "frame0"]
+    check_sample(ds[0], pairs[2]["left"], pairs[2]["right"], pairs[2]["disp_left"], full,
+                 derived_occlusion(pairs[2]["disp_left"]), "frame2")
+    globbed = data.FolderStereo(str(tmp_path / "left" / "*.png"), tmp_path / "right")
+    assert len(globbed) == 3 and not globbed[0]["valid"].any()
+    with pytest.raises(ValueError, match="3 left images but 2 disparity files"):
+        data.FolderStereo(tmp_path / "left", tmp_path / "right", [tmp_path / "disparity" / f"frame{i}.npy" for i in (0, 1)])
+    listing.write_text("left/frame0.png right/frame0.png a b c\n")
+    with pytest.raises(ValueError, match="2 to 4 columns"):
+        data.FolderStereo.from_list(listing)
+
+
+def test_ground_truth_size_mismatch_is_reported(tmp_path):
+    p = pair(60)
+    write_png(tmp_path / "left" / "a.png", p["left"])
+    write_png(tmp_path / "right" / "a.png", p["right"])
+    (tmp_path / "disparity").mkdir()
+    np.save(tmp_path / "disparity" / "a.npy", p["disp_left"][:, :-1])
+    with pytest.raises(ValueError, match=r"a.npy is 39x24 but its images are 40x24"):
+        data.build_dataset("folder", tmp_path, train=True)[0]
+
+
+def test_build_dataset_errors(tmp_path):
+    with pytest.raises(ValueError, match="unknown data set 'kitti2099'"):
+        data.build_dataset("kitti2099", tmp_path, train=True)
+    with pytest.raises(ValueError, match="needs a root folder"):
+        data.build_dataset("kitti15", None, train=True)
+    with pytest.raises(FileNotFoundError, match="does not exist"):
+        data.build_dataset("kitti15", tmp_path / "nope", train=True)
+
+
+def test_synthetic_dataset_is_exact_and_reproducible():
+    ds = data.SyntheticStereo(4, TINY, seed=7)
+    p = pair(9)
+    check_sample(ds[2], p["left"], p["right"], p["disp_left"], np.ones(p["disp_left"].shape, bool), p["occ_left"],
+                 "synthetic_000009")
+    eval_ds = data.build_dataset("synthetic", train=False, synthetic=TINY, length=2, seed=7)
+    assert not torch.equal(eval_ds[0]["left"], ds[0]["left"])  # evaluation pairs are not training pairs
+    augmented = data.SyntheticStereo(4, TINY, seed=7, transform=data.sttr_augmentation(16, 24))
+    a, b, c = augmented[(1, 123)], augmented[(1, 123)], augmented[(1, 124)]
+    assert a["left"].shape == (3, 16, 24)
+    assert all(torch.equal(a[k], b[k]) for k in ("left", "right", "disp", "valid", "occ"))
+    assert not torch.equal(a["left"], c["left"])
+    with pytest.raises(IndexError):
+        ds[4]
+
+
+def numpy_sample(seed=0):
+    p = pair(seed)
+    return {"left": p["left"].astype(np.float32), "right": p["right"].astype(np.float32), "disp": p["disp_left"],
+            "valid": np.ones(p["disp_left"].shape, bool), "occ": p["occ_left"], "name": "s"}
+
+
+def test_random_crop_keeps_views_aligned_and_marks_the_new_border():
+    sample = numpy_sample(1)
+    crop = data.RandomCrop(11, 17)(dict(sample), np.random.default_rng(3))
+    replay = np.random.default_rng(3)
+    top, left = replay.integers(0, 24 - 11 + 1), replay.integers(0, 40 - 17 + 1)
+    window = (slice(top, top + 11), slice(left, left + 17))
+    for key in ("left", "right", "disp", "valid"):
+        np.testing.assert_array_equal(crop[key], sample[key][window])
+    np.testing.assert_array_equal(crop["occ"], sample["occ"][window] | out_of_frame(crop["disp"], crop["valid"]))
+    assert crop["occ"][:, 0].all()  # every disparity here is >= 1 px, so column 0 has no match
+
+
+def test_random_crop_pads_small_images():
+    sample = numpy_sample(2)
+    crop = data.RandomCrop(30, 40)(dict(sample), np.random.default_rng(0))
+    assert crop["left"].shape == (30, 40, 3)
+    np.testing.assert_array_equal(crop["left"][:24], sample["left"])
+    assert (crop["left"][24:] == 0).all() and not crop["valid"][24:].any() and not crop["occ"][24:].any()
+
+
+def test_color_jitter_symmetric_and_asymmetric():
+    sample = numpy_sample(3)
+    sample["right"] = sample["left"].copy()
+    same = data.ColorJitter(noise=0.0, asymmetric=0.0)(dict(sample), np.random.default_rng(0))
+    np.testing.assert_array_equal(same["left"], same["right"])
+    assert not np.array_equal(same["left"], sample["left"])
+    assert same["left"].min() >= 0 and same["left"].max() <= 255
+    differ = data.ColorJitter(noise=0.0, asymmetric=1.0)(dict(sample), np.random.default_rng(0))
+    assert not np.array_equal(differ["left"], differ["right"])
+    for key in ("disp", "valid", "occ"):
+        np.testing.assert_array_equal(differ[key], sample[key])
+
+
+def test_right_image_jitter_moves_only_the_right_view():
+    sample = numpy_sample(4)
+    moved = data.RightImageJitter(max_shift=1.5, max_rotation=0.2, prob=1.0)(dict(sample), np.random.default_rng(1))
+    assert not np.array_equal(moved["right"], sample["right"])
+    for key in ("left", "disp", "valid", "occ"):
+        np.testing.assert_array_equal(moved[key], sample[key])
+    still = data.RightImageJitter(max_shift=0.0, max_rotation=0.0, prob=1.0)(dict(sample), np.random.default_rng(1))
+    np.testing.assert_allclose(still["right"], sample["right"], atol=1e-3)
+    skipped = data.RightImageJitter(prob=0.0)(dict(sample), np.random.default_rng(1))
+    assert skipped["right"] is sample["right"]
