@@ -36,7 +36,7 @@ def _counts(pred, gt, mask, thresholds) -> dict:
     if mask is not None:
         has_gt &= np.asarray(mask, bool)
     scored = has_gt & np.isfinite(pred)
-    err = np.abs(pred - gt)[scored]
+    err = np.abs(pred[scored] - gt[scored])
     return {
         "gt_pixels": int(has_gt.sum()),
         "pixels": int(scored.sum()),

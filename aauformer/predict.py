@@ -42,10 +42,9 @@ def output_stems(lefts: Sequence[Path]) -> list[str]:
     def parent(p: Path) -> str:
         return p.resolve().parent.name or "pair"
 
-    stems = [parent(p) if p.stem.lower() in GENERIC_STEMS else p.stem for p in lefts]
-    for i, stem in enumerate(stems):
-        if stems.count(stem) > 1 and lefts[i].stem.lower() not in GENERIC_STEMS:
-            stems[i] = f"{parent(lefts[i])}_{stem}"
+    named = [parent(p) if p.stem.lower() in GENERIC_STEMS else p.stem for p in lefts]
+    stems = [f"{parent(p)}_{stem}" if named.count(stem) > 1 and p.stem.lower() not in GENERIC_STEMS else stem
+             for p, stem in zip(lefts, named)]
     seen: dict[str, int] = {}
     unique = []
     for stem in stems:

@@ -298,8 +298,9 @@ def _train(cfg: TrainConfig, proc: _Process) -> dict:
 
     dataset = _dataset(cfg)
     sampler = StreamBatchSampler(len(dataset), cfg.seed, batch_size, proc.rank, proc.world, start_step, cfg.steps)
-    loader = DataLoader(dataset, batch_sampler=sampler, num_workers=cfg.workers,
-                        pin_memory=proc.device.type == "cuda", persistent_workers=False)
+    # Its own generator: the loader's worker seeds must not consume the global RNG (restored on resume).
+    loader = DataLoader(dataset, batch_sampler=sampler, num_workers=cfg.workers, pin_memory=proc.device.type == "cuda",
+                        generator=torch.Generator().manual_seed(cfg.seed))
     criterion = AAUformerLoss()
     main = proc.rank == 0
     log = events = bar = None

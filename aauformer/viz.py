@@ -62,7 +62,7 @@ def error_image(pred: np.ndarray, gt: np.ndarray, mask: Optional[np.ndarray] = N
     valid = np.isfinite(gt) & (gt > 0) & np.isfinite(pred)
     if mask is not None:
         valid &= np.asarray(mask, bool)
-    err = np.abs(np.where(valid, pred - gt, 0))
+    err = np.abs(np.where(valid, pred, 0) - np.where(valid, gt, 0))
     ratio = np.minimum(err / 3.0, err / np.where(valid, gt, 1) / 0.05)
     rgb = ERROR_COLORS[np.searchsorted(ERROR_BIN_EDGES, ratio, side="left")]
     rgb[~valid] = 0

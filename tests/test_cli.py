@@ -1,0 +1,201 @@
+"""The command line end to end: predict, evaluate, demo."""
+import json
+import subprocess
+import sys
+from pathlib import Path
+
+import numpy as np
+import pytest
+import torch
+
+import aauformer
+from aauformer import io
+from aauformer.cli import main
+from aauformer.inference import Predictor
+from aauformer.model import Prediction
+from aauformer.predict import output_stems
+from tests.stereo_files import pair, write_png
+
+ROOT = Path(__file__).resolve().parent.parent
+MIDDLEBURY_CALIB = "cam0=[80 0 19.5; 0 80 11.5; 0 0 1]\ncam1=[80 0 21.5; 0 80 11.5; 0 0 1]\ndoffs=2\nbaseline=120\n"
+
+
+@pytest.fixture(scope="module")
+def checkpoint(tmp_path_factory):
+    torch.manual_seed(0)
+    model = aauformer.build_model("base", embed_dim=16, num_heads=(1, 2, 4, 8), cal_blocks=2)
+    return str(aauformer.save_checkpoint(model, tmp_path_factory.mktemp("ckpt") / "tiny.safetensors"))
+
+
+def scenes(root: Path, names, calib=True):
+    """Middlebury-style folders ``<scene>/im0.png, im1.png[, calib.txt]`` of synthetic pairs."""
+    for i, name in enumerate(names):
+        p = pair(70 + i)
+        write_png(root / name / "im0.png", p["left"])
+        write_png(root / name / "im1.png", p["right"])
+        if calib:
+            (root / name / "calib.txt").write_text(MIDDLEBURY_CALIB)
+
+
+def test_output_stems_avoid_collisions():
+    lefts = [Path("mb/Piano/im0.png"), Path("mb/Piano/im0.jpg"), Path("kitti/a/000000_10.png"),
+             Path("kitti/b/000000_10.png"), Path("x/left.png"), Path("y/pic.png")]
+    assert output_stems(lefts) == ["Piano_1", "Piano_2", "a_000000_10", "b_000000_10", "x", "pic"]
+
+
+def test_predict_end_to_end(tmp_path, checkpoint, capsys):
+    scenes(tmp_path / "data", ["Adirondack", "Jadeplant"])
+    out = tmp_path / "out"
+    code = main(["predict", "-l", str(tmp_path / "data" / "*" / "im0.png"), "-r", str(tmp_path / "data" / "*" / "im1.png"),
+                 "-o", str(out), "--checkpoint", checkpoint, "--stride", "4", "--device", "cpu", "--backend", "torch",
+                 "--calib", "auto"])
+    assert code == 0
+    names = sorted(p.name for p in out.iterdir())
+    assert names == sorted(f"{scene}{suffix}" for scene in ("Adirondack", "Jadeplant") for suffix in
+                           ("_disp.png", ".npy", ".pfm", "_disp16.png", "_occ.png", "_depth.npy", ".ply"))
+    disp = np.load(out / "Adirondack.npy")
+    assert disp.shape == (24, 40) and disp.dtype == np.float32
+    np.testing.assert_array_equal(io.read_pfm(out / "Adirondack.pfm"), disp)
+    png16 = io.read_disparity(out / "Adirondack_disp16.png")
+    positive = disp > 0
+    np.testing.assert_allclose(png16[positive], disp[positive], atol=1 / 512 + 1e-6)
+    assert (png16[~positive] == 0).all()
+    assert io.read_image(out / "Adirondack_disp.png").shape == (24, 40, 3)
+    # depth in metres from calib.txt: 0.120 m * 80 px / (d + 2 px)
+    depth = np.load(out / "Adirondack_depth.npy")
+    np.testing.assert_allclose(depth[positive], 0.120 * 80 / (disp[positive] + 2), rtol=1e-5)
+    points, colors = io.read_ply(out / "Adirondack.ply")
+    assert len(points) <= positive.sum() and len(points) == len(colors)
+    assert np.isfinite(points).all() and (points[:, 2] > 0).all()
+    assert "UNTRAINED" not in capsys.readouterr().err
+
+
+def test_predict_reports_bad_pairs_and_processes_the_rest(tmp_path, checkpoint, capsys):
+    data = tmp_path / "data"
+    scenes(data, ["good", "narrow", "broken"], calib=False)
+    p = pair(99)
+    write_png(data / "narrow" / "im1.png", p["right"][:, :-3])
+    (data / "broken" / "im0.png").write_bytes(b"not a png")
+    out = tmp_path / "out"
+    lefts = [str(data / s / "im0.png") for s in ("good", "narrow", "broken", "missing")]
+    rights = [str(data / s / "im1.png") for s in ("good", "narrow", "broken", "missing")]
+    code = main(["predict", "-l", *lefts, "-r", *rights, "-o", str(out), "--checkpoint", checkpoint,
+                 "--stride", "4", "--device", "cpu", "--save", "npy"])
+    assert code == 1
+    err = capsys.readouterr().err
+    assert "is 40x24 but right image" in err
+    assert "not a readable image" in err
+    assert "missing/im0.png does not exist" in err
+    assert "3 of 4 pairs failed" in err
+    assert sorted(p.name for p in out.iterdir()) == ["good.npy"]
+
+
+def test_predict_never_overwrites_inputs(tmp_path, checkpoint, capsys):
+    p = pair(5)
+    left = write_png(tmp_path / "c.png", p["left"])
+    right = write_png(tmp_path / "c_disp.png", p["right"])  # the name of c's colour disparity output
+    before = right.read_bytes()
+    code = main(["predict", "-l", str(left), "-r", str(right), "-o", str(tmp_path), "--checkpoint", checkpoint,
+                 "--stride", "4", "--device", "cpu"])
+    assert code == 1 and "refusing to overwrite input" in capsys.readouterr().err
+    assert right.read_bytes() == before
+
+
+def test_predict_argument_errors(tmp_path, checkpoint, capsys):
+    scenes(tmp_path, ["a", "b"], calib=False)
+    common = ["-o", str(tmp_path / "o"), "--checkpoint", checkpoint, "--device", "cpu"]
+    assert main(["predict", "-l", str(tmp_path / "*" / "im0.png"), "-r", str(tmp_path / "a" / "im1.png"), *common]) == 2
+    assert "2 left images but 1 right images" in capsys.readouterr().err
+    args = ["predict", "-l", str(tmp_path / "a" / "im0.png"), "-r", str(tmp_path / "a" / "im1.png"), *common]
+    assert main([*args, "--save", "ply"]) == 2
+    assert "need --calib" in capsys.readouterr().err
+    assert main([*args, "--focal", "100"]) == 2
+    assert "--focal and --baseline go together" in capsys.readouterr().err
+
+
+class ConstantModel(torch.nn.Module):
+    """Predicts disparity 5 px and occlusion 0.25 at whatever size it is given."""
+
+    def __init__(self):
+        super().__init__()
+        self.weight = torch.nn.Parameter(torch.zeros(()))
+        self.seen = []
+
+    def predict(self, left, right, stride):
+        self.seen.append(left.shape[:2])
+        return Prediction(np.full(left.shape[:2], 5.0, np.float32), np.full(left.shape[:2], 0.25, np.float32))
+
+
+@pytest.mark.parametrize("options, size", [({"scale": 0.5}, (40, 100)), ({"max_size": 50}, (20, 50)),
+                                           ({"max_size": 500}, (80, 200))])
+def test_resized_inputs_give_disparity_in_original_pixels(options, size):
+    model = ConstantModel()
+    left = np.zeros((80, 200, 3), np.uint8)
+    pred = Predictor(model, **options)(left, left)
+    assert model.seen == [size]
+    assert pred.disparity.shape == (80, 200)
+    np.testing.assert_allclose(pred.disparity, 5.0 * 200 / size[1], rtol=1e-6)
+    np.testing.assert_allclose(pred.occlusion, 0.25, rtol=1e-6)
+
+
+def test_evaluate_synthetic_states_masks_and_writes_json(tmp_path, checkpoint, capsys):
+    out = tmp_path / "eval.json"
+    code = main(["evaluate", "--dataset", "synthetic", "--synthetic_size", "32x64", "--synthetic_disparity", "1,8",
+                 "--synthetic_length", "2", "--checkpoint", checkpoint, "--stride", "4", "--device", "cpu",
+                 "--json", str(out)])
+    assert code == 0
+    table = capsys.readouterr().out
+    assert "all: every pixel (exact GT)" in table and "noc: all, minus the exact occlusion mask" in table
+    assert "occlusion IoU" in table and "EPE px" in table
+    result = json.loads(out.read_text())
+    assert result["images"] == 2 and result["trained"] is True
+    epes = [image["all"]["epe"] for image in result["per_image"]]
+    assert result["results"]["all"]["mean"]["epe"] == pytest.approx(np.mean(epes))
+    assert result["results"]["noc"]["pooled"]["pixels"] < result["results"]["all"]["pooled"]["pixels"]
+
+
+def test_evaluate_sgbm_on_the_motorcycle(tmp_path, capsys):
+    pytest.importorskip("skimage")
+    out = tmp_path / "sgbm.json"
+    assert main(["evaluate", "--dataset", "motorcycle", "--method", "sgbm", "--sgbm_disparities", "64",
+                 "--json", str(out)]) == 0
+    table = capsys.readouterr().out
+    assert "finite GT (inf = none)" in table and "row-filled" in table
+    result = json.loads(out.read_text())
+    assert result["sgbm"]["P1"] == 216 and result["sgbm"]["num_disparities"] == 64
+    # the reference measurement (stereo-ecosystem.md §5)
+    assert result["results"]["all"]["mean"]["epe"] == pytest.approx(1.54, abs=0.1)
+
+
+def test_demo_outputs(tmp_path, checkpoint, capsys):
+    pytest.importorskip("skimage")
+    pytest.importorskip("matplotlib")
+    from aauformer.demo import run_demo
+
+    summary = run_demo(str(tmp_path), checkpoint, stride=4, device="cpu", backend="torch")
+    printed = capsys.readouterr().out
+    assert summary["trained"] and "UNTRAINED" not in printed
+    assert "OpenCV SGBM, holes row-filled" in printed and "numDisparities 64" in printed
+    for name in ("comparison.png", "results.json", "motorcycle_left_disp.png", "motorcycle_left.ply",
+                 "motorcycle_left_depth.npy", "sgbm_disp.png"):
+        assert (tmp_path / name).is_file(), name
+    assert io.read_image(tmp_path / "comparison.png").shape[2] == 3
+    assert summary["results"]["sgbm_row_filled"]["epe"] == pytest.approx(1.54, abs=0.1)
+    depth = np.load(tmp_path / "motorcycle_left_depth.npy")
+    disp = np.load(tmp_path / "motorcycle_left.npy")
+    ok = disp > 0
+    np.testing.assert_allclose(depth[ok], 0.193001 * 994.978 / (disp[ok] + 31.086), rtol=1e-5)
+
+
+def test_module_entry_point(tmp_path, checkpoint):
+    """``python -m aauformer predict`` in a fresh interpreter, on folders of left and right images."""
+    for i in range(2):
+        p = pair(80 + i)
+        write_png(tmp_path / "left" / f"frame{i}.png", p["left"])
+        write_png(tmp_path / "right" / f"frame{i}.png", p["right"])
+    run = subprocess.run([sys.executable, "-m", "aauformer", "predict", "-l", str(tmp_path / "left"), "-r",
+                          str(tmp_path / "right"), "-o", str(tmp_path / "o"), "--checkpoint", checkpoint,
+                          "--stride", "4", "--device", "cpu", "--save", "npy"],
+                         capture_output=True, text=True, cwd=ROOT, timeout=300)
+    assert run.returncode == 0, run.stderr
+    assert sorted(p.name for p in (tmp_path / "o").iterdir()) == ["frame0.npy", "frame1.npy"]

@@ -1,0 +1,134 @@
+"""Training: optimizer settings, exact resume, logs, and DDP equivalence on CPU (gloo)."""
+import dataclasses
+import os
+import shutil
+import subprocess
+import sys
+from pathlib import Path
+
+import numpy as np
+import pytest
+import torch
+from safetensors.torch import load_file
+
+from aauformer import train as tr
+from aauformer.runlog import read_csv_log, read_events
+
+TINY_MODEL = {"embed_dim": 16, "num_heads": (1, 2, 4, 8), "cal_blocks": 2}
+ROOT = Path(__file__).resolve().parent.parent
+
+
+def tiny(out, **overrides) -> tr.TrainConfig:
+    values = dict(out=str(out), model_overrides=TINY_MODEL, synthetic_size=(32, 64), synthetic_disparity=(1.0, 8.0),
+                  stride=4, batch_size=2, workers=0, progress=False, steps=4, save_every=2, seed=0)
+    return tr.TrainConfig(**{**values, **overrides})
+
+
+def cli_args(cfg: tr.TrainConfig) -> list[str]:
+    """The command line that gives ``cfg``."""
+    m = cfg.model_overrides
+    return ["--out", cfg.out, "--set", f"embed_dim={m['embed_dim']}", "--set",
+            f"num_heads={','.join(map(str, m['num_heads']))}", "--set", f"cal_blocks={m['cal_blocks']}",
+            "--synthetic_size", "x".join(map(str, cfg.synthetic_size)),
+            "--synthetic_disparity", ",".join(map(str, cfg.synthetic_disparity)), "--stride", str(cfg.stride),
+            "--batch_size", str(cfg.batch_size), "--workers", "0", "--no_progress", "--steps", str(cfg.steps),
+            "--save_every", str(cfg.save_every), "--seed", str(cfg.seed)]
+
+
+def test_param_groups_follow_the_paper():
+    model = tr.build_model("base", **TINY_MODEL)
+    groups = tr._param_groups(model, tr.TrainConfig())
+    names = [n for g in groups for n in g["names"]]
+    assert sorted(names) == sorted(n for n, _ in model.named_parameters())  # every parameter exactly once
+    body, head = groups
+    assert body["lr"] == 1e-4 and head["lr"] == 2e-4
+    assert all(n.startswith("head.") for n in head["names"]) and "head.phi" in head["names"]
+    assert not any(n.startswith("head.") for n in body["names"])
+    optimizer = torch.optim.AdamW(groups, lr=1e-4, weight_decay=tr.TrainConfig().weight_decay)
+    assert all(g["weight_decay"] == 1e-4 for g in optimizer.param_groups)
+
+
+def test_stream_sampler_splits_the_global_batch_over_ranks():
+    one = list(tr.StreamBatchSampler(5, 3, 4, 0, 1, 0, 4))
+    two = [list(tr.StreamBatchSampler(5, 3, 4, r, 2, 0, 4)) for r in range(2)]
+    assert [a + b for a, b in zip(*two)] == one
+    positions = [pos for batch in one for _, (_, pos) in batch]
+    assert positions == list(range(16))
+    epoch0 = [index for batch in one for index, _ in batch][:5]
+    assert sorted(epoch0) == list(range(5))  # an epoch visits every sample once
+    assert list(tr.StreamBatchSampler(5, 3, 4, 0, 1, 2, 4)) == one[2:]  # a resumed stream continues it
+
+
+def test_resume_reproduces_the_loss_sequence(tmp_path):
+    first = tr.train(tiny(tmp_path / "a"))
+    ckpts = tmp_path / "a" / "checkpoints"
+    assert sorted(p.name for p in ckpts.iterdir()) == [
+        "step_0000002.safetensors", "step_0000002.state.safetensors",
+        "step_0000004.safetensors", "step_0000004.state.safetensors"]
+    assert len(first["losses"]) == 4 and len(set(first["losses"])) == 4
+
+    # Resume a copy from step 2 through the command line: the run's settings come from the checkpoint.
+    shutil.copytree(tmp_path / "a", tmp_path / "b")
+    for p in (tmp_path / "b" / "checkpoints").glob("step_0000004*"):
+        p.unlink()
+    assert tr.main(["--resume", str(tmp_path / "b")]) == 0
+    log_a, log_b = read_csv_log(tmp_path / "a" / "log.csv"), read_csv_log(tmp_path / "b" / "log.csv")
+    assert [r["step"] for r in log_b] == [1, 2, 3, 4]  # rows after the resumed step were dropped, then rewritten
+    for a, b in zip(log_a, log_b):
+        assert all(a[k] == b[k] for k in tr.LOSS_TERMS + ("grad_norm",)), (a, b)
+    final_a = load_file(str(ckpts / "step_0000004.safetensors"))
+    final_b = load_file(str(tmp_path / "b" / "checkpoints" / "step_0000004.safetensors"))
+    assert all(torch.equal(final_a[k], final_b[k]) for k in final_a)
+    state_a = load_file(str(ckpts / "step_0000004.state.safetensors"))
+    state_b = load_file(str(tmp_path / "b" / "checkpoints" / "step_0000004.state.safetensors"))
+    assert state_a.keys() == state_b.keys() and all(torch.equal(state_a[k], state_b[k]) for k in state_a)
+
+    # The TensorBoard events hold the same numbers as the CSV.
+    [events] = list((tmp_path / "a").glob("events.out.tfevents.*"))
+    scalars = read_events(events)
+    assert [s for s, _ in scalars] == [1, 2, 3, 4]
+    np.testing.assert_allclose([v["loss/total"] for _, v in scalars], [r["total"] for r in log_a], rtol=1e-6)
+
+    with pytest.raises(FileExistsError, match="already holds checkpoints"):
+        tr.train(tiny(tmp_path / "a"))
+    with pytest.raises(ValueError, match="pass --steps larger"):
+        tr.train(tiny(tmp_path / "a", resume=str(tmp_path / "a")))
+
+
+def test_event_files_open_in_tensorboard(tmp_path):
+    event_accumulator = pytest.importorskip("tensorboard.backend.event_processing.event_accumulator")
+    from aauformer.runlog import EventWriter
+
+    writer = EventWriter(tmp_path)
+    for step in (1, 2, 3):
+        writer.scalars(step, {"loss/total": 1.0 / step})
+    writer.close()
+    acc = event_accumulator.EventAccumulator(str(tmp_path))
+    acc.Reload()
+    assert [(e.step, round(e.value, 6)) for e in acc.Scalars("loss/total")] == [(1, 1.0), (2, 0.5), (3, 0.333333)]
+
+
+def test_bf16_autocast_step_on_cpu(tmp_path):
+    result = tr.train(tiny(tmp_path, steps=1, precision="bf16", batch_size=1))
+    assert np.isfinite(result["losses"][0])
+
+
+def test_two_process_ddp_matches_one_process(tmp_path):
+    """torchrun with 2 gloo processes × 1 sample = 1 process × 2 samples: same losses and weights."""
+    single = tiny(tmp_path / "one", steps=3, save_every=3)
+    tr.train(single)
+    env = {**os.environ, "OMP_NUM_THREADS": "1", "PYTHONPATH": str(ROOT)}
+    ddp = dataclasses.replace(single, out=str(tmp_path / "two"))
+    subprocess.run([sys.executable, "-m", "torch.distributed.run", "--standalone", "--nproc_per_node", "2",
+                    "-m", "aauformer.train", *cli_args(ddp)], check=True, env=env, cwd=ROOT, timeout=300)
+    log_one, log_two = read_csv_log(tmp_path / "one" / "log.csv"), read_csv_log(tmp_path / "two" / "log.csv")
+    np.testing.assert_allclose([r["total"] for r in log_two], [r["total"] for r in log_one], rtol=1e-5)
+    one = load_file(str(tmp_path / "one" / "checkpoints" / "step_0000003.safetensors"))
+    two = load_file(str(tmp_path / "two" / "checkpoints" / "step_0000003.safetensors"))
+    with torch.random.fork_rng():
+        torch.manual_seed(single.seed)  # the initialisation both runs started from
+        initial = tr.build_model("base", **TINY_MODEL).state_dict()
+    moved = max((one[k] - initial[k]).abs().max().item() for k in one)
+    differ = max((one[k] - two[k]).abs().max().item() for k in one)
+    assert moved > 1e-4  # three AdamW steps at lr 1e-4 move the weights ...
+    assert differ < 2e-5, differ  # ... and both runs move them alike
