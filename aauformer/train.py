@@ -312,7 +312,7 @@ def _train(cfg: TrainConfig, proc: _Process) -> dict:
         from tqdm import tqdm
 
         bar = tqdm(total=cfg.steps, initial=start_step, disable=not cfg.progress, desc="train", unit="step")
-        print(f"training {cfg.model} ({sum(p.numel() for p in model.parameters()) / 1e6:.2f} M parameters) on "
+        print(f"training AAUformer ({sum(p.numel() for p in model.parameters()) / 1e6:.2f} M parameters) on "
               f"{cfg.dataset} ({len(dataset)} samples), {proc.world} process(es) on {proc.device}, batch {batch_size}, "
               f"stride {cfg.stride}, {precision}, backend {cfg.backend}, steps {start_step + 1}..{cfg.steps} -> {out}",
               file=sys.stderr)

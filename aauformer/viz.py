@@ -71,7 +71,10 @@ def error_image(pred: np.ndarray, gt: np.ndarray, mask: Optional[np.ndarray] = N
 
 def comparison_figure(path, panels: Sequence[tuple[str, np.ndarray]], title: str = "", columns: int = 3) -> Path:
     """A matplotlib PNG of labelled RGB panels on a grid (``Agg`` backend; no display needed)."""
-    import matplotlib
+    try:
+        import matplotlib
+    except ModuleNotFoundError as err:
+        raise ModuleNotFoundError("the comparison figure needs matplotlib: pip install matplotlib") from err
 
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt

@@ -16,9 +16,18 @@ from .datasets import StereoDataset
 MOTORCYCLE_CALIBRATION = Calibration(fx=994.978, cx=311.193, cy=254.877, doffs=31.086, baseline=0.193001)
 
 
+def _skimage():
+    try:
+        import skimage
+        import skimage.data
+    except ModuleNotFoundError as err:
+        raise ModuleNotFoundError("the motorcycle pair ships with scikit-image: pip install scikit-image") from err
+    return skimage
+
+
 def motorcycle_files() -> tuple[Path, Path]:
     """Paths of the left and right PNGs inside the installed scikit-image."""
-    import skimage
+    skimage = _skimage()
 
     folder = Path(skimage.__file__).parent / "data"
     left, right = folder / "motorcycle_left.png", folder / "motorcycle_right.png"
@@ -29,9 +38,7 @@ def motorcycle_files() -> tuple[Path, Path]:
 
 def motorcycle_ground_truth() -> np.ndarray:
     """float32 [500, 741] disparity; ``inf`` where there is none (7 % of the pixels)."""
-    from skimage.data import stereo_motorcycle
-
-    return np.asarray(stereo_motorcycle()[2], np.float32)
+    return np.asarray(_skimage().data.stereo_motorcycle()[2], np.float32)
 
 
 class MotorcycleDataset(StereoDataset):
@@ -42,9 +49,7 @@ class MotorcycleDataset(StereoDataset):
         return 1
 
     def load(self, index: int) -> dict:
-        from skimage.data import stereo_motorcycle
-
-        left, right, gt = stereo_motorcycle()
+        left, right, gt = _skimage().data.stereo_motorcycle()
         valid = np.isfinite(gt) & (gt > 0)
         disp = np.where(valid, gt, 0).astype(np.float32)
         occ = occlusion_from_disparity(torch.from_numpy(disp)).numpy()
