@@ -1,0 +1,381 @@
+"""Triton backend of ``sinkhorn`` (SPEC §1.3): all iterations in one launch, replay backward.
+
+Notation (per problem r): Z ``[n+1, m+1]`` is the scores with the dustbin row and column
+(phi), ``a = log ν`` (columns), ``b = log μ`` (rows), ``u_0 = v_0 = 0`` and for t = 1..T:
+``v_t = a − LSE_i(Z + u_{t−1})``, ``u_t = b − LSE_j(Z + v_t)``; ``log T = Z + u_T + v_T + log(n+m)``.
+
+Forward (``_sinkhorn_fwd_kernel``, one program per problem). The program walks Z in strips of
+``BLOCK_I`` full-width rows (``BLOCK_J`` ≥ m+1 columns, so v and the column accumulators are
+register vectors). Pass 0 computes the column LSE of Z (u = 0) with an online max and records
+each score row's live column range — the columns outside ``[lo, hi)`` are −inf, so later passes
+never load them (the model's lower-triangular mask halves the traffic). Passes 1..T each read Z
+once: per strip, the row LSE with the current v gives ``u_t`` for those rows, and from the same
+registers the column mass of the new plan ``Σ_i exp(Z + u_t + v_t)`` is accumulated; then
+``v_{t+1} = v_t + a − log(mass)``. That column mass lies in ``[ν_j/(n+m), 1]`` (every column
+of the previous plan had mass ν_j and a row update rescales a row by at least μ_i), so the
+linear-domain sum needs no max and cannot under- or overflow; it costs one exp per element.
+The last pass writes log T. Saved for the backward: ``u_t, v_t`` for t = 0..T and the live
+column ranges — O(R·(n+m)·T) memory.
+
+Backward, the exact gradient of the unrolled loop. With the softmaxes of the two updates
+``P^u_t = exp(Z + u_t + v_t − b)`` (over j) and ``P^v_t = exp(Z + u_{t−1} + v_t − a)`` (over i):
+``du_T = Σ_j G``, ``dv_T = Σ_i G − Σ_i du_T P^u_T``, and for t = T..2
+``du_{t−1} = −Σ_j dv_t P^v_t``, ``dv_{t−1} = −Σ_i du_{t−1} P^u_{t−1}``; finally
+``dZ = G − Σ_t (du_t P^u_t + dv_t P^v_t)``. ``_sinkhorn_bwd_replay_kernel`` (one program per
+problem) computes the du, dv vectors in T passes over Z, using
+``P^u_{t−1} = P^v_t · exp(v_{t−1} − v_t + a) / μ_i`` so each pass needs one exp per element.
+``_sinkhorn_bwd_scores_kernel`` (one program per tile) writes dS once:
+``dZ = G − Σ_t P^v_t · (dv_t + du_t · exp(u_t − u_{t−1} − b) · ν_j)``; tiles outside the live
+ranges hold −inf scores, where dS = G. The dustbin entries of dZ, summed per program and then
+by ``torch.sum``, give d phi deterministically (no atomics).
+
+All statistics are float32; scores may be float32, float16 or bfloat16 (read as float32).
+"""
+from __future__ import annotations
+
+import math
+import os
+from typing import Optional
+
+import torch
+import triton
+import triton.language as tl
+
+from .. import dispatch
+
+LOG2E = 1.4426950408889634
+# Elements of one strip (row kernels) and of one tile (score-gradient kernel); 16 per thread
+# at 8 warps keeps the pointer and value tensors in registers.
+STRIP_ELEMS = 4096
+TILE_ELEMS = 4096
+MAX_COLUMNS = 8192  # m + 1 beyond this would need a column-tiled row pass
+# Kernels are built for the interpreter when TRITON_INTERPRET=1 is set at import time.
+INTERPRETING = os.environ.get("TRITON_INTERPRET", "0") == "1"
+
+
+@triton.jit
+def _log_marginal(index, size, log_dustbin_mass, log_total):
+    """log μ (or log ν): −log(n+m) for index < size, log(dustbin mass/(n+m)) at size, 0 beyond."""
+    return tl.where(index < size, -log_total, tl.where(index == size, log_dustbin_mass - log_total, 0.0))
+
+
+@triton.jit
+def _load_z(s_row, stride_i, stride_j, rows, cols, n, m, lo, hi, phi):
+    """Z on rows × cols: scores inside [0, n) × [lo, hi), phi on the dustbin row and column,
+    −inf elsewhere (columns outside the live range are −inf in the scores; padding)."""
+    scored = (rows[:, None] < n) & (cols[None, :] >= lo) & (cols[None, :] < hi) & (cols[None, :] < m)
+    z = tl.load(s_row + rows[:, None] * stride_i + cols[None, :] * stride_j, mask=scored, other=float("-inf"))
+    dustbin = ((rows[:, None] == n) & (cols[None, :] <= m)) | ((cols[None, :] == m) & (rows[:, None] <= n))
+    return tl.where(dustbin, phi, z.to(tl.float32))
+
+
+@triton.jit
+def _strip_live_columns(live_row, rows, n, BLOCK_J: tl.constexpr):
+    """The union of the rows' live column ranges ([BLOCK_J, 0) when all are dead)."""
+    lo = tl.min(tl.load(live_row + rows * 2, mask=rows < n, other=BLOCK_J), 0)
+    hi = tl.max(tl.load(live_row + rows * 2 + 1, mask=rows < n, other=0), 0)
+    return lo, hi
+
+
+@triton.jit
+def _sinkhorn_fwd_kernel(
+    s_ptr, phi_ptr, out_ptr, u_ptr, v_ptr, live_ptr,
+    n, m, iters, log_n, log_m, log_nm,
+    stride_sr, stride_si, stride_sj,
+    BLOCK_I: tl.constexpr, BLOCK_J: tl.constexpr,
+):
+    r = tl.program_id(0).to(tl.int64)
+    s_row = s_ptr + r * stride_sr
+    out_row = out_ptr + r * (n + 1) * (m + 1)
+    u_row = u_ptr + r * (iters + 1) * (n + 1)  # u_t at u_row + t * (n + 1)
+    v_row = v_ptr + r * (iters + 1) * (m + 1)
+    live_row = live_ptr + r * n * 2  # [lo, hi) per score row
+    phi = tl.load(phi_ptr).to(tl.float32)
+    strip = tl.arange(0, BLOCK_I)
+    cols = tl.arange(0, BLOCK_J)
+    col_ok = cols <= m
+    log_nu = _log_marginal(cols, m, log_n, log_nm)
+    num_strips = (n + BLOCK_I) // BLOCK_I  # ⌈(n + 1) / BLOCK_I⌉
+
+    # Pass 0 (u_0 = v_0 = 0): live column range of every score row, and the column LSE of Z
+    # as a running max / rescaled sum. The dustbin row puts phi in every column, so phi is a
+    # finite starting max (no −inf − −inf).
+    v = tl.zeros([BLOCK_J], tl.float32)
+    tl.store(v_row + cols, v, mask=col_ok)
+    col_max = tl.zeros([BLOCK_J], tl.float32) + phi
+    col_sum = tl.zeros([BLOCK_J], tl.float32)
+    for s in range(0, num_strips):
+        rows = s * BLOCK_I + strip
+        z = _load_z(s_row, stride_si, stride_sj, rows, cols, n, m, 0, m, phi)
+        live = (z != float("-inf")) & (rows[:, None] < n) & (cols[None, :] < m)
+        tl.store(live_row + rows * 2, tl.min(tl.where(live, cols[None, :], BLOCK_J), 1), mask=rows < n)
+        tl.store(live_row + rows * 2 + 1, tl.max(tl.where(live, cols[None, :] + 1, 0), 1), mask=rows < n)
+        u = tl.zeros([BLOCK_I], tl.float32)
+        tl.store(u_row + rows, u, mask=rows <= n)
+        if iters == 0:
+            out = z + u[:, None] + v[None, :] + log_nm
+            tl.store(out_row + rows[:, None] * (m + 1) + cols[None, :], out, mask=(rows[:, None] <= n) & col_ok[None, :])
+        else:
+            new_max = tl.maximum(col_max, tl.max(z, 0))
+            col_sum = col_sum * tl.exp2((col_max - new_max) * LOG2E) + tl.sum(tl.exp2((z - new_max[None, :]) * LOG2E), 0)
+            col_max = new_max
+    if iters > 0:
+        v = tl.where(col_ok, log_nu - col_max - tl.log(tl.where(col_ok, col_sum, 1.0)), 0.0)
+        tl.store(v_row + (m + 1) + cols, v, mask=col_ok)
+    tl.debug_barrier()  # the live ranges written above are read back by other threads
+
+    # Passes t = 1..T: row update u_t from v_t; column mass of the new plan → v_{t+1}, or write
+    # log T in the last pass.
+    for t in range(1, iters + 1):
+        col_mass = tl.zeros([BLOCK_J], tl.float32)
+        for s in range(0, num_strips):
+            rows = s * BLOCK_I + strip
+            row_ok = rows <= n
+            lo, hi = _strip_live_columns(live_row, rows, n, BLOCK_J)
+            z = _load_z(s_row, stride_si, stride_sj, rows, cols, n, m, lo, hi, phi)
+            log_mu = _log_marginal(rows, n, log_m, log_nm)
+            zv = z + v[None, :]
+            row_max = tl.where(row_ok, tl.max(zv, 1), 0.0)  # finite for real rows: phi + v_m
+            e = tl.exp2((zv - row_max[:, None]) * LOG2E)
+            row_sum = tl.where(row_ok, tl.sum(e, 1), 1.0)
+            u = log_mu - row_max - tl.log(row_sum)
+            tl.store(u_row + t * (n + 1) + rows, u, mask=row_ok)
+            if t < iters:
+                # exp(Z + u_t + v_t) = e · exp(row_max + u_t) = e · μ_i / row_sum
+                weight = tl.where(row_ok, tl.exp2(log_mu * LOG2E) / row_sum, 0.0)
+                col_mass += tl.sum(e * weight[:, None], 0)
+            else:
+                out = z + u[:, None] + v[None, :] + log_nm
+                tl.store(out_row + rows[:, None] * (m + 1) + cols[None, :], out, mask=row_ok[:, None] & col_ok[None, :])
+        if t < iters:
+            v = tl.where(col_ok, v + log_nu - tl.log(tl.where(col_ok, col_mass, 1.0)), 0.0)
+            tl.store(v_row + (t + 1) * (m + 1) + cols, v, mask=col_ok)
+
+
+@triton.jit
+def _sinkhorn_bwd_replay_kernel(
+    s_ptr, phi_ptr, g_ptr, u_ptr, v_ptr, live_ptr, du_ptr, dv_ptr,
+    n, m, iters, log_n, log_m, log_nm,
+    stride_sr, stride_si, stride_sj, stride_gr, stride_gi, stride_gj,
+    BLOCK_I: tl.constexpr, BLOCK_J: tl.constexpr,
+):
+    """du_t, dv_t for t = T..1 (stored at index t − 1), walking the iterations backwards."""
+    r = tl.program_id(0).to(tl.int64)
+    s_row = s_ptr + r * stride_sr
+    g_row = g_ptr + r * stride_gr
+    u_row = u_ptr + r * (iters + 1) * (n + 1)
+    v_row = v_ptr + r * (iters + 1) * (m + 1)
+    du_row = du_ptr + r * iters * (n + 1)
+    dv_row = dv_ptr + r * iters * (m + 1)
+    live_row = live_ptr + r * n * 2
+    phi = tl.load(phi_ptr).to(tl.float32)
+    strip = tl.arange(0, BLOCK_I)
+    cols = tl.arange(0, BLOCK_J)
+    col_ok = cols <= m
+    log_nu = _log_marginal(cols, m, log_n, log_nm)
+    num_strips = (n + BLOCK_I) // BLOCK_I  # ⌈(n + 1) / BLOCK_I⌉
+
+    # t = T: log T = Z + u_T + v_T + c gives du_T = Σ_j G and dv_T = Σ_i G − Σ_i du_T P^u_T.
+    v = tl.load(v_row + iters * (m + 1) + cols, mask=col_ok, other=0.0)
+    dv = tl.zeros([BLOCK_J], tl.float32)
+    for s in range(0, num_strips):
+        rows = s * BLOCK_I + strip
+        row_ok = rows <= n
+        lo, hi = _strip_live_columns(live_row, rows, n, BLOCK_J)
+        z = _load_z(s_row, stride_si, stride_sj, rows, cols, n, m, lo, hi, phi)
+        g = tl.load(g_row + rows[:, None] * stride_gi + cols[None, :] * stride_gj,
+                    mask=row_ok[:, None] & col_ok[None, :], other=0.0).to(tl.float32)
+        u = tl.load(u_row + iters * (n + 1) + rows, mask=row_ok, other=0.0)
+        log_mu = _log_marginal(rows, n, log_m, log_nm)
+        du = tl.sum(g, 1)
+        p_u = tl.exp2((z + (u - log_mu)[:, None] + v[None, :]) * LOG2E)
+        dv += tl.sum(g - du[:, None] * p_u, 0)
+        tl.store(du_row + (iters - 1) * (n + 1) + rows, du, mask=row_ok)
+    tl.store(dv_row + (iters - 1) * (m + 1) + cols, dv, mask=col_ok)
+
+    # t = T..2: u_{t−1} only feeds v_t, v_{t−1} only feeds u_{t−1}. Per strip, the row
+    # reduction with dv_t gives du_{t−1} for its rows, which at once feeds the column
+    # reduction for dv_{t−1}; P^u_{t−1} = P^v_t · col_mass_j / μ_i with
+    # col_mass = exp(v_{t−1} − v_t + a), the forward's column mass (in [1/(n+m)², 1]).
+    for k in range(1, iters):
+        t = iters + 1 - k
+        v_prev = tl.load(v_row + (t - 1) * (m + 1) + cols, mask=col_ok, other=0.0)
+        col_mass = tl.where(col_ok, tl.exp2((v_prev - v + log_nu) * LOG2E), 0.0)
+        dv_sum = tl.zeros([BLOCK_J], tl.float32)
+        for s in range(0, num_strips):
+            rows = s * BLOCK_I + strip
+            row_ok = rows <= n
+            lo, hi = _strip_live_columns(live_row, rows, n, BLOCK_J)
+            z = _load_z(s_row, stride_si, stride_sj, rows, cols, n, m, lo, hi, phi)
+            u_prev = tl.load(u_row + (t - 1) * (n + 1) + rows, mask=row_ok, other=0.0)
+            log_mu = _log_marginal(rows, n, log_m, log_nm)
+            p_v = tl.exp2((z + u_prev[:, None] + (v - log_nu)[None, :]) * LOG2E)
+            du = -tl.sum(dv[None, :] * p_v, 1)
+            tl.store(du_row + (t - 2) * (n + 1) + rows, du, mask=row_ok)
+            dv_sum += tl.sum((du * tl.exp2(-log_mu * LOG2E))[:, None] * p_v, 0)
+        dv = -col_mass * dv_sum
+        tl.store(dv_row + (t - 2) * (m + 1) + cols, dv, mask=col_ok)
+        v = v_prev
+
+
+@triton.jit
+def _sinkhorn_bwd_scores_kernel(
+    s_ptr, phi_ptr, g_ptr, u_ptr, v_ptr, live_ptr, du_ptr, dv_ptr, ds_ptr, dphi_ptr,
+    n, m, iters, log_n, log_m, log_nm,
+    stride_sr, stride_si, stride_sj, stride_gr, stride_gi, stride_gj,
+    BLOCK_I: tl.constexpr, BLOCK_J: tl.constexpr, TILE_J: tl.constexpr,
+):
+    """dS on one BLOCK_I × TILE_J tile (the strips of the row kernels), d phi partial sums."""
+    num_strips = (n + BLOCK_I) // BLOCK_I  # ⌈(n + 1) / BLOCK_I⌉
+    pid = tl.program_id(0)
+    tile_j = tl.program_id(1)
+    r = (pid // num_strips).to(tl.int64)
+    rows = (pid % num_strips) * BLOCK_I + tl.arange(0, BLOCK_I)
+    cols = tile_j * TILE_J + tl.arange(0, TILE_J)
+    row_ok = rows <= n
+    col_ok = cols <= m
+    s_row = s_ptr + r * stride_sr
+    g = tl.load(g_ptr + r * stride_gr + rows[:, None] * stride_gi + cols[None, :] * stride_gj,
+                mask=row_ok[:, None] & col_ok[None, :], other=0.0).to(tl.float32)
+    lo, hi = _strip_live_columns(live_ptr + r * n * 2, rows, n, BLOCK_J)
+    has_scores = (tile_j * TILE_J < hi) & ((tile_j + 1) * TILE_J > lo)
+    has_dustbin = ((pid % num_strips) * BLOCK_I + BLOCK_I > n) | ((tile_j + 1) * TILE_J > m)
+    if has_scores | has_dustbin:
+        phi = tl.load(phi_ptr).to(tl.float32)
+        z = _load_z(s_row, stride_si, stride_sj, rows, cols, n, m, lo, hi, phi)
+        log_mu = _log_marginal(rows, n, log_m, log_nm)
+        log_nu = _log_marginal(cols, m, log_n, log_nm)
+        nu = tl.exp2(log_nu * LOG2E)
+        u_row = u_ptr + r * (iters + 1) * (n + 1)
+        v_row = v_ptr + r * (iters + 1) * (m + 1)
+        du_row = du_ptr + r * iters * (n + 1)
+        dv_row = dv_ptr + r * iters * (m + 1)
+        u_prev = tl.load(u_row + rows, mask=row_ok, other=0.0)
+        acc = tl.zeros([BLOCK_I, TILE_J], tl.float32)
+        for t in range(1, iters + 1):
+            u = tl.load(u_row + t * (n + 1) + rows, mask=row_ok, other=0.0)
+            v = tl.load(v_row + t * (m + 1) + cols, mask=col_ok, other=0.0)
+            du = tl.load(du_row + (t - 1) * (n + 1) + rows, mask=row_ok, other=0.0)
+            dv = tl.load(dv_row + (t - 1) * (m + 1) + cols, mask=col_ok, other=0.0)
+            p_v = tl.exp2((z + u_prev[:, None] + (v - log_nu)[None, :]) * LOG2E)
+            # du_t P^u_t = p_v · du_t · exp(u_t − u_{t−1} − b) · ν_j
+            du_over_pv = du * tl.exp2((u - u_prev - log_mu) * LOG2E)
+            acc += p_v * (dv[None, :] + du_over_pv[:, None] * nu[None, :])
+            u_prev = u
+        dz = g - acc
+    else:
+        dz = g  # −inf scores: only log T = Z + u + v + c depends on them
+    scored = (rows[:, None] < n) & (cols[None, :] < m)
+    tl.store(ds_ptr + r * n * m + rows[:, None] * m + cols[None, :], dz.to(ds_ptr.dtype.element_ty), mask=scored)
+    dustbin = row_ok[:, None] & col_ok[None, :] & ~scored
+    tl.store(dphi_ptr + pid * tl.num_programs(1) + tile_j, tl.sum(tl.sum(tl.where(dustbin, dz, 0.0), 1), 0))
+
+
+def _empty(shape, dtype, device) -> torch.Tensor:
+    """Allocation of every kernel output (tests poison it to catch unwritten elements)."""
+    return torch.empty(shape, dtype=dtype, device=device)
+
+
+def _blocks(n: int, m: int) -> tuple[int, int, int]:
+    """(BLOCK_I, BLOCK_J, num_warps) of the row kernels: full-width strips of STRIP_ELEMS."""
+    block_j = triton.next_power_of_2(m + 1)
+    block_i = max(1, min(STRIP_ELEMS // block_j, triton.next_power_of_2(n + 1)))
+    return block_i, block_j, max(1, min(8, block_i * block_j // 512))
+
+
+def _logs(n: int, m: int) -> tuple[float, float, float]:
+    return math.log(n), math.log(m), math.log(n + m)
+
+
+@torch.library.custom_op("aau_kernels::sinkhorn_triton_fwd", mutates_args=())
+def sinkhorn_fwd(scores: torch.Tensor, phi: torch.Tensor, iters: int) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor, torch.Tensor]:
+    """log T ``[R, n+1, m+1]``, potentials u ``[R, T+1, n+1]``, v ``[R, T+1, m+1]`` and the live
+    column range ``[R, n, 2]`` (int32 [lo, hi)) of every score row."""
+    r, n, m = scores.shape
+    device = scores.device
+    log_plan = _empty((r, n + 1, m + 1), torch.float32, device)
+    u = _empty((r, iters + 1, n + 1), torch.float32, device)
+    v = _empty((r, iters + 1, m + 1), torch.float32, device)
+    live = _empty((r, n, 2), torch.int32, device)
+    block_i, block_j, num_warps = _blocks(n, m)
+    _sinkhorn_fwd_kernel[(r,)](
+        scores, phi, log_plan, u, v, live, n, m, iters, *_logs(n, m), *scores.stride(),
+        BLOCK_I=block_i, BLOCK_J=block_j, num_warps=num_warps,
+    )
+    return log_plan, u, v, live
+
+
+@sinkhorn_fwd.register_fake
+def _(scores, phi, iters):
+    r, n, m = scores.shape
+    f32 = dict(dtype=torch.float32, device=scores.device)
+    return (scores.new_empty((r, n + 1, m + 1), **f32), scores.new_empty((r, iters + 1, n + 1), **f32),
+            scores.new_empty((r, iters + 1, m + 1), **f32), scores.new_empty((r, n, 2), dtype=torch.int32))
+
+
+@torch.library.custom_op("aau_kernels::sinkhorn_triton_bwd", mutates_args=())
+def sinkhorn_bwd(grad: torch.Tensor, scores: torch.Tensor, phi: torch.Tensor, u: torch.Tensor, v: torch.Tensor,
+                 live: torch.Tensor, iters: int) -> tuple[torch.Tensor, torch.Tensor]:
+    """Gradients w.r.t. scores (dtype of scores) and phi (shape and dtype of phi)."""
+    r, n, m = scores.shape
+    device = scores.device
+    du = _empty((r, iters, n + 1), torch.float32, device)
+    dv = _empty((r, iters, m + 1), torch.float32, device)
+    block_i, block_j, num_warps = _blocks(n, m)
+    args = (n, m, iters, *_logs(n, m), *scores.stride(), *grad.stride())
+    if iters > 0:
+        _sinkhorn_bwd_replay_kernel[(r,)](
+            scores, phi, grad, u, v, live, du, dv, *args,
+            BLOCK_I=block_i, BLOCK_J=block_j, num_warps=num_warps,
+        )
+    tile_j = min(block_j, max(1, TILE_ELEMS // block_i))
+    grid = (r * triton.cdiv(n + 1, block_i), triton.cdiv(m + 1, tile_j))
+    d_scores = _empty((r, n, m), scores.dtype, device)
+    d_phi_parts = _empty(grid, torch.float32, device)
+    _sinkhorn_bwd_scores_kernel[grid](
+        scores, phi, grad, u, v, live, du, dv, d_scores, d_phi_parts, *args,
+        BLOCK_I=block_i, BLOCK_J=block_j, TILE_J=tile_j, num_warps=max(1, min(8, block_i * tile_j // 512)),
+    )
+    return d_scores, d_phi_parts.sum().to(phi.dtype).reshape(phi.shape)
+
+
+@sinkhorn_bwd.register_fake
+def _(grad, scores, phi, u, v, live, iters):
+    return scores.new_empty(scores.shape), torch.empty_like(phi)
+
+
+def _setup_context(ctx, inputs, output):
+    scores, phi, iters = inputs
+    _, u, v, live = output
+    ctx.save_for_backward(scores, phi, u, v, live)
+    ctx.mark_non_differentiable(u, v, live)
+    ctx.iters = iters
+
+
+def _backward(ctx, grad, _grad_u, _grad_v, _grad_live):
+    scores, phi, u, v, live = ctx.saved_tensors
+    d_scores, d_phi = sinkhorn_bwd(grad, scores, phi, u, v, live, ctx.iters)
+    return d_scores, d_phi, None
+
+
+torch.library.register_autograd("aau_kernels::sinkhorn_triton_fwd", _backward, setup_context=_setup_context)
+
+
+def sinkhorn(scores: torch.Tensor, phi: torch.Tensor, *, iters: int) -> torch.Tensor:
+    return sinkhorn_fwd(scores, phi, iters)[0]
+
+
+def unsupported(scores: torch.Tensor, phi: torch.Tensor, *, iters: int) -> Optional[str]:
+    if scores.device.type != "cuda" and not INTERPRETING:
+        return f"scores on {scores.device.type} (needs a CUDA tensor, or TRITON_INTERPRET=1)"
+    if scores.dtype == torch.float64:
+        return "float64 scores (the kernels compute in float32)"
+    r, n, m = scores.shape
+    if m + 1 > MAX_COLUMNS:
+        return f"m + 1 = {m + 1} columns > {MAX_COLUMNS}"
+    if (n - 1) * scores.stride(1) + (m - 1) * scores.stride(2) >= 2**31:
+        return "scores strides too large for 32-bit offsets within a problem"
+    return None
+
+
+dispatch.register("sinkhorn", "triton", sinkhorn, unsupported)
