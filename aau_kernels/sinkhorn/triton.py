@@ -40,17 +40,30 @@ from typing import Optional
 import torch
 import triton
 import triton.language as tl
+from triton.language.extra import libdevice
 
 from .. import dispatch
 
-LOG2E = 1.4426950408889634
-# Elements of one strip (row kernels) and of one tile (score-gradient kernel); 16 per thread
-# at 8 warps keeps the pointer and value tensors in registers.
+LOG2E = tl.constexpr(1.4426950408889634)
+LN2 = tl.constexpr(0.6931471805599453)
+# Elements of one full-width strip of the row kernels (16 per thread at 8 warps), and the tile
+# of the score-gradient kernel (narrow, so that tiles of −inf scores are skipped).
 STRIP_ELEMS = 4096
-TILE_ELEMS = 4096
+SCORE_TILE = (32, 128)
 MAX_COLUMNS = 8192  # m + 1 beyond this would need a column-tiled row pass
 # Kernels are built for the interpreter when TRITON_INTERPRET=1 is set at import time.
 INTERPRETING = os.environ.get("TRITON_INTERPRET", "0") == "1"
+_INTERPRETED = tl.constexpr(INTERPRETING)
+
+
+@triton.jit
+def _log2(x):
+    """log2 on the special-function unit (lg2.approx, relative error ~2⁻²²): the accurate
+    libdevice log costs ~25 instructions per row and strip. The interpreter has no libdevice."""
+    if _INTERPRETED:
+        return tl.log2(x)
+    else:
+        return libdevice.fast_log2f(x)
 
 
 @triton.jit
@@ -62,19 +75,23 @@ def _log_marginal(index, size, log_dustbin_mass, log_total):
 @triton.jit
 def _load_z(s_row, stride_i, stride_j, rows, cols, n, m, lo, hi, phi):
     """Z on rows × cols: scores inside [0, n) × [lo, hi), phi on the dustbin row and column,
-    −inf elsewhere (columns outside the live range are −inf in the scores; padding)."""
-    scored = (rows[:, None] < n) & (cols[None, :] >= lo) & (cols[None, :] < hi) & (cols[None, :] < m)
-    z = tl.load(s_row + rows[:, None] * stride_i + cols[None, :] * stride_j, mask=scored, other=float("-inf"))
-    dustbin = ((rows[:, None] == n) & (cols[None, :] <= m)) | ((cols[None, :] == m) & (rows[:, None] <= n))
-    return tl.where(dustbin, phi, z.to(tl.float32))
+    −inf elsewhere (columns outside the live range are −inf in the scores; padding).
+    Masks and selects are built from row and column vectors, one select per element each."""
+    live = (cols >= lo) & (cols < hi) & (cols < m)
+    z = tl.load(s_row + rows[:, None] * stride_i + cols[None, :] * stride_j,
+                mask=(rows < n)[:, None] & live[None, :], other=float("-inf")).to(tl.float32)
+    z = tl.where((cols == m)[None, :], tl.where(rows <= n, phi, float("-inf"))[:, None], z)
+    return tl.where((rows == n)[:, None], tl.where(cols <= m, phi, float("-inf"))[None, :], z)
 
 
 @triton.jit
-def _strip_live_columns(live_row, rows, n, BLOCK_J: tl.constexpr):
-    """The union of the rows' live column ranges ([BLOCK_J, 0) when all are dead)."""
-    lo = tl.min(tl.load(live_row + rows * 2, mask=rows < n, other=BLOCK_J), 0)
+def _live_columns(live_row, rows, n, m):
+    """The union of the rows' live column ranges, widened to multiples of 16 columns so that
+    the masked loads stay 16-byte vectors (the extra columns are −inf in the scores); empty
+    when every row is dead."""
+    lo = tl.min(tl.load(live_row + rows * 2, mask=rows < n, other=m), 0)
     hi = tl.max(tl.load(live_row + rows * 2 + 1, mask=rows < n, other=0), 0)
-    return lo, hi
+    return (lo // 16) * 16, ((hi + 15) // 16) * 16
 
 
 @triton.jit
@@ -89,7 +106,7 @@ def _sinkhorn_fwd_kernel(
     out_row = out_ptr + r * (n + 1) * (m + 1)
     u_row = u_ptr + r * (iters + 1) * (n + 1)  # u_t at u_row + t * (n + 1)
     v_row = v_ptr + r * (iters + 1) * (m + 1)
-    live_row = live_ptr + r * n * 2  # [lo, hi) per score row
+    live_row = live_ptr + r * n * 2  # [lo, hi) per score row, [m, 0) if dead
     phi = tl.load(phi_ptr).to(tl.float32)
     strip = tl.arange(0, BLOCK_I)
     cols = tl.arange(0, BLOCK_J)
@@ -108,7 +125,7 @@ def _sinkhorn_fwd_kernel(
         rows = s * BLOCK_I + strip
         z = _load_z(s_row, stride_si, stride_sj, rows, cols, n, m, 0, m, phi)
         live = (z != float("-inf")) & (rows[:, None] < n) & (cols[None, :] < m)
-        tl.store(live_row + rows * 2, tl.min(tl.where(live, cols[None, :], BLOCK_J), 1), mask=rows < n)
+        tl.store(live_row + rows * 2, tl.min(tl.where(live, cols[None, :], m), 1), mask=rows < n)
         tl.store(live_row + rows * 2 + 1, tl.max(tl.where(live, cols[None, :] + 1, 0), 1), mask=rows < n)
         u = tl.zeros([BLOCK_I], tl.float32)
         tl.store(u_row + rows, u, mask=rows <= n)
@@ -120,35 +137,38 @@ def _sinkhorn_fwd_kernel(
             col_sum = col_sum * tl.exp2((col_max - new_max) * LOG2E) + tl.sum(tl.exp2((z - new_max[None, :]) * LOG2E), 0)
             col_max = new_max
     if iters > 0:
-        v = tl.where(col_ok, log_nu - col_max - tl.log(tl.where(col_ok, col_sum, 1.0)), 0.0)
+        v = tl.where(col_ok, log_nu - col_max - _log2(tl.where(col_ok, col_sum, 1.0)) * LN2, 0.0)
         tl.store(v_row + (m + 1) + cols, v, mask=col_ok)
-    tl.debug_barrier()  # the live ranges written above are read back by other threads
 
-    # Passes t = 1..T: row update u_t from v_t; column mass of the new plan → v_{t+1}, or write
-    # log T in the last pass.
+    # Passes t = 1..T: row update u_t = u_{t−1} + b − log(row mass of exp(Z + u_{t−1} + v_t));
+    # then the column mass of the new plan exp(Z + u_t + v_t) = e · μ_i / row_mass → v_{t+1},
+    # or, in the last pass, log T. Every term e is ≤ ν_j ≤ 1 (v_t normalised the columns under
+    # u_{t−1}) and a row mass is ≥ μ_i/(n+m)² (≥ the dustbin-column term when t = 1), so no
+    # running max is needed. The column sums accumulate per element and reduce once per pass.
     for t in range(1, iters + 1):
-        col_mass = tl.zeros([BLOCK_J], tl.float32)
+        tl.debug_barrier()  # u_{t−1} and the live ranges were stored by other threads
+        col_acc = tl.zeros([BLOCK_I, BLOCK_J], tl.float32)
+        v2 = v * LOG2E
         for s in range(0, num_strips):
             rows = s * BLOCK_I + strip
             row_ok = rows <= n
-            lo, hi = _strip_live_columns(live_row, rows, n, BLOCK_J)
+            lo, hi = _live_columns(live_row, rows, n, m)
             z = _load_z(s_row, stride_si, stride_sj, rows, cols, n, m, lo, hi, phi)
             log_mu = _log_marginal(rows, n, log_m, log_nm)
-            zv = z + v[None, :]
-            row_max = tl.where(row_ok, tl.max(zv, 1), 0.0)  # finite for real rows: phi + v_m
-            e = tl.exp2((zv - row_max[:, None]) * LOG2E)
-            row_sum = tl.where(row_ok, tl.sum(e, 1), 1.0)
-            u = log_mu - row_max - tl.log(row_sum)
+            u_prev = tl.load(u_row + (t - 1) * (n + 1) + rows, mask=row_ok, other=0.0)
+            e = tl.exp2(z * LOG2E + (u_prev * LOG2E)[:, None] + v2[None, :])
+            row_mass = tl.where(row_ok, tl.sum(e, 1), 1.0)
+            step2 = log_mu * LOG2E - _log2(row_mass)  # (u_t − u_{t−1}) · log2(e)
+            u = u_prev + step2 * LN2
             tl.store(u_row + t * (n + 1) + rows, u, mask=row_ok)
             if t < iters:
-                # exp(Z + u_t + v_t) = e · exp(row_max + u_t) = e · μ_i / row_sum
-                weight = tl.where(row_ok, tl.exp2(log_mu * LOG2E) / row_sum, 0.0)
-                col_mass += tl.sum(e * weight[:, None], 0)
+                col_acc += e * tl.where(row_ok, tl.exp2(step2), 0.0)[:, None]  # e · μ_i / row_mass
             else:
                 out = z + u[:, None] + v[None, :] + log_nm
                 tl.store(out_row + rows[:, None] * (m + 1) + cols[None, :], out, mask=row_ok[:, None] & col_ok[None, :])
         if t < iters:
-            v = tl.where(col_ok, v + log_nu - tl.log(tl.where(col_ok, col_mass, 1.0)), 0.0)
+            col_mass = tl.where(col_ok, tl.sum(col_acc, 0), 1.0)
+            v = tl.where(col_ok, v + log_nu - _log2(col_mass) * LN2, 0.0)
             tl.store(v_row + (t + 1) * (m + 1) + cols, v, mask=col_ok)
 
 
@@ -177,11 +197,11 @@ def _sinkhorn_bwd_replay_kernel(
 
     # t = T: log T = Z + u_T + v_T + c gives du_T = Σ_j G and dv_T = Σ_i G − Σ_i du_T P^u_T.
     v = tl.load(v_row + iters * (m + 1) + cols, mask=col_ok, other=0.0)
-    dv = tl.zeros([BLOCK_J], tl.float32)
+    dv_acc = tl.zeros([BLOCK_I, BLOCK_J], tl.float32)  # column sums reduce once per pass
     for s in range(0, num_strips):
         rows = s * BLOCK_I + strip
         row_ok = rows <= n
-        lo, hi = _strip_live_columns(live_row, rows, n, BLOCK_J)
+        lo, hi = _live_columns(live_row, rows, n, m)
         z = _load_z(s_row, stride_si, stride_sj, rows, cols, n, m, lo, hi, phi)
         g = tl.load(g_row + rows[:, None] * stride_gi + cols[None, :] * stride_gj,
                     mask=row_ok[:, None] & col_ok[None, :], other=0.0).to(tl.float32)
@@ -189,8 +209,9 @@ def _sinkhorn_bwd_replay_kernel(
         log_mu = _log_marginal(rows, n, log_m, log_nm)
         du = tl.sum(g, 1)
         p_u = tl.exp2((z + (u - log_mu)[:, None] + v[None, :]) * LOG2E)
-        dv += tl.sum(g - du[:, None] * p_u, 0)
+        dv_acc += g - du[:, None] * p_u
         tl.store(du_row + (iters - 1) * (n + 1) + rows, du, mask=row_ok)
+    dv = tl.sum(dv_acc, 0)
     tl.store(dv_row + (iters - 1) * (m + 1) + cols, dv, mask=col_ok)
 
     # t = T..2: u_{t−1} only feeds v_t, v_{t−1} only feeds u_{t−1}. Per strip, the row
@@ -201,19 +222,19 @@ def _sinkhorn_bwd_replay_kernel(
         t = iters + 1 - k
         v_prev = tl.load(v_row + (t - 1) * (m + 1) + cols, mask=col_ok, other=0.0)
         col_mass = tl.where(col_ok, tl.exp2((v_prev - v + log_nu) * LOG2E), 0.0)
-        dv_sum = tl.zeros([BLOCK_J], tl.float32)
+        dv_acc = tl.zeros([BLOCK_I, BLOCK_J], tl.float32)
         for s in range(0, num_strips):
             rows = s * BLOCK_I + strip
             row_ok = rows <= n
-            lo, hi = _strip_live_columns(live_row, rows, n, BLOCK_J)
+            lo, hi = _live_columns(live_row, rows, n, m)
             z = _load_z(s_row, stride_si, stride_sj, rows, cols, n, m, lo, hi, phi)
             u_prev = tl.load(u_row + (t - 1) * (n + 1) + rows, mask=row_ok, other=0.0)
             log_mu = _log_marginal(rows, n, log_m, log_nm)
             p_v = tl.exp2((z + u_prev[:, None] + (v - log_nu)[None, :]) * LOG2E)
             du = -tl.sum(dv[None, :] * p_v, 1)
             tl.store(du_row + (t - 2) * (n + 1) + rows, du, mask=row_ok)
-            dv_sum += tl.sum((du * tl.exp2(-log_mu * LOG2E))[:, None] * p_v, 0)
-        dv = -col_mass * dv_sum
+            dv_acc += (du * tl.exp2(-log_mu * LOG2E))[:, None] * p_v
+        dv = -col_mass * tl.sum(dv_acc, 0)
         tl.store(dv_row + (t - 2) * (m + 1) + cols, dv, mask=col_ok)
         v = v_prev
 
@@ -223,26 +244,26 @@ def _sinkhorn_bwd_scores_kernel(
     s_ptr, phi_ptr, g_ptr, u_ptr, v_ptr, live_ptr, du_ptr, dv_ptr, ds_ptr, dphi_ptr,
     n, m, iters, log_n, log_m, log_nm,
     stride_sr, stride_si, stride_sj, stride_gr, stride_gi, stride_gj,
-    BLOCK_I: tl.constexpr, BLOCK_J: tl.constexpr, TILE_J: tl.constexpr,
+    TILE_I: tl.constexpr, TILE_J: tl.constexpr,
 ):
-    """dS on one BLOCK_I × TILE_J tile (the strips of the row kernels), d phi partial sums."""
-    num_strips = (n + BLOCK_I) // BLOCK_I  # ⌈(n + 1) / BLOCK_I⌉
+    """dS on one TILE_I × TILE_J tile; the tile's d phi partial sum (dustbin entries of dZ)."""
+    num_row_tiles = (n + TILE_I) // TILE_I  # ⌈(n + 1) / TILE_I⌉
     pid = tl.program_id(0)
     tile_j = tl.program_id(1)
-    r = (pid // num_strips).to(tl.int64)
-    rows = (pid % num_strips) * BLOCK_I + tl.arange(0, BLOCK_I)
+    r = (pid // num_row_tiles).to(tl.int64)
+    row0 = (pid % num_row_tiles) * TILE_I
+    rows = row0 + tl.arange(0, TILE_I)
     cols = tile_j * TILE_J + tl.arange(0, TILE_J)
     row_ok = rows <= n
     col_ok = cols <= m
-    s_row = s_ptr + r * stride_sr
     g = tl.load(g_ptr + r * stride_gr + rows[:, None] * stride_gi + cols[None, :] * stride_gj,
                 mask=row_ok[:, None] & col_ok[None, :], other=0.0).to(tl.float32)
-    lo, hi = _strip_live_columns(live_ptr + r * n * 2, rows, n, BLOCK_J)
+    lo, hi = _live_columns(live_ptr + r * n * 2, rows, n, m)
     has_scores = (tile_j * TILE_J < hi) & ((tile_j + 1) * TILE_J > lo)
-    has_dustbin = ((pid % num_strips) * BLOCK_I + BLOCK_I > n) | ((tile_j + 1) * TILE_J > m)
+    has_dustbin = (row0 + TILE_I > n) | ((tile_j + 1) * TILE_J > m)
     if has_scores | has_dustbin:
         phi = tl.load(phi_ptr).to(tl.float32)
-        z = _load_z(s_row, stride_si, stride_sj, rows, cols, n, m, lo, hi, phi)
+        z = _load_z(s_ptr + r * stride_sr, stride_si, stride_sj, rows, cols, n, m, lo, hi, phi)
         log_mu = _log_marginal(rows, n, log_m, log_nm)
         log_nu = _log_marginal(cols, m, log_n, log_nm)
         nu = tl.exp2(log_nu * LOG2E)
@@ -250,14 +271,15 @@ def _sinkhorn_bwd_scores_kernel(
         v_row = v_ptr + r * (iters + 1) * (m + 1)
         du_row = du_ptr + r * iters * (n + 1)
         dv_row = dv_ptr + r * iters * (m + 1)
+        z2 = z * LOG2E
         u_prev = tl.load(u_row + rows, mask=row_ok, other=0.0)
-        acc = tl.zeros([BLOCK_I, TILE_J], tl.float32)
+        acc = tl.zeros([TILE_I, TILE_J], tl.float32)
         for t in range(1, iters + 1):
             u = tl.load(u_row + t * (n + 1) + rows, mask=row_ok, other=0.0)
             v = tl.load(v_row + t * (m + 1) + cols, mask=col_ok, other=0.0)
             du = tl.load(du_row + (t - 1) * (n + 1) + rows, mask=row_ok, other=0.0)
             dv = tl.load(dv_row + (t - 1) * (m + 1) + cols, mask=col_ok, other=0.0)
-            p_v = tl.exp2((z + u_prev[:, None] + (v - log_nu)[None, :]) * LOG2E)
+            p_v = tl.exp2(z2 + (u_prev * LOG2E)[:, None] + ((v - log_nu) * LOG2E)[None, :])
             # du_t P^u_t = p_v · du_t · exp(u_t − u_{t−1} − b) · ν_j
             du_over_pv = du * tl.exp2((u - u_prev - log_mu) * LOG2E)
             acc += p_v * (dv[None, :] + du_over_pv[:, None] * nu[None, :])
@@ -276,11 +298,15 @@ def _empty(shape, dtype, device) -> torch.Tensor:
     return torch.empty(shape, dtype=dtype, device=device)
 
 
+def _num_warps(elements: int) -> int:
+    return max(1, min(8, elements // 512))
+
+
 def _blocks(n: int, m: int) -> tuple[int, int, int]:
     """(BLOCK_I, BLOCK_J, num_warps) of the row kernels: full-width strips of STRIP_ELEMS."""
     block_j = triton.next_power_of_2(m + 1)
     block_i = max(1, min(STRIP_ELEMS // block_j, triton.next_power_of_2(n + 1)))
-    return block_i, block_j, max(1, min(8, block_i * block_j // 512))
+    return block_i, block_j, _num_warps(block_i * block_j)
 
 
 def _logs(n: int, m: int) -> tuple[float, float, float]:
@@ -328,13 +354,14 @@ def sinkhorn_bwd(grad: torch.Tensor, scores: torch.Tensor, phi: torch.Tensor, u:
             scores, phi, grad, u, v, live, du, dv, *args,
             BLOCK_I=block_i, BLOCK_J=block_j, num_warps=num_warps,
         )
-    tile_j = min(block_j, max(1, TILE_ELEMS // block_i))
-    grid = (r * triton.cdiv(n + 1, block_i), triton.cdiv(m + 1, tile_j))
+    tile_i = min(SCORE_TILE[0], triton.next_power_of_2(n + 1))
+    tile_j = min(SCORE_TILE[1], triton.next_power_of_2(m + 1))
+    grid = (r * triton.cdiv(n + 1, tile_i), triton.cdiv(m + 1, tile_j))
     d_scores = _empty((r, n, m), scores.dtype, device)
     d_phi_parts = _empty(grid, torch.float32, device)
     _sinkhorn_bwd_scores_kernel[grid](
         scores, phi, grad, u, v, live, du, dv, d_scores, d_phi_parts, *args,
-        BLOCK_I=block_i, BLOCK_J=block_j, TILE_J=tile_j, num_warps=max(1, min(8, block_i * tile_j // 512)),
+        TILE_I=tile_i, TILE_J=tile_j, num_warps=_num_warps(tile_i * tile_j),
     )
     return d_scores, d_phi_parts.sum().to(phi.dtype).reshape(phi.shape)
 

@@ -24,7 +24,7 @@ DEVICES = [
     pytest.param("cuda", marks=pytest.mark.gpu),
 ]
 # Small strips and tiles: several strips per problem, several column tiles, dead tiles.
-SMALL_TILES = dict(STRIP_ELEMS=64, TILE_ELEMS=32)
+SMALL_TILES = dict(STRIP_ELEMS=64, SCORE_TILE=(4, 4))
 
 
 @pytest.fixture
