@@ -5,17 +5,18 @@ Notation (per problem r): Z ``[n+1, m+1]`` is the scores with the dustbin row an
 ``v_t = a − LSE_i(Z + u_{t−1})``, ``u_t = b − LSE_j(Z + v_t)``; ``log T = Z + u_T + v_T + log(n+m)``.
 
 Forward (``_sinkhorn_fwd_kernel``, one program per problem). The program walks Z in strips of
-``BLOCK_I`` full-width rows (``BLOCK_J`` ≥ m+1 columns, so v and the column accumulators are
-register vectors). Pass 0 computes the column LSE of Z (u = 0) with an online max and records
-each score row's live column range — the columns outside ``[lo, hi)`` are −inf, so later passes
-never load them (the model's lower-triangular mask halves the traffic). Passes 1..T each read Z
-once: per strip, the row LSE with the current v gives ``u_t`` for those rows, and from the same
-registers the column mass of the new plan ``Σ_i exp(Z + u_t + v_t)`` is accumulated; then
-``v_{t+1} = v_t + a − log(mass)``. That column mass lies in ``[ν_j/(n+m), 1]`` (every column
-of the previous plan had mass ν_j and a row update rescales a row by at least μ_i), so the
-linear-domain sum needs no max and cannot under- or overflow; it costs one exp per element.
-The last pass writes log T. Saved for the backward: ``u_t, v_t`` for t = 0..T and the live
-column ranges — O(R·(n+m)·T) memory.
+``BLOCK_I`` full-width rows (``BLOCK_J`` ≥ m+1 columns, so v and the column sums are register
+vectors). Pass 0 computes the column LSE of Z (u = 0) with an online max and records each score
+row's live column range: columns outside ``[lo, hi)`` are −inf, so later passes never load them
+(the model's lower-triangular mask halves the traffic). Passes t = 1..T read Z once each, in the
+linear domain: per strip, ``e = exp(Z + u_{t−1} + v_t)`` gives the row masses, so
+``u_t = u_{t−1} + b − log(row mass)``, and the same registers ``e · μ_i / row mass`` are the new
+plan, whose column sums give ``v_{t+1} = v_t + a − log(column mass)``; the last pass writes
+log T. No running max is needed: after a column update every term is ≤ ν_j ≤ 1, a row mass is
+≥ μ_i/(n+m) (≥ ν_m/(n+1), the dustbin-column term, when t = 1) and a column mass ≥ ν_j/(n+m),
+because every update rescales the previous plan by at least the smallest marginal. One exp per
+element and pass. Saved for the backward: ``u_t, v_t`` for t = 0..T and the live column
+ranges — O(R·(n+m)·T) memory.
 
 Backward, the exact gradient of the unrolled loop. With the softmaxes of the two updates
 ``P^u_t = exp(Z + u_t + v_t − b)`` (over j) and ``P^v_t = exp(Z + u_{t−1} + v_t − a)`` (over i):
@@ -142,9 +143,8 @@ def _sinkhorn_fwd_kernel(
 
     # Passes t = 1..T: row update u_t = u_{t−1} + b − log(row mass of exp(Z + u_{t−1} + v_t));
     # then the column mass of the new plan exp(Z + u_t + v_t) = e · μ_i / row_mass → v_{t+1},
-    # or, in the last pass, log T. Every term e is ≤ ν_j ≤ 1 (v_t normalised the columns under
-    # u_{t−1}) and a row mass is ≥ μ_i/(n+m)² (≥ the dustbin-column term when t = 1), so no
-    # running max is needed. The column sums accumulate per element and reduce once per pass.
+    # or, in the last pass, log T (bounds in the module docstring: no running max needed).
+    # The column sums accumulate per element and reduce once per pass.
     for t in range(1, iters + 1):
         tl.debug_barrier()  # u_{t−1} and the live ranges were stored by other threads
         col_acc = tl.zeros([BLOCK_I, BLOCK_J], tl.float32)
@@ -299,7 +299,8 @@ def _empty(shape, dtype, device) -> torch.Tensor:
 
 
 def _num_warps(elements: int) -> int:
-    return max(1, min(8, elements // 512))
+    """16 elements per thread, 1 to 16 warps."""
+    return max(1, min(16, elements // 512))
 
 
 def _blocks(n: int, m: int) -> tuple[int, int, int]:

@@ -207,6 +207,7 @@ def test_registration_opcheck_and_compile(rng, device):
 
 def test_unsupported_calls_fall_back_with_one_warning(rng, monkeypatch):
     monkeypatch.setattr(dispatch, "_warned", set())
+    monkeypatch.setattr(tri, "INTERPRETING", True)  # CPU tensors pass the device check
     scores = torch.randn(2, 3, 4, generator=rng, dtype=torch.float64)
     phi = torch.tensor(0.2, dtype=torch.float64)
     with pytest.warns(RuntimeWarning, match=r"backend 'triton' cannot serve this call \(float64 scores"):
@@ -219,7 +220,7 @@ def test_unsupported_calls_fall_back_with_one_warning(rng, monkeypatch):
     with pytest.warns(RuntimeWarning, match="scores on cpu"):
         ak.sinkhorn(scores.float(), phi, iters=3, backend="triton")
     monkeypatch.setattr(tri, "INTERPRETING", True)
-    monkeypatch.setattr(tri, "MAX_COLUMNS", 4)
+    monkeypatch.setattr(tri, "MAX_COLUMNS", 4)  # refused before any kernel runs
     with pytest.warns(RuntimeWarning, match="m \\+ 1 = 5 columns > 4"):
         ak.sinkhorn(scores.float(), phi, iters=3, backend="triton")
 
