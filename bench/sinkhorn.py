@@ -9,7 +9,8 @@ reference under ``torch.compile``, and the Triton backend.
 backward needs); ``fwd+bwd`` adds ``torch.autograd.grad`` of ``<log T, G>`` w.r.t. scores and
 phi. Peak extra memory is the allocator's peak during one call (outputs and gradients
 included, inputs and G excluded), and ``peak/S`` that peak over the size of the score tensor.
-``max dT`` is the largest difference of the plan exp(log T) from the eager reference.
+``max dT`` is the largest difference of the plan exp(log T) from the eager reference;
+``1st call s`` the first call of each implementation (Triton JIT, torch.compile).
 
 Floors (bytes that any implementation must move, dense; the mask would halve the reads):
 forward ``iters·|S| + |T|`` (one read of the scores per iteration, log T written once);
@@ -22,6 +23,7 @@ from __future__ import annotations
 
 import argparse
 import sys
+import time
 from pathlib import Path
 
 if __package__ in (None, ""):  # run as a script: make the repository importable
@@ -36,7 +38,7 @@ from bench.common import markdown_table, try_measure, write_results
 SHAPES = [("s3", 180, 320, 320), ("s2", 270, 480, 480), ("s1", 540, 960, 960)]
 DENSE = ("s2", 270, 480, 480)
 COLUMNS = ["case", "R×n×m", "mask", "pass", "impl", "ms", "peak_mb", "peak/S", "GB/s", "%copy",
-           "×eager", "×compile", "max dT", "error"]
+           "×eager", "×compile", "max dT", "1st call s", "error"]
 
 
 def copy_bandwidth() -> float:
@@ -85,28 +87,33 @@ def bench_case(case, r, n, m, mask, iters, copy_gbps, with_compile):
         "eager": lambda s, p: reference.sinkhorn(s, p, iters=iters),
     }
     if with_compile:
-        impls["compile"] = torch.compile(lambda s, p: reference.sinkhorn(s, p, iters=iters), fullgraph=True, dynamic=False)
+        impls["compile"] = torch.compile(lambda s, p: reference.sinkhorn(s, p, iters=iters),
+                                         fullgraph=True, dynamic=False)
 
     with torch.no_grad():
         expected = reference.sinkhorn(scores, phi, iters=iters).exp()
     rows = []
     for impl, fn in impls.items():
-        try:  # in grad mode, as timed (no second torch.compile graph)
+        start = time.perf_counter()
+        try:  # the first call (JIT / torch.compile), in grad mode as timed: one compiled graph
             err = (fn(scores, phi).detach().exp() - expected).abs().max().item()
         except Exception as exc:  # a failing competitor is a result
             err = None
             print(f"{case} {impl}: {type(exc).__name__}: {exc}".splitlines()[0][:300], flush=True)
+        first_call_s = time.perf_counter() - start
         for name, closure in passes(fn, scores, phi, grad).items():
             result = try_measure(closure)
             row = {"case": case, "R×n×m": f"{r}×{n}×{m}", "mask": mask, "pass": name, "impl": impl,
-                   "iters": iters, "score_mb": s_bytes / 2**20, "floor_bytes": floor[name], "max dT": err}
+                   "iters": iters, "score_mb": s_bytes / 2**20, "floor_bytes": floor[name], "max dT": err,
+                   "1st call s": first_call_s}
             row.update(result)
             if "ms" in result:
                 gbps = floor[name] / (result["ms"] * 1e-3) / 1e9
                 row.update({"GB/s": gbps, "%copy": 100 * gbps / copy_gbps,
                             "peak/S": result["peak_mb"] / (s_bytes / 2**20)})
             rows.append(row)
-            print(f"{case} {mask:5s} {name:7s} {impl:7s} " + (f"{row['ms']:.3f} ms" if "ms" in row else row["error"]), flush=True)
+            status = f"{row['ms']:.3f} ms" if "ms" in row else row["error"]
+            print(f"{case} {mask:5s} {name:7s} {impl:7s} {status}", flush=True)
     del expected, scores, grad
     torch.cuda.empty_cache()
     return rows
@@ -131,6 +138,7 @@ def main(argv=None):
     if not torch.cuda.is_available():
         sys.exit("bench/sinkhorn.py needs a CUDA device")
 
+    start = time.perf_counter()
     copy_gbps = copy_bandwidth()
     print(f"device-to-device copy: {copy_gbps:.0f} GB/s", flush=True)
     cases = [(case, r, n, m, "lower") for case, r, n, m in SHAPES]
@@ -146,7 +154,7 @@ def main(argv=None):
              f"max dT: largest |exp(log T) − eager|.")
     path = write_results("sinkhorn", rows, COLUMNS, args.out, notes)
     print(markdown_table(rows, COLUMNS))
-    print(f"wrote {path}")
+    print(f"wrote {path} after {time.perf_counter() - start:.0f} s")
 
 
 if __name__ == "__main__":

@@ -96,6 +96,13 @@ def _live_columns(live_row, rows, n, m):
 
 
 @triton.jit
+def _store_log_plan(out_row, z, u, v, rows, cols, n, m, log_nm):
+    """log T = Z + u_i + v_j + log(n+m) on rows × cols (padding masked)."""
+    tl.store(out_row + rows[:, None] * (m + 1) + cols[None, :], z + u[:, None] + v[None, :] + log_nm,
+             mask=(rows <= n)[:, None] & (cols <= m)[None, :])
+
+
+@triton.jit
 def _sinkhorn_fwd_kernel(
     s_ptr, phi_ptr, out_ptr, u_ptr, v_ptr, live_ptr,
     n, m, iters, log_n, log_m, log_nm,
@@ -131,11 +138,11 @@ def _sinkhorn_fwd_kernel(
         u = tl.zeros([BLOCK_I], tl.float32)
         tl.store(u_row + rows, u, mask=rows <= n)
         if iters == 0:
-            out = z + u[:, None] + v[None, :] + log_nm
-            tl.store(out_row + rows[:, None] * (m + 1) + cols[None, :], out, mask=(rows[:, None] <= n) & col_ok[None, :])
+            _store_log_plan(out_row, z, u, v, rows, cols, n, m, log_nm)
         else:
             new_max = tl.maximum(col_max, tl.max(z, 0))
-            col_sum = col_sum * tl.exp2((col_max - new_max) * LOG2E) + tl.sum(tl.exp2((z - new_max[None, :]) * LOG2E), 0)
+            col_sum = (col_sum * tl.exp2((col_max - new_max) * LOG2E)
+                       + tl.sum(tl.exp2((z - new_max[None, :]) * LOG2E), 0))
             col_max = new_max
     if iters > 0:
         v = tl.where(col_ok, log_nu - col_max - _log2(tl.where(col_ok, col_sum, 1.0)) * LN2, 0.0)
@@ -164,8 +171,7 @@ def _sinkhorn_fwd_kernel(
             if t < iters:
                 col_acc += e * tl.where(row_ok, tl.exp2(step2), 0.0)[:, None]  # e · μ_i / row_mass
             else:
-                out = z + u[:, None] + v[None, :] + log_nm
-                tl.store(out_row + rows[:, None] * (m + 1) + cols[None, :], out, mask=row_ok[:, None] & col_ok[None, :])
+                _store_log_plan(out_row, z, u, v, rows, cols, n, m, log_nm)
         if t < iters:
             col_mass = tl.where(col_ok, tl.sum(col_acc, 0), 1.0)
             v = tl.where(col_ok, v + log_nu - _log2(col_mass) * LN2, 0.0)
@@ -315,7 +321,8 @@ def _logs(n: int, m: int) -> tuple[float, float, float]:
 
 
 @torch.library.custom_op("aau_kernels::sinkhorn_triton_fwd", mutates_args=())
-def sinkhorn_fwd(scores: torch.Tensor, phi: torch.Tensor, iters: int) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor, torch.Tensor]:
+def sinkhorn_fwd(scores: torch.Tensor, phi: torch.Tensor,
+                 iters: int) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor, torch.Tensor]:
     """log T ``[R, n+1, m+1]``, potentials u ``[R, T+1, n+1]``, v ``[R, T+1, m+1]`` and the live
     column range ``[R, n, 2]`` (int32 [lo, hi)) of every score row."""
     r, n, m = scores.shape

@@ -5,7 +5,6 @@ machine the same cases run on CUDA (``cuda``, marked gpu), plus model-sized and 
 checks. Every kernel output is allocated NaN-poisoned, so an element a kernel forgets to write
 fails the comparison.
 """
-import math
 import warnings
 
 import pytest
