@@ -1,0 +1,416 @@
+"""Triton backend of ``sinkhorn`` (SPEC §1.3): all iterations in one launch, replay backward.
+
+Notation (per problem r): Z ``[n+1, m+1]`` is the scores with the dustbin row and column
+(phi), ``a = log ν`` (columns), ``b = log μ`` (rows), ``u_0 = v_0 = 0`` and for t = 1..T:
+``v_t = a − LSE_i(Z + u_{t−1})``, ``u_t = b − LSE_j(Z + v_t)``; ``log T = Z + u_T + v_T + log(n+m)``.
+
+Forward (``_sinkhorn_fwd_kernel``, one program per problem). The program walks Z in strips of
+``BLOCK_I`` full-width rows (``BLOCK_J`` ≥ m+1 columns, so v and the column sums are register
+vectors). Pass 0 computes the column LSE of Z (u = 0) with an online max and records each score
+row's live column range: columns outside ``[lo, hi)`` are −inf, so later passes never load them
+(the model's lower-triangular mask halves the traffic). Passes t = 1..T read Z once each, in the
+linear domain: per strip, ``e = exp(Z + u_{t−1} + v_t)`` gives the row masses, so
+``u_t = u_{t−1} + b − log(row mass)``, and the same registers ``e · μ_i / row mass`` are the new
+plan, whose column sums give ``v_{t+1} = v_t + a − log(column mass)``; the last pass writes
+log T. No running max is needed: after a column update every term is ≤ ν_j ≤ 1, a row mass is
+≥ μ_i/(n+m) (≥ ν_m/(n+1), the dustbin-column term, when t = 1) and a column mass ≥ ν_j/(n+m),
+because every update rescales the previous plan by at least the smallest marginal. One exp per
+element and pass. Saved for the backward: ``u_t, v_t`` for t = 0..T and the live column
+ranges — O(R·(n+m)·T) memory.
+
+Backward, the exact gradient of the unrolled loop. With the softmaxes of the two updates
+``P^u_t = exp(Z + u_t + v_t − b)`` (over j) and ``P^v_t = exp(Z + u_{t−1} + v_t − a)`` (over i):
+``du_T = Σ_j G``, ``dv_T = Σ_i G − Σ_i du_T P^u_T``, and for t = T..2
+``du_{t−1} = −Σ_j dv_t P^v_t``, ``dv_{t−1} = −Σ_i du_{t−1} P^u_{t−1}``; finally
+``dZ = G − Σ_t (du_t P^u_t + dv_t P^v_t)``. ``_sinkhorn_bwd_replay_kernel`` (one program per
+problem) computes the du, dv vectors in T passes over Z, using
+``P^u_{t−1} = P^v_t · exp(v_{t−1} − v_t + a) / μ_i`` so each pass needs one exp per element.
+``_sinkhorn_bwd_scores_kernel`` (one program per tile) writes dS once:
+``dZ = G − Σ_t P^v_t · (dv_t + du_t · exp(u_t − u_{t−1} − b) · ν_j)``; tiles outside the live
+ranges hold −inf scores, where dS = G. The dustbin entries of dZ, summed per program and then
+by ``torch.sum``, give d phi deterministically (no atomics).
+
+All statistics are float32; scores may be float32, float16 or bfloat16 (read as float32).
+"""
+from __future__ import annotations
+
+import math
+import os
+from typing import Optional
+
+import torch
+import triton
+import triton.language as tl
+from triton.language.extra import libdevice
+
+from .. import dispatch
+
+LOG2E = tl.constexpr(1.4426950408889634)
+LN2 = tl.constexpr(0.6931471805599453)
+# Elements of one full-width strip of the row kernels (16 per thread at 8 warps), and the tile
+# of the score-gradient kernel (narrow, so that tiles of −inf scores are skipped).
+STRIP_ELEMS = 4096
+SCORE_TILE = (32, 128)
+MAX_COLUMNS = 8192  # m + 1 beyond this would need a column-tiled row pass
+# Kernels are built for the interpreter when TRITON_INTERPRET=1 is set at import time.
+INTERPRETING = os.environ.get("TRITON_INTERPRET", "0") == "1"
+_INTERPRETED = tl.constexpr(INTERPRETING)
+
+
+@triton.jit
+def _log2(x):
+    """log2 on the special-function unit (lg2.approx, relative error ~2⁻²²): the accurate
+    libdevice log costs ~25 instructions per row and strip. The interpreter has no libdevice."""
+    if _INTERPRETED:
+        return tl.log2(x)
+    else:
+        return libdevice.fast_log2f(x)
+
+
+@triton.jit
+def _log_marginal(index, size, log_dustbin_mass, log_total):
+    """log μ (or log ν): −log(n+m) for index < size, log(dustbin mass/(n+m)) at size, 0 beyond."""
+    return tl.where(index < size, -log_total, tl.where(index == size, log_dustbin_mass - log_total, 0.0))
+
+
+@triton.jit
+def _load_z(s_row, stride_i, stride_j, rows, cols, n, m, lo, hi, phi):
+    """Z on rows × cols: scores inside [0, n) × [lo, hi), phi on the dustbin row and column,
+    −inf elsewhere (columns outside the live range are −inf in the scores; padding).
+    Masks and selects are built from row and column vectors, one select per element each."""
+    live = (cols >= lo) & (cols < hi) & (cols < m)
+    z = tl.load(s_row + rows[:, None] * stride_i + cols[None, :] * stride_j,
+                mask=(rows < n)[:, None] & live[None, :], other=float("-inf")).to(tl.float32)
+    z = tl.where((cols == m)[None, :], tl.where(rows <= n, phi, float("-inf"))[:, None], z)
+    return tl.where((rows == n)[:, None], tl.where(cols <= m, phi, float("-inf"))[None, :], z)
+
+
+@triton.jit
+def _live_columns(live_row, rows, n, m):
+    """The union of the rows' live column ranges, widened to multiples of 16 columns so that
+    the masked loads stay 16-byte vectors (the extra columns are −inf in the scores); empty
+    when every row is dead."""
+    lo = tl.min(tl.load(live_row + rows * 2, mask=rows < n, other=m), 0)
+    hi = tl.max(tl.load(live_row + rows * 2 + 1, mask=rows < n, other=0), 0)
+    return (lo // 16) * 16, ((hi + 15) // 16) * 16
+
+
+@triton.jit
+def _store_log_plan(out_row, z, u, v, rows, cols, n, m, log_nm):
+    """log T = Z + u_i + v_j + log(n+m) on rows × cols (padding masked)."""
+    tl.store(out_row + rows[:, None] * (m + 1) + cols[None, :], z + u[:, None] + v[None, :] + log_nm,
+             mask=(rows <= n)[:, None] & (cols <= m)[None, :])
+
+
+@triton.jit
+def _sinkhorn_fwd_kernel(
+    s_ptr, phi_ptr, out_ptr, u_ptr, v_ptr, live_ptr,
+    n, m, iters, log_n, log_m, log_nm,
+    stride_sr, stride_si, stride_sj,
+    BLOCK_I: tl.constexpr, BLOCK_J: tl.constexpr,
+):
+    r = tl.program_id(0).to(tl.int64)
+    s_row = s_ptr + r * stride_sr
+    out_row = out_ptr + r * (n + 1) * (m + 1)
+    u_row = u_ptr + r * (iters + 1) * (n + 1)  # u_t at u_row + t * (n + 1)
+    v_row = v_ptr + r * (iters + 1) * (m + 1)
+    live_row = live_ptr + r * n * 2  # [lo, hi) per score row, [m, 0) if dead
+    phi = tl.load(phi_ptr).to(tl.float32)
+    strip = tl.arange(0, BLOCK_I)
+    cols = tl.arange(0, BLOCK_J)
+    col_ok = cols <= m
+    log_nu = _log_marginal(cols, m, log_n, log_nm)
+    num_strips = (n + BLOCK_I) // BLOCK_I  # ⌈(n + 1) / BLOCK_I⌉
+
+    # Pass 0 (u_0 = v_0 = 0): live column range of every score row, and the column LSE of Z
+    # as a running max / rescaled sum. The dustbin row puts phi in every column, so phi is a
+    # finite starting max (no −inf − −inf).
+    v = tl.zeros([BLOCK_J], tl.float32)
+    tl.store(v_row + cols, v, mask=col_ok)
+    col_max = tl.zeros([BLOCK_J], tl.float32) + phi
+    col_sum = tl.zeros([BLOCK_J], tl.float32)
+    for s in range(0, num_strips):
+        rows = s * BLOCK_I + strip
+        z = _load_z(s_row, stride_si, stride_sj, rows, cols, n, m, 0, m, phi)
+        live = (z != float("-inf")) & (rows[:, None] < n) & (cols[None, :] < m)
+        tl.store(live_row + rows * 2, tl.min(tl.where(live, cols[None, :], m), 1), mask=rows < n)
+        tl.store(live_row + rows * 2 + 1, tl.max(tl.where(live, cols[None, :] + 1, 0), 1), mask=rows < n)
+        u = tl.zeros([BLOCK_I], tl.float32)
+        tl.store(u_row + rows, u, mask=rows <= n)
+        if iters == 0:
+            _store_log_plan(out_row, z, u, v, rows, cols, n, m, log_nm)
+        else:
+            new_max = tl.maximum(col_max, tl.max(z, 0))
+            col_sum = (col_sum * tl.exp2((col_max - new_max) * LOG2E)
+                       + tl.sum(tl.exp2((z - new_max[None, :]) * LOG2E), 0))
+            col_max = new_max
+    if iters > 0:
+        v = tl.where(col_ok, log_nu - col_max - _log2(tl.where(col_ok, col_sum, 1.0)) * LN2, 0.0)
+        tl.store(v_row + (m + 1) + cols, v, mask=col_ok)
+
+    # Passes t = 1..T: row update u_t = u_{t−1} + b − log(row mass of exp(Z + u_{t−1} + v_t));
+    # then the column mass of the new plan exp(Z + u_t + v_t) = e · μ_i / row_mass → v_{t+1},
+    # or, in the last pass, log T (bounds in the module docstring: no running max needed).
+    # The column sums accumulate per element and reduce once per pass.
+    for t in range(1, iters + 1):
+        tl.debug_barrier()  # u_{t−1} and the live ranges were stored by other threads
+        col_acc = tl.zeros([BLOCK_I, BLOCK_J], tl.float32)
+        v2 = v * LOG2E
+        for s in range(0, num_strips):
+            rows = s * BLOCK_I + strip
+            row_ok = rows <= n
+            lo, hi = _live_columns(live_row, rows, n, m)
+            z = _load_z(s_row, stride_si, stride_sj, rows, cols, n, m, lo, hi, phi)
+            log_mu = _log_marginal(rows, n, log_m, log_nm)
+            u_prev = tl.load(u_row + (t - 1) * (n + 1) + rows, mask=row_ok, other=0.0)
+            e = tl.exp2(z * LOG2E + (u_prev * LOG2E)[:, None] + v2[None, :])
+            row_mass = tl.where(row_ok, tl.sum(e, 1), 1.0)
+            step2 = log_mu * LOG2E - _log2(row_mass)  # (u_t − u_{t−1}) · log2(e)
+            u = u_prev + step2 * LN2
+            tl.store(u_row + t * (n + 1) + rows, u, mask=row_ok)
+            if t < iters:
+                col_acc += e * tl.where(row_ok, tl.exp2(step2), 0.0)[:, None]  # e · μ_i / row_mass
+            else:
+                _store_log_plan(out_row, z, u, v, rows, cols, n, m, log_nm)
+        if t < iters:
+            col_mass = tl.where(col_ok, tl.sum(col_acc, 0), 1.0)
+            v = tl.where(col_ok, v + log_nu - _log2(col_mass) * LN2, 0.0)
+            tl.store(v_row + (t + 1) * (m + 1) + cols, v, mask=col_ok)
+
+
+@triton.jit
+def _sinkhorn_bwd_replay_kernel(
+    s_ptr, phi_ptr, g_ptr, u_ptr, v_ptr, live_ptr, du_ptr, dv_ptr,
+    n, m, iters, log_n, log_m, log_nm,
+    stride_sr, stride_si, stride_sj, stride_gr, stride_gi, stride_gj,
+    BLOCK_I: tl.constexpr, BLOCK_J: tl.constexpr,
+):
+    """du_t, dv_t for t = T..1 (stored at index t − 1), walking the iterations backwards."""
+    r = tl.program_id(0).to(tl.int64)
+    s_row = s_ptr + r * stride_sr
+    g_row = g_ptr + r * stride_gr
+    u_row = u_ptr + r * (iters + 1) * (n + 1)
+    v_row = v_ptr + r * (iters + 1) * (m + 1)
+    du_row = du_ptr + r * iters * (n + 1)
+    dv_row = dv_ptr + r * iters * (m + 1)
+    live_row = live_ptr + r * n * 2
+    phi = tl.load(phi_ptr).to(tl.float32)
+    strip = tl.arange(0, BLOCK_I)
+    cols = tl.arange(0, BLOCK_J)
+    col_ok = cols <= m
+    log_nu = _log_marginal(cols, m, log_n, log_nm)
+    num_strips = (n + BLOCK_I) // BLOCK_I  # ⌈(n + 1) / BLOCK_I⌉
+
+    # t = T: log T = Z + u_T + v_T + c gives du_T = Σ_j G and dv_T = Σ_i G − Σ_i du_T P^u_T.
+    v = tl.load(v_row + iters * (m + 1) + cols, mask=col_ok, other=0.0)
+    dv_acc = tl.zeros([BLOCK_I, BLOCK_J], tl.float32)  # column sums reduce once per pass
+    for s in range(0, num_strips):
+        rows = s * BLOCK_I + strip
+        row_ok = rows <= n
+        lo, hi = _live_columns(live_row, rows, n, m)
+        z = _load_z(s_row, stride_si, stride_sj, rows, cols, n, m, lo, hi, phi)
+        g = tl.load(g_row + rows[:, None] * stride_gi + cols[None, :] * stride_gj,
+                    mask=row_ok[:, None] & col_ok[None, :], other=0.0).to(tl.float32)
+        u = tl.load(u_row + iters * (n + 1) + rows, mask=row_ok, other=0.0)
+        log_mu = _log_marginal(rows, n, log_m, log_nm)
+        du = tl.sum(g, 1)
+        p_u = tl.exp2((z + (u - log_mu)[:, None] + v[None, :]) * LOG2E)
+        dv_acc += g - du[:, None] * p_u
+        tl.store(du_row + (iters - 1) * (n + 1) + rows, du, mask=row_ok)
+    dv = tl.sum(dv_acc, 0)
+    tl.store(dv_row + (iters - 1) * (m + 1) + cols, dv, mask=col_ok)
+
+    # t = T..2: u_{t−1} only feeds v_t, v_{t−1} only feeds u_{t−1}. Per strip, the row
+    # reduction with dv_t gives du_{t−1} for its rows, which at once feeds the column
+    # reduction for dv_{t−1}; P^u_{t−1} = P^v_t · col_mass_j / μ_i with
+    # col_mass = exp(v_{t−1} − v_t + a), the forward's column mass (in [1/(n+m)², 1]).
+    for k in range(1, iters):
+        t = iters + 1 - k
+        v_prev = tl.load(v_row + (t - 1) * (m + 1) + cols, mask=col_ok, other=0.0)
+        col_mass = tl.where(col_ok, tl.exp2((v_prev - v + log_nu) * LOG2E), 0.0)
+        dv_acc = tl.zeros([BLOCK_I, BLOCK_J], tl.float32)
+        for s in range(0, num_strips):
+            rows = s * BLOCK_I + strip
+            row_ok = rows <= n
+            lo, hi = _live_columns(live_row, rows, n, m)
+            z = _load_z(s_row, stride_si, stride_sj, rows, cols, n, m, lo, hi, phi)
+            u_prev = tl.load(u_row + (t - 1) * (n + 1) + rows, mask=row_ok, other=0.0)
+            log_mu = _log_marginal(rows, n, log_m, log_nm)
+            p_v = tl.exp2((z + u_prev[:, None] + (v - log_nu)[None, :]) * LOG2E)
+            du = -tl.sum(dv[None, :] * p_v, 1)
+            tl.store(du_row + (t - 2) * (n + 1) + rows, du, mask=row_ok)
+            dv_acc += (du * tl.exp2(-log_mu * LOG2E))[:, None] * p_v
+        dv = -col_mass * tl.sum(dv_acc, 0)
+        tl.store(dv_row + (t - 2) * (m + 1) + cols, dv, mask=col_ok)
+        v = v_prev
+
+
+@triton.jit
+def _sinkhorn_bwd_scores_kernel(
+    s_ptr, phi_ptr, g_ptr, u_ptr, v_ptr, live_ptr, du_ptr, dv_ptr, ds_ptr, dphi_ptr,
+    n, m, iters, log_n, log_m, log_nm,
+    stride_sr, stride_si, stride_sj, stride_gr, stride_gi, stride_gj,
+    TILE_I: tl.constexpr, TILE_J: tl.constexpr,
+):
+    """dS on one TILE_I × TILE_J tile; the tile's d phi partial sum (dustbin entries of dZ)."""
+    num_row_tiles = (n + TILE_I) // TILE_I  # ⌈(n + 1) / TILE_I⌉
+    pid = tl.program_id(0)
+    tile_j = tl.program_id(1)
+    r = (pid // num_row_tiles).to(tl.int64)
+    row0 = (pid % num_row_tiles) * TILE_I
+    rows = row0 + tl.arange(0, TILE_I)
+    cols = tile_j * TILE_J + tl.arange(0, TILE_J)
+    row_ok = rows <= n
+    col_ok = cols <= m
+    g = tl.load(g_ptr + r * stride_gr + rows[:, None] * stride_gi + cols[None, :] * stride_gj,
+                mask=row_ok[:, None] & col_ok[None, :], other=0.0).to(tl.float32)
+    lo, hi = _live_columns(live_ptr + r * n * 2, rows, n, m)
+    has_scores = (tile_j * TILE_J < hi) & ((tile_j + 1) * TILE_J > lo)
+    has_dustbin = (row0 + TILE_I > n) | ((tile_j + 1) * TILE_J > m)
+    if has_scores | has_dustbin:
+        phi = tl.load(phi_ptr).to(tl.float32)
+        z = _load_z(s_ptr + r * stride_sr, stride_si, stride_sj, rows, cols, n, m, lo, hi, phi)
+        log_mu = _log_marginal(rows, n, log_m, log_nm)
+        log_nu = _log_marginal(cols, m, log_n, log_nm)
+        nu = tl.exp2(log_nu * LOG2E)
+        u_row = u_ptr + r * (iters + 1) * (n + 1)
+        v_row = v_ptr + r * (iters + 1) * (m + 1)
+        du_row = du_ptr + r * iters * (n + 1)
+        dv_row = dv_ptr + r * iters * (m + 1)
+        z2 = z * LOG2E
+        u_prev = tl.load(u_row + rows, mask=row_ok, other=0.0)
+        acc = tl.zeros([TILE_I, TILE_J], tl.float32)
+        for t in range(1, iters + 1):
+            u = tl.load(u_row + t * (n + 1) + rows, mask=row_ok, other=0.0)
+            v = tl.load(v_row + t * (m + 1) + cols, mask=col_ok, other=0.0)
+            du = tl.load(du_row + (t - 1) * (n + 1) + rows, mask=row_ok, other=0.0)
+            dv = tl.load(dv_row + (t - 1) * (m + 1) + cols, mask=col_ok, other=0.0)
+            p_v = tl.exp2(z2 + (u_prev * LOG2E)[:, None] + ((v - log_nu) * LOG2E)[None, :])
+            # du_t P^u_t = p_v · du_t · exp(u_t − u_{t−1} − b) · ν_j
+            du_over_pv = du * tl.exp2((u - u_prev - log_mu) * LOG2E)
+            acc += p_v * (dv[None, :] + du_over_pv[:, None] * nu[None, :])
+            u_prev = u
+        dz = g - acc
+    else:
+        dz = g  # −inf scores: only log T = Z + u + v + c depends on them
+    scored = (rows[:, None] < n) & (cols[None, :] < m)
+    tl.store(ds_ptr + r * n * m + rows[:, None] * m + cols[None, :], dz.to(ds_ptr.dtype.element_ty), mask=scored)
+    dustbin = row_ok[:, None] & col_ok[None, :] & ~scored
+    tl.store(dphi_ptr + pid * tl.num_programs(1) + tile_j, tl.sum(tl.sum(tl.where(dustbin, dz, 0.0), 1), 0))
+
+
+def _empty(shape, dtype, device) -> torch.Tensor:
+    """Allocation of every kernel output (tests poison it to catch unwritten elements)."""
+    return torch.empty(shape, dtype=dtype, device=device)
+
+
+def _num_warps(elements: int) -> int:
+    """16 elements per thread, 1 to 16 warps."""
+    return max(1, min(16, elements // 512))
+
+
+def _blocks(n: int, m: int) -> tuple[int, int, int]:
+    """(BLOCK_I, BLOCK_J, num_warps) of the row kernels: full-width strips of STRIP_ELEMS."""
+    block_j = triton.next_power_of_2(m + 1)
+    block_i = max(1, min(STRIP_ELEMS // block_j, triton.next_power_of_2(n + 1)))
+    return block_i, block_j, _num_warps(block_i * block_j)
+
+
+def _logs(n: int, m: int) -> tuple[float, float, float]:
+    return math.log(n), math.log(m), math.log(n + m)
+
+
+@torch.library.custom_op("aau_kernels::sinkhorn_triton_fwd", mutates_args=())
+def sinkhorn_fwd(scores: torch.Tensor, phi: torch.Tensor,
+                 iters: int) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor, torch.Tensor]:
+    """log T ``[R, n+1, m+1]``, potentials u ``[R, T+1, n+1]``, v ``[R, T+1, m+1]`` and the live
+    column range ``[R, n, 2]`` (int32 [lo, hi)) of every score row."""
+    r, n, m = scores.shape
+    device = scores.device
+    log_plan = _empty((r, n + 1, m + 1), torch.float32, device)
+    u = _empty((r, iters + 1, n + 1), torch.float32, device)
+    v = _empty((r, iters + 1, m + 1), torch.float32, device)
+    live = _empty((r, n, 2), torch.int32, device)
+    block_i, block_j, num_warps = _blocks(n, m)
+    _sinkhorn_fwd_kernel[(r,)](
+        scores, phi, log_plan, u, v, live, n, m, iters, *_logs(n, m), *scores.stride(),
+        BLOCK_I=block_i, BLOCK_J=block_j, num_warps=num_warps,
+    )
+    return log_plan, u, v, live
+
+
+@sinkhorn_fwd.register_fake
+def _(scores, phi, iters):
+    r, n, m = scores.shape
+    f32 = dict(dtype=torch.float32, device=scores.device)
+    return (scores.new_empty((r, n + 1, m + 1), **f32), scores.new_empty((r, iters + 1, n + 1), **f32),
+            scores.new_empty((r, iters + 1, m + 1), **f32), scores.new_empty((r, n, 2), dtype=torch.int32))
+
+
+@torch.library.custom_op("aau_kernels::sinkhorn_triton_bwd", mutates_args=())
+def sinkhorn_bwd(grad: torch.Tensor, scores: torch.Tensor, phi: torch.Tensor, u: torch.Tensor, v: torch.Tensor,
+                 live: torch.Tensor, iters: int) -> tuple[torch.Tensor, torch.Tensor]:
+    """Gradients w.r.t. scores (dtype of scores) and phi (shape and dtype of phi)."""
+    r, n, m = scores.shape
+    device = scores.device
+    du = _empty((r, iters, n + 1), torch.float32, device)
+    dv = _empty((r, iters, m + 1), torch.float32, device)
+    block_i, block_j, num_warps = _blocks(n, m)
+    args = (n, m, iters, *_logs(n, m), *scores.stride(), *grad.stride())
+    if iters > 0:
+        _sinkhorn_bwd_replay_kernel[(r,)](
+            scores, phi, grad, u, v, live, du, dv, *args,
+            BLOCK_I=block_i, BLOCK_J=block_j, num_warps=num_warps,
+        )
+    tile_i = min(SCORE_TILE[0], triton.next_power_of_2(n + 1))
+    tile_j = min(SCORE_TILE[1], triton.next_power_of_2(m + 1))
+    grid = (r * triton.cdiv(n + 1, tile_i), triton.cdiv(m + 1, tile_j))
+    d_scores = _empty((r, n, m), scores.dtype, device)
+    d_phi_parts = _empty(grid, torch.float32, device)
+    _sinkhorn_bwd_scores_kernel[grid](
+        scores, phi, grad, u, v, live, du, dv, d_scores, d_phi_parts, *args,
+        TILE_I=tile_i, TILE_J=tile_j, num_warps=_num_warps(tile_i * tile_j),
+    )
+    return d_scores, d_phi_parts.sum().to(phi.dtype).reshape(phi.shape)
+
+
+@sinkhorn_bwd.register_fake
+def _(grad, scores, phi, u, v, live, iters):
+    return scores.new_empty(scores.shape), torch.empty_like(phi)
+
+
+def _setup_context(ctx, inputs, output):
+    scores, phi, iters = inputs
+    _, u, v, live = output
+    ctx.save_for_backward(scores, phi, u, v, live)
+    ctx.mark_non_differentiable(u, v, live)
+    ctx.iters = iters
+
+
+def _backward(ctx, grad, _grad_u, _grad_v, _grad_live):
+    scores, phi, u, v, live = ctx.saved_tensors
+    d_scores, d_phi = sinkhorn_bwd(grad, scores, phi, u, v, live, ctx.iters)
+    return d_scores, d_phi, None
+
+
+torch.library.register_autograd("aau_kernels::sinkhorn_triton_fwd", _backward, setup_context=_setup_context)
+
+
+def sinkhorn(scores: torch.Tensor, phi: torch.Tensor, *, iters: int) -> torch.Tensor:
+    return sinkhorn_fwd(scores, phi, iters)[0]
+
+
+def unsupported(scores: torch.Tensor, phi: torch.Tensor, *, iters: int) -> Optional[str]:
+    if scores.device.type != "cuda" and not INTERPRETING:
+        return f"scores on {scores.device.type} (needs a CUDA tensor, or TRITON_INTERPRET=1)"
+    if scores.dtype == torch.float64:
+        return "float64 scores (the kernels compute in float32)"
+    r, n, m = scores.shape
+    if m + 1 > MAX_COLUMNS:
+        return f"m + 1 = {m + 1} columns > {MAX_COLUMNS}"
+    if (n - 1) * scores.stride(1) + (m - 1) * scores.stride(2) >= 2**31:
+        return "scores strides too large for 32-bit offsets within a problem"
+    return None
+
+
+dispatch.register("sinkhorn", "triton", sinkhorn, unsupported)
