@@ -1,0 +1,387 @@
+"""Triton window attention (SPEC §1.1): fused forward and backward.
+
+Both kernels read q, k, v (and dO) in image layout ``[B, H, W, heads, d]`` through their
+strides, so q, k, v may be views of one packed qkv projection. Padding, the cyclic shift,
+the window partition, the region mask and the relative-position bias are index arithmetic
+inside the kernels: no padded, rolled, partitioned, bias or mask tensor is built.
+
+Forward: one program per (window, head), head fastest so that the heads of one window (which
+share 128-byte lines of the packed layout) run side by side. The M² tokens are padded to a
+power-of-two tile (64 for M = 7, 8) in registers only. Logits are kept in the log2 domain
+(softmax scale · log2 e applied to QKᵀ in float32, the table gathered in-kernel and multiplied
+by log2 e) so the softmax is one ``exp2`` per logit; statistics are float32.
+
+Backward: persistent programs of one head each loop over a strided set of windows. Each window
+recomputes S and P from q, k (a window is one tile, so nothing but the inputs is saved), then
+dV = Pᵀ dO, dP = dO Vᵀ, dS = P ∘ (dP − rowsum(P ∘ dP)) (rowsum(P ∘ dP) = rowsum(dO ∘ O), so O
+is not read), dQ = scale · dS K, dK = scale · dSᵀ Q. Every token belongs to exactly one window,
+so dq, dk, dv are plain stores. The table gradient is deterministic and atomic-free: each program
+sums its dS tiles (indexed by the in-window pair (a, b), the same for every window) in a float32
+register tile and writes it once; ``torch.sum`` over programs and a small kernel that maps the
+M²×M² pairs onto the (2M−1)² table rows finish it in a fixed order.
+
+Masking: a key is excluded when it lies outside H×W or (shifted) carries another region label;
+padded queries (outside H×W, cropped) get no key at all and output nothing, which is harmless
+because their outputs are never stored and their dO rows are zero. Tiles whose tokens are all
+valid and share one label (most windows) skip the per-logit mask.
+
+On CPU the kernels run under ``TRITON_INTERPRET=1`` (how the tests run without a GPU); there
+half-precision tiles are cast to float32 before ``tl.dot`` (the interpreter's bf16 dot is broken).
+"""
+from __future__ import annotations
+
+import os
+from typing import Optional
+
+import torch
+import triton
+import triton.language as tl
+
+from .. import dispatch
+
+LOG2E = 1.4426950408889634
+# Triton decides at decoration time (this import) whether kernels run in the interpreter.
+INTERPRET = os.environ.get("TRITON_INTERPRET", "0").lower() in ("1", "true", "on")
+MAX_WINDOW = 8  # M² ≤ 64 tokens: one register tile
+MAX_HEAD_DIM = 64
+REGIONS = tl.constexpr(16)  # one-hot width for Swin's 9 region labels (tl.dot needs K ≥ 16)
+# Backward programs per SM: enough to fill the machine, few enough that the partial table
+# gradients (BLOCK² floats per program) stay small (≈ 8 MB on an H100).
+BACKWARD_PROGRAMS_PER_SM = 4
+# The interpreter runs programs one after another, so two groups per head cost nothing and
+# still exercise the persistent loop and the cross-program reduction.
+INTERPRETER_GROUPS = 2
+
+
+@triton.jit
+def _window_tokens(window_id, n_windows, n_win_h, n_win_w, H, W, shift, WINDOW: tl.constexpr, BLOCK: tl.constexpr):
+    """Image coordinates of the BLOCK tile slots of one window of the rolled, padded grid.
+
+    Returns (batch index, row, column, valid, region label): slot t < M² is token
+    (t // M, t % M) of the window; slots ≥ M², tokens outside H×W and windows ≥ n_windows
+    are not valid. Rolling by −shift is the index map rolled[r] = padded[(r + shift) mod Hp].
+    """
+    wins_per_image = n_win_h * n_win_w
+    batch = window_id // wins_per_image
+    win_y = (window_id % wins_per_image) // n_win_w
+    win_x = window_id % n_win_w
+    hp = n_win_h * WINDOW
+    wp = n_win_w * WINDOW
+
+    t = tl.arange(0, BLOCK)
+    in_window = t < WINDOW * WINDOW
+    ry = win_y * WINDOW + t // WINDOW  # position in the rolled padded grid
+    rx = win_x * WINDOW + t % WINDOW
+    oy = ry + shift
+    oy = tl.where(oy >= hp, oy - hp, oy)  # position in the unrolled padded grid
+    ox = rx + shift
+    ox = tl.where(ox >= wp, ox - wp, ox)
+    # Windows past the end (the backward's last round) have no valid token. (A scalar mask
+    # folded into the row limit: `vector & scalar` of booleans is broken in the 3.9 interpreter.)
+    valid = in_window & (oy < tl.where(window_id < n_windows, H, 0)) & (ox < W)
+    # Swin's regions: [0, n−M), [n−M, n−σ), [n−σ, n) per axis, labelled on the rolled grid.
+    part_y = (ry >= hp - WINDOW).to(tl.int32) + (ry >= hp - shift).to(tl.int32)
+    part_x = (rx >= wp - WINDOW).to(tl.int32) + (rx >= wp - shift).to(tl.int32)
+    label = tl.where(shift > 0, part_y * 3 + part_x, 0)
+    return batch, oy, ox, valid, label
+
+
+@triton.jit
+def _row_offsets(batch, oy, ox, head, s_b, s_h, s_w, s_n):
+    """Element offsets of the (token, head) rows of a [B, H, W, heads, d] tensor."""
+    return batch.to(tl.int64) * s_b + oy.to(tl.int64) * s_h + ox.to(tl.int64) * s_w + head.to(tl.int64) * s_n
+
+
+@triton.jit
+def _load_rows(ptr, rows, s_d, valid, HEAD_DIM: tl.constexpr, HEAD_BLOCK: tl.constexpr, INTERPRET: tl.constexpr):
+    """[BLOCK, HEAD_BLOCK] tile of rows (zeros where not valid), in the dtype tl.dot takes."""
+    dim = tl.arange(0, HEAD_BLOCK)
+    mask = valid[:, None] & (dim[None, :] < HEAD_DIM)
+    tile = tl.load(ptr + rows[:, None] + dim[None, :] * s_d, mask=mask, other=0.0)
+    if INTERPRET:
+        tile = tile.to(tl.float32)
+    return tile
+
+
+@triton.jit
+def _store_rows(ptr, rows, s_d, valid, tile, HEAD_DIM: tl.constexpr, HEAD_BLOCK: tl.constexpr):
+    dim = tl.arange(0, HEAD_BLOCK)
+    mask = valid[:, None] & (dim[None, :] < HEAD_DIM)
+    tl.store(ptr + rows[:, None] + dim[None, :] * s_d, tile.to(ptr.dtype.element_ty), mask=mask)
+
+
+@triton.jit
+def _bias_log2(table, head, s_tr, s_tn, WINDOW: tl.constexpr, BLOCK: tl.constexpr):
+    """[BLOCK, BLOCK] float32 log2(e) · table[(ya−yb+M−1)(2M−1) + (xa−xb+M−1), head].
+
+    The row index splits into r(a) − c(b), so the gather index is one subtraction per logit.
+    Key slots ≥ M² get −inf (they never take part); query slots ≥ M² repeat the last token's
+    row so that every row stays finite.
+    """
+    span: tl.constexpr = 2 * WINDOW - 1
+    t = tl.arange(0, BLOCK)
+    a = tl.minimum(t, WINDOW * WINDOW - 1)
+    r = (a // WINDOW + WINDOW - 1) * span + a % WINDOW + WINDOW - 1
+    c = (t // WINDOW) * span + t % WINDOW
+    key_in_window = t < WINDOW * WINDOW
+    offsets = (r[:, None] - c[None, :]) * s_tr + head * s_tn
+    bias = tl.load(table + offsets, mask=key_in_window[None, :], other=float("-inf"))
+    return bias.to(tl.float32) * 1.4426950408889634
+
+
+@triton.jit
+def _probabilities(q, k, bias_log2, valid, label, qk_scale,
+                   WINDOW: tl.constexpr, BLOCK: tl.constexpr, PRECISION: tl.constexpr):
+    """Unnormalised softmax numerators P̃ [BLOCK, BLOCK] (float32) and 1 / rowsum(P̃).
+
+    Rows without any allowed key (padded queries) are all zero.
+    """
+    s = tl.dot(q, tl.trans(k), input_precision=PRECISION) * qk_scale + bias_log2
+    # Slots ≥ M² are already excluded by the bias (−inf). The per-logit mask is needed only
+    # where a window token lies outside H×W or the window spans two regions.
+    code = tl.where(valid, label, -1)  # region label of valid tokens, −1 for the others
+    in_window = tl.arange(0, BLOCK) < WINDOW * WINDOW
+    if tl.min(tl.where(in_window, code, 9), 0) != tl.max(code, 0):
+        # allowed[a, b] = onehot(a) · onehot(b): 1 iff both are valid with one label. As a
+        # 0/1 product it is built from per-token vectors in the load layout, which keeps the
+        # index math of the logit layout out of the registers.
+        onehot = (code[:, None] == tl.arange(0, REGIONS)[None, :]).to(q.dtype)
+        allowed = tl.dot(onehot, tl.trans(onehot), input_precision=PRECISION)
+        s = tl.where(allowed > 0.5, s, float("-inf"))
+    row_max = tl.max(s, 1)
+    row_max = tl.where(row_max == float("-inf"), 0.0, row_max)
+    p = tl.exp2(s - row_max[:, None])
+    row_sum = tl.sum(p, 1)
+    inv_sum = 1.0 / tl.where(row_sum > 0, row_sum, 1.0)  # empty rows: P̃ = 0 already
+    return p, inv_sum
+
+
+@triton.jit
+def _window_attention_fwd_kernel(
+    Q, K, V, TABLE, OUT,
+    sq_b, sq_h, sq_w, sq_n, sq_d,
+    sk_b, sk_h, sk_w, sk_n, sk_d,
+    sv_b, sv_h, sv_w, sv_n, sv_d,
+    so_b, so_h, so_w, so_n, so_d,
+    st_r, st_n,
+    H, W, heads, n_windows, n_win_h, n_win_w, shift, qk_scale,
+    WINDOW: tl.constexpr, BLOCK: tl.constexpr, HEAD_DIM: tl.constexpr, HEAD_BLOCK: tl.constexpr,
+    INTERPRET: tl.constexpr, PRECISION: tl.constexpr,
+):
+    """One (window, head): O = softmax(scale · Q Kᵀ + bias, masked) V for the window's tokens."""
+    pid = tl.program_id(0)
+    head = pid % heads
+    batch, oy, ox, valid, label = _window_tokens(pid // heads, n_windows, n_win_h, n_win_w, H, W, shift, WINDOW, BLOCK)
+
+    q = _load_rows(Q, _row_offsets(batch, oy, ox, head, sq_b, sq_h, sq_w, sq_n), sq_d, valid, HEAD_DIM, HEAD_BLOCK, INTERPRET)
+    k = _load_rows(K, _row_offsets(batch, oy, ox, head, sk_b, sk_h, sk_w, sk_n), sk_d, valid, HEAD_DIM, HEAD_BLOCK, INTERPRET)
+    v = _load_rows(V, _row_offsets(batch, oy, ox, head, sv_b, sv_h, sv_w, sv_n), sv_d, valid, HEAD_DIM, HEAD_BLOCK, INTERPRET)
+    bias_log2 = _bias_log2(TABLE, head, st_r, st_n, WINDOW, BLOCK)
+
+    p, inv_sum = _probabilities(q, k, bias_log2, valid, label, qk_scale, WINDOW, BLOCK, PRECISION)
+    out = tl.dot(p.to(v.dtype), v, input_precision=PRECISION) * inv_sum[:, None]
+    _store_rows(OUT, _row_offsets(batch, oy, ox, head, so_b, so_h, so_w, so_n), so_d, valid, out, HEAD_DIM, HEAD_BLOCK)
+
+
+@triton.jit
+def _window_attention_bwd_kernel(
+    Q, K, V, TABLE, DO, DQ, DK, DV, DTILE,
+    sq_b, sq_h, sq_w, sq_n, sq_d,
+    sk_b, sk_h, sk_w, sk_n, sk_d,
+    sv_b, sv_h, sv_w, sv_n, sv_d,
+    sdo_b, sdo_h, sdo_w, sdo_n, sdo_d,
+    sg_b, sg_h, sg_w, sg_n, sg_d,
+    st_r, st_n,
+    H, W, heads, n_windows, n_win_h, n_win_w, n_groups, shift, qk_scale, scale,
+    WINDOW: tl.constexpr, BLOCK: tl.constexpr, HEAD_DIM: tl.constexpr, HEAD_BLOCK: tl.constexpr,
+    INTERPRET: tl.constexpr, PRECISION: tl.constexpr, WINDOWS_PER_PROGRAM: tl.constexpr,
+):
+    """One head, windows group + i · n_groups (i < WINDOWS_PER_PROGRAM): dq, dk, dv, and the
+    sum of the windows' dS tiles. dq, dk, dv share the strides sg_* (fresh, same layout).
+
+    The trip count is a constexpr: the interpreter of Triton 3.6 cannot loop to a runtime
+    bound. Windows ≥ n_windows (the last round) are masked out entirely.
+    """
+    pid = tl.program_id(0)
+    head = pid % heads
+    group = pid // heads
+    bias_log2 = _bias_log2(TABLE, head, st_r, st_n, WINDOW, BLOCK)
+    ds_sum = tl.zeros([BLOCK, BLOCK], dtype=tl.float32)
+
+    for i in range(WINDOWS_PER_PROGRAM):
+        window_id = group + i * n_groups
+        batch, oy, ox, valid, label = _window_tokens(window_id, n_windows, n_win_h, n_win_w, H, W, shift, WINDOW, BLOCK)
+        q = _load_rows(Q, _row_offsets(batch, oy, ox, head, sq_b, sq_h, sq_w, sq_n), sq_d, valid, HEAD_DIM, HEAD_BLOCK, INTERPRET)
+        k = _load_rows(K, _row_offsets(batch, oy, ox, head, sk_b, sk_h, sk_w, sk_n), sk_d, valid, HEAD_DIM, HEAD_BLOCK, INTERPRET)
+        v = _load_rows(V, _row_offsets(batch, oy, ox, head, sv_b, sv_h, sv_w, sv_n), sv_d, valid, HEAD_DIM, HEAD_BLOCK, INTERPRET)
+        do = _load_rows(DO, _row_offsets(batch, oy, ox, head, sdo_b, sdo_h, sdo_w, sdo_n), sdo_d, valid, HEAD_DIM, HEAD_BLOCK, INTERPRET)
+
+        p, inv_sum = _probabilities(q, k, bias_log2, valid, label, qk_scale, WINDOW, BLOCK, PRECISION)
+        p = p * inv_sum[:, None]
+        dv = tl.dot(tl.trans(p.to(do.dtype)), do, input_precision=PRECISION)
+        dp = tl.dot(do, tl.trans(v), input_precision=PRECISION)
+        ds = p * (dp - tl.sum(p * dp, 1)[:, None])  # gradient of the logits (natural units)
+        ds_sum += ds
+        dq = tl.dot(ds.to(k.dtype), k, input_precision=PRECISION) * scale
+        dk = tl.dot(tl.trans(ds.to(q.dtype)), q, input_precision=PRECISION) * scale
+
+        rows = _row_offsets(batch, oy, ox, head, sg_b, sg_h, sg_w, sg_n)
+        _store_rows(DQ, rows, sg_d, valid, dq, HEAD_DIM, HEAD_BLOCK)
+        _store_rows(DK, rows, sg_d, valid, dk, HEAD_DIM, HEAD_BLOCK)
+        _store_rows(DV, rows, sg_d, valid, dv, HEAD_DIM, HEAD_BLOCK)
+
+    t = tl.arange(0, BLOCK)
+    tl.store(DTILE + pid.to(tl.int64) * BLOCK * BLOCK + t[:, None] * BLOCK + t[None, :], ds_sum)
+
+
+@triton.jit
+def _table_grad_kernel(
+    DS, DTABLE, st_r, st_n,
+    WINDOW: tl.constexpr, BLOCK: tl.constexpr, TABLE_BLOCK: tl.constexpr,
+):
+    """dtable[r, head] = Σ dS[a, b] over the in-window pairs (a, b) at relative offset r.
+
+    DS is the [heads, BLOCK, BLOCK] sum of dS over all windows. Row r stands for the offset
+    (dy, dx) = (r // (2M−1) − (M−1), r % (2M−1) − (M−1)); for key b = (yb, xb) the matching
+    query is a = (yb + dy, xb + dx) when that lies inside the window.
+    """
+    head = tl.program_id(0)
+    span: tl.constexpr = 2 * WINDOW - 1
+    r = tl.arange(0, TABLE_BLOCK)
+    b = tl.arange(0, BLOCK)
+    ya = (b // WINDOW)[None, :] + (r // span - (WINDOW - 1))[:, None]
+    xa = (b % WINDOW)[None, :] + (r % span - (WINDOW - 1))[:, None]
+    pair = (
+        (r < span * span)[:, None] & (b < WINDOW * WINDOW)[None, :]
+        & (ya >= 0) & (ya < WINDOW) & (xa >= 0) & (xa < WINDOW)
+    )
+    a = ya * WINDOW + xa
+    ds = tl.load(DS + head * BLOCK * BLOCK + a * BLOCK + b[None, :], mask=pair, other=0.0)
+    tl.store(DTABLE + r * st_r + head * st_n, tl.sum(ds, 1).to(DTABLE.dtype.element_ty), mask=r < span * span)
+
+
+def _empty(shape, dtype, device) -> torch.Tensor:
+    """Every buffer the kernels write (tests replace this to poison them with NaN)."""
+    return torch.empty(shape, dtype=dtype, device=device)
+
+
+class _Geometry:
+    """Launch geometry of one call: windows, tile sizes and the effective shift."""
+
+    def __init__(self, q: torch.Tensor, window: int, shift: int):
+        b, h, w, self.heads, self.head_dim = q.shape
+        self.h, self.w = h, w
+        self.n_win_h, self.n_win_w = -(-h // window), -(-w // window)
+        self.n_windows = b * self.n_win_h * self.n_win_w
+        # SPEC §1.1 step 2: no roll when the padded grid is a single window.
+        self.shift = shift if self.n_win_h > 1 or self.n_win_w > 1 else 0
+        self.block = max(16, triton.next_power_of_2(window * window))
+        self.head_block = max(16, triton.next_power_of_2(self.head_dim))
+        self.precision = "ieee" if q.dtype == torch.float32 else "tf32"  # tf32 is unused for 16-bit inputs
+
+    def constexprs(self, window: int) -> dict:
+        return dict(WINDOW=window, BLOCK=self.block, HEAD_DIM=self.head_dim, HEAD_BLOCK=self.head_block,
+                    INTERPRET=INTERPRET, PRECISION=self.precision)
+
+
+def _forward(q, k, v, table, window: int, shift: int, scale: float) -> torch.Tensor:
+    g = _Geometry(q, window, shift)
+    out = _empty(q.shape, q.dtype, q.device)
+    _window_attention_fwd_kernel[(g.n_windows * g.heads,)](
+        q, k, v, table, out,
+        *q.stride(), *k.stride(), *v.stride(), *out.stride(), *table.stride(),
+        g.h, g.w, g.heads, g.n_windows, g.n_win_h, g.n_win_w, g.shift, scale * LOG2E,
+        **g.constexprs(window), num_warps=4,
+    )
+    return out
+
+
+def _windows_per_program(g: _Geometry, device: torch.device) -> int:
+    """Backward trip count: about BACKWARD_PROGRAMS_PER_SM programs per SM, rounded to a power
+    of two so that few kernel variants get compiled."""
+    if device.type == "cuda":
+        sms = torch.cuda.get_device_properties(device).multi_processor_count
+        groups = max(1, BACKWARD_PROGRAMS_PER_SM * sms // g.heads)
+    else:
+        groups = INTERPRETER_GROUPS
+    return triton.next_power_of_2(-(-g.n_windows // groups))
+
+
+def _backward(grad_out, q, k, v, table, window: int, shift: int, scale: float):
+    g = _Geometry(q, window, shift)
+    dq, dk, dv = (_empty(q.shape, q.dtype, q.device) for _ in range(3))
+    per_program = _windows_per_program(g, q.device)
+    groups = -(-g.n_windows // per_program)
+    tiles = _empty((groups, g.heads, g.block, g.block), torch.float32, q.device)
+    _window_attention_bwd_kernel[(groups * g.heads,)](
+        q, k, v, table, grad_out, dq, dk, dv, tiles,
+        *q.stride(), *k.stride(), *v.stride(), *grad_out.stride(), *dq.stride(), *table.stride(),
+        g.h, g.w, g.heads, g.n_windows, g.n_win_h, g.n_win_w, groups, g.shift, scale * LOG2E, scale,
+        **g.constexprs(window), WINDOWS_PER_PROGRAM=per_program, num_warps=8 if g.block == 64 else 4,
+    )
+    dtable = _empty(table.shape, table.dtype, table.device)
+    span = 2 * window - 1
+    _table_grad_kernel[(g.heads,)](
+        tiles.sum(0), dtable, *dtable.stride(),
+        WINDOW=window, BLOCK=g.block, TABLE_BLOCK=triton.next_power_of_2(span * span), num_warps=4,
+    )
+    return dq, dk, dv, dtable
+
+
+@torch.library.custom_op("aau_kernels::window_attention_triton", mutates_args=())
+def window_attention_op(
+    q: torch.Tensor, k: torch.Tensor, v: torch.Tensor, table: torch.Tensor, window: int, shift: int, scale: float
+) -> torch.Tensor:
+    return _forward(q, k, v, table, window, shift, scale)
+
+
+@window_attention_op.register_fake
+def _(q, k, v, table, window, shift, scale):
+    return q.new_empty(q.shape)
+
+
+@torch.library.custom_op("aau_kernels::window_attention_triton_bwd", mutates_args=())
+def window_attention_bwd_op(
+    grad_out: torch.Tensor, q: torch.Tensor, k: torch.Tensor, v: torch.Tensor, table: torch.Tensor,
+    window: int, shift: int, scale: float,
+) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor, torch.Tensor]:
+    return _backward(grad_out, q, k, v, table, window, shift, scale)
+
+
+@window_attention_bwd_op.register_fake
+def _(grad_out, q, k, v, table, window, shift, scale):
+    return q.new_empty(q.shape), k.new_empty(k.shape), v.new_empty(v.shape), table.new_empty(table.shape)
+
+
+def _setup_context(ctx, inputs, output):
+    q, k, v, table, window, shift, scale = inputs
+    ctx.save_for_backward(q, k, v, table)
+    ctx.window, ctx.shift, ctx.scale = window, shift, scale
+
+
+def _autograd_backward(ctx, grad_out):
+    q, k, v, table = ctx.saved_tensors
+    dq, dk, dv, dtable = window_attention_bwd_op(grad_out, q, k, v, table, ctx.window, ctx.shift, ctx.scale)
+    return dq, dk, dv, dtable, None, None, None
+
+
+window_attention_op.register_autograd(_autograd_backward, setup_context=_setup_context)
+
+
+def window_attention(q, k, v, table, *, window: int, shift: int, scale: float) -> torch.Tensor:
+    return window_attention_op(q, k, v, table, window, shift, scale)
+
+
+def unsupported(q, k, v, table, *, window: int, shift: int, scale: float) -> Optional[str]:
+    if q.device.type != "cuda" and not INTERPRET:
+        return f"{q.device.type} tensors need TRITON_INTERPRET=1"
+    if q.dtype not in (torch.float32, torch.float16, torch.bfloat16):
+        return f"dtype {q.dtype} (float32, float16, bfloat16 only)"
+    if window > MAX_WINDOW:
+        return f"window {window} > {MAX_WINDOW}"
+    if q.shape[-1] > MAX_HEAD_DIM:
+        return f"head dim {q.shape[-1]} > {MAX_HEAD_DIM}"
+    return None
+
+
+dispatch.register("window_attention", "triton", window_attention, unsupported)
