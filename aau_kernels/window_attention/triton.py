@@ -45,11 +45,15 @@ INTERPRET = os.environ.get("TRITON_INTERPRET", "0").lower() in ("1", "true", "on
 MAX_WINDOW = 8  # M² ≤ 64 tokens: one register tile
 MAX_HEAD_DIM = 64
 REGIONS = tl.constexpr(16)  # one-hot width for Swin's 9 region labels (tl.dot needs K ≥ 16)
-# Backward programs per SM: enough to fill the machine, few enough that the partial table
-# gradients (BLOCK² floats per program) stay small (≈ 8 MB on an H100).
-BACKWARD_PROGRAMS_PER_SM = 4
+# Programs per SM. Each program loops over windows of one head with the bias tile in
+# registers. Compiled for sm_90 (64-slot tile, d = 16, bf16) the forward takes ~166
+# registers a thread at 4 warps (3 programs resident per SM), the backward ~254 at 8 warps
+# (1 resident): several waves each, so the partial last wave costs little, and few enough
+# backward programs that their partial table gradients (BLOCK² floats each) stay ≈ 17 MB.
+FORWARD_PROGRAMS_PER_SM = 16
+BACKWARD_PROGRAMS_PER_SM = 8
 # The interpreter runs programs one after another, so two groups per head cost nothing and
-# still exercise the persistent loop and the cross-program reduction.
+# still exercise the loop over windows and the cross-program reduction.
 INTERPRETER_GROUPS = 2
 
 
@@ -156,7 +160,11 @@ def _probabilities(q, k, bias_log2, valid, label, qk_scale,
     return p, inv_sum
 
 
-@triton.jit
+# Sizes vary per call; specialising on them (divisibility by 16) would only multiply variants.
+SIZE_ARGS = ("H", "W", "heads", "n_windows", "n_win_h", "n_win_w", "n_groups", "shift")
+
+
+@triton.jit(do_not_specialize=SIZE_ARGS)
 def _window_attention_fwd_kernel(
     Q, K, V, TABLE, OUT,
     sq_b, sq_h, sq_w, sq_n, sq_d,
@@ -164,26 +172,35 @@ def _window_attention_fwd_kernel(
     sv_b, sv_h, sv_w, sv_n, sv_d,
     so_b, so_h, so_w, so_n, so_d,
     st_r, st_n,
-    H, W, heads, n_windows, n_win_h, n_win_w, shift, qk_scale,
+    H, W, heads, n_windows, n_win_h, n_win_w, n_groups, shift, qk_scale,
     WINDOW: tl.constexpr, BLOCK: tl.constexpr, HEAD_DIM: tl.constexpr, HEAD_BLOCK: tl.constexpr,
-    INTERPRET: tl.constexpr, PRECISION: tl.constexpr,
+    INTERPRET: tl.constexpr, PRECISION: tl.constexpr, WINDOWS_PER_PROGRAM: tl.constexpr,
 ):
-    """One (window, head): O = softmax(scale · Q Kᵀ + bias, masked) V for the window's tokens."""
+    """One head, windows group + i · n_groups (i < WINDOWS_PER_PROGRAM):
+    O = softmax(scale · Q Kᵀ + bias, masked) V for each window's tokens.
+
+    The bias tile is gathered once per program: its 4096 scattered loads are more L1 traffic
+    than a window's q, k, v and out together. Windows ≥ n_windows (the last round) are masked
+    out. The trip count is a constexpr: Triton 3.6's interpreter cannot loop to a runtime bound.
+    """
     pid = tl.program_id(0)
     head = pid % heads
-    batch, oy, ox, valid, label = _window_tokens(pid // heads, n_windows, n_win_h, n_win_w, H, W, shift, WINDOW, BLOCK)
-
-    q = _load_rows(Q, _row_offsets(batch, oy, ox, head, sq_b, sq_h, sq_w, sq_n), sq_d, valid, HEAD_DIM, HEAD_BLOCK, INTERPRET)
-    k = _load_rows(K, _row_offsets(batch, oy, ox, head, sk_b, sk_h, sk_w, sk_n), sk_d, valid, HEAD_DIM, HEAD_BLOCK, INTERPRET)
-    v = _load_rows(V, _row_offsets(batch, oy, ox, head, sv_b, sv_h, sv_w, sv_n), sv_d, valid, HEAD_DIM, HEAD_BLOCK, INTERPRET)
+    group = pid // heads
     bias_log2 = _bias_log2(TABLE, head, st_r, st_n, WINDOW, BLOCK)
 
-    p, inv_sum = _probabilities(q, k, bias_log2, valid, label, qk_scale, WINDOW, BLOCK, PRECISION)
-    out = tl.dot(p.to(v.dtype), v, input_precision=PRECISION) * inv_sum[:, None]
-    _store_rows(OUT, _row_offsets(batch, oy, ox, head, so_b, so_h, so_w, so_n), so_d, valid, out, HEAD_DIM, HEAD_BLOCK)
+    for i in range(WINDOWS_PER_PROGRAM):
+        window_id = group + i * n_groups
+        batch, oy, ox, valid, label = _window_tokens(window_id, n_windows, n_win_h, n_win_w, H, W, shift, WINDOW, BLOCK)
+        q = _load_rows(Q, _row_offsets(batch, oy, ox, head, sq_b, sq_h, sq_w, sq_n), sq_d, valid, HEAD_DIM, HEAD_BLOCK, INTERPRET)
+        k = _load_rows(K, _row_offsets(batch, oy, ox, head, sk_b, sk_h, sk_w, sk_n), sk_d, valid, HEAD_DIM, HEAD_BLOCK, INTERPRET)
+        v = _load_rows(V, _row_offsets(batch, oy, ox, head, sv_b, sv_h, sv_w, sv_n), sv_d, valid, HEAD_DIM, HEAD_BLOCK, INTERPRET)
+
+        p, inv_sum = _probabilities(q, k, bias_log2, valid, label, qk_scale, WINDOW, BLOCK, PRECISION)
+        out = tl.dot(p.to(v.dtype), v, input_precision=PRECISION) * inv_sum[:, None]
+        _store_rows(OUT, _row_offsets(batch, oy, ox, head, so_b, so_h, so_w, so_n), so_d, valid, out, HEAD_DIM, HEAD_BLOCK)
 
 
-@triton.jit
+@triton.jit(do_not_specialize=SIZE_ARGS)
 def _window_attention_bwd_kernel(
     Q, K, V, TABLE, DO, DQ, DK, DV, DTILE,
     sq_b, sq_h, sq_w, sq_n, sq_d,
@@ -197,11 +214,7 @@ def _window_attention_bwd_kernel(
     INTERPRET: tl.constexpr, PRECISION: tl.constexpr, WINDOWS_PER_PROGRAM: tl.constexpr,
 ):
     """One head, windows group + i · n_groups (i < WINDOWS_PER_PROGRAM): dq, dk, dv, and the
-    sum of the windows' dS tiles. dq, dk, dv share the strides sg_* (fresh, same layout).
-
-    The trip count is a constexpr: the interpreter of Triton 3.6 cannot loop to a runtime
-    bound. Windows ≥ n_windows (the last round) are masked out entirely.
-    """
+    sum of the windows' dS tiles. dq, dk, dv share the strides sg_* (fresh, same layout)."""
     pid = tl.program_id(0)
     head = pid % heads
     group = pid // heads
@@ -284,40 +297,42 @@ class _Geometry:
                     INTERPRET=INTERPRET, PRECISION=self.precision)
 
 
+def _plan(g: _Geometry, device: torch.device, programs_per_sm: int) -> tuple[int, int]:
+    """(windows per program, window groups per head) for about programs_per_sm programs per
+    SM; the trip count is rounded to a power of two so that few kernel variants get compiled."""
+    if device.type == "cuda":
+        sms = torch.cuda.get_device_properties(device).multi_processor_count
+        groups = max(1, programs_per_sm * sms // g.heads)
+    else:
+        groups = INTERPRETER_GROUPS
+    per_program = triton.next_power_of_2(-(-g.n_windows // groups))
+    return per_program, -(-g.n_windows // per_program)
+
+
 def _forward(q, k, v, table, window: int, shift: int, scale: float) -> torch.Tensor:
     g = _Geometry(q, window, shift)
     out = _empty(q.shape, q.dtype, q.device)
-    _window_attention_fwd_kernel[(g.n_windows * g.heads,)](
+    per_program, groups = _plan(g, q.device, FORWARD_PROGRAMS_PER_SM)
+    _window_attention_fwd_kernel[(groups * g.heads,)](
         q, k, v, table, out,
         *q.stride(), *k.stride(), *v.stride(), *out.stride(), *table.stride(),
-        g.h, g.w, g.heads, g.n_windows, g.n_win_h, g.n_win_w, g.shift, scale * LOG2E,
-        **g.constexprs(window), num_warps=4,
+        g.h, g.w, g.heads, g.n_windows, g.n_win_h, g.n_win_w, groups, g.shift, scale * LOG2E,
+        **g.constexprs(window), WINDOWS_PER_PROGRAM=per_program, num_warps=4, num_stages=2,
     )
     return out
-
-
-def _windows_per_program(g: _Geometry, device: torch.device) -> int:
-    """Backward trip count: about BACKWARD_PROGRAMS_PER_SM programs per SM, rounded to a power
-    of two so that few kernel variants get compiled."""
-    if device.type == "cuda":
-        sms = torch.cuda.get_device_properties(device).multi_processor_count
-        groups = max(1, BACKWARD_PROGRAMS_PER_SM * sms // g.heads)
-    else:
-        groups = INTERPRETER_GROUPS
-    return triton.next_power_of_2(-(-g.n_windows // groups))
 
 
 def _backward(grad_out, q, k, v, table, window: int, shift: int, scale: float):
     g = _Geometry(q, window, shift)
     dq, dk, dv = (_empty(q.shape, q.dtype, q.device) for _ in range(3))
-    per_program = _windows_per_program(g, q.device)
-    groups = -(-g.n_windows // per_program)
+    per_program, groups = _plan(g, q.device, BACKWARD_PROGRAMS_PER_SM)
     tiles = _empty((groups, g.heads, g.block, g.block), torch.float32, q.device)
     _window_attention_bwd_kernel[(groups * g.heads,)](
         q, k, v, table, grad_out, dq, dk, dv, tiles,
         *q.stride(), *k.stride(), *v.stride(), *grad_out.stride(), *dq.stride(), *table.stride(),
         g.h, g.w, g.heads, g.n_windows, g.n_win_h, g.n_win_w, groups, g.shift, scale * LOG2E, scale,
-        **g.constexprs(window), WINDOWS_PER_PROGRAM=per_program, num_warps=8 if g.block == 64 else 4,
+        **g.constexprs(window), WINDOWS_PER_PROGRAM=per_program,
+        num_warps=8 if g.block == 64 else 4, num_stages=2,
     )
     dtable = _empty(table.shape, table.dtype, table.device)
     span = 2 * window - 1
