@@ -5,14 +5,17 @@ strides, so q, k, v may be views of one packed qkv projection. Padding, the cycl
 the window partition, the region mask and the relative-position bias are index arithmetic
 inside the kernels: no padded, rolled, partitioned, bias or mask tensor is built.
 
-Forward: one program per (window, head), head fastest so that the heads of one window (which
-share 128-byte lines of the packed layout) run side by side. The M² tokens are padded to a
-power-of-two tile (64 for M = 7, 8) in registers only. Logits are kept in the log2 domain
-(softmax scale · log2 e applied to QKᵀ in float32, the table gathered in-kernel and multiplied
-by log2 e) so the softmax is one ``exp2`` per logit; statistics are float32.
+Programs: each program serves one head and loops over a strided set of windows (window
+group, group + n_groups, ...), a launch of about 16 (forward) / 8 (backward) programs per SM.
+Program ids put the head fastest, so the heads of a window, which share the 128-byte lines of
+the packed layout, run side by side. The bias tile of the head is gathered from the table once
+per program and stays in registers: as 4096 scattered loads it is more L1 traffic than a
+window's q, k, v and out together. The M² tokens are padded to a power-of-two tile (64 for
+M = 7, 8) in registers only. Logits are kept in the log2 domain (scale · log2 e applied to QKᵀ
+in float32, the gathered table multiplied by log2 e) so the softmax is one ``exp2`` per logit;
+statistics are float32, the whole row of a window is one tile (no online softmax needed).
 
-Backward: persistent programs of one head each loop over a strided set of windows. Each window
-recomputes S and P from q, k (a window is one tile, so nothing but the inputs is saved), then
+Backward: each window recomputes S and P from q, k (nothing but the inputs is saved), then
 dV = Pᵀ dO, dP = dO Vᵀ, dS = P ∘ (dP − rowsum(P ∘ dP)) (rowsum(P ∘ dP) = rowsum(dO ∘ O), so O
 is not read), dQ = scale · dS K, dK = scale · dSᵀ Q. Every token belongs to exactly one window,
 so dq, dk, dv are plain stores. The table gradient is deterministic and atomic-free: each program
@@ -40,6 +43,7 @@ import triton.language as tl
 from .. import dispatch
 
 LOG2E = 1.4426950408889634
+LOG2E_CONSTEXPR = tl.constexpr(LOG2E)
 # Triton decides at decoration time (this import) whether kernels run in the interpreter.
 INTERPRET = os.environ.get("TRITON_INTERPRET", "0").lower() in ("1", "true", "on")
 MAX_WINDOW = 8  # M² ≤ 64 tokens: one register tile
@@ -80,7 +84,7 @@ def _window_tokens(window_id, n_windows, n_win_h, n_win_w, H, W, shift, WINDOW: 
     oy = tl.where(oy >= hp, oy - hp, oy)  # position in the unrolled padded grid
     ox = rx + shift
     ox = tl.where(ox >= wp, ox - wp, ox)
-    # Windows past the end (the backward's last round) have no valid token. (A scalar mask
+    # Windows past the end (a program's last round) have no valid token. (A scalar mask
     # folded into the row limit: `vector & scalar` of booleans is broken in the 3.9 interpreter.)
     valid = in_window & (oy < tl.where(window_id < n_windows, H, 0)) & (ox < W)
     # Swin's regions: [0, n−M), [n−M, n−σ), [n−σ, n) per axis, labelled on the rolled grid.
@@ -130,7 +134,7 @@ def _bias_log2(table, head, s_tr, s_tn, WINDOW: tl.constexpr, BLOCK: tl.constexp
     key_in_window = t < WINDOW * WINDOW
     offsets = (r[:, None] - c[None, :]) * s_tr + head * s_tn
     bias = tl.load(table + offsets, mask=key_in_window[None, :], other=float("-inf"))
-    return bias.to(tl.float32) * 1.4426950408889634
+    return bias.to(tl.float32) * LOG2E_CONSTEXPR
 
 
 @triton.jit
@@ -179,9 +183,8 @@ def _window_attention_fwd_kernel(
     """One head, windows group + i · n_groups (i < WINDOWS_PER_PROGRAM):
     O = softmax(scale · Q Kᵀ + bias, masked) V for each window's tokens.
 
-    The bias tile is gathered once per program: its 4096 scattered loads are more L1 traffic
-    than a window's q, k, v and out together. Windows ≥ n_windows (the last round) are masked
-    out. The trip count is a constexpr: Triton 3.6's interpreter cannot loop to a runtime bound.
+    Windows ≥ n_windows (the last round) are masked out. The trip count is a constexpr: the
+    interpreter of Triton 3.6 cannot loop to a runtime bound.
     """
     pid = tl.program_id(0)
     head = pid % heads
