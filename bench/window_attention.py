@@ -221,8 +221,8 @@ def run(args) -> list[dict]:
     hbm = copy_bandwidth_gbs()
     print(f"device-to-device copy: {hbm:.0f} GB/s")
     rows, start = [], time.perf_counter()
-    for dtype_name in args.dtypes:
-        for shape_name in args.shapes:
+    for shape_name in args.shapes:  # the model's largest level first, in both dtypes
+        for dtype_name in args.dtypes:
             if time.perf_counter() - start > args.budget_s:
                 print(f"skipping {dtype_name} {shape_name}: time budget of {args.budget_s} s spent")
                 rows.append(dict(dtype=dtype_name, shape=shape_name, error="skipped (--budget-s)"))
@@ -287,7 +287,7 @@ def build_parser() -> argparse.ArgumentParser:
     parser.add_argument("--static", action="store_true", help="torch.compile with dynamic=False (recompiles per shape)")
     parser.add_argument("--warmup-ms", type=int, default=10)
     parser.add_argument("--rep-ms", type=int, default=40)
-    parser.add_argument("--budget-s", type=float, default=150,
+    parser.add_argument("--budget-s", type=float, default=120,
                         help="start no new (dtype, shape) group after this many seconds")
     parser.add_argument("--out", type=Path, default=common.RESULTS)
     return parser
