@@ -17,10 +17,8 @@ from .naive import naive_window_attention
 
 wt = pytest.importorskip("aau_kernels.window_attention.triton")
 
-DEVICES = [
-    pytest.param("cpu", marks=pytest.mark.skipif(not wt.INTERPRET, reason="CPU tensors need TRITON_INTERPRET=1")),
-    pytest.param("cuda", marks=pytest.mark.gpu),
-]
+INTERPRETED = pytest.mark.skipif(not wt.INTERPRET, reason="CPU tensors need TRITON_INTERPRET=1")
+DEVICES = [pytest.param("cpu", marks=INTERPRETED), pytest.param("cuda", marks=pytest.mark.gpu)]
 # Largest error allowed, relative to max(1, max |expected|): fp32 computes in fp32 (the GPU
 # uses IEEE dots for fp32), fp16/bf16 round P and dS to the input dtype before the matmuls.
 TOLERANCE = {torch.float32: 1e-4, torch.float16: 1e-2, torch.bfloat16: 4e-2}
@@ -120,11 +118,15 @@ def test_half_precision(rng, device, dtype, table_dtype):
     check_against_reference(q, k, v, table, grad, m, 3)
 
 
-@pytest.mark.parametrize("device", DEVICES)
-def test_table_gradient_is_deterministic(rng, device):
-    q, k, v, table = random_inputs(rng, 2, 14, 13, 2, 16, 7, torch.float32, device)
+@pytest.mark.parametrize("device, shape, dtype", [
+    pytest.param("cpu", (2, 14, 13, 2), torch.float32, marks=INTERPRETED),
+    pytest.param("cuda", (2, 14, 13, 2), torch.float32, marks=pytest.mark.gpu),
+    pytest.param("cuda", (2, 272, 480, 3), torch.bfloat16, marks=pytest.mark.gpu),  # ~1000 partials
+])
+def test_table_gradient_is_deterministic(rng, device, shape, dtype):
+    q, k, v, table = random_inputs(rng, *shape, 16, 7, dtype, device)
     table.requires_grad_(True)
-    grad = torch.randn(q.shape, generator=rng).to(device)
+    grad = torch.randn(q.shape, generator=rng).to(dtype).to(device)
     grads = []
     for _ in range(2):
         table.grad = None
