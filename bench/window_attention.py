@@ -12,13 +12,13 @@ Competitors, all computing SPEC §1.1 (pad, roll, region + validity mask, bias, 
 
 Per row: median ms (triton.testing.do_bench), peak extra MB of one call (outputs and gradients
 included), achieved GB/s against the bytes floor, the first call's seconds (compilation, not
-in the timings), the max error of the forward against the reference, and for ours the speedup
-over the fastest competitor. Bytes floor: q, k, v read once and out written once (fwd); plus
+in the timings), the relative error against the float32 reference (of the output for fwd,
+of the four gradients for fwd+bwd), and for ours the speedup over the fastest competitor. Bytes floor: q, k, v read once and out written once (fwd); plus
 dO read and dq, dk, dv written (fwd+bwd). Inputs are views of one packed qkv tensor (the
 model's layout, ``--layout packed``) or three contiguous tensors; gradients are taken with
 respect to q, k, v and the table.
 
-    python bench/window_attention.py                       # everything (~3 min on an H100)
+    python bench/window_attention.py   # everything; no new shape is started after --budget-s 120
     python bench/window_attention.py --shapes s2l0 --dtypes bf16 --competitors sdpa,triton
 """
 from __future__ import annotations
