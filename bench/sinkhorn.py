@@ -134,6 +134,7 @@ def main(argv=None):
     parser.add_argument("--iters", type=int, default=10)
     parser.add_argument("--no-compile", action="store_true", help="skip the torch.compile competitor")
     parser.add_argument("--no-dense", action="store_true", help="skip the dense 270×480² case")
+    parser.add_argument("--shapes", default="s3,s2,s1", help="subset and order of the model shapes")
     args = parser.parse_args(argv)
     if not torch.cuda.is_available():
         sys.exit("bench/sinkhorn.py needs a CUDA device")
@@ -141,18 +142,19 @@ def main(argv=None):
     start = time.perf_counter()
     copy_gbps = copy_bandwidth()
     print(f"device-to-device copy: {copy_gbps:.0f} GB/s", flush=True)
-    cases = [(case, r, n, m, "lower") for case, r, n, m in SHAPES]
+    by_name = {case: (case, r, n, m, "lower") for case, r, n, m in SHAPES}
+    cases = [by_name[name] for name in args.shapes.split(",")]
     if not args.no_dense:
         cases.append(DENSE + ("dense",))
-    rows = []
-    for case, r, n, m, mask in cases:
-        rows += bench_case(case, r, n, m, mask, args.iters, copy_gbps, not args.no_compile)
-    add_speedups(rows)
     notes = (f"Sinkhorn, {args.iters} iterations, float32, scores N(0, 3²); fwd = training forward. "
              f"Floor bytes: fwd iters·|S| + |T|, bwd iters·|S| + |G| + |dS| (dense); "
              f"copy bandwidth {copy_gbps:.0f} GB/s. peak/S: peak extra memory over the score tensor; "
              f"max dT: largest |exp(log T) − eager|.")
-    path = write_results("sinkhorn", rows, COLUMNS, args.out, notes)
+    rows = []
+    for case, r, n, m, mask in cases:
+        rows += bench_case(case, r, n, m, mask, args.iters, copy_gbps, not args.no_compile)
+        add_speedups(rows)
+        path = write_results("sinkhorn", rows, COLUMNS, args.out, notes)  # after every case: partial runs keep results
     print(markdown_table(rows, COLUMNS))
     print(f"wrote {path} after {time.perf_counter() - start:.0f} s")
 
