@@ -1,0 +1,733 @@
+"""Triton backend of ``row_attention`` and ``row_logits`` (SPEC §1.2).
+
+Notation: a program works on square tiles of BLOCK queries (i = i0 + ii) and BLOCK keys
+(j = j0 + jj). For one tile pair the data–position term q_i·pk[j−i] reads the 2·BLOCK − 1
+table rows of the offsets j − i ∈ (j0 − i0) + [−(BLOCK−1), BLOCK−1]: a *band*. We compute
+``G = Q · pk_bandᵀ`` ([BLOCK, 2·BLOCK], one tensor-core GEMM) and take
+``c2p[ii, jj] = G[ii, jj − ii + BLOCK − 1]`` with ``tl.gather`` along the band axis; the
+position–data term pq[i−j]·k_j likewise from ``Hᵀ = pq_band · Kᵀ`` ([2·BLOCK, BLOCK]) with
+``p2c[ii, jj] = Hᵀ[ii − jj + BLOCK − 1, jj]``. No [W, W, d] or [R, heads, W, W] tensor exists.
+
+Forward: flash attention (online softmax, float32 statistics, exp2 with scale·log2(e) folded
+into one multiply) over the key tiles a query tile can see; tiles excluded by ``kv_len`` or
+the lower/upper masks are skipped. The log-sum-exp (log2 units) is saved for the backward.
+
+Backward, two kernels that recompute P from the saved log-sum-exp:
+- key side, one program per (row, head, key tile): dk, dv in registers over the query tiles;
+- query side, one program per (row chunk, head, query tile): dq and *both* table gradients.
+  The loop runs over key tiles outside and the rows of the chunk inside, so the band of
+  table-gradient rows of one tile pair stays in registers while it is summed over rows and
+  is written once per (row chunk, tile pair) into a bounded buffer; dq is accumulated in a
+  float32 scratch owned by the program. A deterministic torch reduction turns the per-tile-
+  pair bands into ``dpk``/``dpq``: no atomics, two runs give identical bits.
+The gradient of a band term needs dS re-indexed by offset (``tl.gather`` of dS with the band
+index), then a GEMM with the band rows.
+
+``row_logits`` uses one program per (row, query tile, key tile): the data term and both band
+GEMMs accumulate over heads (one GEMM over heads·d each), then two gathers, −inf where
+excluded. Its backward is the attention backward with dS = the incoming gradient.
+"""
+from __future__ import annotations
+
+import os
+from typing import Optional
+
+import torch
+import triton
+import triton.language as tl
+
+from .. import dispatch
+
+LOG2E = 1.4426950408889634
+MASK_CODES = {None: 0, "lower": 1, "upper": 2}
+HEAD_DIMS = (16, 32, 64)
+DTYPES = (torch.float16, torch.bfloat16, torch.float32)
+
+
+# ----------------------------------------------------------------------------------------------
+# Tile-level building blocks
+# ----------------------------------------------------------------------------------------------
+
+
+@triton.jit
+def _key_tiles(i0, wq, kv_len, MASK: tl.constexpr, BLOCK: tl.constexpr):
+    """Key tiles [lo, hi) with at least one key a query of the tile at i0 may attend."""
+    lo = 0
+    hi = tl.cdiv(kv_len, BLOCK)
+    if MASK == 1:  # lower: keys j <= i
+        hi = tl.minimum(hi, (tl.minimum(i0 + BLOCK, wq) - 1) // BLOCK + 1)
+    if MASK == 2:  # upper: keys j >= i
+        lo = i0 // BLOCK
+    return lo, hi
+
+
+@triton.jit
+def _query_tiles(j0, wq, kv_len, MASK: tl.constexpr, BLOCK: tl.constexpr):
+    """Query tiles [lo, hi) with at least one query that may attend a key of the tile at j0."""
+    lo = 0
+    hi = tl.where(j0 < kv_len, tl.cdiv(wq, BLOCK), 0)
+    if MASK == 1:
+        lo = j0 // BLOCK
+    if MASK == 2:
+        hi = tl.minimum(hi, (j0 + BLOCK - 1) // BLOCK + 1)
+    return lo, hi
+
+
+@triton.jit
+def _keep(i, j, wq, kv_len, MASK: tl.constexpr):
+    """[BLOCK, BLOCK] bool: query i (a column) exists and may attend key j (a row vector)."""
+    keep = (j < kv_len) & (i < wq)
+    if MASK == 1:
+        keep = keep & (j <= i)
+    if MASK == 2:
+        keep = keep & (j >= i)
+    return keep
+
+
+@triton.jit
+def _load_rows(ptr, rows, n_rows, stride_row, stride_d, D: tl.constexpr, DT: tl.constexpr):
+    """[len(rows), D] tile of a [n_rows, D] strided matrix, zero outside."""
+    d = tl.arange(0, D)
+    ok = (rows >= 0) & (rows < n_rows)
+    tile = tl.load(ptr + rows[:, None] * stride_row + d[None, :] * stride_d, mask=ok[:, None], other=0.0)
+    return tile.to(DT)
+
+
+@triton.jit
+def _band(table_ptr, first, table_rows, stride_t, stride_d, BLOCK: tl.constexpr, D: tl.constexpr,
+          DT: tl.constexpr):
+    """Table rows first .. first + 2·BLOCK − 1 ([2·BLOCK, D], zero outside the table)."""
+    return _load_rows(table_ptr, first + tl.arange(0, 2 * BLOCK), table_rows, stride_t, stride_d, D, DT)
+
+
+@triton.jit
+def _position_terms(g, ht, BLOCK: tl.constexpr):
+    """c2p + p2c of a tile from G = Q·pk_bandᵀ [B, 2B] and Hᵀ = pq_band·Kᵀ [2B, B].
+
+    c2p[ii, jj] = G[ii, jj − ii + B − 1] (offset j − i), p2c[ii, jj] = Hᵀ[ii − jj + B − 1, jj]
+    (offset i − j); both indices lie in [0, 2B − 2].
+    """
+    ii = tl.arange(0, BLOCK)[:, None]
+    jj = tl.arange(0, BLOCK)[None, :]
+    c2p = tl.gather(g, jj - ii + (BLOCK - 1), axis=1)
+    p2c = tl.gather(ht, ii - jj + (BLOCK - 1), axis=0)
+    return c2p + p2c
+
+
+@triton.jit
+def _scores(q, k, pk_band, pq_band, BLOCK: tl.constexpr, PREC: tl.constexpr):
+    """Unscaled logits q_i·k_j + q_i·pk[j−i] + pq[i−j]·k_j of one tile, float32 [B, B]."""
+    g = tl.dot(q, tl.trans(pk_band), input_precision=PREC)
+    ht = tl.dot(pq_band, tl.trans(k), input_precision=PREC)
+    return tl.dot(q, tl.trans(k), _position_terms(g, ht, BLOCK), input_precision=PREC)
+
+
+@triton.jit
+def _by_key_offset(ds, BLOCK: tl.constexpr):
+    """dS re-indexed by the offset j − i: out[ii, t] = dS[ii, t + ii − (B−1)] (0 outside), [B, 2B]."""
+    ii = tl.arange(0, BLOCK)[:, None]
+    jj = tl.arange(0, 2 * BLOCK)[None, :] + ii - (BLOCK - 1)
+    inside = (jj >= 0) & (jj < BLOCK)
+    picked = tl.gather(ds, tl.minimum(tl.maximum(jj, 0), BLOCK - 1), axis=1)
+    return tl.where(inside, picked, 0.0)
+
+
+@triton.jit
+def _by_query_offset(ds, BLOCK: tl.constexpr):
+    """dS re-indexed by the offset i − j: out[t, jj] = dS[t + jj − (B−1), jj] (0 outside), [2B, B]."""
+    jj = tl.arange(0, BLOCK)[None, :]
+    ii = tl.arange(0, 2 * BLOCK)[:, None] + jj - (BLOCK - 1)
+    inside = (ii >= 0) & (ii < BLOCK)
+    picked = tl.gather(ds, tl.minimum(tl.maximum(ii, 0), BLOCK - 1), axis=0)
+    return tl.where(inside, picked, 0.0)
+
+
+# ----------------------------------------------------------------------------------------------
+# row_attention forward
+# ----------------------------------------------------------------------------------------------
+
+
+@triton.jit
+def _attention_fwd_kernel(
+    q_ptr, k_ptr, v_ptr, pq_ptr, pk_ptr, o_ptr, lse_ptr,
+    sq_r, sq_h, sq_w, sq_d, sk_r, sk_h, sk_w, sk_d, sv_r, sv_h, sv_w, sv_d,
+    spq_h, spq_t, spq_d, spk_h, spk_t, spk_d, so_r, so_h, so_w, so_d,
+    heads, wq, wk, kv_len, table_rows, qk_scale,
+    MASK: tl.constexpr, BLOCK: tl.constexpr, D: tl.constexpr, DT: tl.constexpr, PREC: tl.constexpr,
+):
+    # Program = (row, head, query tile), query tiles fastest so a row's K/V are shared in L2.
+    n_qt = tl.cdiv(wq, BLOCK)
+    pid = tl.program_id(0)
+    m = pid % n_qt
+    h = (pid // n_qt) % heads
+    r = (pid // (n_qt * heads)).to(tl.int64)
+    p = (table_rows + 1) // 2
+    i0 = m * BLOCK
+    i = i0 + tl.arange(0, BLOCK)
+
+    q = _load_rows(q_ptr + r * sq_r + h * sq_h, i, wq, sq_w, sq_d, D, DT)
+    k_row = k_ptr + r * sk_r + h * sk_h
+    v_row = v_ptr + r * sv_r + h * sv_h
+    pq_head = pq_ptr + h * spq_h
+    pk_head = pk_ptr + h * spk_h
+
+    m_i = tl.full([BLOCK], float("-inf"), tl.float32)
+    l_i = tl.zeros([BLOCK], tl.float32)
+    acc = tl.zeros([BLOCK, D], tl.float32)
+    lo, hi = _key_tiles(i0, wq, kv_len, MASK, BLOCK)
+    for n in range(lo, hi):
+        j0 = n * BLOCK
+        j = j0 + tl.arange(0, BLOCK)
+        k = _load_rows(k_row, j, wk, sk_w, sk_d, D, DT)
+        v = _load_rows(v_row, j, wk, sv_w, sv_d, D, DT)
+        pk_band = _band(pk_head, j0 - i0 - BLOCK + p, table_rows, spk_t, spk_d, BLOCK, D, DT)
+        pq_band = _band(pq_head, i0 - j0 - BLOCK + p, table_rows, spq_t, spq_d, BLOCK, D, DT)
+        s = _scores(q, k, pk_band, pq_band, BLOCK, PREC) * qk_scale  # log2 units
+        s = tl.where(_keep(i[:, None], j[None, :], wq, kv_len, MASK), s, float("-inf"))
+        m_new = tl.maximum(m_i, tl.max(s, 1))
+        m_ref = tl.where(m_new == float("-inf"), 0.0, m_new)  # rows with no key yet: avoid inf − inf
+        probs = tl.math.exp2(s - m_ref[:, None])
+        alpha = tl.math.exp2(m_i - m_ref)
+        l_i = l_i * alpha + tl.sum(probs, 1)
+        acc = tl.dot(probs.to(DT), v, acc * alpha[:, None], input_precision=PREC)
+        m_i = m_new
+
+    # A query with no key at all (mask "upper", i >= kv_len) outputs 0; its lse is +inf so
+    # that the backward's P = exp2(s − lse) is 0 for it.
+    has_key = l_i > 0.0
+    out = acc / tl.where(has_key, l_i, 1.0)[:, None]
+    d = tl.arange(0, D)
+    o_ptrs = o_ptr + r * so_r + h * so_h + i[:, None] * so_w + d[None, :] * so_d
+    tl.store(o_ptrs, out.to(o_ptr.dtype.element_ty), mask=(i < wq)[:, None])
+    lse = tl.where(has_key, m_i + tl.math.log2(l_i), float("inf"))
+    tl.store(lse_ptr + (r * heads + h) * wq + i, lse, mask=i < wq)
+
+
+# ----------------------------------------------------------------------------------------------
+# Backward (shared by row_attention and row_logits)
+# ----------------------------------------------------------------------------------------------
+
+
+@triton.jit
+def _bwd_delta_kernel(
+    o_ptr, do_ptr, delta_ptr, so_r, so_h, so_w, so_d, sdo_r, sdo_h, sdo_w, sdo_d,
+    heads, wq, BLOCK: tl.constexpr, D: tl.constexpr,
+):
+    """delta_i = Σ_d dO_id · O_id (float32), the softmax-backward row term."""
+    n_qt = tl.cdiv(wq, BLOCK)
+    pid = tl.program_id(0)
+    m = pid % n_qt
+    rh = (pid // n_qt).to(tl.int64)
+    r = rh // heads
+    h = rh % heads
+    i = m * BLOCK + tl.arange(0, BLOCK)
+    o = _load_rows(o_ptr + r * so_r + h * so_h, i, wq, so_w, so_d, D, tl.float32)
+    do = _load_rows(do_ptr + r * sdo_r + h * sdo_h, i, wq, sdo_w, sdo_d, D, tl.float32)
+    tl.store(delta_ptr + rh * wq + i, tl.sum(o * do, 1), mask=i < wq)
+
+
+@triton.jit
+def _tile_ds(
+    q, k, v_row, do_row, lse_row, delta_row, dl_row, pk_band, pq_band, i, j,
+    sv_w, sv_d, sdo_w, sdo_d, sdl_i, sdl_j, wq, wk, kv_len, qk_scale,
+    LOGITS: tl.constexpr, MASK: tl.constexpr, BLOCK: tl.constexpr, D: tl.constexpr, DT: tl.constexpr,
+    PREC: tl.constexpr,
+):
+    """dS (gradient of the scaled logits, float32 [B, B]) of one tile pair, with P and dO.
+
+    Attention: recompute P = exp2(s·scale·log2e − lse), dS = P ∘ (dO·Vᵀ − delta).
+    Logits: dS is the incoming gradient itself (excluded pairs read as 0); P, dO are unused.
+    """
+    keep = _keep(i[:, None], j[None, :], wq, kv_len, MASK)
+    if LOGITS:
+        ds = tl.load(dl_row + i[:, None] * sdl_i + j[None, :] * sdl_j, mask=keep, other=0.0)
+        probs = ds
+        do = q
+    else:
+        do = _load_rows(do_row, i, wq, sdo_w, sdo_d, D, DT)
+        v = _load_rows(v_row, j, wk, sv_w, sv_d, D, DT)
+        lse = tl.load(lse_row + i, mask=i < wq, other=float("inf"))
+        delta = tl.load(delta_row + i, mask=i < wq, other=0.0)
+        s = _scores(q, k, pk_band, pq_band, BLOCK, PREC) * qk_scale
+        probs = tl.where(keep, tl.math.exp2(s - lse[:, None]), 0.0)
+        dp = tl.dot(do, tl.trans(v), input_precision=PREC)
+        ds = probs * (dp - delta[:, None])
+    return ds, probs, do
+
+
+@triton.jit
+def _bwd_key_kernel(
+    q_ptr, k_ptr, v_ptr, pq_ptr, pk_ptr, do_ptr, lse_ptr, delta_ptr, dl_ptr, dk_ptr, dv_ptr,
+    sq_r, sq_h, sq_w, sq_d, sk_r, sk_h, sk_w, sk_d, sv_r, sv_h, sv_w, sv_d,
+    spq_h, spq_t, spq_d, spk_h, spk_t, spk_d, sdo_r, sdo_h, sdo_w, sdo_d, sdl_r, sdl_i, sdl_j,
+    sdk_r, sdk_h, sdk_w, sdk_d, sdv_r, sdv_h, sdv_w, sdv_d,
+    heads, wq, wk, kv_len, table_rows, qk_scale, scale,
+    LOGITS: tl.constexpr, MASK: tl.constexpr, BLOCK: tl.constexpr, D: tl.constexpr, DT: tl.constexpr,
+    PREC: tl.constexpr,
+):
+    """dk_j = scale·Σ_i dS_ij (q_i + pq[i−j]) and dv_j = Σ_i P_ij dO_i for one key tile."""
+    n_kt = tl.cdiv(wk, BLOCK)
+    pid = tl.program_id(0)
+    n = pid % n_kt
+    h = (pid // n_kt) % heads
+    r = (pid // (n_kt * heads)).to(tl.int64)
+    p = (table_rows + 1) // 2
+    j0 = n * BLOCK
+    j = j0 + tl.arange(0, BLOCK)
+    d = tl.arange(0, D)
+
+    k = _load_rows(k_ptr + r * sk_r + h * sk_h, j, wk, sk_w, sk_d, D, DT)
+    q_row = q_ptr + r * sq_r + h * sq_h
+    v_row = v_ptr + r * sv_r + h * sv_h
+    do_row = do_ptr + r * sdo_r + h * sdo_h
+    lse_row = lse_ptr + (r * heads + h) * wq
+    delta_row = delta_ptr + (r * heads + h) * wq
+    dl_row = dl_ptr + r * sdl_r
+    pq_head = pq_ptr + h * spq_h
+    pk_head = pk_ptr + h * spk_h
+
+    dk = tl.zeros([BLOCK, D], tl.float32)
+    dv = tl.zeros([BLOCK, D], tl.float32)
+    lo, hi = _query_tiles(j0, wq, kv_len, MASK, BLOCK)
+    for m in range(lo, hi):
+        i0 = m * BLOCK
+        i = i0 + tl.arange(0, BLOCK)
+        q = _load_rows(q_row, i, wq, sq_w, sq_d, D, DT)
+        pk_band = _band(pk_head, j0 - i0 - BLOCK + p, table_rows, spk_t, spk_d, BLOCK, D, DT)
+        pq_band = _band(pq_head, i0 - j0 - BLOCK + p, table_rows, spq_t, spq_d, BLOCK, D, DT)
+        ds, probs, do = _tile_ds(q, k, v_row, do_row, lse_row, delta_row, dl_row, pk_band, pq_band, i, j,
+                                 sv_w, sv_d, sdo_w, sdo_d, sdl_i, sdl_j, wq, wk, kv_len, qk_scale,
+                                 LOGITS, MASK, BLOCK, D, DT, PREC)
+        if not LOGITS:
+            dv = tl.dot(tl.trans(probs.to(DT)), do, dv, input_precision=PREC)
+        ds_q = _by_query_offset(ds, BLOCK)  # [2B, B], band of pq rows
+        dk = tl.dot(tl.trans(ds.to(DT)), q, dk, input_precision=PREC)
+        dk = tl.dot(tl.trans(ds_q.to(DT)), pq_band, dk, input_precision=PREC)
+
+    ok = (j < wk)[:, None]
+    dk_ptrs = dk_ptr + r * sdk_r + h * sdk_h + j[:, None] * sdk_w + d[None, :] * sdk_d
+    tl.store(dk_ptrs, (dk * scale).to(dk_ptr.dtype.element_ty), mask=ok)
+    if not LOGITS:
+        dv_ptrs = dv_ptr + r * sdv_r + h * sdv_h + j[:, None] * sdv_w + d[None, :] * sdv_d
+        tl.store(dv_ptrs, dv.to(dv_ptr.dtype.element_ty), mask=ok)
+
+
+@triton.jit
+def _bwd_query_kernel(
+    q_ptr, k_ptr, v_ptr, pq_ptr, pk_ptr, do_ptr, lse_ptr, delta_ptr, dl_ptr,
+    dq_acc_ptr, dq_ptr, dpq_part_ptr, dpk_part_ptr,
+    sq_r, sq_h, sq_w, sq_d, sk_r, sk_h, sk_w, sk_d, sv_r, sv_h, sv_w, sv_d,
+    spq_h, spq_t, spq_d, spk_h, spk_t, spk_d, sdo_r, sdo_h, sdo_w, sdo_d, sdl_r, sdl_i, sdl_j,
+    sdq_r, sdq_h, sdq_w, sdq_d,
+    rows, heads, wq, wk, kv_len, table_rows, qk_scale, scale, rows_per_program,
+    LOGITS: tl.constexpr, MASK: tl.constexpr, BLOCK: tl.constexpr, D: tl.constexpr, DT: tl.constexpr,
+    PREC: tl.constexpr,
+):
+    """For one (row chunk, head, query tile): dq_i = scale·Σ_j dS_ij (k_j + pk[j−i]) and, per
+    key tile, the band partials Σ_rows Σ_{j−i=o} dS_ij q_i and Σ_rows Σ_{i−j=o} dS_ij k_j."""
+    n_qt = tl.cdiv(wq, BLOCK)
+    n_kt = tl.cdiv(wk, BLOCK)
+    pid = tl.program_id(0)
+    m = pid % n_qt
+    h = (pid // n_qt) % heads
+    chunk = pid // (n_qt * heads)
+    r_lo = chunk * rows_per_program
+    r_hi = tl.minimum(rows, r_lo + rows_per_program)
+    p = (table_rows + 1) // 2
+    i0 = m * BLOCK
+    i = i0 + tl.arange(0, BLOCK)
+    d = tl.arange(0, D)
+    t = tl.arange(0, 2 * BLOCK)
+    pq_head = pq_ptr + h * spq_h
+    pk_head = pk_ptr + h * spk_h
+    # float32 dq scratch [rows, heads, wq, D] (contiguous); this program owns its (rows, m) part.
+    dq_acc_tile = dq_acc_ptr + h * wq * D + i[:, None] * D + d[None, :]
+    i_ok = (i < wq)[:, None]
+
+    lo, hi = _key_tiles(i0, wq, kv_len, MASK, BLOCK)
+    for n in range(lo, hi):
+        j0 = n * BLOCK
+        j = j0 + tl.arange(0, BLOCK)
+        pk_band = _band(pk_head, j0 - i0 - BLOCK + p, table_rows, spk_t, spk_d, BLOCK, D, DT)
+        pq_band = _band(pq_head, i0 - j0 - BLOCK + p, table_rows, spq_t, spq_d, BLOCK, D, DT)
+        dpk_band = tl.zeros([2 * BLOCK, D], tl.float32)
+        dpq_band = tl.zeros([2 * BLOCK, D], tl.float32)
+        # The dq scratch written in the previous key tile by other threads is read below.
+        tl.debug_barrier()
+        for r in range(r_lo, r_hi):
+            r64 = tl.cast(r, tl.int64)
+            q = _load_rows(q_ptr + r64 * sq_r + h * sq_h, i, wq, sq_w, sq_d, D, DT)
+            k = _load_rows(k_ptr + r64 * sk_r + h * sk_h, j, wk, sk_w, sk_d, D, DT)
+            ds, _, _ = _tile_ds(
+                q, k, v_ptr + r64 * sv_r + h * sv_h, do_ptr + r64 * sdo_r + h * sdo_h,
+                lse_ptr + (r64 * heads + h) * wq, delta_ptr + (r64 * heads + h) * wq, dl_ptr + r64 * sdl_r,
+                pk_band, pq_band, i, j, sv_w, sv_d, sdo_w, sdo_d, sdl_i, sdl_j, wq, wk, kv_len, qk_scale,
+                LOGITS, MASK, BLOCK, D, DT, PREC)
+            ds_k = _by_key_offset(ds, BLOCK).to(DT)  # [B, 2B], band of pk rows
+            ds_q = _by_query_offset(ds, BLOCK).to(DT)  # [2B, B], band of pq rows
+            dq = tl.dot(ds.to(DT), k, input_precision=PREC)
+            dq = tl.dot(ds_k, pk_band, dq, input_precision=PREC)
+            dq_ptrs = dq_acc_tile + r64 * heads * wq * D
+            dq += tl.where(n > lo, tl.load(dq_ptrs, mask=i_ok, other=0.0), 0.0)
+            tl.store(dq_ptrs, dq, mask=i_ok)
+            dpk_band = tl.dot(tl.trans(ds_k), q, dpk_band, input_precision=PREC)
+            dpq_band = tl.dot(ds_q, k, dpq_band, input_precision=PREC)
+        # Band partials of this (row chunk, head, query tile, key tile): [2B, D] each.
+        part = (((chunk * heads + h) * n_qt + m) * n_kt + n).to(tl.int64) * (2 * BLOCK * D)
+        offs = t[:, None] * D + d[None, :]
+        tl.store(dpk_part_ptr + part + offs, dpk_band)
+        tl.store(dpq_part_ptr + part + offs, dpq_band)
+
+    # Scale and cast the finished dq rows; a tile without any key gets 0.
+    tl.debug_barrier()
+    for r in range(r_lo, r_hi):
+        r64 = tl.cast(r, tl.int64)
+        dq = tl.where(hi > lo, tl.load(dq_acc_tile + r64 * heads * wq * D, mask=i_ok, other=0.0), 0.0)
+        dq_ptrs = dq_ptr + r64 * sdq_r + h * sdq_h + i[:, None] * sdq_w + d[None, :] * sdq_d
+        tl.store(dq_ptrs, (dq * scale).to(dq_ptr.dtype.element_ty), mask=i_ok)
+
+
+# ----------------------------------------------------------------------------------------------
+# row_logits forward
+# ----------------------------------------------------------------------------------------------
+
+
+@triton.jit
+def _logits_fwd_kernel(
+    q_ptr, k_ptr, pq_ptr, pk_ptr, out_ptr,
+    sq_r, sq_h, sq_w, sq_d, sk_r, sk_h, sk_w, sk_d, spq_h, spq_t, spq_d, spk_h, spk_t, spk_d,
+    so_r, so_i, so_j,
+    heads, wq, wk, kv_len, table_rows, scale,
+    MASK: tl.constexpr, BLOCK: tl.constexpr, D: tl.constexpr, DT: tl.constexpr, PREC: tl.constexpr,
+):
+    """Σ_h scale·(q·k + q·pk[j−i] + pq[i−j]·k) of one (row, query tile, key tile), −inf where
+    excluded: the three GEMMs accumulate over heads (a GEMM over heads·d), then two gathers."""
+    n_qt = tl.cdiv(wq, BLOCK)
+    n_kt = tl.cdiv(wk, BLOCK)
+    pid = tl.program_id(0)
+    n = pid % n_kt
+    m = (pid // n_kt) % n_qt
+    r = (pid // (n_kt * n_qt)).to(tl.int64)
+    p = (table_rows + 1) // 2
+    i0 = m * BLOCK
+    j0 = n * BLOCK
+    i = i0 + tl.arange(0, BLOCK)
+    j = j0 + tl.arange(0, BLOCK)
+    lo, hi = _key_tiles(i0, wq, kv_len, MASK, BLOCK)
+    s = tl.full([BLOCK, BLOCK], float("-inf"), tl.float32)
+    if (n >= lo) & (n < hi):  # otherwise every pair of the tile is excluded
+        data = tl.zeros([BLOCK, BLOCK], tl.float32)
+        g = tl.zeros([BLOCK, 2 * BLOCK], tl.float32)
+        ht = tl.zeros([2 * BLOCK, BLOCK], tl.float32)
+        for h in range(heads):
+            q = _load_rows(q_ptr + r * sq_r + h * sq_h, i, wq, sq_w, sq_d, D, DT)
+            k = _load_rows(k_ptr + r * sk_r + h * sk_h, j, wk, sk_w, sk_d, D, DT)
+            pk_band = _band(pk_ptr + h * spk_h, j0 - i0 - BLOCK + p, table_rows, spk_t, spk_d, BLOCK, D, DT)
+            pq_band = _band(pq_ptr + h * spq_h, i0 - j0 - BLOCK + p, table_rows, spq_t, spq_d, BLOCK, D, DT)
+            data = tl.dot(q, tl.trans(k), data, input_precision=PREC)
+            g = tl.dot(q, tl.trans(pk_band), g, input_precision=PREC)
+            ht = tl.dot(pq_band, tl.trans(k), ht, input_precision=PREC)
+        s = (data + _position_terms(g, ht, BLOCK)) * scale
+        s = tl.where(_keep(i[:, None], j[None, :], wq, kv_len, MASK), s, float("-inf"))
+    out_ptrs = out_ptr + r * so_r + i[:, None] * so_i + j[None, :] * so_j
+    tl.store(out_ptrs, s, mask=(i < wq)[:, None] & (j < wk)[None, :])
+
+
+# ----------------------------------------------------------------------------------------------
+# Host side
+# ----------------------------------------------------------------------------------------------
+
+
+def _interpreting() -> bool:
+    return os.environ.get("TRITON_INTERPRET", "0") == "1"
+
+
+def _alloc(shape, dtype, device) -> torch.Tensor:
+    """Every buffer the kernels write (tests replace this to poison them with NaN)."""
+    return torch.empty(shape, dtype=dtype, device=device)
+
+
+def _like_rows(x: torch.Tensor, dtype=None) -> torch.Tensor:
+    """A new [R, heads, W, d] tensor stored as [R, W, heads, d] (the model's layout, so that
+    merging the heads back is a view)."""
+    r, heads, w, d = x.shape
+    return _alloc((r, w, heads, d), dtype or x.dtype, x.device).transpose(1, 2)
+
+
+class _Config:
+    """Launch parameters: BLOCK queries/keys per tile, dtype fed to tl.dot, its precision."""
+
+    def __init__(self, q: torch.Tensor):
+        interpret = _interpreting()
+        self.block = 16 if interpret else 64
+        self.num_warps = 4 if q.shape[-1] <= 32 else 8
+        # The interpreter's bf16 tl.dot is broken: it gets float32 tiles. float32 inputs use
+        # 3×TF32 on tensor cores (about float32 accuracy).
+        self.dot_dtype = tl.float32 if interpret or q.dtype == torch.float32 else _TL_DTYPES[q.dtype]
+        self.precision = "ieee" if interpret else ("tf32x3" if q.dtype == torch.float32 else "tf32")  # tf32: ignored for half inputs
+
+    def constexprs(self, d: int, mask: Optional[str]) -> dict:
+        return dict(MASK=MASK_CODES[mask], BLOCK=self.block, D=d, DT=self.dot_dtype, PREC=self.precision,
+                    num_warps=self.num_warps)
+
+
+_TL_DTYPES = {torch.float16: tl.float16, torch.bfloat16: tl.bfloat16, torch.float32: tl.float32}
+
+
+def _rows_per_program(rows: int, programs_per_row: int, device: torch.device) -> int:
+    """Rows a query-side backward program loops over: enough programs to fill the GPU, as
+    few as that allows (each program writes one band partial per tile pair)."""
+    if _interpreting():
+        return min(rows, 2)
+    target = 8 * torch.cuda.get_device_properties(device).multi_processor_count
+    chunks = max(1, min(rows, target // max(1, programs_per_row)))
+    return triton.cdiv(rows, chunks)
+
+
+def _visited_pairs(wq: int, wk: int, kv_len: int, mask: Optional[str], block: int, device) -> torch.Tensor:
+    """[n_qt, n_kt] bool: tile pairs the query-side kernel visits (same rule as _key_tiles)."""
+    m = torch.arange(triton.cdiv(wq, block), device=device)[:, None]
+    n = torch.arange(triton.cdiv(wk, block), device=device)[None, :]
+    visited = n < triton.cdiv(kv_len, block)
+    if mask == "lower":
+        visited = visited & (n <= (torch.clamp(m * block + block, max=wq) - 1) // block)
+    elif mask == "upper":
+        visited = visited & (n >= m)
+    return visited
+
+
+def _table_grad(parts: torch.Tensor, visited: torch.Tensor, table: torch.Tensor, block: int,
+                scale: float) -> torch.Tensor:
+    """Sum the band partials [chunks, heads, A, B, 2·block, d] of tile pairs (a, b) into the
+    table gradient, deterministically. The band of pair (a, b) holds the offsets
+    (b − a)·block + t − (block − 1), t < 2·block, i.e. its two halves are the offset blocks
+    b − a and b − a + 1 of length block."""
+    heads, rows, d = table.shape
+    p = (rows + 1) // 2
+    x = parts.sum(0)  # over row chunks
+    x = torch.where(visited[None, :, :, None, None], x, 0.0)
+    n_a, n_b = x.shape[1], x.shape[2]
+    n_diag = n_a + n_b - 1
+    # Sum over pairs with equal b − a: pad b by n_a − 1 on both sides, then read diagonals with a
+    # strided view (element [a, u] = padded[a, u + a] = x[a, u + a − (n_a − 1)]).
+    padded = torch.nn.functional.pad(x.flatten(3), (0, 0, n_a - 1, n_a - 1)).contiguous()
+    feat = padded.shape[-1]
+    length = padded.shape[2]
+    diag = padded.as_strided((heads, n_a, n_diag, feat),
+                             (n_a * length * feat, (length + 1) * feat, feat, 1)).sum(1)
+    halves = diag.view(heads, n_diag, 2, block, d)
+    blocks = x.new_zeros(heads, n_diag + 1, block, d)
+    blocks[:, :-1] += halves[:, :, 0]
+    blocks[:, 1:] += halves[:, :, 1]
+    # blocks row 0 is the offset −n_a·block + 1, i.e. table row p − n_a·block.
+    flat = blocks.flatten(1, 2)
+    first = p - n_a * block
+    grad = torch.zeros(heads, rows, d, dtype=torch.float32, device=table.device)
+    lo, hi = max(first, 0), min(first + flat.shape[1], rows)
+    grad[:, lo:hi] = flat[:, lo - first : hi - first]
+    return (grad * scale).to(table.dtype)
+
+
+def _strides(*tensors):
+    return [s for t in tensors for s in t.stride()]
+
+
+def _backward(q, k, v, pq, pk, do, out, lse, dl, scale: float, kv_len: int, mask: Optional[str]):
+    """Gradients of q, k, (v,) pq, pk. Attention when ``dl`` is None, else row_logits."""
+    logits = dl is not None
+    r, heads, wq, d = q.shape
+    wk = k.shape[2]
+    table_rows = pq.shape[1]
+    cfg = _Config(q)
+    block = cfg.block
+    n_qt, n_kt = triton.cdiv(wq, block), triton.cdiv(wk, block)
+    qk_scale = scale * LOG2E
+    const = cfg.constexprs(d, mask)
+    dq = _like_rows(q)
+    dk = _like_rows(k)
+    if logits:
+        # Unused attention inputs: pass q for v/do/lse/delta pointers and zero strides.
+        v = do = q
+        lse = delta = q.new_empty(0, dtype=torch.float32)
+        dv = None
+        sdl = dl.stride()
+    else:
+        delta = _alloc((r, heads, wq), torch.float32, q.device)
+        _bwd_delta_kernel[(r * heads * n_qt,)](out, do, delta, *_strides(out, do), heads, wq,
+                                               BLOCK=block, D=d, num_warps=cfg.num_warps)
+        dv = _like_rows(v)
+        dl = q
+        sdl = (0, 0, 0)
+    common = (q, k, v, pq, pk, do, lse, delta, dl)
+    common_strides = (*_strides(q, k, v, pq, pk, do), *sdl)
+
+    _bwd_key_kernel[(r * heads * n_kt,)](
+        *common, dk, dk if dv is None else dv, *common_strides, *dk.stride(), *(dk if dv is None else dv).stride(),
+        heads, wq, wk, kv_len, table_rows, qk_scale, scale, LOGITS=logits, **const)
+
+    rows_per_program = _rows_per_program(r, heads * n_qt, q.device)
+    chunks = triton.cdiv(r, rows_per_program)
+    dq_acc = _alloc((r, heads, wq, d), torch.float32, q.device)
+    parts = [_alloc((chunks, heads, n_qt, n_kt, 2 * block, d), torch.float32, q.device) for _ in range(2)]
+    _bwd_query_kernel[(chunks * heads * n_qt,)](
+        *common, dq_acc, dq, parts[0], parts[1], *common_strides, *dq.stride(),
+        r, heads, wq, wk, kv_len, table_rows, qk_scale, scale, rows_per_program, LOGITS=logits, **const)
+
+    visited = _visited_pairs(wq, wk, kv_len, mask, block, q.device)
+    dpk = _table_grad(parts[1], visited, pk, block, scale)
+    dpq = _table_grad(parts[0].transpose(2, 3), visited.T, pq, block, scale)
+    return dq, dk, dv, dpq, dpk
+
+
+def _device_guard(t: torch.Tensor):
+    return torch.cuda.device(t.device) if t.device.type == "cuda" else _NullContext()
+
+
+class _NullContext:
+    def __enter__(self):
+        return None
+
+    def __exit__(self, *exc):
+        return False
+
+
+def _attention_forward(q, k, v, pq, pk, scale: float, kv_len: int, mask: Optional[str]):
+    r, heads, wq, d = q.shape
+    cfg = _Config(q)
+    out = _like_rows(q)
+    lse = _alloc((r, heads, wq), torch.float32, q.device)
+    grid = (r * heads * triton.cdiv(wq, cfg.block),)
+    with _device_guard(q):
+        _attention_fwd_kernel[grid](
+            q, k, v, pq, pk, out, lse, *_strides(q, k, v, pq, pk, out),
+            heads, wq, k.shape[2], kv_len, pq.shape[1], scale * LOG2E, **cfg.constexprs(d, mask))
+    return out, lse
+
+
+def _logits_forward(q, k, pq, pk, scale: float, kv_len: int, mask: Optional[str]):
+    r, heads, wq, d = q.shape
+    wk = k.shape[2]
+    cfg = _Config(q)
+    out = _alloc((r, wq, wk), torch.float32, q.device)
+    grid = (r * triton.cdiv(wq, cfg.block) * triton.cdiv(wk, cfg.block),)
+    with _device_guard(q):
+        _logits_fwd_kernel[grid](
+            q, k, pq, pk, out, *_strides(q, k, pq, pk, out),
+            heads, wq, wk, kv_len, pq.shape[1], scale, **cfg.constexprs(d, mask))
+    return out
+
+
+# ----------------------------------------------------------------------------------------------
+# torch.library registration: one graph node each for torch.compile, autograd through _bwd ops
+# ----------------------------------------------------------------------------------------------
+
+Tensor = torch.Tensor
+
+
+@torch.library.custom_op("aau_kernels::row_attention_triton", mutates_args=())
+def _row_attention_op(q: Tensor, k: Tensor, v: Tensor, pq: Tensor, pk: Tensor, scale: float, kv_len: int,
+                      mask: Optional[str]) -> tuple[Tensor, Tensor]:
+    """(output [R, heads, Wq, d], log-sum-exp in log2 units [R, heads, Wq] float32)."""
+    return _attention_forward(q, k, v, pq, pk, scale, kv_len, mask)
+
+
+@_row_attention_op.register_fake
+def _(q, k, v, pq, pk, scale, kv_len, mask):
+    r, heads, wq, d = q.shape
+    return q.new_empty(r, wq, heads, d).transpose(1, 2), q.new_empty(r, heads, wq, dtype=torch.float32)
+
+
+@torch.library.custom_op("aau_kernels::row_attention_triton_bwd", mutates_args=())
+def _row_attention_bwd_op(do: Tensor, q: Tensor, k: Tensor, v: Tensor, pq: Tensor, pk: Tensor, out: Tensor,
+                          lse: Tensor, scale: float, kv_len: int,
+                          mask: Optional[str]) -> tuple[Tensor, Tensor, Tensor, Tensor, Tensor]:
+    with _device_guard(q):
+        return _backward(q, k, v, pq, pk, do, out, lse, None, scale, kv_len, mask)
+
+
+@_row_attention_bwd_op.register_fake
+def _(do, q, k, v, pq, pk, out, lse, scale, kv_len, mask):
+    rows = [t.new_empty(t.shape[0], t.shape[2], t.shape[1], t.shape[3]).transpose(1, 2) for t in (q, k, v)]
+    return (*rows, torch.empty_like(pq), torch.empty_like(pk))
+
+
+def _row_attention_setup(ctx, inputs, output):
+    q, k, v, pq, pk, scale, kv_len, mask = inputs
+    out, lse = output
+    ctx.save_for_backward(q, k, v, pq, pk, out, lse)
+    ctx.options = (scale, kv_len, mask)
+
+
+def _row_attention_grad(ctx, d_out, d_lse):
+    q, k, v, pq, pk, out, lse = ctx.saved_tensors
+    return (*_row_attention_bwd_op(d_out, q, k, v, pq, pk, out, lse, *ctx.options), None, None, None)
+
+
+_row_attention_op.register_autograd(_row_attention_grad, setup_context=_row_attention_setup)
+
+
+@torch.library.custom_op("aau_kernels::row_logits_triton", mutates_args=())
+def _row_logits_op(q: Tensor, k: Tensor, pq: Tensor, pk: Tensor, scale: float, kv_len: int,
+                   mask: Optional[str]) -> Tensor:
+    return _logits_forward(q, k, pq, pk, scale, kv_len, mask)
+
+
+@_row_logits_op.register_fake
+def _(q, k, pq, pk, scale, kv_len, mask):
+    return q.new_empty(q.shape[0], q.shape[2], k.shape[2], dtype=torch.float32)
+
+
+@torch.library.custom_op("aau_kernels::row_logits_triton_bwd", mutates_args=())
+def _row_logits_bwd_op(dl: Tensor, q: Tensor, k: Tensor, pq: Tensor, pk: Tensor, scale: float, kv_len: int,
+                       mask: Optional[str]) -> tuple[Tensor, Tensor, Tensor, Tensor]:
+    with _device_guard(q):
+        dq, dk, _, dpq, dpk = _backward(q, k, None, pq, pk, None, None, None, dl, scale, kv_len, mask)
+    return dq, dk, dpq, dpk
+
+
+@_row_logits_bwd_op.register_fake
+def _(dl, q, k, pq, pk, scale, kv_len, mask):
+    rows = [t.new_empty(t.shape[0], t.shape[2], t.shape[1], t.shape[3]).transpose(1, 2) for t in (q, k)]
+    return (*rows, torch.empty_like(pq), torch.empty_like(pk))
+
+
+def _row_logits_setup(ctx, inputs, output):
+    q, k, pq, pk, scale, kv_len, mask = inputs
+    ctx.save_for_backward(q, k, pq, pk)
+    ctx.options = (scale, kv_len, mask)
+
+
+def _row_logits_grad(ctx, d_logits):
+    q, k, pq, pk = ctx.saved_tensors
+    return (*_row_logits_bwd_op(d_logits, q, k, pq, pk, *ctx.options), None, None, None)
+
+
+_row_logits_op.register_autograd(_row_logits_grad, setup_context=_row_logits_setup)
+
+
+# ----------------------------------------------------------------------------------------------
+# Dispatch
+# ----------------------------------------------------------------------------------------------
+
+
+def row_attention(q, k, v, pq, pk, *, scale: float, kv_len: Optional[int], mask: Optional[str]) -> Tensor:
+    return _row_attention_op(q, k, v, pq, pk, scale, k.shape[2] if kv_len is None else kv_len, mask)[0]
+
+
+def row_logits(q, k, pq, pk, *, scale: float, kv_len: Optional[int], mask: Optional[str]) -> Tensor:
+    return _row_logits_op(q, k, pq, pk, scale, k.shape[2] if kv_len is None else kv_len, mask)
+
+
+def unsupported(q, *tensors, scale, kv_len, mask) -> Optional[str]:
+    """Why this backend cannot serve the call, or None."""
+    if q.device.type != "cuda" and not _interpreting():
+        return f"tensors on {q.device.type}; it needs CUDA (or TRITON_INTERPRET=1)"
+    if q.dtype not in DTYPES:
+        return f"dtype {q.dtype} (supported: float16, bfloat16, float32)"
+    if q.shape[-1] not in HEAD_DIMS:
+        return f"head dim {q.shape[-1]} (supported: {HEAD_DIMS})"
+    return None
+
+
+dispatch.register("row_attention", "triton", row_attention, unsupported)
+dispatch.register("row_logits", "triton", row_logits, unsupported)
