@@ -195,11 +195,12 @@ def _attention_fwd_kernel(
     # A query with no key at all (mask "upper", i >= kv_len) outputs 0; its lse is +inf so
     # that the backward's P = exp2(s − lse) is 0 for it.
     has_key = l_i > 0.0
-    out = acc / tl.where(has_key, l_i, 1.0)[:, None]
+    l_safe = tl.where(has_key, l_i, 1.0)
+    out = acc / l_safe[:, None]
     d = tl.arange(0, D)
     o_ptrs = o_ptr + r * so_r + h * so_h + i[:, None] * so_w + d[None, :] * so_d
     tl.store(o_ptrs, out.to(o_ptr.dtype.element_ty), mask=(i < wq)[:, None])
-    lse = tl.where(has_key, m_i + tl.math.log2(l_i), float("inf"))
+    lse = tl.where(has_key, m_i + tl.math.log2(l_safe), float("inf"))
     tl.store(lse_ptr + (r * heads + h) * wq + i, lse, mask=i < wq)
 
 

@@ -1,0 +1,250 @@
+"""Triton row_attention / row_logits against the float64 reference (forward and every gradient).
+
+On CPU the kernels run in the Triton interpreter with 16-wide tiles, so W = 37 spans three
+tiles with a ragged edge; the GPU suite (marked ``gpu``) runs the 64-wide tiles in half
+precision at the model's sizes. Every buffer the backend allocates is filled with NaN first,
+so an element a kernel forgets to write fails the comparison.
+"""
+import warnings
+
+import pytest
+import torch
+
+triton = pytest.importorskip("triton")
+
+import aau_kernels as ak  # noqa: E402
+from aau_kernels import dispatch  # noqa: E402
+from aau_kernels.row_attention import triton as row_triton  # noqa: E402
+
+from .naive import naive_logits, naive_row_attention  # noqa: E402
+
+GPU = torch.cuda.is_available()
+
+
+@pytest.fixture(autouse=True, scope="module")
+def interpreter_loop_bounds():
+    """Triton 3.6's interpreter converts a loop bound computed in the kernel with int() of a
+    one-element array, which numpy 2.4 rejects (3.9 keeps scalars 0-d). Convert through a 0-d
+    view instead, for this module only; compiled kernels are not affected."""
+    from triton.runtime import interpreter
+
+    if GPU or not hasattr(interpreter, "_patch_lang_tensor"):
+        yield
+        return
+    original = interpreter._patch_lang_tensor
+
+    def patched(tensor, scope):
+        original(tensor, scope)
+        scope.set_attr(tensor, "__index__", lambda self: int(self.handle.data.reshape(-1)[0]))
+
+    with pytest.MonkeyPatch.context() as mp:
+        mp.setattr(interpreter, "_patch_lang_tensor", patched)
+        yield
+
+
+@pytest.fixture(autouse=True)
+def nan_buffers(monkeypatch):
+    """Poison every output and scratch buffer of the backend."""
+    monkeypatch.setattr(row_triton, "_alloc",
+                        lambda shape, dtype, device: torch.full(shape, float("nan"), dtype=dtype, device=device))
+
+
+def inputs(rng, r, heads, wq, wk, d, p, dtype, device, table_dtype=None):
+    """q, k, v as the model makes them: strided views of packed [R, W, 3, heads, d] projections."""
+    packed_q = torch.randn(r, wq, 3, heads, d, generator=rng)
+    packed_kv = torch.randn(r, wk, 3, heads, d, generator=rng)
+    tables = 0.5 * torch.randn(2, heads, 2 * p - 1, d, generator=rng)
+    packed_q, packed_kv = (t.to(device, dtype) for t in (packed_q, packed_kv))
+    q = packed_q[:, :, 0].transpose(1, 2)
+    k, v = (packed_kv[:, :, n].transpose(1, 2) for n in (1, 2))
+    pq, pk = tables.to(device, table_dtype or dtype).unbind(0)
+    assert not (q.is_contiguous() or k.is_contiguous() or v.is_contiguous())
+    return q, k, v, pq, pk
+
+
+def grads_of(fn, tensors, grad_out):
+    leaves = [t.detach().requires_grad_(True) for t in tensors]
+    out = fn(*leaves)
+    return out, torch.autograd.grad(out, leaves, grad_out)
+
+
+def assert_close(actual, expected, tol, name):
+    """max |actual − expected| ≤ tol · max |expected| (NaN fails)."""
+    err = (actual.double() - expected.double()).abs().max().item()
+    bound = tol * max(expected.abs().max().item(), 1e-6)
+    assert err <= bound, f"{name}: max error {err:.3g} > {bound:.3g}"
+
+
+def check_attention(rng, case, dtype, device, tol, table_dtype=None):
+    r, heads, wq, wk, d, p, kv_len, mask = case
+    tensors = inputs(rng, r, heads, wq, wk, d, p, dtype, device, table_dtype)
+    grad_out = torch.randn(r, heads, wq, d, generator=rng).to(device, dtype)
+    out, grads = grads_of(lambda *a: ak.row_attention(*a, kv_len=kv_len, mask=mask, backend="triton"),
+                          tensors, grad_out)
+    ref, ref_grads = grads_of(lambda *a: ak.row_attention(*a, kv_len=kv_len, mask=mask, backend="torch"),
+                              [t.double() for t in tensors], grad_out.double())
+    assert out.dtype == dtype and all(g.dtype == t.dtype for g, t in zip(grads, tensors))
+    assert_close(out, ref, tol, "out")
+    for name, g, rg in zip(("dq", "dk", "dv", "dpq", "dpk"), grads, ref_grads):
+        assert_close(g, rg, tol, name)
+
+
+def check_logits(rng, case, dtype, device, tol, table_dtype=None):
+    r, heads, wq, wk, d, p, kv_len, mask = case
+    q, k, _, pq, pk = inputs(rng, r, heads, wq, wk, d, p, dtype, device, table_dtype)
+    grad_out = torch.randn(r, wq, wk, generator=rng, dtype=torch.float32).to(device)  # also at excluded pairs
+    out, grads = grads_of(lambda *a: ak.row_logits(*a, kv_len=kv_len, mask=mask, backend="triton"),
+                          (q, k, pq, pk), grad_out)
+    ref, ref_grads = grads_of(lambda *a: ak.row_logits(*a, kv_len=kv_len, mask=mask, backend="torch"),
+                              [t.double() for t in (q, k, pq, pk)], grad_out.double())
+    assert out.dtype == torch.float32
+    excluded = torch.isinf(ref)
+    assert torch.equal(torch.isneginf(out), excluded)
+    assert_close(out.masked_fill(excluded, 0), ref.masked_fill(excluded, 0), tol, "logits")
+    for name, g, rg in zip(("dq", "dk", "dpq", "dpk"), grads, ref_grads):
+        assert_close(g, rg, tol, name)
+
+
+# --------------------------------------------------------------------------------------------
+# CPU (interpreter) suite: 16-wide tiles
+# --------------------------------------------------------------------------------------------
+
+CASES = [  # r, heads, wq, wk, d, P, kv_len, mask
+    (2, 2, 37, 37, 16, 37, None, None),  # three tiles, ragged edge
+    (3, 1, 20, 29, 16, 33, 23, "lower"),  # Wq != Wk, kv_len < W, P > W
+    (2, 2, 37, 30, 32, 40, 21, "upper"),  # queries i >= kv_len have no key
+    (1, 3, 16, 16, 64, 16, None, "lower"),  # exactly one tile
+    (3, 2, 9, 35, 16, 35, 35, None),  # one query tile, three key tiles
+]
+
+
+@pytest.mark.parametrize("case", CASES)
+def test_row_attention(rng, case):
+    check_attention(rng, case, torch.float32, "cpu", 1e-4)
+
+
+@pytest.mark.parametrize("case", CASES)
+def test_row_logits(rng, case):
+    check_logits(rng, case, torch.float32, "cpu", 1e-4)
+
+
+@pytest.mark.parametrize("dtype", [torch.float16, torch.bfloat16])
+def test_half_inputs_float32_tables(rng, dtype):
+    """Half activations with float32 tables (the model under autocast): the gradients keep
+    each input's dtype."""
+    tol = 2e-2 if dtype == torch.bfloat16 else 3e-3
+    case = (2, 2, 21, 21, 16, 24, 19, "lower")
+    check_attention(rng, case, dtype, "cpu", tol, table_dtype=torch.float32)
+    check_logits(rng, case, dtype, "cpu", tol, table_dtype=torch.float32)
+
+
+def test_forward_matches_naive_loop(rng):
+    q, k, v, pq, pk = inputs(rng, 2, 2, 19, 19, 16, 21, torch.float32, "cpu")
+    out = ak.row_attention(q, k, v, pq, pk, kv_len=17, mask="upper", backend="triton")
+    args = [t.double().contiguous() for t in (q, k, v, pq, pk)]
+    torch.testing.assert_close(out.double(), naive_row_attention(*args, 0.25, 17, "upper"), rtol=1e-5, atol=1e-5)
+    scores = ak.row_logits(q, k, pq, pk, kv_len=17, mask="lower", backend="triton")
+    logits, keep = naive_logits(args[0], args[1], args[3], args[4], 0.25, 17, "lower")
+    torch.testing.assert_close(scores.double(), logits.sum(1).masked_fill(~keep, float("-inf")), rtol=1e-5, atol=1e-5)
+
+
+def test_empty_queries_output_zero_with_zero_gradient(rng):
+    q, k, v, pq, pk = (t.requires_grad_(True) for t in inputs(rng, 1, 2, 20, 20, 16, 20, torch.float32, "cpu"))
+    out = ak.row_attention(q, k, v, pq, pk, kv_len=12, mask="upper", backend="triton")
+    assert torch.all(out[:, :, 12:] == 0)
+    out.sum().backward()
+    assert torch.all(q.grad[:, :, 12:] == 0)
+    assert all(torch.isfinite(t.grad).all() for t in (q, k, v, pq, pk))
+
+
+def test_table_gradients_are_deterministic(rng):
+    tensors = inputs(rng, 3, 1, 37, 37, 16, 37, torch.float32, "cpu")  # two row chunks
+    grad_out = torch.randn(3, 1, 37, 16, generator=rng)
+    runs = [grads_of(lambda *a: ak.row_attention(*a, mask="lower", backend="triton"), tensors, grad_out)[1]
+            for _ in range(2)]
+    for a, b in zip(*runs):
+        assert torch.equal(a, b)
+
+
+def test_custom_ops_pass_opcheck(rng):
+    q, k, v, pq, pk = (t.requires_grad_(True) for t in inputs(rng, 1, 1, 5, 5, 16, 5, torch.float32, "cpu"))
+    torch.library.opcheck(row_triton._row_attention_op, (q, k, v, pq, pk, 0.25, 4, "lower"))
+    torch.library.opcheck(row_triton._row_logits_op, (q, k, pq, pk, 0.25, 5, None))
+
+
+def test_unsupported_calls_fall_back_with_one_warning(rng, monkeypatch):
+    monkeypatch.setattr(dispatch, "_warned", set())
+    q, k, v, pq, pk = inputs(rng, 1, 2, 6, 6, 8, 6, torch.float32, "cpu")  # head dim 8
+    with warnings.catch_warnings(record=True) as caught:
+        warnings.simplefilter("always")
+        out = ak.row_attention(q, k, v, pq, pk, backend="triton")
+        ak.row_attention(q, k, v, pq, pk, backend="triton")
+    assert [str(w.message) for w in caught if "head dim 8" in str(w.message)] == [
+        "aau_kernels.row_attention: backend 'triton' cannot serve this call (head dim 8 (supported: (16, 32, 64))); "
+        "using 'torch' instead"
+    ]
+    torch.testing.assert_close(out, ak.row_attention(q, k, v, pq, pk, backend="torch"))
+
+
+def test_unsupported_reasons(rng, monkeypatch):
+    q, k, v, pq, pk = inputs(rng, 1, 1, 4, 4, 16, 4, torch.float32, "cpu")
+    options = dict(scale=0.25, kv_len=None, mask=None)
+    assert row_triton.unsupported(q, k, v, pq, pk, **options) is None
+    assert "float64" in row_triton.unsupported(q.double(), k, pq, pk, **options)
+    monkeypatch.setenv("TRITON_INTERPRET", "0")
+    assert "CUDA" in row_triton.unsupported(q, k, v, pq, pk, **options)
+
+
+# --------------------------------------------------------------------------------------------
+# GPU suite: 64-wide tiles, half precision, the model's sizes
+# --------------------------------------------------------------------------------------------
+
+GPU_CASES = [  # r, heads, wq, wk, d, P, kv_len, mask
+    (4, 3, 480, 480, 16, 480, None, None),  # level 0 of 960×540 at stride 2
+    (3, 2, 333, 300, 32, 400, 250, "lower"),
+    (2, 2, 200, 200, 64, 256, 150, "upper"),
+    (2, 1, 1024, 1024, 16, 1024, None, "lower"),
+    (3, 24, 40, 40, 16, 40, 37, None),  # level 3 at stride 3
+    (2, 3, 1000, 1000, 16, 1001, 999, None),
+]
+GPU_TOL = {torch.float32: 1e-4, torch.float16: 5e-3, torch.bfloat16: 3e-2}
+
+
+@pytest.mark.gpu
+@pytest.mark.parametrize("dtype", [torch.bfloat16, torch.float16, torch.float32])
+@pytest.mark.parametrize("case", GPU_CASES)
+def test_gpu_row_attention(rng, case, dtype):
+    check_attention(rng, case, dtype, "cuda", GPU_TOL[dtype], table_dtype=torch.float32)
+
+
+@pytest.mark.gpu
+@pytest.mark.parametrize("dtype", [torch.bfloat16, torch.float32])
+@pytest.mark.parametrize("case", GPU_CASES)
+def test_gpu_row_logits(rng, case, dtype):
+    check_logits(rng, case, dtype, "cuda", GPU_TOL[dtype])
+
+
+@pytest.mark.gpu
+def test_gpu_table_gradients_are_deterministic(rng):
+    tensors = inputs(rng, 64, 3, 480, 480, 16, 480, torch.bfloat16, "cuda")
+    grad_out = torch.randn(64, 3, 480, 16, generator=rng).to("cuda", torch.bfloat16)
+    runs = [grads_of(lambda *a: ak.row_attention(*a, backend="triton"), tensors, grad_out)[1] for _ in range(2)]
+    for a, b in zip(*runs):
+        assert torch.equal(a, b)
+
+
+@pytest.mark.gpu
+def test_gpu_compiles_without_graph_breaks(rng):
+    q, k, v, pq, pk = inputs(rng, 4, 3, 96, 96, 16, 96, torch.bfloat16, "cuda")
+
+    def step(q, k, v, pq, pk):
+        return ak.row_attention(q, k, v, pq, pk, backend="triton").sum() + ak.row_logits(
+            q, k, pq, pk, mask="lower", backend="triton").clamp_min(-1e4).sum()
+
+    leaves = [t.detach().requires_grad_(True) for t in (q, k, v, pq, pk)]
+    compiled = torch.compile(step, fullgraph=True)(*leaves)
+    compiled_grads = torch.autograd.grad(compiled, leaves)
+    eager = step(*leaves)
+    torch.testing.assert_close(compiled, eager)
+    for a, b in zip(compiled_grads, torch.autograd.grad(eager, leaves)):
+        torch.testing.assert_close(a, b)
