@@ -85,6 +85,18 @@ def _keep(i, j, wq, kv_len, MASK: tl.constexpr):
 
 
 @triton.jit
+def _needs_mask(i0, j0, kv_len, MASK: tl.constexpr, BLOCK: tl.constexpr):
+    """Whether the tile pair at (i0, j0) holds an excluded key (else its mask is all true).
+    Padded queries (i >= wq) need none: they are never stored and have lse = +inf."""
+    partial = j0 + BLOCK > kv_len
+    if MASK == 1:
+        partial = partial | (j0 + BLOCK - 1 > i0)
+    if MASK == 2:
+        partial = partial | (j0 < i0 + BLOCK - 1)
+    return partial
+
+
+@triton.jit
 def _load_rows(ptr, rows, n_rows, stride_row, stride_d, D: tl.constexpr, DT: tl.constexpr):
     """[len(rows), D] tile of a [n_rows, D] strided matrix, zero outside."""
     d = tl.arange(0, D)
@@ -182,11 +194,13 @@ def _attention_fwd_kernel(
         v = _load_rows(v_row, j, wk, sv_w, sv_d, D, DT)
         pk_band = _band(pk_head, j0 - i0 - BLOCK + p, table_rows, spk_t, spk_d, BLOCK, D, DT)
         pq_band = _band(pq_head, i0 - j0 - BLOCK + p, table_rows, spq_t, spq_d, BLOCK, D, DT)
-        s = _scores(q, k, pk_band, pq_band, BLOCK, PREC) * qk_scale  # log2 units
-        s = tl.where(_keep(i[:, None], j[None, :], wq, kv_len, MASK), s, float("-inf"))
-        m_new = tl.maximum(m_i, tl.max(s, 1))
+        s = _scores(q, k, pk_band, pq_band, BLOCK, PREC)
+        if _needs_mask(i0, j0, kv_len, MASK, BLOCK):
+            s = tl.where(_keep(i[:, None], j[None, :], wq, kv_len, MASK), s, float("-inf"))
+        # Statistics in log2 units of the scaled logits; scale·log2(e) applied in one FMA.
+        m_new = tl.maximum(m_i, tl.max(s, 1) * qk_scale)
         m_ref = tl.where(m_new == float("-inf"), 0.0, m_new)  # rows with no key yet: avoid inf − inf
-        probs = tl.math.exp2(s - m_ref[:, None])
+        probs = tl.math.exp2(s * qk_scale - m_ref[:, None])
         alpha = tl.math.exp2(m_i - m_ref)
         l_i = l_i * alpha + tl.sum(probs, 1)
         acc = tl.dot(probs.to(DT), v, acc * alpha[:, None], input_precision=PREC)
@@ -229,7 +243,7 @@ def _bwd_delta_kernel(
 
 @triton.jit
 def _tile_ds(
-    q, k, v_row, do_row, lse_row, delta_row, dl_row, pk_band, pq_band, i, j,
+    q, k, v_row, do_row, lse_row, delta_row, dl_row, pk_band, pq_band, i0, j0,
     sv_w, sv_d, sdo_w, sdo_d, sdl_i, sdl_j, wq, wk, kv_len, qk_scale,
     LOGITS: tl.constexpr, MASK: tl.constexpr, BLOCK: tl.constexpr, D: tl.constexpr, DT: tl.constexpr,
     PREC: tl.constexpr,
@@ -239,8 +253,10 @@ def _tile_ds(
     Attention: recompute P = exp2(s·scale·log2e − lse), dS = P ∘ (dO·Vᵀ − delta).
     Logits: dS is the incoming gradient itself (excluded pairs read as 0); P, dO are unused.
     """
-    keep = _keep(i[:, None], j[None, :], wq, kv_len, MASK)
+    i = i0 + tl.arange(0, BLOCK)
+    j = j0 + tl.arange(0, BLOCK)
     if LOGITS:
+        keep = _keep(i[:, None], j[None, :], wq, kv_len, MASK)
         ds = tl.load(dl_row + i[:, None] * sdl_i + j[None, :] * sdl_j, mask=keep, other=0.0)
         probs = ds
         do = q
@@ -249,8 +265,10 @@ def _tile_ds(
         v = _load_rows(v_row, j, wk, sv_w, sv_d, D, DT)
         lse = tl.load(lse_row + i, mask=i < wq, other=float("inf"))
         delta = tl.load(delta_row + i, mask=i < wq, other=0.0)
-        s = _scores(q, k, pk_band, pq_band, BLOCK, PREC) * qk_scale
-        probs = tl.where(keep, tl.math.exp2(s - lse[:, None]), 0.0)
+        s = _scores(q, k, pk_band, pq_band, BLOCK, PREC)
+        probs = tl.math.exp2(s * qk_scale - lse[:, None])
+        if _needs_mask(i0, j0, kv_len, MASK, BLOCK):
+            probs = tl.where(_keep(i[:, None], j[None, :], wq, kv_len, MASK), probs, 0.0)
         dp = tl.dot(do, tl.trans(v), input_precision=PREC)
         ds = probs * (dp - delta[:, None])
     return ds, probs, do
@@ -296,7 +314,7 @@ def _bwd_key_kernel(
         q = _load_rows(q_row, i, wq, sq_w, sq_d, D, DT)
         pk_band = _band(pk_head, j0 - i0 - BLOCK + p, table_rows, spk_t, spk_d, BLOCK, D, DT)
         pq_band = _band(pq_head, i0 - j0 - BLOCK + p, table_rows, spq_t, spq_d, BLOCK, D, DT)
-        ds, probs, do = _tile_ds(q, k, v_row, do_row, lse_row, delta_row, dl_row, pk_band, pq_band, i, j,
+        ds, probs, do = _tile_ds(q, k, v_row, do_row, lse_row, delta_row, dl_row, pk_band, pq_band, i0, j0,
                                  sv_w, sv_d, sdo_w, sdo_d, sdl_i, sdl_j, wq, wk, kv_len, qk_scale,
                                  LOGITS, MASK, BLOCK, D, DT, PREC)
         if not LOGITS:
@@ -362,7 +380,7 @@ def _bwd_query_kernel(
             ds, _, _ = _tile_ds(
                 q, k, v_ptr + r64 * sv_r + h * sv_h, do_ptr + r64 * sdo_r + h * sdo_h,
                 lse_ptr + (r64 * heads + h) * wq, delta_ptr + (r64 * heads + h) * wq, dl_ptr + r64 * sdl_r,
-                pk_band, pq_band, i, j, sv_w, sv_d, sdo_w, sdo_d, sdl_i, sdl_j, wq, wk, kv_len, qk_scale,
+                pk_band, pq_band, i0, j0, sv_w, sv_d, sdo_w, sdo_d, sdl_i, sdl_j, wq, wk, kv_len, qk_scale,
                 LOGITS, MASK, BLOCK, D, DT, PREC)
             ds_k = _by_key_offset(ds, BLOCK).to(DT)  # [B, 2B], band of pk rows
             ds_q = _by_query_offset(ds, BLOCK).to(DT)  # [2B, B], band of pq rows
@@ -462,6 +480,7 @@ class _Config:
         interpret = _interpreting()
         self.block = 16 if interpret else 64
         self.num_warps = 4 if q.shape[-1] <= 32 else 8
+        self.num_stages = 2
         # The interpreter's bf16 tl.dot is broken: it gets float32 tiles. float32 inputs use
         # 3×TF32 on tensor cores (about float32 accuracy).
         self.dot_dtype = tl.float32 if interpret or q.dtype == torch.float32 else _TL_DTYPES[q.dtype]
@@ -469,7 +488,7 @@ class _Config:
 
     def constexprs(self, d: int, mask: Optional[str]) -> dict:
         return dict(MASK=MASK_CODES[mask], BLOCK=self.block, D=d, DT=self.dot_dtype, PREC=self.precision,
-                    num_warps=self.num_warps)
+                    num_warps=self.num_warps, num_stages=self.num_stages)
 
 
 _TL_DTYPES = {torch.float16: tl.float16, torch.bfloat16: tl.bfloat16, torch.float32: tl.float32}
@@ -529,6 +548,12 @@ def _table_grad(parts: torch.Tensor, visited: torch.Tensor, table: torch.Tensor,
     return (grad * scale).to(table.dtype)
 
 
+def _tables_like(q, pq, pk):
+    """The tables in q's dtype (a small copy only when they differ): the kernels read each
+    band row once per tile, in the dtype fed to tl.dot."""
+    return pq.to(q.dtype), pk.to(q.dtype)
+
+
 def _strides(*tensors):
     return [s for t in tensors for s in t.stride()]
 
@@ -559,8 +584,9 @@ def _backward(q, k, v, pq, pk, do, out, lse, dl, scale: float, kv_len: int, mask
         dv = _like_rows(v)
         dl = q
         sdl = (0, 0, 0)
-    common = (q, k, v, pq, pk, do, lse, delta, dl)
-    common_strides = (*_strides(q, k, v, pq, pk, do), *sdl)
+    pq_c, pk_c = _tables_like(q, pq, pk)
+    common = (q, k, v, pq_c, pk_c, do, lse, delta, dl)
+    common_strides = (*_strides(q, k, v, pq_c, pk_c, do), *sdl)
 
     _bwd_key_kernel[(r * heads * n_kt,)](
         *common, dk, dk if dv is None else dv, *common_strides, *dk.stride(), *(dk if dv is None else dv).stride(),
@@ -598,6 +624,7 @@ def _attention_forward(q, k, v, pq, pk, scale: float, kv_len: int, mask: Optiona
     out = _like_rows(q)
     lse = _alloc((r, heads, wq), torch.float32, q.device)
     grid = (r * heads * triton.cdiv(wq, cfg.block),)
+    pq, pk = _tables_like(q, pq, pk)
     with _device_guard(q):
         _attention_fwd_kernel[grid](
             q, k, v, pq, pk, out, lse, *_strides(q, k, v, pq, pk, out),
@@ -611,6 +638,7 @@ def _logits_forward(q, k, pq, pk, scale: float, kv_len: int, mask: Optional[str]
     cfg = _Config(q)
     out = _alloc((r, wq, wk), torch.float32, q.device)
     grid = (r * triton.cdiv(wq, cfg.block) * triton.cdiv(wk, cfg.block),)
+    pq, pk = _tables_like(q, pq, pk)
     with _device_guard(q):
         _logits_fwd_kernel[grid](
             q, k, pq, pk, out, *_strides(q, k, pq, pk, out),

@@ -1,0 +1,253 @@
+"""Row cross-attention with position terms, and row_logits, at the model's shapes (GPU, bf16).
+
+    python -m bench.row_attention [--out DIR] [--strides 2] [--levels 0] [--impls ours,sdpa]
+                                  [--passes fwdbwd] [--ops attention] [--competitor-shapes 2:0]
+
+Shapes: a 960×540 pair, batch 1, at attention stride s and level ℓ: R = ⌈540/s⌉₈ / 2^ℓ rows,
+heads = 3·2^ℓ, W = ⌈960/s⌉₈ / 2^ℓ, d = 16, tables P = W (q, k, v strided views of one packed
+projection, as the model passes them).
+
+row_attention implementations:
+- ``ours``: the Triton backend;
+- ``eager``: the reference (STTR-style: tables gathered to [heads, W, W, d], three einsums);
+- ``compile``: the reference under ``torch.compile`` (only at --competitor-shapes);
+- ``flex``: FlexAttention with c2p = Q·pkᵀ, p2c = K·pqᵀ precomputed ([R, heads, W, 2W−1]
+  each) and gathered in ``score_mod`` (only at --competitor-shapes; stride 1 runs in a child
+  process because a failure there can be an illegal memory access that kills the context);
+- ``sdpa``: ``F.scaled_dot_product_attention`` without position terms: a lower bound, NOT
+  the same function.
+row_logits (mask "lower", level 0 only, as the model calls it): ``ours`` and ``eager``.
+
+"fwd" is the forward with inputs that require grad (what training runs); "fwdbwd" adds the
+gradients of every input. Times are medians of ``do_bench``; peak extra memory is over the
+inputs. TFLOP/s counts useful multiply-adds ×2 over the N = R·heads·Wq·Wk query–key pairs
+that are kept: with the position terms the forward has four length-d dot products per pair
+(q·k, q·pk, pq·k, p·v: 8d·N) and the backward eight (dP, dV, dQ ×2, dK ×2, dpk, dpq: 16d·N);
+plain attention (sdpa) 4d·N and 8d·N; row_logits three (6d·N) and six (12d·N) with N the
+pairs j ≤ i. Recomputation in the backward is not counted.
+"""
+from __future__ import annotations
+
+import argparse
+import json
+import subprocess
+import sys
+import time
+
+import torch
+import torch.nn.functional as F
+
+import aau_kernels as ak
+from aau_kernels.row_attention import reference
+from bench.common import try_measure, write_results
+
+D = 16
+HEIGHT, WIDTH = 540, 960
+IMPLS = ("ours", "eager", "compile", "flex", "sdpa")
+COLUMNS = ["op", "shape", "impl", "pass", "ms", "peak_mb", "tflops", "x_ours", "error"]
+
+
+def shape(stride: int, level: int) -> tuple[int, int, int]:
+    """(R, heads, W) of the cross-attention at this stride and level."""
+    def padded(n):
+        return -(-(-(-n // stride)) // 8) * 8
+
+    return padded(HEIGHT) >> level, 3 << level, padded(WIDTH) >> level
+
+
+def make_inputs(r: int, heads: int, w: int, seed: int = 0):
+    """q, k, v: views of a packed [R, W, 3, heads, d] projection; tables [heads, 2W−1, d]."""
+    gen = torch.Generator(device="cuda").manual_seed(seed)
+    packed = torch.randn(r, w, 3, heads, D, device="cuda", dtype=torch.bfloat16, generator=gen)
+    q, k, v = (t.transpose(1, 2) for t in packed.unbind(2))
+    pq, pk = (0.5 * torch.randn(heads, 2 * w - 1, D, device="cuda", dtype=torch.bfloat16, generator=gen)
+              for _ in range(2))
+    return [t.requires_grad_(True) for t in (q, k, v, pq, pk)]
+
+
+def flex_row_attention(q, k, v, pq, pk):
+    """Equivalent row attention through FlexAttention: c2p/p2c precomputed, gathered per score."""
+    from torch.nn.attention.flex_attention import flex_attention
+
+    scale = q.shape[-1] ** -0.5
+    p = (pq.shape[1] + 1) // 2
+    c2p = torch.einsum("rhid,hod->rhio", q, pk)  # q_i · pk[o]
+    p2c = torch.einsum("rhjd,hod->rhjo", k, pq)  # pq[o] · k_j
+
+    def score_mod(score, b, h, qi, kj):
+        return score + scale * (c2p[b, h, qi, kj - qi + p - 1] + p2c[b, h, kj, qi - kj + p - 1])
+
+    return flex_attention(q, k, v, score_mod=score_mod, scale=scale)
+
+
+def attention_fns(impl: str):
+    """(callable on (q, k, v, pq, pk), the subset of inputs it uses)."""
+    if impl == "ours":
+        return lambda *t: ak.row_attention(*t, backend="triton"), slice(0, 5)
+    if impl == "eager":
+        return lambda q, k, v, pq, pk: reference.row_attention(
+            q, k, v, pq, pk, scale=D**-0.5, kv_len=None, mask=None), slice(0, 5)
+    if impl == "compile":
+        compiled = torch.compile(reference.row_attention, dynamic=False)
+        return lambda q, k, v, pq, pk: compiled(q, k, v, pq, pk, scale=D**-0.5, kv_len=None, mask=None), slice(0, 5)
+    if impl == "flex":
+        return torch.compile(flex_row_attention, dynamic=False), slice(0, 5)
+    if impl == "sdpa":
+        return lambda q, k, v, pq, pk: F.scaled_dot_product_attention(q, k, v), slice(0, 3)
+    raise ValueError(impl)
+
+
+def logits_fns(impl: str):
+    if impl == "ours":
+        return lambda q, k, pq, pk: ak.row_logits(q, k, pq, pk, mask="lower", backend="triton")
+    return lambda q, k, pq, pk: reference.row_logits(q, k, pq, pk, scale=D**-0.5, kv_len=None, mask="lower")
+
+
+def measure(fn, inputs, passes: str) -> dict:
+    """fwd: the forward on grad-requiring inputs; fwdbwd: forward + gradients of all inputs."""
+    if passes == "fwd":
+        return try_measure(lambda: fn(*inputs))
+    grad = torch.randn_like(fn(*inputs).detach())
+    return try_measure(lambda: torch.autograd.grad(fn(*inputs), inputs, grad))
+
+
+def flops(op: str, impl: str, passes: str, r: int, heads: int, w: int) -> float:
+    if op == "row_logits":
+        per_pair, pairs = (6 if passes == "fwd" else 18), r * heads * w * (w + 1) / 2
+    else:
+        per_pair, pairs = ((4 if passes == "fwd" else 12) if impl == "sdpa" else (8 if passes == "fwd" else 24)), r * heads * w * w
+    return per_pair * D * pairs
+
+
+def run_one(spec: dict) -> dict:
+    """Measure one (op, stride, level, impl, pass) in this process."""
+    r, heads, w = shape(spec["stride"], spec["level"])
+    tensors = make_inputs(r, heads, w)
+    if spec["op"] == "row_attention":
+        fn, used = attention_fns(spec["impl"])
+        inputs = tensors[used]
+    else:
+        fn = logits_fns(spec["impl"])
+        inputs = [tensors[i] for i in (0, 1, 3, 4)]
+    started = time.perf_counter()
+    result = measure(fn, inputs, spec["pass"])
+    result["wall_s"] = time.perf_counter() - started
+    return result
+
+
+def run_isolated(spec: dict, timeout: float = 240.0) -> dict:
+    """run_one in a child process: a sticky CUDA error there cannot end this benchmark."""
+    try:
+        done = subprocess.run([sys.executable, "-m", "bench.row_attention", "--child", json.dumps(spec)],
+                              capture_output=True, text=True, timeout=timeout)
+    except subprocess.TimeoutExpired:
+        return {"error": f"timed out after {timeout:.0f} s"}
+    lines = [line for line in done.stdout.splitlines() if line.startswith("{")]
+    if lines:
+        return json.loads(lines[-1])
+    tail = (done.stderr.strip().splitlines() or ["no output"])[-1]
+    return {"error": f"child exited {done.returncode}: {tail[:200]}"}
+
+
+def main(argv=None) -> None:
+    parser = argparse.ArgumentParser(description=__doc__.split("\n")[0])
+    parser.add_argument("--out", default=None, help="result directory (default bench/results)")
+    parser.add_argument("--strides", default="2,3,1")
+    parser.add_argument("--levels", default="0,1,2,3")
+    parser.add_argument("--impls", default=",".join(IMPLS))
+    parser.add_argument("--passes", default="fwd,fwdbwd")
+    parser.add_argument("--ops", default="attention,logits")
+    parser.add_argument("--competitor-shapes", default="2:0,3:0,1:0",
+                        help="stride:level pairs where compile and flex run (compile skips stride 1)")
+    parser.add_argument("--child", default=None, help=argparse.SUPPRESS)
+    args = parser.parse_args(argv)
+    if args.child:
+        print(json.dumps(run_one(json.loads(args.child))))
+        return
+
+    started = time.perf_counter()
+    strides = [int(s) for s in args.strides.split(",")]
+    levels = [int(s) for s in args.levels.split(",")]
+    impls = args.impls.split(",")
+    passes = args.passes.split(",")
+    competitors = {tuple(int(x) for x in s.split(":")) for s in args.competitor_shapes.split(",") if s}
+    specs = []
+    for stride in strides:
+        for level in levels:
+            for impl in impls:
+                if impl in ("compile", "flex") and (stride, level) not in competitors:
+                    continue
+                if impl == "compile" and stride == 1:
+                    continue  # the reference's [R, heads, W, W] intermediates, compiled: minutes, no insight
+                for p in passes:
+                    specs.append(dict(op="row_attention", stride=stride, level=level, impl=impl, **{"pass": p}))
+            if "logits" in args.ops.split(",") and level == 0:
+                for impl in ("ours", "eager"):
+                    if impl in impls:
+                        specs += [dict(op="row_logits", stride=stride, level=0, impl=impl, **{"pass": p}) for p in passes]
+    if "attention" not in args.ops.split(","):
+        specs = [s for s in specs if s["op"] != "row_attention"]
+
+    rows = []
+    for spec in specs:
+        isolate = spec["impl"] == "flex" and spec["stride"] == 1
+        result = run_isolated(spec) if isolate else run_one(spec)
+        r, heads, w = shape(spec["stride"], spec["level"])
+        row = dict(spec, shape=f"s{spec['stride']} L{spec['level']} {r}×{heads}×{w}", R=r, heads=heads, W=w, **result)
+        if "ms" in result:
+            row["tflops"] = flops(spec["op"], spec["impl"], spec["pass"], r, heads, w) / (result["ms"] * 1e9)
+        rows.append(row)
+        print(f"{row['op']:13s} {row['shape']:22s} {row['impl']:8s} {row['pass']:7s} "
+              f"{row.get('ms', float('nan')):9.3f} ms {row.get('peak_mb', float('nan')):9.1f} MB "
+              f"{row.get('error', '')}", flush=True)
+
+    ours = {(r["op"], r["shape"], r["pass"]): r["ms"] for r in rows if r["impl"] == "ours" and "ms" in r}
+    for row in rows:
+        key = (row["op"], row["shape"], row["pass"])
+        if "ms" in row and key in ours:
+            row["x_ours"] = row["ms"] / ours[key]  # > 1: ours is faster
+    summary = targets(rows)
+    notes = ("x_ours = time / time of ours at the same shape and pass (> 1: ours is faster). "
+             "sdpa has no position terms: a lower bound, not the same function. TFLOP/s: see the "
+             "docstring of bench/row_attention.py for what is counted.\n\n" + "\n".join(summary))
+    path = write_results("row_attention", rows, COLUMNS, args.out, notes)
+    print(f"\nwrote {path} in {time.perf_counter() - started:.0f} s\n")
+    short = [r for r in rows if r["level"] == 0]
+    print("| op | shape | impl | pass | ms | peak MB | x_ours | error |\n|---|---|---|---|---|---|---|---|")
+    for r in short:
+        print(f"| {r['op']} | {r['shape']} | {r['impl']} | {r['pass']} | {r.get('ms', float('nan')):.3f} | "
+              f"{r.get('peak_mb', float('nan')):.0f} | {r.get('x_ours', float('nan')):.2f} | {r.get('error', '')[:60]} |")
+    print("\n" + "\n".join(summary))
+
+
+def targets(rows: list[dict]) -> list[str]:
+    """The issue's targets, checked on this run's rows."""
+    def find(stride, impl, p, op="row_attention"):
+        for r in rows:
+            if (r["op"], r["stride"], r["level"], r["impl"], r["pass"]) == (op, stride, 0, impl, p) and "ms" in r:
+                return r
+        return None
+
+    lines = []
+    ours = find(2, "ours", "fwdbwd")
+    if ours:
+        equivalent = [r for r in (find(2, i, "fwdbwd") for i in ("eager", "compile", "flex")) if r]
+        if equivalent:
+            best = min(equivalent, key=lambda r: r["ms"])
+            ratio = best["ms"] / ours["ms"]
+            lines.append(f"target s2 L0 fwd+bwd >= 3x the fastest equivalent ({best['impl']} {best['ms']:.3f} ms): "
+                         f"ours {ours['ms']:.3f} ms, {ratio:.2f}x -> {'met' if ratio >= 3 else 'NOT met'}")
+        sdpa = find(2, "sdpa", "fwdbwd")
+        if sdpa:
+            ratio = ours["ms"] / sdpa["ms"]
+            lines.append(f"target s2 L0 fwd+bwd within 2x of plain SDPA ({sdpa['ms']:.3f} ms): ours/sdpa = "
+                         f"{ratio:.2f} -> {'met' if ratio <= 2 else 'NOT met'}")
+    s1 = find(1, "ours", "fwdbwd")
+    if s1:
+        lines.append(f"target s1 L0 fwd+bwd peak extra < 1 GB: {s1['peak_mb']:.0f} MB -> "
+                     f"{'met' if s1['peak_mb'] < 1024 else 'NOT met'}")
+    return lines
+
+
+if __name__ == "__main__":
+    main()
