@@ -1,12 +1,13 @@
 """Triton backend of ``row_attention`` and ``row_logits`` (SPEC §1.2).
 
-Notation: a program works on square tiles of BLOCK queries (i = i0 + ii) and BLOCK keys
-(j = j0 + jj). For one tile pair the data–position term q_i·pk[j−i] reads the 2·BLOCK − 1
-table rows of the offsets j − i ∈ (j0 − i0) + [−(BLOCK−1), BLOCK−1]: a *band*. We compute
-``G = Q · pk_bandᵀ`` ([BLOCK, 2·BLOCK], one tensor-core GEMM) and take
-``c2p[ii, jj] = G[ii, jj − ii + BLOCK − 1]`` with ``tl.gather`` along the band axis; the
-position–data term pq[i−j]·k_j likewise from ``Hᵀ = pq_band · Kᵀ`` ([2·BLOCK, BLOCK]) with
-``p2c[ii, jj] = Hᵀ[ii − jj + BLOCK − 1, jj]``. No [W, W, d] or [R, heads, W, W] tensor exists.
+Notation: a program works on square tiles of BLOCK = B queries (i = i0 + ii) and B keys
+(j = j0 + jj). For one tile pair the data–position term q_i·pk[j−i] reads the 2B − 1 table rows
+of the offsets j − i ∈ (j0 − i0) + [−(B−1), B−1]: a *band*, handled as two [B, d] halves. Two
+tensor-core GEMMs give ``G = Q · pk_bandᵀ`` as two [B, B] halves, and the per-row shift
+``c2p[ii, jj] = G[ii, jj − ii + B − 1]`` is one select (the halves contribute complementary
+columns modulo B) and one ``tl.gather`` of [B, B] (see ``_skew_rows``); the position–data term
+pq[i−j]·k_j likewise from ``Hᵀ = pq_band · Kᵀ`` with ``p2c[ii, jj] = Hᵀ[ii − jj + B − 1, jj]``.
+No [W, W, d] or [R, heads, W, W] tensor exists.
 
 Forward: flash attention (online softmax, float32 statistics, exp2 with scale·log2(e) folded
 into one multiply) over the key tiles a query tile can see; tiles excluded by ``kv_len`` or
@@ -108,50 +109,70 @@ def _load_rows(ptr, rows, n_rows, stride_row, stride_d, D: tl.constexpr, DT: tl.
 @triton.jit
 def _band(table_ptr, first, table_rows, stride_t, stride_d, BLOCK: tl.constexpr, D: tl.constexpr,
           DT: tl.constexpr):
-    """Table rows first .. first + 2·BLOCK − 1 ([2·BLOCK, D], zero outside the table)."""
-    return _load_rows(table_ptr, first + tl.arange(0, 2 * BLOCK), table_rows, stride_t, stride_d, D, DT)
+    """The band of a tile pair as its two halves: table rows first + [0, B) and first + B + [0, B)
+    (zero outside the table)."""
+    rows = first + tl.arange(0, BLOCK)
+    lo = _load_rows(table_ptr, rows, table_rows, stride_t, stride_d, D, DT)
+    hi = _load_rows(table_ptr, rows + BLOCK, table_rows, stride_t, stride_d, D, DT)
+    return lo, hi
+
+
+# The skew of a [B, 2B] band into a [B, B] tile: out[ii, jj] = band[ii, jj − ii + B − 1]. Row ii
+# reads band columns B−1−ii .. 2B−2−ii, i.e. columns c >= B−1−ii of the low half and c < B−1−ii
+# of the high half: complementary modulo B. So one select merges the halves and one gather of
+# [B, B] with index (jj − ii + B − 1) mod B does the skew (B/32 shuffles per element, where a
+# gather from the [B, 2B] band would cost twice that plus duplicated lanes). The reverse (dS
+# re-indexed by offset) splits one gathered [B, B] tensor into the two halves the same way.
 
 
 @triton.jit
-def _position_terms(g, ht, BLOCK: tl.constexpr):
-    """c2p + p2c of a tile from G = Q·pk_bandᵀ [B, 2B] and Hᵀ = pq_band·Kᵀ [2B, B].
-
-    c2p[ii, jj] = G[ii, jj − ii + B − 1] (offset j − i), p2c[ii, jj] = Hᵀ[ii − jj + B − 1, jj]
-    (offset i − j); both indices lie in [0, 2B − 2].
-    """
+def _skew_rows(lo, hi, BLOCK: tl.constexpr):
+    """out[ii, jj] = [lo | hi][ii, jj − ii + B − 1] (a band along axis 1, e.g. G = Q·pk_bandᵀ)."""
     ii = tl.arange(0, BLOCK)[:, None]
+    c = tl.arange(0, BLOCK)[None, :]
+    merged = tl.where(c >= (BLOCK - 1) - ii, lo, hi)
+    return tl.gather(merged, (c - ii + (BLOCK - 1)) & (BLOCK - 1), axis=1)
+
+
+@triton.jit
+def _skew_cols(lo, hi, BLOCK: tl.constexpr):
+    """out[ii, jj] = [lo ; hi][ii − jj + B − 1, jj] (a band along axis 0, e.g. Hᵀ = pq_band·Kᵀ)."""
+    r = tl.arange(0, BLOCK)[:, None]
     jj = tl.arange(0, BLOCK)[None, :]
-    c2p = tl.gather(g, jj - ii + (BLOCK - 1), axis=1)
-    p2c = tl.gather(ht, ii - jj + (BLOCK - 1), axis=0)
-    return c2p + p2c
+    merged = tl.where(r >= (BLOCK - 1) - jj, lo, hi)
+    return tl.gather(merged, (r - jj + (BLOCK - 1)) & (BLOCK - 1), axis=0)
 
 
 @triton.jit
-def _scores(q, k, pk_band, pq_band, BLOCK: tl.constexpr, PREC: tl.constexpr):
-    """Unscaled logits q_i·k_j + q_i·pk[j−i] + pq[i−j]·k_j of one tile, float32 [B, B]."""
-    g = tl.dot(q, tl.trans(pk_band), input_precision=PREC)
-    ht = tl.dot(pq_band, tl.trans(k), input_precision=PREC)
-    return tl.dot(q, tl.trans(k), _position_terms(g, ht, BLOCK), input_precision=PREC)
-
-
-@triton.jit
-def _by_key_offset(ds, BLOCK: tl.constexpr):
-    """dS re-indexed by the offset j − i: out[ii, t] = dS[ii, t + ii − (B−1)] (0 outside), [B, 2B]."""
+def _unskew_rows(ds, BLOCK: tl.constexpr):
+    """dS by the offset j − i as band halves: band[ii, t] = dS[ii, t + ii − (B−1)] (0 outside)."""
     ii = tl.arange(0, BLOCK)[:, None]
-    jj = tl.arange(0, 2 * BLOCK)[None, :] + ii - (BLOCK - 1)
-    inside = (jj >= 0) & (jj < BLOCK)
-    picked = tl.gather(ds, tl.minimum(tl.maximum(jj, 0), BLOCK - 1), axis=1)
-    return tl.where(inside, picked, 0.0)
+    c = tl.arange(0, BLOCK)[None, :]
+    picked = tl.gather(ds, (c + ii + 1) & (BLOCK - 1), axis=1)
+    in_lo = c >= (BLOCK - 1) - ii
+    return tl.where(in_lo, picked, 0.0), tl.where(in_lo, 0.0, picked)
 
 
 @triton.jit
-def _by_query_offset(ds, BLOCK: tl.constexpr):
-    """dS re-indexed by the offset i − j: out[t, jj] = dS[t + jj − (B−1), jj] (0 outside), [2B, B]."""
+def _unskew_cols(ds, BLOCK: tl.constexpr):
+    """dS by the offset i − j as band halves: band[t, jj] = dS[t + jj − (B−1), jj] (0 outside)."""
+    c = tl.arange(0, BLOCK)[:, None]
     jj = tl.arange(0, BLOCK)[None, :]
-    ii = tl.arange(0, 2 * BLOCK)[:, None] + jj - (BLOCK - 1)
-    inside = (ii >= 0) & (ii < BLOCK)
-    picked = tl.gather(ds, tl.minimum(tl.maximum(ii, 0), BLOCK - 1), axis=0)
-    return tl.where(inside, picked, 0.0)
+    picked = tl.gather(ds, (c + jj + 1) & (BLOCK - 1), axis=0)
+    in_lo = c >= (BLOCK - 1) - jj
+    return tl.where(in_lo, picked, 0.0), tl.where(in_lo, 0.0, picked)
+
+
+@triton.jit
+def _scores(q, k, pk_lo, pk_hi, pq_lo, pq_hi, BLOCK: tl.constexpr, PREC: tl.constexpr):
+    """Unscaled logits q_i·k_j + q_i·pk[j−i] + pq[i−j]·k_j of one tile, float32 [B, B]: the
+    position terms from band GEMMs G = Q·pk_bandᵀ and Hᵀ = pq_band·Kᵀ, skewed, as the
+    accumulator of Q·Kᵀ."""
+    c2p = _skew_rows(tl.dot(q, tl.trans(pk_lo), input_precision=PREC),
+                     tl.dot(q, tl.trans(pk_hi), input_precision=PREC), BLOCK)
+    p2c = _skew_cols(tl.dot(pq_lo, tl.trans(k), input_precision=PREC),
+                     tl.dot(pq_hi, tl.trans(k), input_precision=PREC), BLOCK)
+    return tl.dot(q, tl.trans(k), c2p + p2c, input_precision=PREC)
 
 
 # ----------------------------------------------------------------------------------------------
@@ -192,9 +213,9 @@ def _attention_fwd_kernel(
         j = j0 + tl.arange(0, BLOCK)
         k = _load_rows(k_row, j, wk, sk_w, sk_d, D, DT)
         v = _load_rows(v_row, j, wk, sv_w, sv_d, D, DT)
-        pk_band = _band(pk_head, j0 - i0 - BLOCK + p, table_rows, spk_t, spk_d, BLOCK, D, DT)
-        pq_band = _band(pq_head, i0 - j0 - BLOCK + p, table_rows, spq_t, spq_d, BLOCK, D, DT)
-        s = _scores(q, k, pk_band, pq_band, BLOCK, PREC)
+        pk_lo, pk_hi = _band(pk_head, j0 - i0 - BLOCK + p, table_rows, spk_t, spk_d, BLOCK, D, DT)
+        pq_lo, pq_hi = _band(pq_head, i0 - j0 - BLOCK + p, table_rows, spq_t, spq_d, BLOCK, D, DT)
+        s = _scores(q, k, pk_lo, pk_hi, pq_lo, pq_hi, BLOCK, PREC)
         if _needs_mask(i0, j0, kv_len, MASK, BLOCK):
             s = tl.where(_keep(i[:, None], j[None, :], wq, kv_len, MASK), s, float("-inf"))
         # Statistics in log2 units of the scaled logits; scale·log2(e) applied in one FMA.
@@ -243,7 +264,7 @@ def _bwd_delta_kernel(
 
 @triton.jit
 def _tile_ds(
-    q, k, v_row, do_row, lse_row, delta_row, dl_row, pk_band, pq_band, i0, j0,
+    q, k, v_row, do_row, lse_row, delta_row, dl_row, pk_lo, pk_hi, pq_lo, pq_hi, i0, j0,
     sv_w, sv_d, sdo_w, sdo_d, sdl_i, sdl_j, wq, wk, kv_len, qk_scale,
     LOGITS: tl.constexpr, MASK: tl.constexpr, BLOCK: tl.constexpr, D: tl.constexpr, DT: tl.constexpr,
     PREC: tl.constexpr,
@@ -265,7 +286,7 @@ def _tile_ds(
         v = _load_rows(v_row, j, wk, sv_w, sv_d, D, DT)
         lse = tl.load(lse_row + i, mask=i < wq, other=float("inf"))
         delta = tl.load(delta_row + i, mask=i < wq, other=0.0)
-        s = _scores(q, k, pk_band, pq_band, BLOCK, PREC)
+        s = _scores(q, k, pk_lo, pk_hi, pq_lo, pq_hi, BLOCK, PREC)
         probs = tl.math.exp2(s * qk_scale - lse[:, None])
         if _needs_mask(i0, j0, kv_len, MASK, BLOCK):
             probs = tl.where(_keep(i[:, None], j[None, :], wq, kv_len, MASK), probs, 0.0)
@@ -312,16 +333,17 @@ def _bwd_key_kernel(
         i0 = m * BLOCK
         i = i0 + tl.arange(0, BLOCK)
         q = _load_rows(q_row, i, wq, sq_w, sq_d, D, DT)
-        pk_band = _band(pk_head, j0 - i0 - BLOCK + p, table_rows, spk_t, spk_d, BLOCK, D, DT)
-        pq_band = _band(pq_head, i0 - j0 - BLOCK + p, table_rows, spq_t, spq_d, BLOCK, D, DT)
-        ds, probs, do = _tile_ds(q, k, v_row, do_row, lse_row, delta_row, dl_row, pk_band, pq_band, i0, j0,
+        pk_lo, pk_hi = _band(pk_head, j0 - i0 - BLOCK + p, table_rows, spk_t, spk_d, BLOCK, D, DT)
+        pq_lo, pq_hi = _band(pq_head, i0 - j0 - BLOCK + p, table_rows, spq_t, spq_d, BLOCK, D, DT)
+        ds, probs, do = _tile_ds(q, k, v_row, do_row, lse_row, delta_row, dl_row, pk_lo, pk_hi, pq_lo, pq_hi, i0, j0,
                                  sv_w, sv_d, sdo_w, sdo_d, sdl_i, sdl_j, wq, wk, kv_len, qk_scale,
                                  LOGITS, MASK, BLOCK, D, DT, PREC)
         if not LOGITS:
             dv = tl.dot(tl.trans(probs.to(DT)), do, dv, input_precision=PREC)
-        ds_q = _by_query_offset(ds, BLOCK)  # [2B, B], band of pq rows
+        ds_q_lo, ds_q_hi = _unskew_cols(ds, BLOCK)  # by offset i − j: the pq band
         dk = tl.dot(tl.trans(ds.to(DT)), q, dk, input_precision=PREC)
-        dk = tl.dot(tl.trans(ds_q.to(DT)), pq_band, dk, input_precision=PREC)
+        dk = tl.dot(tl.trans(ds_q_lo.to(DT)), pq_lo, dk, input_precision=PREC)
+        dk = tl.dot(tl.trans(ds_q_hi.to(DT)), pq_hi, dk, input_precision=PREC)
 
     ok = (j < wk)[:, None]
     dk_ptrs = dk_ptr + r * sdk_r + h * sdk_h + j[:, None] * sdk_w + d[None, :] * sdk_d
@@ -356,7 +378,7 @@ def _bwd_query_kernel(
     i0 = m * BLOCK
     i = i0 + tl.arange(0, BLOCK)
     d = tl.arange(0, D)
-    t = tl.arange(0, 2 * BLOCK)
+    t = tl.arange(0, BLOCK)
     pq_head = pq_ptr + h * spq_h
     pk_head = pk_ptr + h * spk_h
     # float32 dq scratch [rows, heads, wq, D] (contiguous); this program owns its (rows, m) part.
@@ -367,10 +389,12 @@ def _bwd_query_kernel(
     for n in range(lo, hi):
         j0 = n * BLOCK
         j = j0 + tl.arange(0, BLOCK)
-        pk_band = _band(pk_head, j0 - i0 - BLOCK + p, table_rows, spk_t, spk_d, BLOCK, D, DT)
-        pq_band = _band(pq_head, i0 - j0 - BLOCK + p, table_rows, spq_t, spq_d, BLOCK, D, DT)
-        dpk_band = tl.zeros([2 * BLOCK, D], tl.float32)
-        dpq_band = tl.zeros([2 * BLOCK, D], tl.float32)
+        pk_lo, pk_hi = _band(pk_head, j0 - i0 - BLOCK + p, table_rows, spk_t, spk_d, BLOCK, D, DT)
+        pq_lo, pq_hi = _band(pq_head, i0 - j0 - BLOCK + p, table_rows, spq_t, spq_d, BLOCK, D, DT)
+        dpk_lo = tl.zeros([BLOCK, D], tl.float32)
+        dpk_hi = tl.zeros([BLOCK, D], tl.float32)
+        dpq_lo = tl.zeros([BLOCK, D], tl.float32)
+        dpq_hi = tl.zeros([BLOCK, D], tl.float32)
         # The dq scratch written in the previous key tile by other threads is read below.
         tl.debug_barrier()
         for r in range(r_lo, r_hi):
@@ -380,22 +404,28 @@ def _bwd_query_kernel(
             ds, _, _ = _tile_ds(
                 q, k, v_ptr + r64 * sv_r + h * sv_h, do_ptr + r64 * sdo_r + h * sdo_h,
                 lse_ptr + (r64 * heads + h) * wq, delta_ptr + (r64 * heads + h) * wq, dl_ptr + r64 * sdl_r,
-                pk_band, pq_band, i0, j0, sv_w, sv_d, sdo_w, sdo_d, sdl_i, sdl_j, wq, wk, kv_len, qk_scale,
+                pk_lo, pk_hi, pq_lo, pq_hi, i0, j0, sv_w, sv_d, sdo_w, sdo_d, sdl_i, sdl_j, wq, wk, kv_len, qk_scale,
                 LOGITS, MASK, BLOCK, D, DT, PREC)
-            ds_k = _by_key_offset(ds, BLOCK).to(DT)  # [B, 2B], band of pk rows
-            ds_q = _by_query_offset(ds, BLOCK).to(DT)  # [2B, B], band of pq rows
+            ds_k_lo, ds_k_hi = _unskew_rows(ds, BLOCK)  # by offset j − i: the pk band
+            ds_q_lo, ds_q_hi = _unskew_cols(ds, BLOCK)  # by offset i − j: the pq band
+            ds_k_lo, ds_k_hi, ds_q_lo, ds_q_hi = ds_k_lo.to(DT), ds_k_hi.to(DT), ds_q_lo.to(DT), ds_q_hi.to(DT)
             dq = tl.dot(ds.to(DT), k, input_precision=PREC)
-            dq = tl.dot(ds_k, pk_band, dq, input_precision=PREC)
+            dq = tl.dot(ds_k_lo, pk_lo, dq, input_precision=PREC)
+            dq = tl.dot(ds_k_hi, pk_hi, dq, input_precision=PREC)
             dq_ptrs = dq_acc_tile + r64 * heads * wq * D
             dq += tl.where(n > lo, tl.load(dq_ptrs, mask=i_ok, other=0.0), 0.0)
             tl.store(dq_ptrs, dq, mask=i_ok)
-            dpk_band = tl.dot(tl.trans(ds_k), q, dpk_band, input_precision=PREC)
-            dpq_band = tl.dot(ds_q, k, dpq_band, input_precision=PREC)
+            dpk_lo = tl.dot(tl.trans(ds_k_lo), q, dpk_lo, input_precision=PREC)
+            dpk_hi = tl.dot(tl.trans(ds_k_hi), q, dpk_hi, input_precision=PREC)
+            dpq_lo = tl.dot(ds_q_lo, k, dpq_lo, input_precision=PREC)
+            dpq_hi = tl.dot(ds_q_hi, k, dpq_hi, input_precision=PREC)
         # Band partials of this (row chunk, head, query tile, key tile): [2B, D] each.
         part = (((chunk * heads + h) * n_qt + m) * n_kt + n).to(tl.int64) * (2 * BLOCK * D)
         offs = t[:, None] * D + d[None, :]
-        tl.store(dpk_part_ptr + part + offs, dpk_band)
-        tl.store(dpq_part_ptr + part + offs, dpq_band)
+        tl.store(dpk_part_ptr + part + offs, dpk_lo)
+        tl.store(dpk_part_ptr + part + BLOCK * D + offs, dpk_hi)
+        tl.store(dpq_part_ptr + part + offs, dpq_lo)
+        tl.store(dpq_part_ptr + part + BLOCK * D + offs, dpq_hi)
 
     # Scale and cast the finished dq rows; a tile without any key gets 0.
     tl.debug_barrier()
@@ -436,17 +466,21 @@ def _logits_fwd_kernel(
     s = tl.full([BLOCK, BLOCK], float("-inf"), tl.float32)
     if (n >= lo) & (n < hi):  # otherwise every pair of the tile is excluded
         data = tl.zeros([BLOCK, BLOCK], tl.float32)
-        g = tl.zeros([BLOCK, 2 * BLOCK], tl.float32)
-        ht = tl.zeros([2 * BLOCK, BLOCK], tl.float32)
+        g_lo = tl.zeros([BLOCK, BLOCK], tl.float32)
+        g_hi = tl.zeros([BLOCK, BLOCK], tl.float32)
+        ht_lo = tl.zeros([BLOCK, BLOCK], tl.float32)
+        ht_hi = tl.zeros([BLOCK, BLOCK], tl.float32)
         for h in range(heads):
             q = _load_rows(q_ptr + r * sq_r + h * sq_h, i, wq, sq_w, sq_d, D, DT)
             k = _load_rows(k_ptr + r * sk_r + h * sk_h, j, wk, sk_w, sk_d, D, DT)
-            pk_band = _band(pk_ptr + h * spk_h, j0 - i0 - BLOCK + p, table_rows, spk_t, spk_d, BLOCK, D, DT)
-            pq_band = _band(pq_ptr + h * spq_h, i0 - j0 - BLOCK + p, table_rows, spq_t, spq_d, BLOCK, D, DT)
+            pk_lo, pk_hi = _band(pk_ptr + h * spk_h, j0 - i0 - BLOCK + p, table_rows, spk_t, spk_d, BLOCK, D, DT)
+            pq_lo, pq_hi = _band(pq_ptr + h * spq_h, i0 - j0 - BLOCK + p, table_rows, spq_t, spq_d, BLOCK, D, DT)
             data = tl.dot(q, tl.trans(k), data, input_precision=PREC)
-            g = tl.dot(q, tl.trans(pk_band), g, input_precision=PREC)
-            ht = tl.dot(pq_band, tl.trans(k), ht, input_precision=PREC)
-        s = (data + _position_terms(g, ht, BLOCK)) * scale
+            g_lo = tl.dot(q, tl.trans(pk_lo), g_lo, input_precision=PREC)
+            g_hi = tl.dot(q, tl.trans(pk_hi), g_hi, input_precision=PREC)
+            ht_lo = tl.dot(pq_lo, tl.trans(k), ht_lo, input_precision=PREC)
+            ht_hi = tl.dot(pq_hi, tl.trans(k), ht_hi, input_precision=PREC)
+        s = (data + _skew_rows(g_lo, g_hi, BLOCK) + _skew_cols(ht_lo, ht_hi, BLOCK)) * scale
         s = tl.where(_keep(i[:, None], j[None, :], wq, kv_len, MASK), s, float("-inf"))
     out_ptrs = out_ptr + r * so_r + i[:, None] * so_i + j[None, :] * so_j
     tl.store(out_ptrs, s, mask=(i < wq)[:, None] & (j < wk)[None, :])
@@ -474,12 +508,17 @@ def _like_rows(x: torch.Tensor, dtype=None) -> torch.Tensor:
 
 
 class _Config:
-    """Launch parameters: BLOCK queries/keys per tile, dtype fed to tl.dot, its precision."""
+    """Launch parameters: BLOCK queries/keys per tile, dtype fed to tl.dot, its precision.
+
+    64-wide tiles with 8 warps for head dim 16 in half precision (the model's case); 32-wide
+    tiles with 4 warps otherwise, where 64-wide tiles spill registers (ptxas, sm_90).
+    """
 
     def __init__(self, q: torch.Tensor):
         interpret = _interpreting()
-        self.block = 16 if interpret else 64
-        self.num_warps = 4 if q.shape[-1] <= 32 else 8
+        wide = q.shape[-1] == 16 and q.dtype != torch.float32
+        self.block = 16 if interpret else (64 if wide else 32)
+        self.num_warps = 8 if self.block == 64 else 4
         self.num_stages = 2
         # The interpreter's bf16 tl.dot is broken: it gets float32 tiles. float32 inputs use
         # 3×TF32 on tensor cores (about float32 accuracy).

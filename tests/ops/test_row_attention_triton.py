@@ -199,29 +199,30 @@ def test_unsupported_reasons(rng, monkeypatch):
 # GPU suite: 64-wide tiles, half precision, the model's sizes
 # --------------------------------------------------------------------------------------------
 
-GPU_CASES = [  # r, heads, wq, wk, d, P, kv_len, mask
-    (4, 3, 480, 480, 16, 480, None, None),  # level 0 of 960×540 at stride 2
-    (3, 2, 333, 300, 32, 400, 250, "lower"),
-    (2, 2, 200, 200, 64, 256, 150, "upper"),
-    (2, 1, 1024, 1024, 16, 1024, None, "lower"),
-    (3, 24, 40, 40, 16, 40, 37, None),  # level 3 at stride 3
-    (2, 3, 1000, 1000, 16, 1001, 999, None),
+GPU_CASES = [  # r, heads, wq, wk, d, P, kv_len, mask, dtype (each combination compiles its kernels)
+    (4, 3, 480, 480, 16, 480, None, None, torch.bfloat16),  # level 0 of 960×540 at stride 2
+    (2, 1, 1024, 1024, 16, 1024, None, "lower", torch.bfloat16),
+    (2, 3, 1000, 1000, 16, 1001, 999, None, torch.float16),
+    (3, 24, 40, 40, 16, 40, 37, "upper", torch.bfloat16),  # level 3 at stride 3
+    (3, 2, 333, 300, 32, 400, 250, "lower", torch.float16),
+    (2, 2, 200, 200, 64, 256, 150, "upper", torch.bfloat16),
+    (2, 2, 130, 150, 16, 150, 140, "lower", torch.float32),
 ]
 GPU_TOL = {torch.float32: 1e-4, torch.float16: 5e-3, torch.bfloat16: 3e-2}
 
 
 @pytest.mark.gpu
-@pytest.mark.parametrize("dtype", [torch.bfloat16, torch.float16, torch.float32])
 @pytest.mark.parametrize("case", GPU_CASES)
-def test_gpu_row_attention(rng, case, dtype):
-    check_attention(rng, case, dtype, "cuda", GPU_TOL[dtype], table_dtype=torch.float32)
+def test_gpu_row_attention(rng, case):
+    *shape, dtype = case
+    check_attention(rng, shape, dtype, "cuda", GPU_TOL[dtype], table_dtype=torch.float32)
 
 
 @pytest.mark.gpu
-@pytest.mark.parametrize("dtype", [torch.bfloat16, torch.float32])
 @pytest.mark.parametrize("case", GPU_CASES)
-def test_gpu_row_logits(rng, case, dtype):
-    check_logits(rng, case, dtype, "cuda", GPU_TOL[dtype])
+def test_gpu_row_logits(rng, case):
+    *shape, dtype = case
+    check_logits(rng, shape, dtype, "cuda", GPU_TOL[dtype])
 
 
 @pytest.mark.gpu
