@@ -93,7 +93,7 @@ def attention_fns(impl: str):
     if impl == "flex":
         return torch.compile(flex_row_attention, dynamic=False), slice(0, 5)
     if impl == "sdpa":
-        return lambda q, k, v, pq, pk: F.scaled_dot_product_attention(q, k, v), slice(0, 3)
+        return lambda q, k, v: F.scaled_dot_product_attention(q, k, v), slice(0, 3)
     raise ValueError(impl)
 
 
@@ -107,8 +107,15 @@ def measure(fn, inputs, passes: str) -> dict:
     """fwd: the forward on grad-requiring inputs; fwdbwd: forward + gradients of all inputs."""
     if passes == "fwd":
         return try_measure(lambda: fn(*inputs))
-    grad = torch.randn_like(fn(*inputs).detach())
-    return try_measure(lambda: torch.autograd.grad(fn(*inputs), inputs, grad))
+    grad = []  # made on the first call, inside try_measure: a failing forward is a result too
+
+    def step():
+        out = fn(*inputs)
+        if not grad:
+            grad.append(torch.randn_like(out))
+        return torch.autograd.grad(out, inputs, grad[0])
+
+    return try_measure(step)
 
 
 def flops(op: str, impl: str, passes: str, r: int, heads: int, w: int) -> float:
@@ -157,7 +164,7 @@ def main(argv=None) -> None:
     parser.add_argument("--impls", default=",".join(IMPLS))
     parser.add_argument("--passes", default="fwd,fwdbwd")
     parser.add_argument("--ops", default="attention,logits")
-    parser.add_argument("--competitor-shapes", default="2:0,3:0,1:0",
+    parser.add_argument("--competitor-shapes", default="2:0,1:0",
                         help="stride:level pairs where compile and flex run (compile skips stride 1)")
     parser.add_argument("--child", default=None, help=argparse.SUPPRESS)
     args = parser.parse_args(argv)
