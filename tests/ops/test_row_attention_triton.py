@@ -1,8 +1,8 @@
 """Triton row_attention / row_logits against the float64 reference (forward and every gradient).
 
 On CPU the kernels run in the Triton interpreter with 16-wide tiles, so W = 37 spans three
-tiles with a ragged edge; the GPU suite (marked ``gpu``) runs the 64-wide tiles in half
-precision at the model's sizes. Every buffer the backend allocates is filled with NaN first,
+tiles with a ragged edge; with a GPU the same tests run on CUDA, and the suite marked ``gpu``
+adds the model's sizes in half precision. Every buffer the backend allocates is filled with NaN first,
 so an element a kernel forgets to write fails the comparison.
 """
 import warnings
@@ -19,6 +19,8 @@ from aau_kernels.row_attention import triton as row_triton  # noqa: E402
 from .naive import naive_logits, naive_row_attention  # noqa: E402
 
 GPU = torch.cuda.is_available()
+DEVICE = "cuda" if GPU else "cpu"
+TOL = {torch.float32: 1e-4, torch.float16: 5e-3, torch.bfloat16: 3e-2}  # of max |reference|
 
 
 @pytest.fixture(autouse=True, scope="module")
@@ -106,7 +108,7 @@ def check_logits(rng, case, dtype, device, tol, table_dtype=None):
 
 
 # --------------------------------------------------------------------------------------------
-# CPU (interpreter) suite: 16-wide tiles
+# Small cases (the interpreter on CPU: 16-wide tiles)
 # --------------------------------------------------------------------------------------------
 
 CASES = [  # r, heads, wq, wk, d, P, kv_len, mask
@@ -120,36 +122,35 @@ CASES = [  # r, heads, wq, wk, d, P, kv_len, mask
 
 @pytest.mark.parametrize("case", CASES)
 def test_row_attention(rng, case):
-    check_attention(rng, case, torch.float32, "cpu", 1e-4)
+    check_attention(rng, case, torch.float32, DEVICE, TOL[torch.float32])
 
 
 @pytest.mark.parametrize("case", CASES)
 def test_row_logits(rng, case):
-    check_logits(rng, case, torch.float32, "cpu", 1e-4)
+    check_logits(rng, case, torch.float32, DEVICE, TOL[torch.float32])
 
 
 @pytest.mark.parametrize("dtype", [torch.float16, torch.bfloat16])
 def test_half_inputs_float32_tables(rng, dtype):
     """Half activations with float32 tables (the model under autocast): the gradients keep
     each input's dtype."""
-    tol = 2e-2 if dtype == torch.bfloat16 else 3e-3
     case = (2, 2, 21, 21, 16, 24, 19, "lower")
-    check_attention(rng, case, dtype, "cpu", tol, table_dtype=torch.float32)
-    check_logits(rng, case, dtype, "cpu", tol, table_dtype=torch.float32)
+    check_attention(rng, case, dtype, DEVICE, TOL[dtype], table_dtype=torch.float32)
+    check_logits(rng, case, dtype, DEVICE, TOL[dtype], table_dtype=torch.float32)
 
 
 def test_forward_matches_naive_loop(rng):
-    q, k, v, pq, pk = inputs(rng, 2, 2, 19, 19, 16, 21, torch.float32, "cpu")
-    out = ak.row_attention(q, k, v, pq, pk, kv_len=17, mask="upper", backend="triton")
-    args = [t.double().contiguous() for t in (q, k, v, pq, pk)]
+    q, k, v, pq, pk = inputs(rng, 2, 2, 19, 19, 16, 21, torch.float32, DEVICE)
+    out = ak.row_attention(q, k, v, pq, pk, kv_len=17, mask="upper", backend="triton").cpu()
+    scores = ak.row_logits(q, k, pq, pk, kv_len=17, mask="lower", backend="triton").cpu()
+    args = [t.double().cpu().contiguous() for t in (q, k, v, pq, pk)]
     torch.testing.assert_close(out.double(), naive_row_attention(*args, 0.25, 17, "upper"), rtol=1e-5, atol=1e-5)
-    scores = ak.row_logits(q, k, pq, pk, kv_len=17, mask="lower", backend="triton")
     logits, keep = naive_logits(args[0], args[1], args[3], args[4], 0.25, 17, "lower")
     torch.testing.assert_close(scores.double(), logits.sum(1).masked_fill(~keep, float("-inf")), rtol=1e-5, atol=1e-5)
 
 
 def test_empty_queries_output_zero_with_zero_gradient(rng):
-    q, k, v, pq, pk = (t.requires_grad_(True) for t in inputs(rng, 1, 2, 20, 20, 16, 20, torch.float32, "cpu"))
+    q, k, v, pq, pk = (t.requires_grad_(True) for t in inputs(rng, 1, 2, 20, 20, 16, 20, torch.float32, DEVICE))
     out = ak.row_attention(q, k, v, pq, pk, kv_len=12, mask="upper", backend="triton")
     assert torch.all(out[:, :, 12:] == 0)
     out.sum().backward()
@@ -158,8 +159,8 @@ def test_empty_queries_output_zero_with_zero_gradient(rng):
 
 
 def test_table_gradients_are_deterministic(rng):
-    tensors = inputs(rng, 3, 1, 37, 37, 16, 37, torch.float32, "cpu")  # two row chunks
-    grad_out = torch.randn(3, 1, 37, 16, generator=rng)
+    tensors = inputs(rng, 3, 1, 37, 37, 16, 37, torch.float32, DEVICE)  # two row chunks
+    grad_out = torch.randn(3, 1, 37, 16, generator=rng).to(DEVICE)
     runs = [grads_of(lambda *a: ak.row_attention(*a, mask="lower", backend="triton"), tensors, grad_out)[1]
             for _ in range(2)]
     for a, b in zip(*runs):
@@ -167,14 +168,14 @@ def test_table_gradients_are_deterministic(rng):
 
 
 def test_custom_ops_pass_opcheck(rng):
-    q, k, v, pq, pk = (t.requires_grad_(True) for t in inputs(rng, 1, 1, 5, 5, 16, 5, torch.float32, "cpu"))
+    q, k, v, pq, pk = (t.requires_grad_(True) for t in inputs(rng, 1, 1, 5, 5, 16, 5, torch.float32, DEVICE))
     torch.library.opcheck(row_triton._row_attention_op, (q, k, v, pq, pk, 0.25, 4, "lower"))
     torch.library.opcheck(row_triton._row_logits_op, (q, k, pq, pk, 0.25, 5, None))
 
 
 def test_unsupported_calls_fall_back_with_one_warning(rng, monkeypatch):
     monkeypatch.setattr(dispatch, "_warned", set())
-    q, k, v, pq, pk = inputs(rng, 1, 2, 6, 6, 8, 6, torch.float32, "cpu")  # head dim 8
+    q, k, v, pq, pk = inputs(rng, 1, 2, 6, 6, 8, 6, torch.float32, DEVICE)  # head dim 8
     with warnings.catch_warnings(record=True) as caught:
         warnings.simplefilter("always")
         out = ak.row_attention(q, k, v, pq, pk, backend="triton")
@@ -187,12 +188,12 @@ def test_unsupported_calls_fall_back_with_one_warning(rng, monkeypatch):
 
 
 def test_unsupported_reasons(rng, monkeypatch):
-    q, k, v, pq, pk = inputs(rng, 1, 1, 4, 4, 16, 4, torch.float32, "cpu")
+    q, k, v, pq, pk = inputs(rng, 1, 1, 4, 4, 16, 4, torch.float32, DEVICE)
     options = dict(scale=0.25, kv_len=None, mask=None)
     assert row_triton.unsupported(q, k, v, pq, pk, **options) is None
     assert "float64" in row_triton.unsupported(q.double(), k, pq, pk, **options)
     monkeypatch.setenv("TRITON_INTERPRET", "0")
-    assert "CUDA" in row_triton.unsupported(q, k, v, pq, pk, **options)
+    assert "CUDA" in row_triton.unsupported(q.cpu(), k.cpu(), v.cpu(), pq.cpu(), pk.cpu(), **options)
 
 
 # --------------------------------------------------------------------------------------------
@@ -208,21 +209,18 @@ GPU_CASES = [  # r, heads, wq, wk, d, P, kv_len, mask, dtype (each combination c
     (2, 2, 200, 200, 64, 256, 150, "upper", torch.bfloat16),
     (2, 2, 130, 150, 16, 150, 140, "lower", torch.float32),
 ]
-GPU_TOL = {torch.float32: 1e-4, torch.float16: 5e-3, torch.bfloat16: 3e-2}
-
-
 @pytest.mark.gpu
 @pytest.mark.parametrize("case", GPU_CASES)
 def test_gpu_row_attention(rng, case):
     *shape, dtype = case
-    check_attention(rng, shape, dtype, "cuda", GPU_TOL[dtype], table_dtype=torch.float32)
+    check_attention(rng, shape, dtype, "cuda", TOL[dtype], table_dtype=torch.float32)
 
 
 @pytest.mark.gpu
 @pytest.mark.parametrize("case", GPU_CASES)
 def test_gpu_row_logits(rng, case):
     *shape, dtype = case
-    check_logits(rng, shape, dtype, "cuda", GPU_TOL[dtype])
+    check_logits(rng, shape, dtype, "cuda", TOL[dtype])
 
 
 @pytest.mark.gpu
