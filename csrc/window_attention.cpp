@@ -1,0 +1,295 @@
+// Swin window attention on the CPU (SPEC §1.1), forward and backward.
+//
+// One task per window (all heads): the window's tokens are found by index arithmetic on the
+// padded, rolled grid (no padded, rolled or partitioned tensor exists), its keys and values are
+// gathered into small per-thread buffers, and each query row is scored, soft-maxed and reduced
+// in a buffer of M² (rounded up to 16) scores. The backward recomputes the scores from the saved
+// per-query log-sum-exp; the bias-table gradient is summed per block of windows (common.h).
+#include "common.h"
+
+namespace aau {
+namespace {
+
+constexpr int64_t kKeyPad = 16;  // score rows are padded to a multiple of the widest vector
+
+// Element strides of a [B, H, W, heads, d] tensor.
+struct Image {
+  int64_t b, y, x, h, c;
+  explicit Image(const at::Tensor& t)
+      : b(t.stride(0)), y(t.stride(1)), x(t.stride(2)), h(t.stride(3)), c(t.stride(4)) {}
+  int64_t at(int64_t bi, int64_t yi, int64_t xi, int64_t hi) const { return bi * b + yi * y + xi * x + hi * h; }
+};
+
+// The padded (and rolled) window grid of one call.
+struct WindowGrid {
+  int64_t batch, height, width, heads, dim, m, hp, wp, rows, cols, sigma;
+
+  WindowGrid(const at::Tensor& q, int64_t window, int64_t shift)
+      : batch(q.size(0)), height(q.size(1)), width(q.size(2)), heads(q.size(3)), dim(q.size(4)), m(window) {
+    hp = (height + m - 1) / m * m;
+    wp = (width + m - 1) / m * m;
+    rows = hp / m;
+    cols = wp / m;
+    sigma = (shift > 0 && (hp > m || wp > m)) ? shift : 0;  // SPEC §1.1 step 2
+  }
+  int64_t windows() const { return batch * rows * cols; }
+  int64_t tokens() const { return m * m; }
+  int64_t padded_tokens() const { return (tokens() + kKeyPad - 1) / kKeyPad * kKeyPad; }
+  // Swin region along one axis of the rolled grid: [0, n−M) → 0, [n−M, n−σ) → 1, [n−σ, n) → 2.
+  int64_t part(int64_t pos, int64_t n) const { return (pos >= n - m) + (pos >= n - sigma); }
+};
+
+// Tokens of one window: original coordinates and region label (−1: padded; −2: the slots beyond
+// M² that pad score rows to whole vectors, never attended). Token t = ya·M + xa sits at rolled
+// position (py, px) = (wy·M + ya, wx·M + xa), i.e. at original ((py + σ) mod Hp, (px + σ) mod Wp).
+struct WindowTokens {
+  int64_t batch_index = 0;
+  std::vector<int64_t> y, x;
+  std::vector<int32_t> label;
+
+  explicit WindowTokens(const WindowGrid& g) : y(g.tokens()), x(g.tokens()), label(g.padded_tokens(), -2) {}
+
+  void locate(const WindowGrid& g, int64_t window) {
+    batch_index = window / (g.rows * g.cols);
+    const int64_t wy = window / g.cols % g.rows, wx = window % g.cols;
+    for (int64_t t = 0; t < g.tokens(); ++t) {
+      const int64_t py = wy * g.m + t / g.m, px = wx * g.m + t % g.m;
+      y[t] = (py + g.sigma) % g.hp;
+      x[t] = (px + g.sigma) % g.wp;
+      const bool valid = y[t] < g.height && x[t] < g.width;
+      const int64_t region = g.sigma > 0 ? g.part(py, g.hp) * 3 + g.part(px, g.wp) : 0;
+      label[t] = valid ? static_cast<int32_t>(region) : -1;
+    }
+  }
+  bool valid(int64_t t) const { return t < static_cast<int64_t>(y.size()) && label[t] >= 0; }
+  // Index of token t in a contiguous [B, H, W, heads] tensor (the saved log-sum-exp).
+  int64_t flat(const WindowGrid& g, int64_t t, int64_t h) const {
+    return ((batch_index * g.height + y[t]) * g.width + x[t]) * g.heads + h;
+  }
+};
+
+// bias[h][a][b] = table[(ya−yb+M−1)(2M−1) + (xa−xb+M−1), h], rows padded to np.
+template <typename T>
+std::vector<T> expand_bias(const at::Tensor& table, const WindowGrid& g) {
+  const int64_t n = g.tokens(), np = g.padded_tokens(), m = g.m;
+  const T* tp = table.data_ptr<T>();
+  std::vector<T> bias(g.heads * n * np, T(0));
+  for (int64_t h = 0; h < g.heads; ++h)
+    for (int64_t a = 0; a < n; ++a)
+      for (int64_t b = 0; b < n; ++b) {
+        const int64_t rel = (a / m - b / m + m - 1) * (2 * m - 1) + (a % m - b % m + m - 1);
+        bias[(h * n + a) * np + b] = tp[rel * table.stride(0) + h * table.stride(1)];
+      }
+  return bias;
+}
+
+// Per-thread buffers of one window and head. Token rows are padded to nr (a multiple of
+// kRowTile) and channels to dp (a multiple of kLanes), with zeros, as small_gemm needs:
+// row-major [nr][dp] token rows, transposed [d][np] keys/values, [nr][np] score rows.
+template <typename T>
+struct WindowBuffers {
+  int64_t nr, np, dp;
+  std::vector<T> q, k, v, go, k_t, v_t, scores, grads, out, dk, dv;
+  WindowBuffers(const WindowGrid& g, bool backward)
+      : nr(round_up(g.tokens(), kRowTile)), np(g.padded_tokens()), dp(round_up(g.dim, kLanes)),
+        q(nr * dp), k(np * dp), v(np * dp), k_t(g.dim * np), scores(nr * np), out(nr * dp) {
+    if (backward) {
+      go.resize(nr * dp);
+      v_t.resize(g.dim * np);
+      grads.resize(nr * np);
+      dk.resize(nr * dp);
+      dv.resize(nr * dp);
+    }
+  }
+};
+
+// rows[t][c] = src(token t, head h)[c]·factor for valid tokens, 0 otherwise (rows of stride
+// ld); with `transposed`, also transposed[c][t] (rows of stride np).
+template <typename T>
+void gather_tokens(const WindowGrid& g, const WindowTokens& tok, const T* src, const Image& s, int64_t h, T factor,
+                   T* rows, int64_t ld, T* transposed = nullptr) {
+  const int64_t d = g.dim, np = g.padded_tokens();
+  for (int64_t t = 0; t < g.tokens(); ++t) {
+    T* r = rows + t * ld;
+    if (tok.valid(t)) {
+      gather(r, src + s.at(tok.batch_index, tok.y[t], tok.x[t], h), d, s.c);
+      if (factor != T(1))
+        for (int64_t c = 0; c < d; ++c) r[c] *= factor;
+    } else {
+      std::fill(r, r + d, T(0));
+    }
+    if (transposed)
+      for (int64_t c = 0; c < d; ++c) transposed[c * np + t] = r[c];
+  }
+}
+
+// scores[a][b] = q_a·k_b + bias[a][b] (q pre-scaled) for keys b in query a's region, −inf
+// elsewhere; rows of padded queries are left finite and ignored.
+template <typename T>
+void window_scores(const WindowGrid& g, const WindowTokens& tok, WindowBuffers<T>& buf, const T* bias_head) {
+  const int64_t np = buf.np;
+  for (int64_t a = 0; a < buf.nr; ++a) {
+    T* s = buf.scores.data() + a * np;
+    if (!tok.valid(a)) {
+      std::fill(s, s + np, T(0));
+      continue;
+    }
+    const T* bias_row = bias_head + a * np;
+    const int32_t la = tok.label[a];
+    for (int64_t b = 0; b < np; ++b) s[b] = tok.label[b] == la ? bias_row[b] : neg_inf<T>();
+  }
+  small_gemm(buf.nr, np, g.dim, buf.q.data(), buf.dp, int64_t(1), buf.k_t.data(), np, buf.scores.data(), np, true);
+}
+
+template <typename T>
+void forward_impl(const at::Tensor& q, const at::Tensor& k, const at::Tensor& v, const at::Tensor& table,
+                  const at::Tensor& out, const at::Tensor& lse, int64_t window, int64_t shift, double scale) {
+  const WindowGrid g(q, window, shift);
+  const int64_t n = g.tokens(), np = g.padded_tokens(), d = g.dim;
+  const std::vector<T> bias = expand_bias<T>(table, g);
+  const Image sq(q), sk(k), sv(v), so(out);
+  const T *qp = q.data_ptr<T>(), *kp = k.data_ptr<T>(), *vp = v.data_ptr<T>();
+  T *op = out.data_ptr<T>(), *lp = lse.data_ptr<T>();
+
+  at::parallel_for(0, g.windows(), 1, [&](int64_t begin, int64_t end) {
+    WindowTokens tok(g);
+    WindowBuffers<T> buf(g, false);
+    const int64_t dp = buf.dp;
+    for (int64_t w = begin; w < end; ++w) {
+      tok.locate(g, w);
+      for (int64_t h = 0; h < g.heads; ++h) {
+        gather_tokens(g, tok, qp, sq, h, static_cast<T>(scale), buf.q.data(), dp);
+        gather_tokens(g, tok, kp, sk, h, T(1), buf.k.data(), dp, buf.k_t.data());
+        gather_tokens(g, tok, vp, sv, h, T(1), buf.v.data(), dp);
+        window_scores(g, tok, buf, bias.data() + h * n * np);
+        // softmax rows in place; padded queries get zero rows
+        for (int64_t a = 0; a < buf.nr; ++a) {
+          T* p = buf.scores.data() + a * np;
+          if (!tok.valid(a)) {
+            std::fill(p, p + np, T(0));
+            continue;
+          }
+          const T top = max_of(p, np);
+          const T sum = exp_shifted_sum(p, np, top);
+          const T inv = T(1) / sum;
+          for (int64_t b = 0; b < np; ++b) p[b] *= inv;
+          lp[tok.flat(g, a, h)] = top + std::log(sum);
+        }
+        small_gemm(buf.nr, dp, n, buf.scores.data(), np, int64_t(1), buf.v.data(), dp, buf.out.data(), dp, false);
+        for (int64_t a = 0; a < n; ++a)
+          if (tok.valid(a)) std::copy_n(buf.out.data() + a * dp, d, op + so.at(tok.batch_index, tok.y[a], tok.x[a], h));
+      }
+    }
+  });
+}
+
+template <typename T>
+void backward_impl(const at::Tensor& grad_out, const at::Tensor& q, const at::Tensor& k, const at::Tensor& v,
+                   const at::Tensor& table, const at::Tensor& lse, const at::Tensor& dq, const at::Tensor& dk,
+                   const at::Tensor& dv, const at::Tensor& dtable, int64_t window, int64_t shift, double scale) {
+  const WindowGrid g(q, window, shift);
+  const int64_t n = g.tokens(), np = g.padded_tokens(), d = g.dim, m = g.m;
+  const std::vector<T> bias = expand_bias<T>(table, g);
+  const Image sg(grad_out), sq(q), sk(k), sv(v), sdq(dq), sdk(dk), sdv(dv);
+  const T *gp = grad_out.data_ptr<T>(), *qp = q.data_ptr<T>(), *kp = k.data_ptr<T>(), *vp = v.data_ptr<T>();
+  const T* lp = lse.data_ptr<T>();
+  T *dqp = dq.data_ptr<T>(), *dkp = dk.data_ptr<T>(), *dvp = dv.data_ptr<T>();
+
+  // d logits summed per block of windows as a dense [heads][M²][np] array (cheap vector adds),
+  // folded into the (2M−1)² table once at the end.
+  const Blocks blocks(g.windows(), 4, 32);
+  const int64_t dbias_size = g.heads * n * np;
+  std::vector<T> dbias(blocks.count * dbias_size, T(0));
+
+  at::parallel_for(0, blocks.count, 1, [&](int64_t first, int64_t last) {
+    WindowTokens tok(g);
+    WindowBuffers<T> buf(g, true);
+    const int64_t dp = buf.dp, nr = buf.nr;
+    for (int64_t blk = first; blk < last; ++blk) {
+      T* dbias_blk = dbias.data() + blk * dbias_size;
+      for (int64_t w = blocks.begin(blk); w < blocks.end(blk, g.windows()); ++w) {
+        tok.locate(g, w);
+        for (int64_t h = 0; h < g.heads; ++h) {
+          gather_tokens(g, tok, qp, sq, h, static_cast<T>(scale), buf.q.data(), dp);
+          gather_tokens(g, tok, kp, sk, h, T(1), buf.k.data(), dp, buf.k_t.data());
+          gather_tokens(g, tok, vp, sv, h, T(1), buf.v.data(), dp, buf.v_t.data());
+          gather_tokens(g, tok, gp, sg, h, T(1), buf.go.data(), dp);
+          // P = exp(S − lse), recomputed; dP = dO·Vᵀ
+          window_scores(g, tok, buf, bias.data() + h * n * np);
+          small_gemm(nr, np, d, buf.go.data(), dp, int64_t(1), buf.v_t.data(), np, buf.grads.data(), np, false);
+          // dS = P ⊙ (dP − Σ_b P dP)   (Σ_b P dP = dO_a·O_a)
+          for (int64_t a = 0; a < nr; ++a) {
+            T* p = buf.scores.data() + a * np;
+            T* ds = buf.grads.data() + a * np;
+            if (!tok.valid(a)) {
+              std::fill(p, p + np, T(0));
+              std::fill(ds, ds + np, T(0));
+              continue;
+            }
+            exp_shifted_sum(p, np, lp[tok.flat(g, a, h)]);
+            const T row_dot = dot(p, ds, np);
+#pragma omp simd
+            for (int64_t b = 0; b < np; ++b) ds[b] = p[b] * (ds[b] - row_dot);
+            axpy(dbias_blk + (h * n + a) * np, T(1), ds, np);
+          }
+          // dQ = scale·dS·K, dK = dSᵀ·(scale·Q), dV = Pᵀ·dO
+          small_gemm(nr, dp, n, buf.grads.data(), np, int64_t(1), buf.k.data(), dp, buf.out.data(), dp, false);
+          small_gemm(nr, dp, n, buf.grads.data(), int64_t(1), np, buf.q.data(), dp, buf.dk.data(), dp, false);
+          small_gemm(nr, dp, n, buf.scores.data(), int64_t(1), np, buf.go.data(), dp, buf.dv.data(), dp, false);
+          for (int64_t t = 0; t < n; ++t) {
+            if (!tok.valid(t)) continue;
+            T* dqt = dqp + sdq.at(tok.batch_index, tok.y[t], tok.x[t], h);
+            for (int64_t c = 0; c < d; ++c) dqt[c] = buf.out[t * dp + c] * static_cast<T>(scale);
+            std::copy_n(buf.dk.data() + t * dp, d, dkp + sdk.at(tok.batch_index, tok.y[t], tok.x[t], h));
+            std::copy_n(buf.dv.data() + t * dp, d, dvp + sdv.at(tok.batch_index, tok.y[t], tok.x[t], h));
+          }
+        }
+      }
+    }
+  });
+
+  std::vector<T> total(dbias_size);
+  sum_partials(dbias, blocks.count, dbias_size, total.data());
+  T* dt = dtable.data_ptr<T>();
+  std::fill(dt, dt + dtable.numel(), T(0));
+  for (int64_t h = 0; h < g.heads; ++h)
+    for (int64_t a = 0; a < n; ++a)
+      for (int64_t b = 0; b < n; ++b) {
+        const int64_t rel = (a / m - b / m + m - 1) * (2 * m - 1) + (a % m - b % m + m - 1);
+        dt[rel * g.heads + h] += total[(h * n + a) * np + b];
+      }
+}
+
+void check_inputs(const at::Tensor& q, const at::Tensor& k, const at::Tensor& v, const at::Tensor& table) {
+  const auto dtype = q.scalar_type();
+  check_cpu(q, "q", dtype);
+  check_cpu(k, "k", dtype);
+  check_cpu(v, "v", dtype);
+  check_cpu(table, "table", dtype);
+  TORCH_CHECK(q.dim() == 5 && k.sizes() == q.sizes() && v.sizes() == q.sizes(), "q, k, v must be [B, H, W, heads, d]");
+}
+
+}  // namespace
+
+void window_attention_forward(const at::Tensor& q, const at::Tensor& k, const at::Tensor& v, const at::Tensor& table,
+                              const at::Tensor& out, const at::Tensor& lse, int64_t window, int64_t shift,
+                              double scale) {
+  check_inputs(q, k, v, table);
+  TORCH_CHECK(out.is_contiguous() && lse.is_contiguous(), "out and lse must be contiguous");
+  AT_DISPATCH_FLOATING_TYPES(q.scalar_type(), "window_attention_forward",
+                             [&] { forward_impl<scalar_t>(q, k, v, table, out, lse, window, shift, scale); });
+}
+
+void window_attention_backward(const at::Tensor& grad_out, const at::Tensor& q, const at::Tensor& k,
+                               const at::Tensor& v, const at::Tensor& table, const at::Tensor& lse,
+                               const at::Tensor& dq, const at::Tensor& dk, const at::Tensor& dv,
+                               const at::Tensor& dtable, int64_t window, int64_t shift, double scale) {
+  check_inputs(q, k, v, table);
+  check_cpu(grad_out, "grad_out", q.scalar_type());
+  TORCH_CHECK(lse.is_contiguous() && dtable.is_contiguous(), "lse and dtable must be contiguous");
+  AT_DISPATCH_FLOATING_TYPES(q.scalar_type(), "window_attention_backward", [&] {
+    backward_impl<scalar_t>(grad_out, q, k, v, table, lse, dq, dk, dv, dtable, window, shift, scale);
+  });
+}
+
+}  // namespace aau
