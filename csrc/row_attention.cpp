@@ -1,13 +1,14 @@
 // Epipolar row attention and its matching scores on the CPU (SPEC §1.2), forward and backward.
 //
-// logit_ij = scale·(q_i·k_j + q_i·pk[j−i] + pq[i−j]·k_j). Per image row the keys are stored
-// transposed ([channels][Wk]) and the tables transposed as well, pq reversed along the offset
-// axis, so that for query i both table terms read one contiguous run of table columns starting
-// at o = P−1−i: pk[j−i] = pk_t[·][o + j] and pq[i−j] = pq_rt[·][o + j]. A score row is then
-// three fused multiply-adds per channel over a contiguous range of keys (the mask keeps a
-// contiguous range [lo, hi)). One query row lives in a [Wk] buffer: no [W, W] tensor is built.
-// The backward recomputes each row from the saved log-sum-exp; the table gradients are summed
-// per block of image rows (common.h).
+// logit_ij = scale·(q_i·k_j + q_i·pk[j−i] + pq[i−j]·k_j). Per image row and head the keys are
+// stored transposed ([channels][keys]) and the tables transposed too, pq reversed along the
+// offset axis, so that both table terms of query i read one contiguous run of table columns
+// that advances with j: pk[j−i] and pq[i−j] sit at column first_column(i) + j. Queries go in
+// tiles of kRowTile: a tile's scores over its keys (the masks keep a contiguous range per
+// query) are kRowTile × kLanes register tiles of three multiply-adds per channel, query ii
+// reading the tables ii columns to the left. Each query row lives in a [keys] buffer: no
+// [W, W] tensor is built. The backward recomputes each tile from the saved log-sum-exp; the
+// table gradients are summed per block of image rows (common.h).
 #include "common.h"
 
 namespace aau {
@@ -20,90 +21,199 @@ struct Rows {
   int64_t at(int64_t ri, int64_t hi, int64_t wi) const { return ri * r + hi * h + wi * w; }
 };
 
+// Key-axis rows (keys, values, scores and their gradients) and transposed table rows carry
+// kLanes zero columns on both sides: the tiles read up to kLanes columns past either end of
+// the data, where the products are zero or discarded.
+constexpr int64_t kPad = kLanes;
+
 struct RowShape {
   int64_t rows, heads, wq, wk, dim, table_len, p;
+  int64_t wk_pad;        // keys rounded up to whole vectors
+  int64_t key_stride;    // row length of key-axis buffers; key j at column kPad + j
+  int64_t table_stride;  // row length of transposed tables; offset row t at column kPad + t
   RowShape(const at::Tensor& q, const at::Tensor& k, const at::Tensor& pq)
       : rows(q.size(0)), heads(q.size(1)), wq(q.size(2)), wk(k.size(2)), dim(q.size(3)), table_len(pq.size(1)),
-        p((pq.size(1) + 1) / 2) {}
-  // First table column read by query i (offset j − i = −i ⇒ row P−1−i).
-  int64_t offset(int64_t i) const { return p - 1 - i; }
+        p((pq.size(1) + 1) / 2), wk_pad(round_up(k.size(2), kLanes)), key_stride(kPad + wk_pad + kPad),
+        table_stride(kPad + pq.size(1) + kPad) {}
+  // Transposed-table column of query i for key 0 (offset row j − i + P − 1 at j = 0).
+  int64_t first_column(int64_t i) const { return kPad + p - 1 - i; }
 };
 
-// [heads, 2P−1, d] -> [heads][d][2P−1], the offset axis reversed when `reverse`.
+// [heads, 2P−1, d] -> [heads][d][table_stride] with offset row t at column kPad + t, or at
+// kPad + 2P−2 − t when `reverse` (then pq[i−j] moves right with j like pk[j−i]).
 template <typename T>
-std::vector<T> transpose_table(const at::Tensor& table, bool reverse) {
-  const int64_t heads = table.size(0), len = table.size(1), d = table.size(2);
+std::vector<T> transpose_table(const at::Tensor& table, const RowShape& sh, bool reverse) {
+  const int64_t len = sh.table_len, d = sh.dim, ts = sh.table_stride;
   const T* src = table.data_ptr<T>();
-  std::vector<T> out(heads * d * len);
-  for (int64_t h = 0; h < heads; ++h)
+  std::vector<T> out(sh.heads * d * ts, T(0));
+  for (int64_t h = 0; h < sh.heads; ++h)
     for (int64_t t = 0; t < len; ++t)
       for (int64_t c = 0; c < d; ++c)
-        out[(h * d + c) * len + (reverse ? len - 1 - t : t)] =
+        out[(h * d + c) * ts + kPad + (reverse ? len - 1 - t : t)] =
             src[h * table.stride(0) + t * table.stride(1) + c * table.stride(2)];
   return out;
 }
 
-// The inverse of transpose_table: dst [heads, 2P−1, d] contiguous.
+// The inverse of transpose_table into a contiguous [heads, 2P−1, d] tensor.
 template <typename T>
-void untranspose_table(const T* src, int64_t heads, int64_t len, int64_t d, bool reverse, T* dst) {
-  for (int64_t h = 0; h < heads; ++h)
+void untranspose_table(const T* src, const RowShape& sh, bool reverse, T* dst) {
+  const int64_t len = sh.table_len, d = sh.dim, ts = sh.table_stride;
+  for (int64_t h = 0; h < sh.heads; ++h)
     for (int64_t t = 0; t < len; ++t)
-      for (int64_t c = 0; c < d; ++c) dst[(h * len + t) * d + c] = src[(h * d + c) * len + (reverse ? len - 1 - t : t)];
+      for (int64_t c = 0; c < d; ++c)
+        dst[(h * len + t) * d + c] = src[(h * d + c) * ts + kPad + (reverse ? len - 1 - t : t)];
 }
 
-// x_t[(h0 + c)][j] = x[r, h, j, c] for the heads [h, h + count): keys transposed, channels of
-// consecutive heads stacked (row_logits sums the heads, i.e. treats heads·d as one channel axis).
+// x_t[(hh·d + c)·key_stride + j] = x[r, h + hh, j, c] for hh < count (x_t points at key 0):
+// channels of consecutive heads stacked, as row_logits sums the heads (heads·d channels).
 template <typename T>
-void gather_transposed(const T* x, const Rows& s, int64_t r, int64_t h, int64_t count, int64_t w, int64_t d, T* x_t) {
+void gather_keys_transposed(const T* x, const Rows& s, const RowShape& sh, int64_t r, int64_t h, int64_t count,
+                            T* x_t) {
   for (int64_t hh = 0; hh < count; ++hh)
-    for (int64_t j = 0; j < w; ++j) {
+    for (int64_t j = 0; j < sh.wk; ++j) {
       const T* src = x + s.at(r, h + hh, j);
-      for (int64_t c = 0; c < d; ++c) x_t[(hh * d + c) * w + j] = src[c * s.c];
+      for (int64_t c = 0; c < sh.dim; ++c) x_t[(hh * sh.dim + c) * sh.key_stride + j] = src[c * s.c];
     }
 }
 
-// q_i of heads [h, h + count) stacked: [count·d].
+// rows[j·ld + hh·d + c] = x[r, h + hh, first + j, c] for j < count, hh < heads.
 template <typename T>
-void gather_query(const T* x, const Rows& s, int64_t r, int64_t h, int64_t count, int64_t i, int64_t d, T* dst) {
-  for (int64_t hh = 0; hh < count; ++hh) gather(dst + hh * d, x + s.at(r, h + hh, i), d, s.c);
+void gather_rows(const T* x, const Rows& s, const RowShape& sh, int64_t r, int64_t h, int64_t heads, int64_t first,
+                 int64_t count, T* rows, int64_t ld) {
+  for (int64_t j = 0; j < count; ++j)
+    for (int64_t hh = 0; hh < heads; ++hh) gather(rows + j * ld + hh * sh.dim, x + s.at(r, h + hh, first + j), sh.dim, s.c);
 }
 
-// s[j] = q·(k_j + pk[j−i]) + pq[i−j]·k_j over `len` keys; k_t and the tables are [channels][·]
-// with row strides ks and ts, already offset to the first key / table column.
+// A tile of kRowTile consecutive queries i0.. : query ii keeps keys [lo, hi); the tile works on
+// [jb, je) ⊇ their union, rounded out to whole vectors.
+struct QueryTile {
+  int64_t i0, jb, je, count;  // count: queries of the tile that exist (i < Wq)
+  int64_t lo[kRowTile], hi[kRowTile];
+  QueryTile(const RowShape& sh, int64_t i0, int64_t kv_len, int64_t mask) : i0(i0) {
+    count = std::min(kRowTile, sh.wq - i0);
+    int64_t first = sh.wk, last = 0;
+    for (int64_t ii = 0; ii < kRowTile; ++ii) {
+      lo[ii] = hi[ii] = 0;
+      if (ii < count) key_range(i0 + ii, kv_len, mask, &lo[ii], &hi[ii]);
+      if (lo[ii] < hi[ii]) {
+        first = std::min(first, lo[ii]);
+        last = std::max(last, hi[ii]);
+      }
+    }
+    jb = first < last ? first / kLanes * kLanes : 0;
+    je = first < last ? round_up(last, kLanes) : 0;
+  }
+  bool has_keys(int64_t ii) const { return lo[ii] < hi[ii]; }
+  int64_t width() const { return je - jb; }
+};
+
+// s[ii·key_stride + j] = q_ii·(k_j + pk[j−i]) + pq[i−j]·k_j for j in [jb, je), unscaled;
+// q is [kRowTile][ldq] (channels used), k_t and s point at key 0 of their first row.
 template <typename T>
-inline void row_scores(T* __restrict__ s, const T* q, const T* k_t, const T* pk_t, const T* pq_rt, int64_t channels,
-                       int64_t len, int64_t ks, int64_t ts) {
-  std::fill(s, s + len, T(0));
-  for (int64_t c = 0; c < channels; ++c) {
-    const T qc = q[c];
-    const T *kr = k_t + c * ks, *pkr = pk_t + c * ts, *pqr = pq_rt + c * ts;
+void score_tile(const QueryTile& tile, const RowShape& sh, const T* q, int64_t ldq, int64_t channels, const T* k_t,
+                const T* pk_t, const T* pq_rt, T* s) {
+  const int64_t ks = sh.key_stride, ts = sh.table_stride, col0 = sh.first_column(tile.i0);
+  for (int64_t j0 = tile.jb; j0 < tile.je; j0 += kLanes) {
+    T acc[kRowTile][kLanes] = {};
+    for (int64_t c = 0; c < channels; ++c) {
+      const T* kr = k_t + c * ks + j0;
+      const T* pkr = pk_t + c * ts + col0 + j0;
+      const T* pqr = pq_rt + c * ts + col0 + j0;
+#pragma GCC unroll 4
+      for (int64_t ii = 0; ii < kRowTile; ++ii) {
+        const T qc = q[ii * ldq + c];
 #pragma omp simd
-    for (int64_t j = 0; j < len; ++j) s[j] += qc * (kr[j] + pkr[j]) + pqr[j] * kr[j];
+        for (int64_t jj = 0; jj < kLanes; ++jj) acc[ii][jj] += qc * (kr[jj] + pkr[jj - ii]) + pqr[jj - ii] * kr[jj];
+      }
+    }
+    for (int64_t ii = 0; ii < kRowTile; ++ii) std::copy_n(acc[ii], kLanes, s + ii * ks + j0);
   }
 }
 
-// Given ds[j] = dL/dlogit_ij·scale over the same range as row_scores:
-// dq_i = Σ_j ds_j (k_j + pk[j−i]);  dk_j += ds_j (q_i + pq[i−j]);
-// dpk[j−i] += ds_j q_i;  dpq[i−j] += ds_j k_j.
+// The adjoint of score_tile. Given g[ii·key_stride + j] = scale·dL/dlogit on [jb, je), zero
+// outside each query's keys and on the kLanes columns either side of [jb, je):
+//   dq_ii = Σ_j g (k_j + pk[j−i]),   dk_j += Σ_ii g (q_ii + pq[i−j]),
+//   dpk[j−i] += g·q_ii,              dpq[i−j] += g·k_j.
+// The table gradients are accumulated per table-column chunk (column u = j − ii relative to
+// query 0), each summing the kRowTile queries in registers before one read-modify-write.
 template <typename T>
-inline void score_grads(const T* ds, const T* q, const T* k_t, const T* pk_t, const T* pq_rt, T* dq, T* dk_t,
-                        T* dpk_t, T* dpq_rt, int64_t channels, int64_t len, int64_t ks, int64_t ts) {
+void score_tile_grads(const QueryTile& tile, const RowShape& sh, const T* g, const T* q, int64_t ldq,
+                      int64_t channels, const T* k_t, const T* pk_t, const T* pq_rt, T* dq, T* dk_t, T* dpk_t,
+                      T* dpq_rt) {
+  const int64_t ks = sh.key_stride, ts = sh.table_stride, col0 = sh.first_column(tile.i0);
   for (int64_t c = 0; c < channels; ++c) {
-    const T qc = q[c];
-    const T *kr = k_t + c * ks, *pkr = pk_t + c * ts, *pqr = pq_rt + c * ts;
-    T* __restrict__ dkr = dk_t + c * ks;
-    T* __restrict__ dpkr = dpk_t + c * ts;
-    T* __restrict__ dpqr = dpq_rt + c * ts;
-    T acc = 0;
-#pragma omp simd reduction(+ : acc)
-    for (int64_t j = 0; j < len; ++j) {
-      acc += ds[j] * (kr[j] + pkr[j]);
-      dkr[j] += ds[j] * (qc + pqr[j]);
-      dpkr[j] += ds[j] * qc;
-      dpqr[j] += ds[j] * kr[j];
+    const T* kr = k_t + c * ks;
+    const T* pkr = pk_t + c * ts + col0;
+    const T* pqr = pq_rt + c * ts + col0;
+    T* dkr = dk_t + c * ks;
+    T* dpkr = dpk_t + c * ts + col0;
+    T* dpqr = dpq_rt + c * ts + col0;
+    T qc[kRowTile];
+    for (int64_t ii = 0; ii < kRowTile; ++ii) qc[ii] = q[ii * ldq + c];
+
+    T dq_acc[kRowTile][kLanes] = {};
+    for (int64_t j0 = tile.jb; j0 < tile.je; j0 += kLanes) {
+      T dk_acc[kLanes];
+      std::copy_n(dkr + j0, kLanes, dk_acc);
+#pragma GCC unroll 4
+      for (int64_t ii = 0; ii < kRowTile; ++ii) {
+        const T* gi = g + ii * ks + j0;
+#pragma omp simd
+        for (int64_t jj = 0; jj < kLanes; ++jj) {
+          dq_acc[ii][jj] += gi[jj] * (kr[j0 + jj] + pkr[j0 + jj - ii]);
+          dk_acc[jj] += gi[jj] * (qc[ii] + pqr[j0 + jj - ii]);
+        }
+      }
+      std::copy_n(dk_acc, kLanes, dkr + j0);
     }
-    dq[c] = acc;
+    for (int64_t ii = 0; ii < kRowTile; ++ii) {
+      T sum = 0;
+      for (int64_t jj = 0; jj < kLanes; ++jj) sum += dq_acc[ii][jj];
+      dq[ii * ldq + c] = sum;
+    }
+
+    for (int64_t u0 = tile.jb - kLanes; u0 < tile.je; u0 += kLanes) {
+      T dpk_acc[kLanes], dpq_acc[kLanes];
+      std::copy_n(dpkr + u0, kLanes, dpk_acc);
+      std::copy_n(dpqr + u0, kLanes, dpq_acc);
+#pragma GCC unroll 4
+      for (int64_t ii = 0; ii < kRowTile; ++ii) {
+        const T* gi = g + ii * ks + u0 + ii;
+        const T* ki = kr + u0 + ii;
+#pragma omp simd
+        for (int64_t jj = 0; jj < kLanes; ++jj) {
+          dpk_acc[jj] += gi[jj] * qc[ii];
+          dpq_acc[jj] += gi[jj] * ki[jj];
+        }
+      }
+      std::copy_n(dpk_acc, kLanes, dpkr + u0);
+      std::copy_n(dpq_acc, kLanes, dpqr + u0);
+    }
   }
+}
+
+// max over the query's keys of scale·s (scale may be negative)
+template <typename T>
+T scaled_max(const T* s, const QueryTile& tile, int64_t ii, T scale) {
+  T top = neg_inf<T>();
+#pragma omp simd reduction(max : top)
+  for (int64_t j = tile.lo[ii]; j < tile.hi[ii]; ++j) top = std::max(top, s[j] * scale);
+  return top;
+}
+
+// In place on a score row over [jb, je): p = exp(scale·s − shift) on the query's keys, 0
+// elsewhere. shift is the row maximum (forward) or the saved log-sum-exp (backward).
+template <typename T>
+T tile_row_exp(T* s, const QueryTile& tile, int64_t ii, T scale, T shift) {
+  std::fill(s + tile.jb, s + tile.lo[ii], T(0));
+  std::fill(s + tile.hi[ii], s + tile.je, T(0));
+  T sum = 0;
+#pragma omp simd reduction(+ : sum)
+  for (int64_t j = tile.lo[ii]; j < tile.hi[ii]; ++j) {
+    s[j] = exp_fast(s[j] * scale - shift);
+    sum += s[j];
+  }
+  return sum;
 }
 
 // Per-block partial table gradients in the transposed layouts, then their ordered sum.
@@ -114,56 +224,86 @@ struct TableGrads {
   TableGrads(const Blocks& blocks, int64_t size) : size(size), pk_t(blocks.count * size), pq_rt(blocks.count * size) {}
   T* pk(int64_t blk) { return pk_t.data() + blk * size; }
   T* pq(int64_t blk) { return pq_rt.data() + blk * size; }
+  void clear(int64_t blk) {
+    std::fill(pk(blk), pk(blk) + size, T(0));
+    std::fill(pq(blk), pq(blk) + size, T(0));
+  }
   void write(const Blocks& blocks, const RowShape& sh, const at::Tensor& dpq, const at::Tensor& dpk) const {
     std::vector<T> total(size);
     sum_partials(pk_t, blocks.count, size, total.data());
-    untranspose_table(total.data(), sh.heads, sh.table_len, sh.dim, false, dpk.data_ptr<T>());
+    untranspose_table(total.data(), sh, false, dpk.data_ptr<T>());
     sum_partials(pq_rt, blocks.count, size, total.data());
-    untranspose_table(total.data(), sh.heads, sh.table_len, sh.dim, true, dpq.data_ptr<T>());
+    untranspose_table(total.data(), sh, true, dpq.data_ptr<T>());
   }
 };
 
 constexpr int64_t kMaxBlocks = 32;
+
+// Per-thread buffers of one image row (and head): key-axis rows, zero-padded (keys transposed,
+// score rows of a query tile and their gradients), values row-major [wk_pad][dp], and query
+// tile rows [kRowTile][dp] (channels rounded up to dp).
+template <typename T>
+struct RowBuffers {
+  int64_t dp;
+  std::vector<T> k_t, v_t, dk_t, scores, grads, v_rows, dv_rows, q, go, out;
+  RowBuffers(const RowShape& sh, int64_t channels)
+      : dp(round_up(channels, kLanes)),
+        k_t(channels * sh.key_stride),
+        v_t(channels * sh.key_stride),
+        dk_t(channels * sh.key_stride),
+        scores(kRowTile * sh.key_stride),
+        grads(kRowTile * sh.key_stride),
+        v_rows(sh.wk_pad * dp),
+        dv_rows(sh.wk_pad * dp),
+        q(kRowTile * dp),
+        go(kRowTile * dp),
+        out(kRowTile * dp) {}
+  // key 0 of the first row of a key-axis buffer
+  static T* keys(std::vector<T>& b) { return b.data() + kPad; }
+};
 
 template <typename T>
 void attention_forward(const at::Tensor& q, const at::Tensor& k, const at::Tensor& v, const at::Tensor& pq,
                        const at::Tensor& pk, const at::Tensor& out, const at::Tensor& lse, double scale, int64_t kv_len,
                        int64_t mask) {
   const RowShape sh(q, k, pq);
-  const int64_t d = sh.dim, wk = sh.wk, tl = sh.table_len;
-  const std::vector<T> pk_t = transpose_table<T>(pk, false), pq_rt = transpose_table<T>(pq, true);
+  const int64_t d = sh.dim, ks = sh.key_stride, table_head = d * sh.table_stride;
+  const std::vector<T> pk_t = transpose_table<T>(pk, sh, false), pq_rt = transpose_table<T>(pq, sh, true);
   const Rows sq(q), sk(k), sv(v), so(out);
   const T *qp = q.data_ptr<T>(), *kp = k.data_ptr<T>(), *vp = v.data_ptr<T>();
   T *op = out.data_ptr<T>(), *lp = lse.data_ptr<T>();
+  const T sc = static_cast<T>(scale);
 
   at::parallel_for(0, sh.rows * sh.heads, 1, [&](int64_t begin, int64_t end) {
-    std::vector<T> k_t(d * wk), v_rows(wk * d), qi(d), s(wk), acc(d);
+    RowBuffers<T> buf(sh, d);
+    const int64_t dp = buf.dp;
+    T *k_t = buf.keys(buf.k_t), *s = buf.keys(buf.scores);
     for (int64_t task = begin; task < end; ++task) {
       const int64_t r = task / sh.heads, h = task % sh.heads;
-      gather_transposed(kp, sk, r, h, 1, wk, d, k_t.data());
-      for (int64_t j = 0; j < wk; ++j) gather(v_rows.data() + j * d, vp + sv.at(r, h, j), d, sv.c);
-      const T *pkh = pk_t.data() + h * d * tl, *pqh = pq_rt.data() + h * d * tl;
-      for (int64_t i = 0; i < sh.wq; ++i) {
-        int64_t lo, hi;
-        key_range(i, kv_len, mask, &lo, &hi);
-        T* o = op + so.at(r, h, i);
-        T* l = lp + (r * sh.heads + h) * sh.wq + i;
-        if (lo >= hi) {  // no key: output 0 (SPEC decision, docs/design.md)
-          std::fill(o, o + d, T(0));
-          *l = neg_inf<T>();
-          continue;
+      gather_keys_transposed(kp, sk, sh, r, h, 1, k_t);
+      gather_rows(vp, sv, sh, r, h, 1, 0, sh.wk, buf.v_rows.data(), dp);
+      for (int64_t i0 = 0; i0 < sh.wq; i0 += kRowTile) {
+        const QueryTile tile(sh, i0, kv_len, mask);
+        gather_rows(qp, sq, sh, r, h, 1, i0, tile.count, buf.q.data(), dp);
+        score_tile(tile, sh, buf.q.data(), dp, d, k_t, pk_t.data() + h * table_head, pq_rt.data() + h * table_head, s);
+        // softmax per query; a query with no key gets a zero row, output 0 (docs/design.md)
+        for (int64_t ii = 0; ii < kRowTile; ++ii) {
+          T* p = s + ii * ks;
+          T* l = lp + (r * sh.heads + h) * sh.wq + i0 + ii;
+          if (!tile.has_keys(ii)) {
+            std::fill(p + tile.jb, p + tile.je, T(0));
+            if (ii < tile.count) *l = neg_inf<T>();
+            continue;
+          }
+          const T top = scaled_max(p, tile, ii, sc);
+          const T sum = tile_row_exp(p, tile, ii, sc, top);
+          const T inv = T(1) / sum;
+          for (int64_t j = tile.jb; j < tile.je; ++j) p[j] *= inv;
+          *l = top + std::log(sum);
         }
-        const int64_t len = hi - lo, first = sh.offset(i) + lo;
-        gather_query(qp, sq, r, h, 1, i, d, qi.data());
-        row_scores(s.data(), qi.data(), k_t.data() + lo, pkh + first, pqh + first, d, len, wk, tl);
-        for (int64_t j = 0; j < len; ++j) s[j] *= static_cast<T>(scale);
-        const T top = max_of(s.data(), len);
-        const T sum = exp_shifted_sum(s.data(), len, top);
-        std::fill(acc.begin(), acc.end(), T(0));
-        for (int64_t j = 0; j < len; ++j) axpy(acc.data(), s[j], v_rows.data() + (lo + j) * d, d);
-        const T inv = T(1) / sum;
-        for (int64_t c = 0; c < d; ++c) o[c] = acc[c] * inv;
-        *l = top + std::log(sum);
+        small_gemm(kRowTile, dp, tile.width(), s + tile.jb, ks, int64_t(1), buf.v_rows.data() + tile.jb * dp, dp,
+                   buf.out.data(), dp, false);
+        for (int64_t ii = 0; ii < tile.count; ++ii) std::copy_n(buf.out.data() + ii * dp, d, op + so.at(r, h, i0 + ii));
       }
     }
   });
@@ -175,61 +315,66 @@ void attention_backward(const at::Tensor& grad_out, const at::Tensor& q, const a
                         const at::Tensor& dk, const at::Tensor& dv, const at::Tensor& dpq, const at::Tensor& dpk,
                         double scale, int64_t kv_len, int64_t mask) {
   const RowShape sh(q, k, pq);
-  const int64_t d = sh.dim, wk = sh.wk, tl = sh.table_len;
-  const std::vector<T> pk_t = transpose_table<T>(pk, false), pq_rt = transpose_table<T>(pq, true);
+  const int64_t d = sh.dim, ks = sh.key_stride, table_head = d * sh.table_stride;
+  const std::vector<T> pk_t = transpose_table<T>(pk, sh, false), pq_rt = transpose_table<T>(pq, sh, true);
   const Rows sg(grad_out), sq(q), sk(k), sv(v), sdq(dq), sdk(dk), sdv(dv);
   const T *gp = grad_out.data_ptr<T>(), *qp = q.data_ptr<T>(), *kp = k.data_ptr<T>(), *vp = v.data_ptr<T>();
   const T* lp = lse.data_ptr<T>();
   T *dqp = dq.data_ptr<T>(), *dkp = dk.data_ptr<T>(), *dvp = dv.data_ptr<T>();
+  const T sc = static_cast<T>(scale);
   const Blocks blocks(sh.rows, 1, kMaxBlocks);
-  TableGrads<T> grads(blocks, sh.heads * d * tl);
+  TableGrads<T> grads(blocks, sh.heads * table_head);
 
   at::parallel_for(0, blocks.count, 1, [&](int64_t first_block, int64_t last_block) {
-    std::vector<T> k_t(d * wk), v_t(d * wk), dk_t(d * wk), dv_t(d * wk), qi(d), go(d), dqi(d), p(wk), ds(wk);
+    RowBuffers<T> buf(sh, d);
+    const int64_t dp = buf.dp;
+    T *k_t = buf.keys(buf.k_t), *v_t = buf.keys(buf.v_t), *dk_t = buf.keys(buf.dk_t);
+    T *p_rows = buf.keys(buf.scores), *g_rows = buf.keys(buf.grads);
     for (int64_t blk = first_block; blk < last_block; ++blk) {
-      T *dpk_blk = grads.pk(blk), *dpq_blk = grads.pq(blk);
-      std::fill(dpk_blk, dpk_blk + grads.size, T(0));
-      std::fill(dpq_blk, dpq_blk + grads.size, T(0));
+      grads.clear(blk);
       for (int64_t r = blocks.begin(blk); r < blocks.end(blk, sh.rows); ++r) {
         for (int64_t h = 0; h < sh.heads; ++h) {
-          gather_transposed(kp, sk, r, h, 1, wk, d, k_t.data());
-          gather_transposed(vp, sv, r, h, 1, wk, d, v_t.data());
-          std::fill(dk_t.begin(), dk_t.end(), T(0));
-          std::fill(dv_t.begin(), dv_t.end(), T(0));
-          const int64_t table_head = h * d * tl;
-          const T *pkh = pk_t.data() + table_head, *pqh = pq_rt.data() + table_head;
-          for (int64_t i = 0; i < sh.wq; ++i) {
-            int64_t lo, hi;
-            key_range(i, kv_len, mask, &lo, &hi);
-            T* dqa = dqp + sdq.at(r, h, i);
-            if (lo >= hi) {
-              std::fill(dqa, dqa + d, T(0));
-              continue;
-            }
-            const int64_t len = hi - lo, first = sh.offset(i) + lo;
-            gather_query(qp, sq, r, h, 1, i, d, qi.data());
-            gather(go.data(), gp + sg.at(r, h, i), d, sg.c);
-            // P = exp(logits − lse), recomputed
-            row_scores(p.data(), qi.data(), k_t.data() + lo, pkh + first, pqh + first, d, len, wk, tl);
-            const T lse_i = lp[(r * sh.heads + h) * sh.wq + i];
-            for (int64_t j = 0; j < len; ++j) p[j] = exp_fast(p[j] * static_cast<T>(scale) - lse_i);
-            // dP = dO_i·V, dlogit = P ⊙ (dP − Σ_j P dP); dV += P dO_i
-            std::fill(ds.begin(), ds.begin() + len, T(0));
-            for (int64_t c = 0; c < d; ++c) axpy(ds.data(), go[c], v_t.data() + c * wk + lo, len);
-            const T row_dot = dot(p.data(), ds.data(), len);
+          gather_keys_transposed(kp, sk, sh, r, h, 1, k_t);
+          gather_keys_transposed(vp, sv, sh, r, h, 1, v_t);
+          std::fill(buf.dk_t.begin(), buf.dk_t.end(), T(0));
+          std::fill(buf.dv_rows.begin(), buf.dv_rows.end(), T(0));
+          const T *pkh = pk_t.data() + h * table_head, *pqh = pq_rt.data() + h * table_head;
+          for (int64_t i0 = 0; i0 < sh.wq; i0 += kRowTile) {
+            const QueryTile tile(sh, i0, kv_len, mask);
+            gather_rows(qp, sq, sh, r, h, 1, i0, tile.count, buf.q.data(), dp);
+            gather_rows(gp, sg, sh, r, h, 1, i0, tile.count, buf.go.data(), dp);
+            std::fill(buf.go.begin() + tile.count * dp, buf.go.end(), T(0));
+            // P = exp(scale·S − lse), recomputed; dP = dO·Vᵀ
+            score_tile(tile, sh, buf.q.data(), dp, d, k_t, pkh, pqh, p_rows);
+            small_gemm(kRowTile, tile.width(), d, buf.go.data(), dp, int64_t(1), v_t + tile.jb, ks, g_rows + tile.jb, ks,
+                       false);
+            // g = scale·P ⊙ (dP − Σ_j P dP): the gradient of the unscaled scores
+            for (int64_t ii = 0; ii < kRowTile; ++ii) {
+              T* prow = p_rows + ii * ks;
+              T* grow = g_rows + ii * ks;
+              std::fill(grow + tile.jb - kLanes, grow + tile.jb, T(0));
+              std::fill(grow + tile.je, grow + tile.je + kLanes, T(0));
+              if (!tile.has_keys(ii)) {
+                std::fill(prow + tile.jb, prow + tile.je, T(0));
+                std::fill(grow + tile.jb, grow + tile.je, T(0));
+                continue;
+              }
+              tile_row_exp(prow, tile, ii, sc, lp[(r * sh.heads + h) * sh.wq + i0 + ii]);
+              const T row_dot = dot(prow + tile.jb, grow + tile.jb, tile.width());
 #pragma omp simd
-            for (int64_t j = 0; j < len; ++j) ds[j] = static_cast<T>(scale) * p[j] * (ds[j] - row_dot);
-            for (int64_t c = 0; c < d; ++c) axpy(dv_t.data() + c * wk + lo, go[c], p.data(), len);
-            score_grads(ds.data(), qi.data(), k_t.data() + lo, pkh + first, pqh + first, dqi.data(),
-                        dk_t.data() + lo, dpk_blk + table_head + first, dpq_blk + table_head + first, d, len, wk, tl);
-            std::copy_n(dqi.data(), d, dqa);
-          }
-          for (int64_t j = 0; j < wk; ++j) {
-            T *dkj = dkp + sdk.at(r, h, j), *dvj = dvp + sdv.at(r, h, j);
-            for (int64_t c = 0; c < d; ++c) {
-              dkj[c] = dk_t[c * wk + j];
-              dvj[c] = dv_t[c * wk + j];
+              for (int64_t j = tile.jb; j < tile.je; ++j) grow[j] = sc * prow[j] * (grow[j] - row_dot);
             }
+            // dV += Pᵀ·dO, then the score inputs through the adjoint of score_tile
+            small_gemm(tile.width(), dp, kRowTile, p_rows + tile.jb, int64_t(1), ks, buf.go.data(), dp,
+                       buf.dv_rows.data() + tile.jb * dp, dp, true);
+            score_tile_grads(tile, sh, g_rows, buf.q.data(), dp, d, k_t, pkh, pqh, buf.out.data(), dk_t,
+                             grads.pk(blk) + h * table_head, grads.pq(blk) + h * table_head);
+            for (int64_t ii = 0; ii < tile.count; ++ii) std::copy_n(buf.out.data() + ii * dp, d, dqp + sdq.at(r, h, i0 + ii));
+          }
+          for (int64_t j = 0; j < sh.wk; ++j) {
+            T *dkj = dkp + sdk.at(r, h, j), *dvj = dvp + sdv.at(r, h, j);
+            for (int64_t c = 0; c < d; ++c) dkj[c] = dk_t[c * ks + j];
+            std::copy_n(buf.dv_rows.data() + j * dp, d, dvj);
           }
         }
       }
@@ -238,31 +383,33 @@ void attention_backward(const at::Tensor& grad_out, const at::Tensor& q, const a
   grads.write(blocks, sh, dpq, dpk);
 }
 
-// Heads summed: channels are heads·d, one task per image row.
+// Heads summed: heads·d channels, one task per image row.
 template <typename T>
 void logits_forward(const at::Tensor& q, const at::Tensor& k, const at::Tensor& pq, const at::Tensor& pk,
                     const at::Tensor& out, double scale, int64_t kv_len, int64_t mask) {
   const RowShape sh(q, k, pq);
-  const int64_t ch = sh.heads * sh.dim, wk = sh.wk, tl = sh.table_len;
-  const std::vector<T> pk_t = transpose_table<T>(pk, false), pq_rt = transpose_table<T>(pq, true);
+  const int64_t ch = sh.heads * sh.dim, wk = sh.wk, ks = sh.key_stride;
+  const std::vector<T> pk_t = transpose_table<T>(pk, sh, false), pq_rt = transpose_table<T>(pq, sh, true);
   const Rows sq(q), sk(k);
   const T *qp = q.data_ptr<T>(), *kp = k.data_ptr<T>();
   T* op = out.data_ptr<T>();
+  const T sc = static_cast<T>(scale);
 
   at::parallel_for(0, sh.rows, 1, [&](int64_t begin, int64_t end) {
-    std::vector<T> k_t(ch * wk), qi(ch);
+    RowBuffers<T> buf(sh, ch);
+    T *k_t = buf.keys(buf.k_t), *s = buf.keys(buf.scores);
     for (int64_t r = begin; r < end; ++r) {
-      gather_transposed(kp, sk, r, 0, sh.heads, wk, sh.dim, k_t.data());
-      for (int64_t i = 0; i < sh.wq; ++i) {
-        int64_t lo, hi;
-        key_range(i, kv_len, mask, &lo, &hi);
-        T* o = op + (r * sh.wq + i) * wk;
-        std::fill(o, o + wk, neg_inf<T>());
-        if (lo >= hi) continue;
-        const int64_t len = hi - lo, first = sh.offset(i) + lo;
-        gather_query(qp, sq, r, 0, sh.heads, i, sh.dim, qi.data());
-        row_scores(o + lo, qi.data(), k_t.data() + lo, pk_t.data() + first, pq_rt.data() + first, ch, len, wk, tl);
-        for (int64_t j = lo; j < hi; ++j) o[j] *= static_cast<T>(scale);
+      gather_keys_transposed(kp, sk, sh, r, 0, sh.heads, k_t);
+      for (int64_t i0 = 0; i0 < sh.wq; i0 += kRowTile) {
+        const QueryTile tile(sh, i0, kv_len, mask);
+        gather_rows(qp, sq, sh, r, 0, sh.heads, i0, tile.count, buf.q.data(), ch);
+        score_tile(tile, sh, buf.q.data(), ch, ch, k_t, pk_t.data(), pq_rt.data(), s);
+        for (int64_t ii = 0; ii < tile.count; ++ii) {
+          T* o = op + (r * sh.wq + i0 + ii) * wk;
+          const T* srow = s + ii * ks;
+          std::fill(o, o + wk, neg_inf<T>());
+          for (int64_t j = tile.lo[ii]; j < tile.hi[ii]; ++j) o[j] = srow[j] * sc;
+        }
       }
     }
   });
@@ -273,42 +420,43 @@ void logits_backward(const at::Tensor& grad_out, const at::Tensor& q, const at::
                      const at::Tensor& pk, const at::Tensor& dq, const at::Tensor& dk, const at::Tensor& dpq,
                      const at::Tensor& dpk, double scale, int64_t kv_len, int64_t mask) {
   const RowShape sh(q, k, pq);
-  const int64_t d = sh.dim, ch = sh.heads * d, wk = sh.wk, tl = sh.table_len;
-  const std::vector<T> pk_t = transpose_table<T>(pk, false), pq_rt = transpose_table<T>(pq, true);
+  const int64_t d = sh.dim, ch = sh.heads * d, wk = sh.wk, ks = sh.key_stride;
+  const std::vector<T> pk_t = transpose_table<T>(pk, sh, false), pq_rt = transpose_table<T>(pq, sh, true);
   const Rows sq(q), sk(k), sdq(dq), sdk(dk);
   const T *gp = grad_out.data_ptr<T>(), *qp = q.data_ptr<T>(), *kp = k.data_ptr<T>();
   const int64_t g_r = grad_out.stride(0), g_i = grad_out.stride(1), g_j = grad_out.stride(2);
   T *dqp = dq.data_ptr<T>(), *dkp = dk.data_ptr<T>();
+  const T sc = static_cast<T>(scale);
   const Blocks blocks(sh.rows, 1, kMaxBlocks);
-  TableGrads<T> grads(blocks, ch * tl);
+  TableGrads<T> grads(blocks, ch * sh.table_stride);
 
   at::parallel_for(0, blocks.count, 1, [&](int64_t first_block, int64_t last_block) {
-    std::vector<T> k_t(ch * wk), dk_t(ch * wk), qi(ch), dqi(ch), ds(wk);
+    RowBuffers<T> buf(sh, ch);
+    T *k_t = buf.keys(buf.k_t), *dk_t = buf.keys(buf.dk_t), *g_rows = buf.keys(buf.grads);
     for (int64_t blk = first_block; blk < last_block; ++blk) {
-      T *dpk_blk = grads.pk(blk), *dpq_blk = grads.pq(blk);
-      std::fill(dpk_blk, dpk_blk + grads.size, T(0));
-      std::fill(dpq_blk, dpq_blk + grads.size, T(0));
+      grads.clear(blk);
       for (int64_t r = blocks.begin(blk); r < blocks.end(blk, sh.rows); ++r) {
-        gather_transposed(kp, sk, r, 0, sh.heads, wk, d, k_t.data());
-        std::fill(dk_t.begin(), dk_t.end(), T(0));
-        for (int64_t i = 0; i < sh.wq; ++i) {
-          int64_t lo, hi;
-          key_range(i, kv_len, mask, &lo, &hi);
-          std::fill(dqi.begin(), dqi.end(), T(0));
-          if (lo < hi) {
-            const int64_t len = hi - lo, first = sh.offset(i) + lo;
-            gather(ds.data(), gp + r * g_r + i * g_i + lo * g_j, len, g_j);
-            for (int64_t j = 0; j < len; ++j) ds[j] *= static_cast<T>(scale);
-            gather_query(qp, sq, r, 0, sh.heads, i, d, qi.data());
-            score_grads(ds.data(), qi.data(), k_t.data() + lo, pk_t.data() + first, pq_rt.data() + first, dqi.data(),
-                        dk_t.data() + lo, dpk_blk + first, dpq_blk + first, ch, len, wk, tl);
+        gather_keys_transposed(kp, sk, sh, r, 0, sh.heads, k_t);
+        std::fill(buf.dk_t.begin(), buf.dk_t.end(), T(0));
+        for (int64_t i0 = 0; i0 < sh.wq; i0 += kRowTile) {
+          const QueryTile tile(sh, i0, kv_len, mask);
+          gather_rows(qp, sq, sh, r, 0, sh.heads, i0, tile.count, buf.q.data(), ch);
+          std::fill(buf.grads.begin(), buf.grads.end(), T(0));
+          for (int64_t ii = 0; ii < tile.count; ++ii) {
+            T* grow = g_rows + ii * ks;
+            const T* g = gp + r * g_r + (i0 + ii) * g_i;
+            for (int64_t j = tile.lo[ii]; j < tile.hi[ii]; ++j) grow[j] = g[j * g_j] * sc;
           }
-          for (int64_t h = 0; h < sh.heads; ++h) std::copy_n(dqi.data() + h * d, d, dqp + sdq.at(r, h, i));
+          score_tile_grads(tile, sh, g_rows, buf.q.data(), ch, ch, k_t, pk_t.data(), pq_rt.data(), buf.out.data(), dk_t,
+                           grads.pk(blk), grads.pq(blk));
+          for (int64_t ii = 0; ii < tile.count; ++ii)
+            for (int64_t h = 0; h < sh.heads; ++h)
+              std::copy_n(buf.out.data() + ii * ch + h * d, d, dqp + sdq.at(r, h, i0 + ii));
         }
         for (int64_t h = 0; h < sh.heads; ++h)
           for (int64_t j = 0; j < wk; ++j) {
             T* dkj = dkp + sdk.at(r, h, j);
-            for (int64_t c = 0; c < d; ++c) dkj[c] = dk_t[(h * d + c) * wk + j];
+            for (int64_t c = 0; c < d; ++c) dkj[c] = dk_t[(h * d + c) * ks + j];
           }
       }
     }
