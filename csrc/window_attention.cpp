@@ -1,16 +1,15 @@
 // Swin window attention on the CPU (SPEC §1.1), forward and backward.
 //
 // One task per window (all heads): the window's tokens are found by index arithmetic on the
-// padded, rolled grid (no padded, rolled or partitioned tensor exists), its keys and values are
-// gathered into small per-thread buffers, and each query row is scored, soft-maxed and reduced
-// in a buffer of M² (rounded up to 16) scores. The backward recomputes the scores from the saved
-// per-query log-sum-exp; the bias-table gradient is summed per block of windows (common.h).
+// padded, rolled grid (no padded, rolled or partitioned tensor exists), q, k, v of one head are
+// gathered into per-thread buffers padded to whole vectors, and the scores S = Q·Kᵀ + bias, the
+// softmax and O = P·V are computed there (small_gemm register tiles, one [M²][64] score buffer
+// for M = 7). The backward recomputes P from the saved per-query log-sum-exp; the bias-table
+// gradient is summed per block of windows (common.h).
 #include "common.h"
 
 namespace aau {
 namespace {
-
-constexpr int64_t kKeyPad = 16;  // score rows are padded to a multiple of the widest vector
 
 // Element strides of a [B, H, W, heads, d] tensor.
 struct Image {
@@ -34,7 +33,7 @@ struct WindowGrid {
   }
   int64_t windows() const { return batch * rows * cols; }
   int64_t tokens() const { return m * m; }
-  int64_t padded_tokens() const { return (tokens() + kKeyPad - 1) / kKeyPad * kKeyPad; }
+  int64_t padded_tokens() const { return round_up(tokens(), kLanes); }  // score row length
   // Swin region along one axis of the rolled grid: [0, n−M) → 0, [n−M, n−σ) → 1, [n−σ, n) → 2.
   int64_t part(int64_t pos, int64_t n) const { return (pos >= n - m) + (pos >= n - sigma); }
 };
@@ -68,31 +67,35 @@ struct WindowTokens {
   }
 };
 
-// bias[h][a][b] = table[(ya−yb+M−1)(2M−1) + (xa−xb+M−1), h], rows padded to np.
+// Table row of the offset between tokens a = (ya, xa) and b = (yb, xb) of an M×M window.
+inline int64_t relative_index(int64_t a, int64_t b, int64_t m) {
+  return (a / m - b / m + m - 1) * (2 * m - 1) + (a % m - b % m + m - 1);
+}
+
+// bias[h][a][b] = table[relative_index(a, b), h], rows padded to np.
 template <typename T>
 std::vector<T> expand_bias(const at::Tensor& table, const WindowGrid& g) {
-  const int64_t n = g.tokens(), np = g.padded_tokens(), m = g.m;
+  const int64_t n = g.tokens(), np = g.padded_tokens();
   const T* tp = table.data_ptr<T>();
   std::vector<T> bias(g.heads * n * np, T(0));
   for (int64_t h = 0; h < g.heads; ++h)
     for (int64_t a = 0; a < n; ++a)
-      for (int64_t b = 0; b < n; ++b) {
-        const int64_t rel = (a / m - b / m + m - 1) * (2 * m - 1) + (a % m - b % m + m - 1);
-        bias[(h * n + a) * np + b] = tp[rel * table.stride(0) + h * table.stride(1)];
-      }
+      for (int64_t b = 0; b < n; ++b)
+        bias[(h * n + a) * np + b] = tp[relative_index(a, b, g.m) * table.stride(0) + h * table.stride(1)];
   return bias;
 }
 
 // Per-thread buffers of one window and head. Token rows are padded to nr (a multiple of
 // kRowTile) and channels to dp (a multiple of kLanes), with zeros, as small_gemm needs:
-// row-major [nr][dp] token rows, transposed [d][np] keys/values, [nr][np] score rows.
+// row-major [nr][dp] token rows, transposed [d][np] keys/values, [nr][np] score rows (P) and
+// their gradients; `result` holds O in the forward and dQ in the backward.
 template <typename T>
 struct WindowBuffers {
   int64_t nr, np, dp;
-  std::vector<T> q, k, v, go, k_t, v_t, scores, grads, out, dk, dv;
+  std::vector<T> q, k, v, go, k_t, v_t, scores, grads, result, dk, dv;
   WindowBuffers(const WindowGrid& g, bool backward)
       : nr(round_up(g.tokens(), kRowTile)), np(g.padded_tokens()), dp(round_up(g.dim, kLanes)),
-        q(nr * dp), k(np * dp), v(np * dp), k_t(g.dim * np), scores(nr * np), out(nr * dp) {
+        q(nr * dp), k(np * dp), v(np * dp), k_t(g.dim * np), scores(nr * np), result(nr * dp) {
     if (backward) {
       go.resize(nr * dp);
       v_t.resize(g.dim * np);
@@ -175,9 +178,10 @@ void forward_impl(const at::Tensor& q, const at::Tensor& k, const at::Tensor& v,
           for (int64_t b = 0; b < np; ++b) p[b] *= inv;
           lp[tok.flat(g, a, h)] = top + std::log(sum);
         }
-        small_gemm(buf.nr, dp, n, buf.scores.data(), np, int64_t(1), buf.v.data(), dp, buf.out.data(), dp, false);
+        small_gemm(buf.nr, dp, n, buf.scores.data(), np, int64_t(1), buf.v.data(), dp, buf.result.data(), dp, false);
         for (int64_t a = 0; a < n; ++a)
-          if (tok.valid(a)) std::copy_n(buf.out.data() + a * dp, d, op + so.at(tok.batch_index, tok.y[a], tok.x[a], h));
+          if (tok.valid(a))
+            std::copy_n(buf.result.data() + a * dp, d, op + so.at(tok.batch_index, tok.y[a], tok.x[a], h));
       }
     }
   });
@@ -188,7 +192,7 @@ void backward_impl(const at::Tensor& grad_out, const at::Tensor& q, const at::Te
                    const at::Tensor& table, const at::Tensor& lse, const at::Tensor& dq, const at::Tensor& dk,
                    const at::Tensor& dv, const at::Tensor& dtable, int64_t window, int64_t shift, double scale) {
   const WindowGrid g(q, window, shift);
-  const int64_t n = g.tokens(), np = g.padded_tokens(), d = g.dim, m = g.m;
+  const int64_t n = g.tokens(), np = g.padded_tokens(), d = g.dim;
   const std::vector<T> bias = expand_bias<T>(table, g);
   const Image sg(grad_out), sq(q), sk(k), sv(v), sdq(dq), sdk(dk), sdv(dv);
   const T *gp = grad_out.data_ptr<T>(), *qp = q.data_ptr<T>(), *kp = k.data_ptr<T>(), *vp = v.data_ptr<T>();
@@ -233,13 +237,13 @@ void backward_impl(const at::Tensor& grad_out, const at::Tensor& q, const at::Te
             axpy(dbias_blk + (h * n + a) * np, T(1), ds, np);
           }
           // dQ = scale·dS·K, dK = dSᵀ·(scale·Q), dV = Pᵀ·dO
-          small_gemm(nr, dp, n, buf.grads.data(), np, int64_t(1), buf.k.data(), dp, buf.out.data(), dp, false);
+          small_gemm(nr, dp, n, buf.grads.data(), np, int64_t(1), buf.k.data(), dp, buf.result.data(), dp, false);
           small_gemm(nr, dp, n, buf.grads.data(), int64_t(1), np, buf.q.data(), dp, buf.dk.data(), dp, false);
           small_gemm(nr, dp, n, buf.scores.data(), int64_t(1), np, buf.go.data(), dp, buf.dv.data(), dp, false);
           for (int64_t t = 0; t < n; ++t) {
             if (!tok.valid(t)) continue;
             T* dqt = dqp + sdq.at(tok.batch_index, tok.y[t], tok.x[t], h);
-            for (int64_t c = 0; c < d; ++c) dqt[c] = buf.out[t * dp + c] * static_cast<T>(scale);
+            for (int64_t c = 0; c < d; ++c) dqt[c] = buf.result[t * dp + c] * static_cast<T>(scale);
             std::copy_n(buf.dk.data() + t * dp, d, dkp + sdk.at(tok.batch_index, tok.y[t], tok.x[t], h));
             std::copy_n(buf.dv.data() + t * dp, d, dvp + sdv.at(tok.batch_index, tok.y[t], tok.x[t], h));
           }
@@ -254,10 +258,7 @@ void backward_impl(const at::Tensor& grad_out, const at::Tensor& q, const at::Te
   std::fill(dt, dt + dtable.numel(), T(0));
   for (int64_t h = 0; h < g.heads; ++h)
     for (int64_t a = 0; a < n; ++a)
-      for (int64_t b = 0; b < n; ++b) {
-        const int64_t rel = (a / m - b / m + m - 1) * (2 * m - 1) + (a % m - b % m + m - 1);
-        dt[rel * g.heads + h] += total[(h * n + a) * np + b];
-      }
+      for (int64_t b = 0; b < n; ++b) dt[relative_index(a, b, g.m) * g.heads + h] += total[(h * n + a) * np + b];
 }
 
 void check_inputs(const at::Tensor& q, const at::Tensor& k, const at::Tensor& v, const at::Tensor& table) {
