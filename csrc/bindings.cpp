@@ -12,9 +12,11 @@
 
 namespace aau {
 
-void check_cpu(const at::Tensor& t, const char* name, at::ScalarType dtype) {
+void check(const at::Tensor& t, const char* name, at::ScalarType dtype, at::IntArrayRef sizes, bool contiguous) {
   TORCH_CHECK(t.device().is_cpu(), name, " must be a CPU tensor, got ", t.device());
   TORCH_CHECK(t.scalar_type() == dtype, name, " must have dtype ", dtype, ", got ", t.scalar_type());
+  TORCH_CHECK(t.sizes() == sizes, name, " must have shape ", sizes, ", got ", t.sizes());
+  TORCH_CHECK(!contiguous || t.is_contiguous(), name, " must be contiguous");
 }
 
 }  // namespace aau

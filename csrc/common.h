@@ -167,7 +167,10 @@ inline void key_range(int64_t i, int64_t kv_len, int64_t mask, int64_t* lo, int6
   *hi = mask == kLower ? std::min(i + 1, kv_len) : kv_len;
 }
 
-void check_cpu(const at::Tensor& t, const char* name, at::ScalarType dtype);
+// The kernels trust shapes: every entry point checks device, dtype, sizes (and contiguity where a
+// tensor is indexed flat) of all its tensors first.
+void check(const at::Tensor& t, const char* name, at::ScalarType dtype, at::IntArrayRef sizes,
+           bool contiguous = false);
 
 // ---- kernel entry points (registered in bindings.cpp) ----
 

@@ -464,14 +464,19 @@ void logits_backward(const at::Tensor& grad_out, const at::Tensor& q, const at::
   grads.write(blocks, sh, dpq, dpk);
 }
 
-void check_inputs(const at::Tensor& q, const at::Tensor& k, const at::Tensor& pq, const at::Tensor& pk) {
+// q [R, heads, Wq, d], k [R, heads, Wk, d], tables [heads, 2P−1, d] with P >= max(Wq, Wk).
+void check_inputs(const at::Tensor& q, const at::Tensor& k, const at::Tensor& pq, const at::Tensor& pk,
+                  int64_t kv_len, int64_t mask) {
+  TORCH_CHECK(q.dim() == 4 && k.dim() == 4 && pq.dim() == 3, "q, k must be [R, heads, W, d], pq [heads, 2P-1, d]");
   const auto dtype = q.scalar_type();
-  check_cpu(q, "q", dtype);
-  check_cpu(k, "k", dtype);
-  check_cpu(pq, "pq", dtype);
-  check_cpu(pk, "pk", dtype);
-  TORCH_CHECK(q.dim() == 4 && k.dim() == 4 && pq.dim() == 3 && pk.sizes() == pq.sizes(), "bad row attention shapes");
-  TORCH_CHECK((pq.size(1) + 1) / 2 >= std::max(q.size(2), k.size(2)), "tables shorter than 2·max(Wq, Wk) − 1");
+  const int64_t len = pq.size(1);
+  check(q, "q", dtype, q.sizes());
+  check(k, "k", dtype, {q.size(0), q.size(1), k.size(2), q.size(3)});
+  check(pq, "pq", dtype, {q.size(1), len, q.size(3)});
+  check(pk, "pk", dtype, pq.sizes());
+  TORCH_CHECK(len % 2 == 1 && (len + 1) / 2 >= std::max(q.size(2), k.size(2)), "tables need 2P-1 rows, P >= max(Wq, Wk)");
+  TORCH_CHECK(kv_len >= 1 && kv_len <= k.size(2), "need 1 <= kv_len <= Wk");
+  TORCH_CHECK(mask == kNoMask || mask == kLower || mask == kUpper, "mask code must be 0, 1 or 2");
 }
 
 }  // namespace
@@ -479,9 +484,10 @@ void check_inputs(const at::Tensor& q, const at::Tensor& k, const at::Tensor& pq
 void row_attention_forward(const at::Tensor& q, const at::Tensor& k, const at::Tensor& v, const at::Tensor& pq,
                            const at::Tensor& pk, const at::Tensor& out, const at::Tensor& lse, double scale,
                            int64_t kv_len, int64_t mask) {
-  check_inputs(q, k, pq, pk);
-  check_cpu(v, "v", q.scalar_type());
-  TORCH_CHECK(lse.is_contiguous(), "lse must be contiguous");
+  check_inputs(q, k, pq, pk, kv_len, mask);
+  check(v, "v", q.scalar_type(), k.sizes());
+  check(out, "out", q.scalar_type(), q.sizes());
+  check(lse, "lse", q.scalar_type(), q.sizes().slice(0, 3), true);
   AT_DISPATCH_FLOATING_TYPES(q.scalar_type(), "row_attention_forward", [&] {
     attention_forward<scalar_t>(q, k, v, pq, pk, out, lse, scale, kv_len, mask);
   });
@@ -491,10 +497,16 @@ void row_attention_backward(const at::Tensor& grad_out, const at::Tensor& q, con
                             const at::Tensor& v, const at::Tensor& pq, const at::Tensor& pk, const at::Tensor& lse,
                             const at::Tensor& dq, const at::Tensor& dk, const at::Tensor& dv, const at::Tensor& dpq,
                             const at::Tensor& dpk, double scale, int64_t kv_len, int64_t mask) {
-  check_inputs(q, k, pq, pk);
-  check_cpu(v, "v", q.scalar_type());
-  check_cpu(grad_out, "grad_out", q.scalar_type());
-  TORCH_CHECK(lse.is_contiguous() && dpq.is_contiguous() && dpk.is_contiguous(), "lse, dpq, dpk must be contiguous");
+  check_inputs(q, k, pq, pk, kv_len, mask);
+  const auto dtype = q.scalar_type();
+  check(v, "v", dtype, k.sizes());
+  check(grad_out, "grad_out", dtype, q.sizes());
+  check(lse, "lse", dtype, q.sizes().slice(0, 3), true);
+  check(dq, "dq", dtype, q.sizes());
+  check(dk, "dk", dtype, k.sizes());
+  check(dv, "dv", dtype, k.sizes());
+  check(dpq, "dpq", dtype, pq.sizes(), true);
+  check(dpk, "dpk", dtype, pq.sizes(), true);
   AT_DISPATCH_FLOATING_TYPES(q.scalar_type(), "row_attention_backward", [&] {
     attention_backward<scalar_t>(grad_out, q, k, v, pq, pk, lse, dq, dk, dv, dpq, dpk, scale, kv_len, mask);
   });
@@ -502,8 +514,8 @@ void row_attention_backward(const at::Tensor& grad_out, const at::Tensor& q, con
 
 void row_logits_forward(const at::Tensor& q, const at::Tensor& k, const at::Tensor& pq, const at::Tensor& pk,
                         const at::Tensor& out, double scale, int64_t kv_len, int64_t mask) {
-  check_inputs(q, k, pq, pk);
-  TORCH_CHECK(out.is_contiguous(), "out must be contiguous");
+  check_inputs(q, k, pq, pk, kv_len, mask);
+  check(out, "out", q.scalar_type(), {q.size(0), q.size(2), k.size(2)}, true);
   AT_DISPATCH_FLOATING_TYPES(q.scalar_type(), "row_logits_forward",
                              [&] { logits_forward<scalar_t>(q, k, pq, pk, out, scale, kv_len, mask); });
 }
@@ -511,9 +523,13 @@ void row_logits_forward(const at::Tensor& q, const at::Tensor& k, const at::Tens
 void row_logits_backward(const at::Tensor& grad_out, const at::Tensor& q, const at::Tensor& k, const at::Tensor& pq,
                          const at::Tensor& pk, const at::Tensor& dq, const at::Tensor& dk, const at::Tensor& dpq,
                          const at::Tensor& dpk, double scale, int64_t kv_len, int64_t mask) {
-  check_inputs(q, k, pq, pk);
-  check_cpu(grad_out, "grad_out", q.scalar_type());
-  TORCH_CHECK(dpq.is_contiguous() && dpk.is_contiguous(), "dpq, dpk must be contiguous");
+  check_inputs(q, k, pq, pk, kv_len, mask);
+  const auto dtype = q.scalar_type();
+  check(grad_out, "grad_out", dtype, {q.size(0), q.size(2), k.size(2)});
+  check(dq, "dq", dtype, q.sizes());
+  check(dk, "dk", dtype, k.sizes());
+  check(dpq, "dpq", dtype, pq.sizes(), true);
+  check(dpk, "dpk", dtype, pq.sizes(), true);
   AT_DISPATCH_FLOATING_TYPES(q.scalar_type(), "row_logits_backward", [&] {
     logits_backward<scalar_t>(grad_out, q, k, pq, pk, dq, dk, dpq, dpk, scale, kv_len, mask);
   });

@@ -208,16 +208,25 @@ void backward_impl(const at::Tensor& grad_out, const at::Tensor& scores, const a
   dphi.data_ptr<T>()[0] = total;
 }
 
+// scores [R, n, m], phi one element; the log plan [R, n+1, m+1] and potentials [R, iters, ·].
+void check_inputs(const at::Tensor& scores, const at::Tensor& phi, const at::Tensor& u_hist, const at::Tensor& v_hist,
+                  int64_t iters) {
+  TORCH_CHECK(scores.dim() == 3 && phi.numel() == 1 && iters >= 0, "scores must be [R, n, m], phi a scalar, iters >= 0");
+  const auto dtype = scores.scalar_type();
+  const int64_t r = scores.size(0), n = scores.size(1), m = scores.size(2);
+  check(scores, "scores", dtype, scores.sizes());
+  check(phi, "phi", dtype, phi.sizes());
+  check(u_hist, "u_hist", dtype, {r, iters, n + 1}, true);
+  check(v_hist, "v_hist", dtype, {r, iters, m + 1}, true);
+}
+
 }  // namespace
 
 void sinkhorn_forward(const at::Tensor& scores, const at::Tensor& phi, const at::Tensor& out,
                       const at::Tensor& u_hist, const at::Tensor& v_hist, int64_t iters) {
+  check_inputs(scores, phi, u_hist, v_hist, iters);
   const auto dtype = scores.scalar_type();
-  check_cpu(scores, "scores", dtype);
-  check_cpu(phi, "phi", dtype);
-  TORCH_CHECK(scores.dim() == 3 && phi.numel() == 1, "scores must be [R, n, m] and phi a scalar");
-  TORCH_CHECK(out.is_contiguous() && u_hist.is_contiguous() && v_hist.is_contiguous(),
-              "out, u_hist, v_hist must be contiguous");
+  check(out, "out", dtype, {scores.size(0), scores.size(1) + 1, scores.size(2) + 1}, true);
   AT_DISPATCH_FLOATING_TYPES(dtype, "sinkhorn_forward",
                              [&] { forward_impl<scalar_t>(scores, phi, out, u_hist, v_hist, iters); });
 }
@@ -225,12 +234,12 @@ void sinkhorn_forward(const at::Tensor& scores, const at::Tensor& phi, const at:
 void sinkhorn_backward(const at::Tensor& grad_out, const at::Tensor& scores, const at::Tensor& phi,
                        const at::Tensor& u_hist, const at::Tensor& v_hist, const at::Tensor& dscores,
                        const at::Tensor& dphi, int64_t iters) {
+  check_inputs(scores, phi, u_hist, v_hist, iters);
   const auto dtype = scores.scalar_type();
-  check_cpu(scores, "scores", dtype);
-  check_cpu(phi, "phi", dtype);
-  check_cpu(grad_out, "grad_out", dtype);
-  TORCH_CHECK(dscores.is_contiguous() && u_hist.is_contiguous() && v_hist.is_contiguous(),
-              "dscores, u_hist, v_hist must be contiguous");
+  check(grad_out, "grad_out", dtype, {scores.size(0), scores.size(1) + 1, scores.size(2) + 1});
+  check(dscores, "dscores", dtype, scores.sizes(), true);
+  check(dphi, "dphi", dtype, dphi.sizes(), true);
+  TORCH_CHECK(dphi.numel() == 1, "dphi must have one element");
   AT_DISPATCH_FLOATING_TYPES(dtype, "sinkhorn_backward", [&] {
     backward_impl<scalar_t>(grad_out, scores, phi, u_hist, v_hist, dscores, dphi, iters);
   });

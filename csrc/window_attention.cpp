@@ -261,13 +261,15 @@ void backward_impl(const at::Tensor& grad_out, const at::Tensor& q, const at::Te
       for (int64_t b = 0; b < n; ++b) dt[relative_index(a, b, g.m) * g.heads + h] += total[(h * n + a) * np + b];
 }
 
-void check_inputs(const at::Tensor& q, const at::Tensor& k, const at::Tensor& v, const at::Tensor& table) {
+void check_inputs(const at::Tensor& q, const at::Tensor& k, const at::Tensor& v, const at::Tensor& table,
+                  int64_t window, int64_t shift) {
+  TORCH_CHECK(q.dim() == 5, "q must be [B, H, W, heads, d]");
+  TORCH_CHECK(window >= 1 && shift >= 0 && shift < window, "need window >= 1 and 0 <= shift < window");
   const auto dtype = q.scalar_type();
-  check_cpu(q, "q", dtype);
-  check_cpu(k, "k", dtype);
-  check_cpu(v, "v", dtype);
-  check_cpu(table, "table", dtype);
-  TORCH_CHECK(q.dim() == 5 && k.sizes() == q.sizes() && v.sizes() == q.sizes(), "q, k, v must be [B, H, W, heads, d]");
+  check(q, "q", dtype, q.sizes());
+  check(k, "k", dtype, q.sizes());
+  check(v, "v", dtype, q.sizes());
+  check(table, "table", dtype, {(2 * window - 1) * (2 * window - 1), q.size(3)});
 }
 
 }  // namespace
@@ -275,8 +277,9 @@ void check_inputs(const at::Tensor& q, const at::Tensor& k, const at::Tensor& v,
 void window_attention_forward(const at::Tensor& q, const at::Tensor& k, const at::Tensor& v, const at::Tensor& table,
                               const at::Tensor& out, const at::Tensor& lse, int64_t window, int64_t shift,
                               double scale) {
-  check_inputs(q, k, v, table);
-  TORCH_CHECK(out.is_contiguous() && lse.is_contiguous(), "out and lse must be contiguous");
+  check_inputs(q, k, v, table, window, shift);
+  check(out, "out", q.scalar_type(), q.sizes());
+  check(lse, "lse", q.scalar_type(), q.sizes().slice(0, 4), true);
   AT_DISPATCH_FLOATING_TYPES(q.scalar_type(), "window_attention_forward",
                              [&] { forward_impl<scalar_t>(q, k, v, table, out, lse, window, shift, scale); });
 }
@@ -285,9 +288,14 @@ void window_attention_backward(const at::Tensor& grad_out, const at::Tensor& q, 
                                const at::Tensor& v, const at::Tensor& table, const at::Tensor& lse,
                                const at::Tensor& dq, const at::Tensor& dk, const at::Tensor& dv,
                                const at::Tensor& dtable, int64_t window, int64_t shift, double scale) {
-  check_inputs(q, k, v, table);
-  check_cpu(grad_out, "grad_out", q.scalar_type());
-  TORCH_CHECK(lse.is_contiguous() && dtable.is_contiguous(), "lse and dtable must be contiguous");
+  check_inputs(q, k, v, table, window, shift);
+  const auto dtype = q.scalar_type();
+  check(grad_out, "grad_out", dtype, q.sizes());
+  check(lse, "lse", dtype, q.sizes().slice(0, 4), true);
+  check(dq, "dq", dtype, q.sizes());
+  check(dk, "dk", dtype, q.sizes());
+  check(dv, "dv", dtype, q.sizes());
+  check(dtable, "dtable", dtype, table.sizes(), true);
   AT_DISPATCH_FLOATING_TYPES(q.scalar_type(), "window_attention_backward", [&] {
     backward_impl<scalar_t>(grad_out, q, k, v, table, lse, dq, dk, dv, dtable, window, shift, scale);
   });
