@@ -151,11 +151,11 @@ struct Blocks {
   int64_t end(int64_t block, int64_t items) const { return std::min(items, (block + 1) * per_block); }
 };
 
-// partial[0..count) each of `size` elements -> out[i] = sum over blocks in order.
+// partials[0..count) each of `size` elements -> out[i] = sum over blocks in order.
 template <typename T>
-inline void sum_partials(const std::vector<T>& partials, int64_t count, int64_t size, T* out) {
+inline void sum_partials(const T* partials, int64_t count, int64_t size, T* out) {
   std::fill(out, out + size, T(0));
-  for (int64_t blk = 0; blk < count; ++blk) axpy(out, T(1), partials.data() + blk * size, size);
+  for (int64_t blk = 0; blk < count; ++blk) axpy(out, T(1), partials + blk * size, size);
 }
 
 // Mask codes shared with the Python side (row attention / row_logits).

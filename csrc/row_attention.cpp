@@ -8,7 +8,7 @@
 // query) are kRowTile × kLanes register tiles of three multiply-adds per channel, query ii
 // reading the tables ii columns to the left. Each query row lives in a [keys] buffer: no
 // [W, W] tensor is built. The backward recomputes each tile from the saved log-sum-exp; the
-// table gradients are summed per block of image rows (common.h).
+// table gradients are summed per (head, block of image rows) and added in block order (common.h).
 #include "common.h"
 
 namespace aau {
@@ -216,28 +216,34 @@ T tile_row_exp(T* s, const QueryTile& tile, int64_t ii, T scale, T shift) {
   return sum;
 }
 
-// Per-block partial table gradients in the transposed layouts, then their ordered sum.
+// Partial table gradients in the transposed layouts: `groups` independent table slices of
+// `size` elements (one per head for row_attention, one covering all heads for row_logits), each
+// with one partial per block of image rows; then their ordered sums.
 template <typename T>
 struct TableGrads {
-  int64_t size;
-  std::vector<T> pk_t, pq_rt;
-  TableGrads(const Blocks& blocks, int64_t size) : size(size), pk_t(blocks.count * size), pq_rt(blocks.count * size) {}
-  T* pk(int64_t blk) { return pk_t.data() + blk * size; }
-  T* pq(int64_t blk) { return pq_rt.data() + blk * size; }
-  void clear(int64_t blk) {
-    std::fill(pk(blk), pk(blk) + size, T(0));
-    std::fill(pq(blk), pq(blk) + size, T(0));
-  }
-  void write(const Blocks& blocks, const RowShape& sh, const at::Tensor& dpq, const at::Tensor& dpk) const {
-    std::vector<T> total(size);
-    sum_partials(pk_t, blocks.count, size, total.data());
+  int64_t groups, blocks, size;
+  std::vector<T> pk_t, pq_rt;  // [groups][blocks][size], zero-initialised
+  TableGrads(int64_t groups, int64_t blocks, int64_t size)
+      : groups(groups), blocks(blocks), size(size), pk_t(groups * blocks * size), pq_rt(groups * blocks * size) {}
+  T* pk(int64_t group, int64_t blk) { return pk_t.data() + (group * blocks + blk) * size; }
+  T* pq(int64_t group, int64_t blk) { return pq_rt.data() + (group * blocks + blk) * size; }
+  void write(const RowShape& sh, const at::Tensor& dpq, const at::Tensor& dpk) const {
+    std::vector<T> total(groups * size);
+    sum_groups(pk_t, total.data());
     untranspose_table(total.data(), sh, false, dpk.data_ptr<T>());
-    sum_partials(pq_rt, blocks.count, size, total.data());
+    sum_groups(pq_rt, total.data());
     untranspose_table(total.data(), sh, true, dpq.data_ptr<T>());
+  }
+
+ private:
+  void sum_groups(const std::vector<T>& partials, T* total) const {
+    for (int64_t g = 0; g < groups; ++g) sum_partials(partials.data() + g * blocks * size, blocks, size, total + g * size);
   }
 };
 
-constexpr int64_t kMaxBlocks = 32;
+// Parallel tasks of a backward: enough for load balance, few enough that the partial table
+// gradients stay small.
+constexpr int64_t kBackwardTasks = 32;
 
 // Per-thread buffers of one image row (and head): key-axis rows, zero-padded (keys transposed,
 // score rows of a query tile and their gradients), values row-major [wk_pad][dp], and query
@@ -322,65 +328,64 @@ void attention_backward(const at::Tensor& grad_out, const at::Tensor& q, const a
   const T* lp = lse.data_ptr<T>();
   T *dqp = dq.data_ptr<T>(), *dkp = dk.data_ptr<T>(), *dvp = dv.data_ptr<T>();
   const T sc = static_cast<T>(scale);
-  const Blocks blocks(sh.rows, 1, kMaxBlocks);
-  TableGrads<T> grads(blocks, sh.heads * table_head);
+  // One task per (head, block of image rows), each with its own partial of that head's tables.
+  const Blocks blocks(sh.rows, 1, (kBackwardTasks + sh.heads - 1) / sh.heads);
+  TableGrads<T> grads(sh.heads, blocks.count, table_head);
 
-  at::parallel_for(0, blocks.count, 1, [&](int64_t first_block, int64_t last_block) {
+  at::parallel_for(0, sh.heads * blocks.count, 1, [&](int64_t first_task, int64_t last_task) {
     RowBuffers<T> buf(sh, d);
     const int64_t dp = buf.dp;
     T *k_t = buf.keys(buf.k_t), *v_t = buf.keys(buf.v_t), *dk_t = buf.keys(buf.dk_t);
     T *p_rows = buf.keys(buf.scores), *g_rows = buf.keys(buf.grads);
-    for (int64_t blk = first_block; blk < last_block; ++blk) {
-      grads.clear(blk);
+    for (int64_t task = first_task; task < last_task; ++task) {
+      const int64_t h = task / blocks.count, blk = task % blocks.count;
       for (int64_t r = blocks.begin(blk); r < blocks.end(blk, sh.rows); ++r) {
-        for (int64_t h = 0; h < sh.heads; ++h) {
-          gather_keys_transposed(kp, sk, sh, r, h, 1, k_t);
-          gather_keys_transposed(vp, sv, sh, r, h, 1, v_t);
-          std::fill(buf.dk_t.begin(), buf.dk_t.end(), T(0));
-          std::fill(buf.dv_rows.begin(), buf.dv_rows.end(), T(0));
-          const T *pkh = pk_t.data() + h * table_head, *pqh = pq_rt.data() + h * table_head;
-          for (int64_t i0 = 0; i0 < sh.wq; i0 += kRowTile) {
-            const QueryTile tile(sh, i0, kv_len, mask);
-            gather_rows(qp, sq, sh, r, h, 1, i0, tile.count, buf.q.data(), dp);
-            gather_rows(gp, sg, sh, r, h, 1, i0, tile.count, buf.go.data(), dp);
-            std::fill(buf.go.begin() + tile.count * dp, buf.go.end(), T(0));
-            // P = exp(scale·S − lse), recomputed; dP = dO·Vᵀ
-            score_tile(tile, sh, buf.q.data(), dp, d, k_t, pkh, pqh, p_rows);
-            small_gemm(kRowTile, tile.width(), d, buf.go.data(), dp, int64_t(1), v_t + tile.jb, ks, g_rows + tile.jb, ks,
-                       false);
-            // g = scale·P ⊙ (dP − Σ_j P dP): the gradient of the unscaled scores
-            for (int64_t ii = 0; ii < kRowTile; ++ii) {
-              T* prow = p_rows + ii * ks;
-              T* grow = g_rows + ii * ks;
-              std::fill(grow + tile.jb - kLanes, grow + tile.jb, T(0));
-              std::fill(grow + tile.je, grow + tile.je + kLanes, T(0));
-              if (!tile.has_keys(ii)) {
-                std::fill(prow + tile.jb, prow + tile.je, T(0));
-                std::fill(grow + tile.jb, grow + tile.je, T(0));
-                continue;
-              }
-              tile_row_exp(prow, tile, ii, sc, lp[(r * sh.heads + h) * sh.wq + i0 + ii]);
-              const T row_dot = dot(prow + tile.jb, grow + tile.jb, tile.width());
-#pragma omp simd
-              for (int64_t j = tile.jb; j < tile.je; ++j) grow[j] = sc * prow[j] * (grow[j] - row_dot);
+        gather_keys_transposed(kp, sk, sh, r, h, 1, k_t);
+        gather_keys_transposed(vp, sv, sh, r, h, 1, v_t);
+        std::fill(buf.dk_t.begin(), buf.dk_t.end(), T(0));
+        std::fill(buf.dv_rows.begin(), buf.dv_rows.end(), T(0));
+        const T *pkh = pk_t.data() + h * table_head, *pqh = pq_rt.data() + h * table_head;
+        for (int64_t i0 = 0; i0 < sh.wq; i0 += kRowTile) {
+          const QueryTile tile(sh, i0, kv_len, mask);
+          gather_rows(qp, sq, sh, r, h, 1, i0, tile.count, buf.q.data(), dp);
+          gather_rows(gp, sg, sh, r, h, 1, i0, tile.count, buf.go.data(), dp);
+          std::fill(buf.go.begin() + tile.count * dp, buf.go.end(), T(0));
+          // P = exp(scale·S − lse), recomputed; dP = dO·Vᵀ
+          score_tile(tile, sh, buf.q.data(), dp, d, k_t, pkh, pqh, p_rows);
+          small_gemm(kRowTile, tile.width(), d, buf.go.data(), dp, int64_t(1), v_t + tile.jb, ks, g_rows + tile.jb, ks,
+                     false);
+          // g = scale·P ⊙ (dP − Σ_j P dP): the gradient of the unscaled scores
+          for (int64_t ii = 0; ii < kRowTile; ++ii) {
+            T* prow = p_rows + ii * ks;
+            T* grow = g_rows + ii * ks;
+            std::fill(grow + tile.jb - kLanes, grow + tile.jb, T(0));
+            std::fill(grow + tile.je, grow + tile.je + kLanes, T(0));
+            if (!tile.has_keys(ii)) {
+              std::fill(prow + tile.jb, prow + tile.je, T(0));
+              std::fill(grow + tile.jb, grow + tile.je, T(0));
+              continue;
             }
-            // dV += Pᵀ·dO, then the score inputs through the adjoint of score_tile
-            small_gemm(tile.width(), dp, kRowTile, p_rows + tile.jb, int64_t(1), ks, buf.go.data(), dp,
-                       buf.dv_rows.data() + tile.jb * dp, dp, true);
-            score_tile_grads(tile, sh, g_rows, buf.q.data(), dp, d, k_t, pkh, pqh, buf.out.data(), dk_t,
-                             grads.pk(blk) + h * table_head, grads.pq(blk) + h * table_head);
-            for (int64_t ii = 0; ii < tile.count; ++ii) std::copy_n(buf.out.data() + ii * dp, d, dqp + sdq.at(r, h, i0 + ii));
+            tile_row_exp(prow, tile, ii, sc, lp[(r * sh.heads + h) * sh.wq + i0 + ii]);
+            const T row_dot = dot(prow + tile.jb, grow + tile.jb, tile.width());
+#pragma omp simd
+            for (int64_t j = tile.jb; j < tile.je; ++j) grow[j] = sc * prow[j] * (grow[j] - row_dot);
           }
-          for (int64_t j = 0; j < sh.wk; ++j) {
-            T *dkj = dkp + sdk.at(r, h, j), *dvj = dvp + sdv.at(r, h, j);
-            for (int64_t c = 0; c < d; ++c) dkj[c] = dk_t[c * ks + j];
-            std::copy_n(buf.dv_rows.data() + j * dp, d, dvj);
-          }
+          // dV += Pᵀ·dO, then the score inputs through the adjoint of score_tile
+          small_gemm(tile.width(), dp, kRowTile, p_rows + tile.jb, int64_t(1), ks, buf.go.data(), dp,
+                     buf.dv_rows.data() + tile.jb * dp, dp, true);
+          score_tile_grads(tile, sh, g_rows, buf.q.data(), dp, d, k_t, pkh, pqh, buf.out.data(), dk_t,
+                           grads.pk(h, blk), grads.pq(h, blk));
+          for (int64_t ii = 0; ii < tile.count; ++ii) std::copy_n(buf.out.data() + ii * dp, d, dqp + sdq.at(r, h, i0 + ii));
+        }
+        for (int64_t j = 0; j < sh.wk; ++j) {
+          T *dkj = dkp + sdk.at(r, h, j), *dvj = dvp + sdv.at(r, h, j);
+          for (int64_t c = 0; c < d; ++c) dkj[c] = dk_t[c * ks + j];
+          std::copy_n(buf.dv_rows.data() + j * dp, d, dvj);
         }
       }
     }
   });
-  grads.write(blocks, sh, dpq, dpk);
+  grads.write(sh, dpq, dpk);
 }
 
 // Heads summed: heads·d channels, one task per image row.
@@ -427,14 +432,13 @@ void logits_backward(const at::Tensor& grad_out, const at::Tensor& q, const at::
   const int64_t g_r = grad_out.stride(0), g_i = grad_out.stride(1), g_j = grad_out.stride(2);
   T *dqp = dq.data_ptr<T>(), *dkp = dk.data_ptr<T>();
   const T sc = static_cast<T>(scale);
-  const Blocks blocks(sh.rows, 1, kMaxBlocks);
-  TableGrads<T> grads(blocks, ch * sh.table_stride);
+  const Blocks blocks(sh.rows, 1, kBackwardTasks);
+  TableGrads<T> grads(1, blocks.count, ch * sh.table_stride);
 
   at::parallel_for(0, blocks.count, 1, [&](int64_t first_block, int64_t last_block) {
     RowBuffers<T> buf(sh, ch);
     T *k_t = buf.keys(buf.k_t), *dk_t = buf.keys(buf.dk_t), *g_rows = buf.keys(buf.grads);
     for (int64_t blk = first_block; blk < last_block; ++blk) {
-      grads.clear(blk);
       for (int64_t r = blocks.begin(blk); r < blocks.end(blk, sh.rows); ++r) {
         gather_keys_transposed(kp, sk, sh, r, 0, sh.heads, k_t);
         std::fill(buf.dk_t.begin(), buf.dk_t.end(), T(0));
@@ -448,7 +452,7 @@ void logits_backward(const at::Tensor& grad_out, const at::Tensor& q, const at::
             for (int64_t j = tile.lo[ii]; j < tile.hi[ii]; ++j) grow[j] = g[j * g_j] * sc;
           }
           score_tile_grads(tile, sh, g_rows, buf.q.data(), ch, ch, k_t, pk_t.data(), pq_rt.data(), buf.out.data(), dk_t,
-                           grads.pk(blk), grads.pq(blk));
+                           grads.pk(0, blk), grads.pq(0, blk));
           for (int64_t ii = 0; ii < tile.count; ++ii)
             for (int64_t h = 0; h < sh.heads; ++h)
               std::copy_n(buf.out.data() + ii * ch + h * d, d, dqp + sdq.at(r, h, i0 + ii));
@@ -461,7 +465,7 @@ void logits_backward(const at::Tensor& grad_out, const at::Tensor& q, const at::
       }
     }
   });
-  grads.write(blocks, sh, dpq, dpk);
+  grads.write(sh, dpq, dpk);
 }
 
 // q [R, heads, Wq, d], k [R, heads, Wk, d], tables [heads, 2P−1, d] with P >= max(Wq, Wk).

@@ -253,7 +253,7 @@ void backward_impl(const at::Tensor& grad_out, const at::Tensor& q, const at::Te
   });
 
   std::vector<T> total(dbias_size);
-  sum_partials(dbias, blocks.count, dbias_size, total.data());
+  sum_partials(dbias.data(), blocks.count, dbias_size, total.data());
   T* dt = dtable.data_ptr<T>();
   std::fill(dt, dt + dtable.numel(), T(0));
   for (int64_t h = 0; h < g.heads; ++h)

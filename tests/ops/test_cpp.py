@@ -6,6 +6,7 @@ kernel forgets to write shows up as NaN. float64 runs natively in the extension 
 the extension is not built, except the test that the package works without it.
 """
 import importlib
+import importlib.util
 import os
 import subprocess
 import sys
@@ -220,10 +221,11 @@ def test_row_ops_read_strided_views(rng):
 @pytest.mark.parametrize("dtype", [torch.float16, torch.bfloat16])
 def test_low_precision_is_computed_in_float32(rng, dtype):
     """Half-precision activations (float32 tables): outputs and gradients in the input dtypes."""
+    q, k, v, pq, pk = row_inputs(rng, 2, 2, 6, 6, 4, 6)
     cases = [
         (ak.window_attention, window_inputs(rng, 1, 6, 7, 2, 4, 3), dict(window=3, shift=1), dtype),
-        (ak.row_attention, row_inputs(rng, 2, 2, 6, 6, 4, 6), dict(mask="lower"), dtype),
-        (ak.row_logits, row_inputs(rng, 2, 2, 6, 6, 4, 6)[:2] + row_inputs(rng, 2, 2, 6, 6, 4, 6)[3:], {}, torch.float32),
+        (ak.row_attention, (q, k, v, pq, pk), dict(mask="lower"), dtype),
+        (ak.row_logits, (q, k, pq, pk), {}, torch.float32),
         (ak.sinkhorn, (torch.randn(2, 5, 4, generator=rng), torch.tensor(0.3)), dict(iters=5), torch.float32),
     ]
     for op, tensors, kwargs, out_dtype in cases:
