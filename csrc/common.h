@@ -25,6 +25,13 @@ constexpr T neg_inf() {
   return -std::numeric_limits<T>::infinity();
 }
 
+inline int64_t round_up(int64_t x, int64_t multiple) {
+  return (x + multiple - 1) / multiple * multiple;
+}
+
+constexpr int64_t kLanes = 16;   // column tile: one AVX-512 (two AVX2) float vectors
+constexpr int64_t kRowTile = 4;  // rows per tile: four independent accumulator chains
+
 // exp for float written so that GCC vectorises loops that call it (std::exp does not vectorise
 // without -ffast-math, which would also break the -inf handling). Cephes' expf: x = k·ln2 + r,
 // |r| <= ln2/2, a degree-6 polynomial for e^r (about 2 ulp), 2^k assembled in the exponent bits.
@@ -55,12 +62,22 @@ inline double exp_fast(double x) {
   return std::exp(x);
 }
 
-template <typename T>
-inline T max_of(const T* x, int64_t n) {
+// max over j in [begin, end) of value(j). Written as a select (GCC vectorises the reduction in
+// this form; with std::max, or a hand-made lane array, it stays scalar).
+template <typename T, typename Value>
+inline T max_over(int64_t begin, int64_t end, const Value& value) {
   T m = neg_inf<T>();
 #pragma omp simd reduction(max : m)
-  for (int64_t j = 0; j < n; ++j) m = std::max(m, x[j]);
+  for (int64_t j = begin; j < end; ++j) {
+    const T x = value(j);
+    m = m > x ? m : x;
+  }
   return m;
+}
+
+template <typename T>
+inline T max_of(const T* x, int64_t n) {
+  return max_over<T>(0, n, [x](int64_t j) { return x[j]; });
 }
 
 // x[j] <- exp(x[j] - shift); returns the sum (x may hold -inf, which becomes 0).
@@ -89,13 +106,6 @@ inline void axpy(T* __restrict__ y, T a, const T* __restrict__ x, int64_t n) {
 #pragma omp simd
   for (int64_t j = 0; j < n; ++j) y[j] += a * x[j];
 }
-
-inline int64_t round_up(int64_t x, int64_t multiple) {
-  return (x + multiple - 1) / multiple * multiple;
-}
-
-constexpr int64_t kLanes = 16;   // column tile: one AVX-512 (two AVX2) float vectors
-constexpr int64_t kRowTile = 4;  // rows per tile: four independent accumulator chains
 
 // C[i][j] (+)= Σ_l A(i, l)·B[l][j] for i < rows, j < cols, where A(i, l) = a[i·a_row + l·a_col]
 // (a_row = 1 reads A transposed). rows must be a multiple of kRowTile and cols of kLanes (the

@@ -195,10 +195,7 @@ void score_tile_grads(const QueryTile& tile, const RowShape& sh, const T* g, con
 // max over the query's keys of scale·s (scale may be negative)
 template <typename T>
 T scaled_max(const T* s, const QueryTile& tile, int64_t ii, T scale) {
-  T top = neg_inf<T>();
-#pragma omp simd reduction(max : top)
-  for (int64_t j = tile.lo[ii]; j < tile.hi[ii]; ++j) top = std::max(top, s[j] * scale);
-  return top;
+  return max_over<T>(tile.lo[ii], tile.hi[ii], [s, scale](int64_t j) { return s[j] * scale; });
 }
 
 // In place on a score row over [jb, je): p = exp(scale·s − shift) on the query's keys, 0

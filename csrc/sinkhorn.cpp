@@ -41,9 +41,7 @@ void load_z(const at::Tensor& scores, int64_t r, T phi, T* z) {
 // log Σ_j exp(z_j + v_j)
 template <typename T>
 inline T row_lse(const T* z, const T* v, int64_t len) {
-  T top = neg_inf<T>();
-#pragma omp simd reduction(max : top)
-  for (int64_t j = 0; j < len; ++j) top = std::max(top, z[j] + v[j]);
+  const T top = max_over<T>(0, len, [z, v](int64_t j) { return z[j] + v[j]; });
   T sum = 0;
 #pragma omp simd reduction(+ : sum)
   for (int64_t j = 0; j < len; ++j) sum += exp_fast(z[j] + v[j] - top);
