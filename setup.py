@@ -30,7 +30,11 @@ def _compiler_accepts(flag: str) -> bool:
 def extension_options() -> dict:
     if os.environ.get("AAU_NO_EXT") == "1":
         return {}
-    from torch.utils.cpp_extension import BuildExtension, CppExtension
+    try:
+        from torch.utils.cpp_extension import BuildExtension, CppExtension
+    except ImportError:  # e.g. pip's build isolation without --no-build-isolation
+        print("setup.py: torch is not importable here, building without the C++ extension aau_kernels._C")
+        return {}
 
     compile_args = ["-O3"]
     link_args = []
