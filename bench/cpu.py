@@ -180,7 +180,7 @@ def results():
     yield rows
     ordered = list(rows.values())
     for row in ordered:
-        if row.get("torch_ms") and row.get("cpp_ms"):
+        if all(isinstance(row.get(f"{b}_ms"), float) for b in ("torch", "cpp")):  # not an error message
             row["speedup"] = row["torch_ms"] / row["cpp_ms"]
     notes = (
         f"torch threads: {CORES}. Ops: every distinct kernel call of one base-model forward on a "
