@@ -9,7 +9,7 @@ STAMP := $(VENV)/.installed
 
 .PHONY: install demo test clean
 
-$(STAMP): setup.py requirements.txt
+$(STAMP): setup.py pyproject.toml requirements.txt
 	$(PYTHON) -m venv $(VENV)
 	$(PY) -m pip install -q --disable-pip-version-check $(TORCH) setuptools wheel
 	$(PY) -m pip install -q --disable-pip-version-check -r requirements.txt

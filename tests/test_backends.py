@@ -14,7 +14,7 @@ def run(model, left, right, stride, weights):
     model.zero_grad()
     out = model(left, right, stride=stride)
     plan = out["log_plan"]
-    loss = (torch.where(torch.isfinite(plan), plan, 0) * weights[..., : plan.shape[-1], : plan.shape[-1]]).sum()
+    loss = (torch.where(torch.isfinite(plan), plan, 0) * weights[:, : plan.shape[1], : plan.shape[2], : plan.shape[3]]).sum()
     loss.backward()
     grads = {n: p.grad.clone() for n, p in model.named_parameters() if p.grad is not None}
     return out, grads
