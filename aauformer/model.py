@@ -141,7 +141,9 @@ class AAUformer(nn.Module):
     def predict(self, left, right, stride: Optional[int] = None) -> Prediction:
         """Disparity and occlusion for images in [0, 255] (numpy HWC, PIL, or tensors CHW/NCHW).
 
-        A single pair gives [H, W] arrays; a batch gives [N, H, W].
+        A single pair gives [H, W] arrays; a batch gives [N, H, W]. Disparity is clamped at 0:
+        the context adjustment can push it slightly negative, which no left-view match can be
+        (``forward``'s ``disp`` stays unclamped so that the loss sees and corrects it).
         """
         device = next(self.parameters()).device
         left_t, single = to_batch(left, "left")
@@ -152,7 +154,7 @@ class AAUformer(nn.Module):
             out = self(normalize(left_t.to(device)), normalize(right_t.to(device)), stride)
         finally:
             self.train(was_training)
-        disp, occ = out["disp"].float().cpu().numpy(), out["occ"].float().cpu().numpy()
+        disp, occ = out["disp"].float().clamp_min(0).cpu().numpy(), out["occ"].float().cpu().numpy()
         return Prediction(disp[0], occ[0]) if single else Prediction(disp, occ)
 
 

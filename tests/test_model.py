@@ -114,4 +114,19 @@ def test_predict_accepts_numpy_gray_and_tensors(base, rng):
     with torch.no_grad():
         out = base(normalize(torch.from_numpy(left).permute(2, 0, 1)[None].float()),
                    normalize(torch.from_numpy(right).permute(2, 0, 1)[None].float()), 4)
-    np.testing.assert_allclose(pred.disparity, out["disp"][0].numpy(), rtol=1e-5, atol=1e-4)
+    np.testing.assert_allclose(pred.disparity, out["disp"][0].clamp_min(0).numpy(), rtol=1e-5, atol=1e-4)
+
+
+def test_predict_never_returns_negative_disparity(rng):
+    torch.manual_seed(0)
+    model = a.build_model("base", embed_dim=16, num_heads=(1, 2, 4, 8), cal_blocks=1).eval()
+    with torch.no_grad():
+        model.head.cal.disp_out.bias.fill_(-50.0)  # a refinement that overshoots below zero
+    left = (torch.rand(3, 24, 40, generator=rng) * 255)
+    right = torch.roll(left, -3, dims=-1)
+    with torch.no_grad():
+        raw = model(normalize(left[None]), normalize(right[None]), 4)["disp"]
+    assert (raw < 0).any()
+    pred = model.predict(left, right, stride=4)
+    assert pred.disparity.min() >= 0
+    np.testing.assert_allclose(pred.disparity, raw[0].clamp_min(0).numpy(), rtol=1e-5, atol=1e-4)
