@@ -83,3 +83,16 @@ def write_results(name: str, rows: list[dict], columns: list[str], out_dir: Opti
     header = f"# {name}\n\n{', '.join(f'{k} {v}' for k, v in env.items())}\n\n{notes}\n\n"
     (out / f"{name}.md").write_text(header + markdown_table(rows, columns) + "\n")
     return out / f"{name}.json"
+
+
+class ResultFile:
+    """The rows of one result file, rewritten after every row: a run cut off keeps what it measured."""
+
+    def __init__(self, name: str, columns: list[str], out_dir: Optional[Path] = None, notes: str = ""):
+        self.name, self.columns, self.out_dir, self.notes = name, columns, out_dir, notes
+        self.rows: list[dict] = []
+
+    def add(self, row: dict) -> None:
+        self.rows.append(row)
+        print(json.dumps(row), flush=True)
+        write_results(self.name, self.rows, self.columns, self.out_dir, self.notes)

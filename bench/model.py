@@ -23,7 +23,7 @@ import torch
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
 import aauformer  # noqa: E402
-from bench.common import environment, try_measure, write_results  # noqa: E402
+from bench.common import ResultFile, environment, try_measure, write_results  # noqa: E402
 
 HEIGHT, WIDTH = 540, 960
 BUDGET_GB = 24
@@ -48,8 +48,7 @@ def count_flops(model, left, right, stride):
     return counter.get_total_flops()
 
 
-def inference_rows(args, left, right):
-    rows = []
+def measure_inference(args, left, right, results: ResultFile):
     for backend in args.backends:
         model = build(backend).eval()
         for compiled in (False, True):
@@ -69,22 +68,18 @@ def inference_rows(args, left, right):
 
                     start = time.perf_counter()
                     result = try_measure(fn)
-                    row = dict(stride=stride, backend=backend, compiled=compiled, precision=precision, **result,
-                               wall_s=round(time.perf_counter() - start, 1))
-                    rows.append(row)
-                    print(json.dumps(row), flush=True)
+                    results.add(dict(stride=stride, backend=backend, compiled=compiled, precision=precision,
+                                     **result, wall_s=round(time.perf_counter() - start, 1)))
                     gc.collect()
                     torch.cuda.empty_cache()
         del model
-    return rows
 
 
 RESOLUTIONS = [(270, 480), (540, 960), (1080, 1920)]
 
 
-def resolution_rows(args):
+def measure_resolutions(args, results: ResultFile):
     """bf16 inference latency and memory vs input size at strides 2 and 3 (eager)."""
-    rows = []
     for backend in args.backends:
         model = build(backend).eval()
         for h, w in RESOLUTIONS:
@@ -95,13 +90,10 @@ def resolution_rows(args):
                     with torch.no_grad(), torch.autocast("cuda", torch.bfloat16):
                         return model(left, right, stride)["disp"]
 
-                row = dict(resolution=f"{w}x{h}", stride=stride, backend=backend, **try_measure(fn, rep_ms=100))
-                rows.append(row)
-                print(json.dumps(row), flush=True)
+                results.add(dict(resolution=f"{w}x{h}", stride=stride, backend=backend, **try_measure(fn, rep_ms=100)))
                 gc.collect()
                 torch.cuda.empty_cache()
         del model
-    return rows
 
 
 def training_step_fn(model, stride, h, w, precision):
@@ -122,8 +114,7 @@ def training_step_fn(model, stride, h, w, precision):
     return step
 
 
-def training_rows(args):
-    rows = []
+def measure_training(args, results: ResultFile):
     crops = {3: [(384, 768)], 2: [(384, 768), (320, 640), (256, 512)], 1: [(256, 512), (192, 384), (128, 256)]}
     for backend in args.backends:
         model = build(backend).train()
@@ -132,14 +123,12 @@ def training_rows(args):
                 result = try_measure(training_step_fn(model, stride, h, w, "bf16"), warmup_ms=25, rep_ms=100)
                 row = dict(stride=stride, crop=f"{h}x{w}", backend=backend, precision="bf16", **result)
                 row["fits_24gb"] = "error" not in result and result["peak_mb"] / 1024 < BUDGET_GB
-                rows.append(row)
-                print(json.dumps(row), flush=True)
+                results.add(row)
                 if stride != 3 and row["fits_24gb"]:
                     break  # the largest crop of the list that fits the budget
                 gc.collect()
                 torch.cuda.empty_cache()
         del model
-    return rows
 
 
 def profile_rows(left, right, stride=2):
@@ -175,25 +164,24 @@ def main():
     args = parser.parse_args()
     torch.backends.cuda.matmul.allow_tf32 = False
 
+    out = Path(args.out) if args.out else Path(__file__).resolve().parent / "results"
+    out.mkdir(parents=True, exist_ok=True)
     left, right = inputs(HEIGHT, WIDTH)
     info = {"parameters": sum(p.numel() for p in build("torch").parameters())}
     info["gflops"] = {s: count_flops(build("torch").eval(), left, right, s) / 1e9 for s in args.strides}
     print(json.dumps(info), flush=True)
-
-    rows = inference_rows(args, left, right)
-    notes = f"parameters {info['parameters']}; GFLOPs per stride {info['gflops']}; paper Table 7 (RTX 3090) {PAPER_TABLE7}"
-    write_results("model_inference", rows, ["stride", "backend", "compiled", "precision", "ms", "peak_mb", "error"],
-                  args.out, notes)
-    if args.resolutions:
-        write_results("model_resolution", resolution_rows(args),
-                      ["resolution", "stride", "backend", "ms", "peak_mb", "error"], args.out)
-    if args.train:
-        write_results("model_training", training_rows(args),
-                      ["stride", "crop", "backend", "precision", "ms", "peak_mb", "fits_24gb", "error"], args.out)
-    if args.profile:
-        write_results("model_profile_s2", profile_rows(left, right), ["kernel", "calls", "ms", "share_%"], args.out)
-    out = Path(args.out) if args.out else Path(__file__).resolve().parent / "results"
     (out / "model_info.json").write_text(json.dumps({"environment": environment(), **info}, indent=1))
+
+    notes = f"parameters {info['parameters']}; GFLOPs per stride {info['gflops']}; paper Table 7 (RTX 3090) {PAPER_TABLE7}"
+    measure_inference(args, left, right, ResultFile(
+        "model_inference", ["stride", "backend", "compiled", "precision", "ms", "peak_mb", "error"], out, notes))
+    if args.resolutions:
+        measure_resolutions(args, ResultFile("model_resolution", ["resolution", "stride", "backend", "ms", "peak_mb", "error"], out))
+    if args.train:
+        measure_training(args, ResultFile(
+            "model_training", ["stride", "crop", "backend", "precision", "ms", "peak_mb", "fits_24gb", "error"], out))
+    if args.profile:
+        write_results("model_profile_s2", profile_rows(left, right), ["kernel", "calls", "ms", "share_%"], out)
 
 
 if __name__ == "__main__":

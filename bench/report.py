@@ -6,6 +6,7 @@ from __future__ import annotations
 
 import argparse
 import json
+import os
 import sys
 from pathlib import Path
 
@@ -71,61 +72,115 @@ def plot_vs_resolution(rows, path):
     plt.close(fig)
 
 
-def main():
-    parser = argparse.ArgumentParser()
+def find(rows, **match):
+    """The first row whose fields equal ``match`` and that has a timing."""
+    return next((r for r in rows if all(r.get(k) == v for k, v in match.items()) and "ms" in r), None)
+
+
+def ratio_row(target, measured, goal, met):
+    return {"target": target, "measured": measured, "goal": goal,
+            "met": "not measured" if met is None else ("yes" if met else "NO")}
+
+
+def target_rows(inference, training) -> list[dict]:
+    """The whole-model targets of the fused-model issue, from the measured rows."""
+    rows = []
+    ours = find(inference, stride=2, backend="triton", compiled=False, precision="bf16")
+    eager = find(inference, stride=2, backend="torch", compiled=False, precision="bf16")
+    compiled = find(inference, stride=2, backend="torch", compiled=True, precision="bf16")
+    for name, base, goal in (("s2 bf16 speed-up vs reference eager", eager, 8),
+                             ("s2 bf16 speed-up vs reference + compile", compiled, 3)):
+        value = base["ms"] / ours["ms"] if ours and base else None
+        rows.append(ratio_row(name, f"{value:.2f}×" if value else "", f"≥ {goal}×", None if value is None else value >= goal))
+    value = eager["peak_mb"] / ours["peak_mb"] if ours and eager else None
+    rows.append(ratio_row("s2 bf16 peak memory, reference eager / fused", f"{value:.2f}×" if value else "", "≥ 4×",
+                          None if value is None else value >= 4))
+    for precision in ("bf16", "fp32"):
+        s1 = find(inference, stride=1, backend="triton", compiled=False, precision=precision)
+        rows.append(ratio_row(f"s1 {precision} peak memory, fused", f"{s1['peak_mb'] / 1024:.2f} GB" if s1 else "",
+                              "< 8 GB", None if s1 is None else s1["peak_mb"] < 8192))
+    ours = find(training, stride=3, backend="triton")
+    eager = find(training, stride=3, backend="torch")
+    both = ours and eager
+    speed = eager["ms"] / ours["ms"] if both else None
+    memory = eager["peak_mb"] / ours["peak_mb"] if both else None
+    rows.append(ratio_row("training step s3 speed-up vs reference eager", f"{speed:.2f}×" if both else "", "≥ 4×",
+                          None if speed is None else speed >= 4))
+    rows.append(ratio_row("training step s3 peak memory, reference / fused", f"{memory:.2f}×" if both else "", "≥ 3×",
+                          None if memory is None else memory >= 3))
+    return rows
+
+
+def kernel_sections(results: Path) -> list[str]:
+    """The kernel benchmarks' own tables, where they were run."""
+    lines = []
+    for name, title in (("window_attention", "Window attention"), ("row_attention", "Row attention and row_logits"),
+                        ("sinkhorn", "Sinkhorn"), ("cpu", "CPU: the cpp backend against the reference")):
+        table = results / f"{name}.md"
+        if table.exists():
+            body = table.read_text().split("\n", 1)[1].strip()  # drop the file's own title
+            lines += [f"## {title}", "", body, ""]
+    return lines
+
+
+def main(argv=None):
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--results", default=str(ROOT / "bench" / "results"))
-    args = parser.parse_args()
-    results = Path(args.results)
+    parser.add_argument("--output", default=str(ROOT / "BENCHMARKS.md"))
+    args = parser.parse_args(argv)
+    results, output = Path(args.results).resolve(), Path(args.output).resolve()
     inference = load(results, "model_inference")
     if inference is None:
         raise SystemExit(f"no model_inference.json under {results}: run bench/model.py first")
     info = load(results, "model_info") or {}
     env = inference["environment"]
     rows = inference["rows"]
+    training = load(results, "model_training")
+    training_rows = training["rows"] if training else []
+
+    def link(path: Path) -> str:
+        return os.path.relpath(path, output.parent)
+
     lines = ["# Benchmarks", "",
              f"Card: **{env.get('card', '?')}**, torch {env.get('torch')}, triton {env.get('triton')}, "
              f"CUDA {env.get('cuda')}, measured {env.get('date')}. Medians of `triton.testing.do_bench`; "
-             "peak memory is the allocator's peak during one call beyond what was allocated before it.", "",
-             f"Model: AAUformer base, {info.get('parameters', 0) / 1e6:.2f} M parameters.", "",
-             "## Inference, 960×540, batch 1", ""]
-    gflops = info.get("gflops", {})
-    by_stride = {}
-    for r in rows:
-        by_stride.setdefault(r["stride"], []).append(r)
-    table = []
-    for stride in sorted(by_stride):
-        for r in by_stride[stride]:
-            table.append({"stride": stride, "variant": variant(r), "precision": r["precision"],
-                          "ms": r.get("ms"), "peak MB": r.get("peak_mb"), "error": r.get("error")})
+             "peak memory is the allocator's peak during one call beyond what was allocated before it.", ""]
+    if info.get("parameters"):
+        lines += [f"Model: AAUformer base, {info['parameters'] / 1e6:.2f} M parameters.", ""]
+    lines += ["## Targets", "", markdown_table(target_rows(rows, training_rows), ["target", "measured", "goal", "met"]), "",
+              "## Inference, 960×540, batch 1", ""]
+    table = [{"stride": r["stride"], "variant": variant(r), "precision": r["precision"], "ms": r.get("ms"),
+              "peak MB": r.get("peak_mb"), "error": r.get("error")} for r in sorted(rows, key=lambda r: r["stride"])]
     lines += [markdown_table(table, ["stride", "variant", "precision", "ms", "peak MB", "error"]), ""]
+    gflops = info.get("gflops", {})
     if gflops:
         lines += ["FLOPs (torch.utils.flop_counter on the reference path, multiply-adds counted as 2): "
                   + ", ".join(f"stride {s}: {v:.0f} G" for s, v in gflops.items()) + ".", ""]
     lines += ["The paper's Table 7 (**RTX 3090**, not comparable hardware): "
               + ", ".join(f"stride {s}: {t:.2f} s / {m} GB" for s, (t, m) in PAPER_TABLE7.items()) + ".", ""]
-    plot_vs_stride(rows, "ms", "latency (ms)", ROOT / "bench" / "results" / "model_latency.png")
-    plot_vs_stride(rows, "peak_mb", "peak memory (MB)", ROOT / "bench" / "results" / "model_memory.png")
-    lines += ["![latency](bench/results/model_latency.png) ![memory](bench/results/model_memory.png)", ""]
+    plot_vs_stride(rows, "ms", "latency (ms)", results / "model_latency.png")
+    plot_vs_stride(rows, "peak_mb", "peak memory (MB)", results / "model_memory.png")
+    lines += [f"![latency]({link(results / 'model_latency.png')}) ![memory]({link(results / 'model_memory.png')})", ""]
     resolution = load(results, "model_resolution")
     if resolution:
-        plot_vs_resolution(resolution["rows"], ROOT / "bench" / "results" / "model_resolution.png")
+        plot_vs_resolution(resolution["rows"], results / "model_resolution.png")
         lines += ["## Inference vs resolution (bf16, eager)", "",
                   markdown_table(resolution["rows"], ["resolution", "stride", "backend", "ms", "peak_mb", "error"]),
-                  "", "![resolution](bench/results/model_resolution.png)", ""]
-    training = load(results, "model_training")
-    if training:
+                  "", f"![resolution]({link(results / 'model_resolution.png')})", ""]
+    if training_rows:
         lines += ["## One training step (forward, loss, backward, AdamW), bf16 autocast", "",
-                  markdown_table(training["rows"], ["stride", "crop", "backend", "ms", "peak_mb", "fits_24gb", "error"]),
-                  ""]
+                  markdown_table(training_rows, ["stride", "crop", "backend", "ms", "peak_mb", "fits_24gb", "error"]), ""]
     profile = load(results, "model_profile_s2")
     if profile:
         lines += ["## Where the time goes: fused model, stride 2, bf16 inference", "",
                   markdown_table(profile["rows"], ["kernel", "calls", "ms", "share_%"]), ""]
-    lines += ["## Reproduce", "", "On one GPU, from the repository root:", "", "```sh",
-              "python bench/model.py --out bench/results      # all of the above",
-              "python bench/report.py                         # this file and the plots", "```", ""]
-    (ROOT / "BENCHMARKS.md").write_text("\n".join(lines))
-    print(f"wrote {ROOT / 'BENCHMARKS.md'}")
+    lines += kernel_sections(results)
+    lines += ["## Reproduce", "", "From the repository root:", "", "```sh",
+              "bash bench/gpu_all.sh bench/results   # on one GPU: extension, GPU tests, kernel and model benchmarks",
+              "python bench/cpu.py                   # on a CPU machine: the cpp backend against the reference",
+              "python bench/report.py                # this file and its plots", "```", ""]
+    output.write_text("\n".join(lines))
+    print(f"wrote {output}")
 
 
 if __name__ == "__main__":
