@@ -20,7 +20,10 @@ def resolve_device(name: str = "auto") -> torch.device:
     """``auto`` = CUDA when available, else CPU; a named CUDA device must exist."""
     if name == "auto":
         return torch.device("cuda" if torch.cuda.is_available() else "cpu")
-    device = torch.device(name)
+    try:
+        device = torch.device(name)
+    except RuntimeError as err:  # torch lists every device type it knows; name ours
+        raise ValueError(f"unknown device {name!r}; use auto, cpu, cuda or cuda:N") from err
     if device.type == "cuda" and not torch.cuda.is_available():
         raise ValueError(f"device {name!r} requested but CUDA is not available (use --device cpu)")
     return device

@@ -111,6 +111,8 @@ def test_predict_argument_errors(tmp_path, checkpoint, capsys):
     assert "need --calib" in capsys.readouterr().err
     assert main([*args, "--focal", "100"]) == 2
     assert "--focal and --baseline go together" in capsys.readouterr().err
+    assert main([*args, "--device", "gpu"]) == 2
+    assert "unknown device 'gpu'; use auto, cpu, cuda or cuda:N" in capsys.readouterr().err
 
 
 class ConstantModel(torch.nn.Module):
