@@ -163,6 +163,10 @@ def run(args: argparse.Namespace) -> int:
         if any(o in NEEDS_CALIBRATION for o in outputs) and not calib_source.given:
             raise ValueError("depth and ply outputs need --calib or --focal/--baseline")
         pairs = pair_inputs(args.left, args.right)
+        out_dir = Path(args.output_dir)
+        if out_dir.exists() and not out_dir.is_dir():
+            raise ValueError(f"output folder {out_dir} is an existing file")
+        out_dir.mkdir(parents=True, exist_ok=True)
         device = resolve_device(args.device)
         model, trained = load_model(args.checkpoint, device, args.backend, args.model)
         predictor = Predictor(model, args.stride, args.precision, args.scale, args.max_size)
@@ -172,7 +176,7 @@ def run(args: argparse.Namespace) -> int:
     if not trained:
         print("warning: no --checkpoint given; the weights are UNTRAINED (random), so the outputs are not "
               "stereo estimates", file=sys.stderr)
-    results = predict_pairs(pairs, predictor, Path(args.output_dir), outputs, calib_source, args.colormap,
+    results = predict_pairs(pairs, predictor, out_dir, outputs, calib_source, args.colormap,
                             args.max_disp, args.max_depth)
     failures = sum("error" in r for r in results)
     if failures:

@@ -99,6 +99,9 @@ def test_predict_never_overwrites_inputs(tmp_path, checkpoint, capsys):
                  "--stride", "4", "--device", "cpu"])
     assert code == 1 and "refusing to overwrite input" in capsys.readouterr().err
     assert right.read_bytes() == before
+    code = main(["predict", "-l", str(left), "-r", str(right), "-o", str(left), "--checkpoint", checkpoint,
+                 "--device", "cpu"])
+    assert code == 2 and f"output folder {left} is an existing file" in capsys.readouterr().err
 
 
 def test_predict_argument_errors(tmp_path, checkpoint, capsys):
