@@ -2,8 +2,10 @@
 
 An event file is a TFRecord stream of ``Event`` protocol buffers. A record is
 ``uint64 length | uint32 masked_crc32c(length) | data | uint32 masked_crc32c(data)`` (little
-endian); the first event carries ``file_version = "brain.Event:2"``, later ones a ``Summary``
-of ``simple_value`` scalars. The few protobuf fields needed are encoded by hand below, so
+endian); the first event carries ``file_version = "brain.Event:2"``, then a ``SessionLog``
+START at the step the run (re)starts from, which makes TensorBoard hide what earlier files of
+the folder logged from that step on (a resumed run's stale steps), then ``Summary`` events of
+``simple_value`` scalars. The few protobuf fields needed are encoded by hand below, so
 ``tensorboard --logdir RUN`` reads them and no dependency is added.
 """
 from __future__ import annotations
@@ -57,12 +59,19 @@ def _length_delimited(field: int, payload: bytes) -> bytes:
     return _varint(field << 3 | 2) + _varint(len(payload)) + payload
 
 
-def _event(wall_time: float, step: int, file_version: str | None = None, scalars: dict | None = None) -> bytes:
-    """Event{1: double wall_time, 2: int64 step, 3: string file_version | 5: Summary}, with
-    Summary{1: repeated Value} and Value{1: string tag, 2: float simple_value}."""
+SESSION_START = 1  # SessionLog.SessionStatus.START
+
+
+def _event(wall_time: float, step: int, file_version: str | None = None, scalars: dict | None = None,
+           session_start: bool = False) -> bytes:
+    """Event{1: double wall_time, 2: int64 step, 3: string file_version | 5: Summary |
+    7: SessionLog}, with Summary{1: repeated Value}, Value{1: string tag, 2: float simple_value}
+    and SessionLog{1: enum status}."""
     out = _varint(1 << 3 | 1) + struct.pack("<d", wall_time) + _varint(2 << 3 | 0) + _varint(step)
     if file_version is not None:
         out += _length_delimited(3, file_version.encode())
+    if session_start:
+        out += _length_delimited(7, _varint(1 << 3 | 0) + _varint(SESSION_START))
     if scalars:
         values = b"".join(
             _length_delimited(1, _length_delimited(1, tag.encode()) + _varint(2 << 3 | 5) + struct.pack("<f", value))
@@ -72,14 +81,17 @@ def _event(wall_time: float, step: int, file_version: str | None = None, scalars
 
 
 class EventWriter:
-    """Appends scalar summaries to ``events.out.tfevents.<time>.<host>.<pid>`` in ``log_dir``."""
+    """Appends scalar summaries to ``events.out.tfevents.<time>.<host>.<pid>`` in ``log_dir``.
+    Scalars that earlier event files of ``log_dir`` hold at ``start_step`` or later are hidden
+    from TensorBoard (the run restarts there)."""
 
-    def __init__(self, log_dir):
+    def __init__(self, log_dir, start_step: int = 1):
         log_dir = Path(log_dir)
         log_dir.mkdir(parents=True, exist_ok=True)
         self.path = log_dir / f"events.out.tfevents.{int(time.time())}.{socket.gethostname()}.{os.getpid()}"
         self._file = open(self.path, "ab")
         self._write(_event(time.time(), 0, file_version=FILE_VERSION))
+        self._write(_event(time.time(), start_step, session_start=True))
 
     def _write(self, data: bytes) -> None:
         length = struct.pack("<Q", len(data))
@@ -126,9 +138,21 @@ def _read_varint(data: bytes, pos: int) -> tuple[int, int]:
 
 
 def read_events(path) -> list[tuple[int, dict]]:
-    """(step, {tag: value}) of every scalar summary in an event file; checks both CRCs."""
-    data = Path(path).read_bytes()
-    pos, events = 0, []
+    """(step, {tag: value}) of the scalar summaries that TensorBoard shows for an event file, or
+    for a folder's event files read in name order: a SessionLog START at step s drops the
+    summaries read before it at steps >= s. Checks both CRCs."""
+    path = Path(path)
+    if path.is_dir():
+        events = []
+        for file in sorted(path.glob("events.out.tfevents.*")):
+            events = _read_event_file(file, events)
+        return events
+    return _read_event_file(path, [])
+
+
+def _read_event_file(path: Path, events: list) -> list[tuple[int, dict]]:
+    data = path.read_bytes()
+    pos = 0
     while pos < len(data):
         header = data[pos:pos + 8]
         (length,) = struct.unpack("<Q", header)
@@ -138,7 +162,7 @@ def read_events(path) -> list[tuple[int, dict]]:
         if length_crc != masked_crc32c(header) or data_crc != masked_crc32c(record):
             raise ValueError(f"{path}: corrupt record at byte {pos}")
         pos += 16 + length
-        step, scalars = 0, {}
+        step, scalars, session_start = 0, {}, False
         for field, _, value in _fields(record):
             if field == 2:
                 step = value
@@ -146,6 +170,10 @@ def read_events(path) -> list[tuple[int, dict]]:
                 for _, _, item in _fields(value):
                     parts = {f: v for f, _, v in _fields(item)}
                     scalars[parts[1].decode()] = struct.unpack("<f", parts[2])[0]
+            elif field == 7:
+                session_start = {f: v for f, _, v in _fields(value)}.get(1) == SESSION_START
+        if session_start:
+            events = [(s, v) for s, v in events if s < step]
         if scalars:
             events.append((step, scalars))
     return events

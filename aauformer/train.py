@@ -308,7 +308,7 @@ def _train(cfg: TrainConfig, proc: _Process) -> dict:
         out.mkdir(parents=True, exist_ok=True)
         (out / "config.json").write_text(json.dumps(dataclasses.asdict(cfg), indent=2))
         log = CSVLog(out / "log.csv", LOG_COLUMNS, keep_until=start_step)
-        events = EventWriter(out)
+        events = EventWriter(out, start_step + 1)
         from tqdm import tqdm
 
         bar = tqdm(total=cfg.steps, initial=start_step, disable=not cfg.progress, desc="train", unit="step")

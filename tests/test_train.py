@@ -83,11 +83,12 @@ def test_resume_reproduces_the_loss_sequence(tmp_path):
     state_b = load_file(str(tmp_path / "b" / "checkpoints" / "step_0000004.state.safetensors"))
     assert state_a.keys() == state_b.keys() and all(torch.equal(state_a[k], state_b[k]) for k in state_a)
 
-    # The TensorBoard events hold the same numbers as the CSV.
+    # The TensorBoard events hold the same numbers as the CSV, once per step after the resume too.
     [events] = list((tmp_path / "a").glob("events.out.tfevents.*"))
-    scalars = read_events(events)
-    assert [s for s, _ in scalars] == [1, 2, 3, 4]
-    np.testing.assert_allclose([v["loss/total"] for _, v in scalars], [r["total"] for r in log_a], rtol=1e-6)
+    for run, log in ((events, log_a), (tmp_path / "b", log_b)):
+        scalars = read_events(run)
+        assert [s for s, _ in scalars] == [1, 2, 3, 4]
+        np.testing.assert_allclose([v["loss/total"] for _, v in scalars], [r["total"] for r in log], rtol=1e-6)
 
     with pytest.raises(FileExistsError, match="already holds checkpoints"):
         tr.train(tiny(tmp_path / "a"))
@@ -106,6 +107,12 @@ def test_event_files_open_in_tensorboard(tmp_path):
     acc = event_accumulator.EventAccumulator(str(tmp_path))
     acc.Reload()
     assert [(e.step, round(e.value, 6)) for e in acc.Scalars("loss/total")] == [(1, 1.0), (2, 0.5), (3, 0.333333)]
+    resumed = EventWriter(tmp_path, start_step=2)  # a run resumed after step 1 logs steps 2.. again
+    resumed.scalars(2, {"loss/total": 4.0})
+    resumed.close()
+    acc = event_accumulator.EventAccumulator(str(tmp_path))
+    acc.Reload()
+    assert [(e.step, e.value) for e in acc.Scalars("loss/total")] == [(1, 1.0), (2, 4.0)]
 
 
 def test_bf16_autocast_step_on_cpu(tmp_path):
