@@ -425,7 +425,11 @@ def config_from_args(args: argparse.Namespace) -> TrainConfig:
 
 
 def run(args: argparse.Namespace) -> int:
-    result = train(config_from_args(args))
+    try:
+        result = train(config_from_args(args))
+    except (OSError, ValueError) as err:  # missing data or checkpoints, bad settings: the reason, no traceback
+        print(f"error: {err}", file=sys.stderr)
+        return 2
     if result["checkpoint"] is not None:
         print(f"last checkpoint: {result['checkpoint']}")
     return 0

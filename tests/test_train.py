@@ -96,6 +96,15 @@ def test_resume_reproduces_the_loss_sequence(tmp_path):
         tr.train(tiny(tmp_path / "a", resume=str(tmp_path / "a")))
 
 
+def test_command_line_errors_are_one_line(tmp_path, capsys):
+    assert tr.main(["--dataset", "kitti15", "--data_root", str(tmp_path / "none"), "--out", str(tmp_path)]) == 2
+    assert f"error: data root {tmp_path / 'none'} does not exist" in capsys.readouterr().err
+    assert tr.main(["--resume", str(tmp_path)]) == 2
+    assert f"error: no checkpoint to resume in {tmp_path / 'checkpoints'}" in capsys.readouterr().err
+    assert tr.main(["--device", "gpu", "--out", str(tmp_path)]) == 2
+    assert "error: unknown device 'gpu'" in capsys.readouterr().err
+
+
 def test_event_files_open_in_tensorboard(tmp_path):
     event_accumulator = pytest.importorskip("tensorboard.backend.event_processing.event_accumulator")
     from aauformer.runlog import EventWriter
