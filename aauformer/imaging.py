@@ -15,14 +15,26 @@ def normalize(images: torch.Tensor) -> torch.Tensor:
     return (images.float() - mean) / std
 
 
+def _check_pixels(name: str, dtype, kind: str, maximum) -> None:
+    """Pixels are integers or floats in [0, 255]. ``kind`` is numpy's dtype kind; ``maximum()``
+    gives the largest value (asked of integer images only: above 255 they are 16-bit)."""
+    if kind not in "uif":
+        raise TypeError(f"{name} has {dtype} pixels; expected uint8 or float values in [0, 255]")
+    if kind in "ui" and maximum() > 255:
+        raise ValueError(f"{name} has values up to {maximum()}, not 0..255: convert 16-bit images to 8 bits "
+                         "(aauformer.io.read_image does)")
+
+
 def to_batch(image, name: str = "image") -> tuple[torch.Tensor, bool]:
     """A float [N, 3, H, W] tensor in [0, 255] and whether the input was a single image.
 
     Accepts numpy/PIL images as HW, HWC (C = 1, 3 or 4; alpha dropped, gray repeated) or
-    NHWC, and tensors as CHW or NCHW.
+    NHWC, and tensors as CHW or NCHW, of integers or floats in [0, 255].
     """
     if isinstance(image, torch.Tensor):
         t = image.detach()
+        kind = "f" if t.is_floating_point() else "c" if t.is_complex() else "b" if t.dtype == torch.bool else "i"
+        _check_pixels(name, t.dtype, kind, lambda: int(t.max()) if t.numel() else 0)
         if t.dim() == 3:
             t, single = t[None], True
         elif t.dim() == 4:
@@ -37,6 +49,7 @@ def to_batch(image, name: str = "image") -> tuple[torch.Tensor, bool]:
     array = np.asarray(image)
     if array.dtype == object or array.ndim not in (2, 3, 4):
         raise ValueError(f"{name} must be an image array HW, HWC or NHWC, got shape {array.shape}")
+    _check_pixels(name, array.dtype, array.dtype.kind, lambda: int(array.max()) if array.size else 0)
     single = array.ndim in (2, 3)
     if array.ndim == 2:
         array = array[..., None]

@@ -5,7 +5,7 @@ import torch
 
 import aauformer as a
 from aauformer.config import PAPER_PARAMETERS_M
-from aauformer.imaging import normalize
+from aauformer.imaging import normalize, to_batch
 
 
 @pytest.fixture(scope="module")
@@ -115,6 +115,19 @@ def test_predict_accepts_numpy_gray_and_tensors(base, rng):
         out = base(normalize(torch.from_numpy(left).permute(2, 0, 1)[None].float()),
                    normalize(torch.from_numpy(right).permute(2, 0, 1)[None].float()), 4)
     np.testing.assert_allclose(pred.disparity, out["disp"][0].clamp_min(0).numpy(), rtol=1e-5, atol=1e-4)
+
+
+def test_predict_rejects_pixels_outside_0_255():
+    image = np.full((20, 24, 3), 200, np.uint8)
+    for ok in (image, image.astype(np.int64), image / 1.0, image.tolist(), torch.from_numpy(image).permute(2, 0, 1)):
+        assert to_batch(ok)[0].max() == 200
+    with pytest.raises(ValueError, match="left has values up to 51400, not 0..255: convert 16-bit"):
+        to_batch(image.astype(np.uint16) * 257, "left")
+    with pytest.raises(ValueError, match="values up to 51400"):
+        to_batch(torch.from_numpy(image.astype(np.int32) * 257).permute(2, 0, 1))
+    for bad in (image > 0, image.astype(np.complex64), torch.from_numpy(image > 0).permute(2, 0, 1)):
+        with pytest.raises(TypeError, match="pixels; expected uint8 or float values in"):
+            to_batch(bad, "right")
 
 
 def test_predict_never_returns_negative_disparity(rng):
