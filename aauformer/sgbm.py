@@ -51,6 +51,10 @@ class SGBMParams:
 def sgbm_disparity(left: np.ndarray, right: np.ndarray, params: SGBMParams | None = None) -> np.ndarray:
     """float32 [H, W] left-view disparity from uint8 RGB images; NaN where SGBM gives none."""
     p = params or SGBMParams()
+    width = left.shape[1]
+    if width <= p.min_disparity + p.num_disparities:  # OpenCV fails with a bogus allocation error
+        raise ValueError(f"SGBM needs images wider than min_disparity + num_disparities = "
+                         f"{p.min_disparity + p.num_disparities} px, got {width} px; lower the disparities")
     matcher = cv2.StereoSGBM_create(
         minDisparity=p.min_disparity, numDisparities=p.num_disparities, blockSize=p.block_size, P1=p.p1, P2=p.p2,
         disp12MaxDiff=p.disp12_max_diff, preFilterCap=p.pre_filter_cap, uniquenessRatio=p.uniqueness_ratio,

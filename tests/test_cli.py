@@ -172,6 +172,12 @@ def test_evaluate_sgbm_on_the_motorcycle(tmp_path, capsys):
     assert result["results"]["all"]["mean"]["epe"] == pytest.approx(1.54, abs=0.1)
 
 
+def test_evaluate_sgbm_on_images_narrower_than_its_range(capsys):
+    assert main(["evaluate", "--dataset", "synthetic", "--synthetic_size", "32x64", "--synthetic_length", "1",
+                 "--method", "sgbm", "--sgbm_disparities", "64"]) == 2
+    assert "SGBM needs images wider than min_disparity + num_disparities = 64 px, got 64 px" in capsys.readouterr().err
+
+
 def test_demo_outputs(tmp_path, checkpoint, capsys):
     pytest.importorskip("skimage")
     pytest.importorskip("matplotlib")
