@@ -157,6 +157,13 @@ def test_eth3d_gray_images_and_separate_gt(tmp_path):
     valid = np.isfinite(disp) & (mask != 0)
     check_sample(data.build_dataset("eth3d", tmp_path, train=True)[0], np.repeat(gray_left[..., None], 3, 2),
                  np.repeat(gray_right[..., None], 3, 2), disp, valid, valid & (mask == 128), "delivery_area_1l")
+    # A mask that marks occluded pixels 0 instead of 128: as in ETH3D's evaluator, every finite GT
+    # pixel is scored ("all") and only 255 counts as not occluded.
+    binary = np.where(mask == 255, 255, 0).astype(np.uint8)
+    write_png(tmp_path / "two_view_training_gt" / "delivery_area_1l" / "mask0nocc.png", binary)
+    valid = np.isfinite(disp)
+    check_sample(data.ETH3D(tmp_path)[0], np.repeat(gray_left[..., None], 3, 2), np.repeat(gray_right[..., None], 3, 2),
+                 disp, valid, valid & (mask != 255), "delivery_area_1l")
 
 
 def test_folder_and_file_list(tmp_path):

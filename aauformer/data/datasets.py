@@ -38,8 +38,9 @@ Transform = Callable[[dict, np.random.Generator], dict]
 @dataclass
 class PairFiles:
     """The files of one sample. At most one of the occlusion sources is set:
-    ``occ`` (a mask image, nonzero = occluded), ``nocc_mask`` (Middlebury ``mask0nocc``:
-    255 matched, 128 occluded, 0 no ground truth) or ``noc_disp`` (KITTI: a pixel with
+    ``occ`` (a mask image, nonzero = occluded), ``nocc_mask`` (Middlebury/ETH3D ``mask0nocc``:
+    255 = not occluded; Middlebury marks occluded pixels 128 and those without ground truth 0)
+    or ``noc_disp`` (KITTI: a pixel with
     ground truth in ``disp`` but not in ``noc_disp`` is occluded)."""
 
     left: Path
@@ -112,9 +113,8 @@ class FileStereoDataset(StereoDataset):
             disp = self._checked(self.read_disparity(pair.disp), shape, pair.disp)
         valid = np.isfinite(disp) & (disp > 0)
         if pair.nocc_mask is not None:
-            mask = self._checked(_read_mask(pair.nocc_mask), shape, pair.nocc_mask)
-            valid &= mask != 0
-            occ = valid & (mask == 128)
+            # As the benchmarks' own evaluators: every finite GT pixel counts, only 255 is matched.
+            occ = valid & (self._checked(_read_mask(pair.nocc_mask), shape, pair.nocc_mask) != 255)
         elif pair.occ is not None:
             occ = valid & (self._checked(_read_mask(pair.occ), shape, pair.occ) > 0)
         elif pair.noc_disp is not None:
