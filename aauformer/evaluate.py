@@ -86,6 +86,8 @@ def evaluate(args: argparse.Namespace) -> dict:
     for index in range(count):
         sample = dataset[index]
         left, right = _image(sample["left"]), _image(sample["right"])
+        if index == 0 and args.method == "aauformer":
+            predictor(left, right)  # warm-up (allocator, kernel compilation), left out of the time
         start = time.perf_counter()
         if args.method == "aauformer":
             pred = predictor(left, right)

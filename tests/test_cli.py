@@ -1,7 +1,9 @@
 """The command line end to end: predict, evaluate, demo."""
+import argparse
 import json
 import subprocess
 import sys
+import time
 from pathlib import Path
 
 import numpy as np
@@ -9,7 +11,7 @@ import pytest
 import torch
 
 import aauformer
-from aauformer import io
+from aauformer import evaluate, io
 from aauformer.cli import main
 from aauformer.inference import Predictor
 from aauformer.model import Prediction
@@ -25,6 +27,12 @@ def checkpoint(tmp_path_factory):
     torch.manual_seed(0)
     model = aauformer.build_model("base", embed_dim=16, num_heads=(1, 2, 4, 8), cal_blocks=2)
     return str(aauformer.save_checkpoint(model, tmp_path_factory.mktemp("ckpt") / "tiny.safetensors"))
+
+
+def evaluate_args(*argv) -> argparse.Namespace:
+    parser = argparse.ArgumentParser()
+    evaluate.add_arguments(parser)
+    return parser.parse_args(argv)
 
 
 def scenes(root: Path, names, calib=True):
@@ -157,6 +165,22 @@ def test_evaluate_synthetic_states_masks_and_writes_json(tmp_path, checkpoint, c
     epes = [image["all"]["epe"] for image in result["per_image"]]
     assert result["results"]["all"]["mean"]["epe"] == pytest.approx(np.mean(epes))
     assert result["results"]["noc"]["pooled"]["pixels"] < result["results"]["all"]["pooled"]["pixels"]
+
+
+def test_evaluate_time_leaves_out_the_warm_up(monkeypatch, checkpoint):
+    class SlowFirstCall(ConstantModel):
+        def __init__(self, *args, **kwargs):
+            super().__init__()
+
+        def __call__(self, left, right):
+            if not self.seen:
+                time.sleep(1.0)  # e.g. Triton compiling its kernels
+            return self.predict(left, right, None)
+
+    monkeypatch.setattr(evaluate, "Predictor", SlowFirstCall)
+    result = evaluate.evaluate(evaluate_args("--dataset", "synthetic", "--synthetic_size", "32x64",
+                                             "--synthetic_length", "2", "--checkpoint", checkpoint, "--device", "cpu"))
+    assert result["seconds_per_image"] < 0.5
 
 
 def test_evaluate_sgbm_on_the_motorcycle(tmp_path, capsys):
