@@ -68,8 +68,9 @@ def evaluate(args: argparse.Namespace) -> dict:
     count = len(dataset) if args.limit is None else min(args.limit, len(dataset))
     max_disp = args.max_disp if args.max_disp is not None else DEFAULT_MAX_DISP.get(args.dataset)
     masks = mask_descriptions(args.dataset, max_disp)
-    info = {"dataset": args.dataset, "split": args.split, "images": count, "method": args.method,
-            "masks": masks, "max_disp": max_disp}
+    split = args.split or (DATASETS[args.dataset][2] if args.dataset in DATASETS else None)
+    info = {"dataset": args.dataset, "data_root": args.data_root, "split": split, "images": count,
+            "method": args.method, "masks": masks, "max_disp": max_disp}
     if args.method == "aauformer":
         device = resolve_device(args.device)
         model, trained = load_model(args.checkpoint, device, args.backend, args.model)
@@ -115,7 +116,8 @@ def evaluate(args: argparse.Namespace) -> dict:
 
 
 def format_table(result: dict) -> str:
-    lines = [f"{result['dataset']} ({result['images']} images), method {result['method']}"]
+    split = f" {result['split']}" if result["split"] else ""
+    lines = [f"{result['dataset']}{split} ({result['images']} images), method {result['method']}"]
     if result["method"] == "aauformer":
         lines[0] += (f", {'trained checkpoint ' + str(result['checkpoint']) if result['trained'] else 'UNTRAINED weights'}"
                      f", stride {result['stride']}, {result['precision']}, {result['device']}")

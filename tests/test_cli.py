@@ -16,7 +16,7 @@ from aauformer.cli import main
 from aauformer.inference import Predictor
 from aauformer.model import Prediction
 from aauformer.predict import output_stems
-from tests.stereo_files import pair, write_png
+from tests.stereo_files import pair, write_pfm, write_png
 
 ROOT = Path(__file__).resolve().parent.parent
 MIDDLEBURY_CALIB = "cam0=[80 0 19.5; 0 80 11.5; 0 0 1]\ncam1=[80 0 21.5; 0 80 11.5; 0 0 1]\ndoffs=2\nbaseline=120\n"
@@ -194,6 +194,19 @@ def test_evaluate_sgbm_on_the_motorcycle(tmp_path, capsys):
     assert result["sgbm"]["P1"] == 216 and result["sgbm"]["num_disparities"] == 64
     # the reference measurement (stereo-ecosystem.md §5)
     assert result["results"]["all"]["mean"]["epe"] == pytest.approx(1.54, abs=0.1)
+
+
+def test_evaluate_states_the_split_it_scored(tmp_path, capsys):
+    p = pair(7)
+    write_png(tmp_path / "frames_cleanpass" / "TEST" / "A" / "0000" / "left" / "0006.png", p["left"])
+    write_png(tmp_path / "frames_cleanpass" / "TEST" / "A" / "0000" / "right" / "0006.png", p["right"])
+    write_pfm(tmp_path / "disparity" / "TEST" / "A" / "0000" / "left" / "0006.pfm", p["disp_left"])
+    out = tmp_path / "things.json"
+    assert main(["evaluate", "--dataset", "things", "--data_root", str(tmp_path), "--method", "sgbm",
+                 "--sgbm_disparities", "16", "--json", str(out)]) == 0
+    assert capsys.readouterr().out.startswith("things TEST (1 images)")
+    result = json.loads(out.read_text())
+    assert (result["split"], result["data_root"]) == ("TEST", str(tmp_path))
 
 
 def test_evaluate_sgbm_on_images_narrower_than_its_range(capsys):
