@@ -59,6 +59,8 @@ def resize_factor(height: int, width: int, scale: Optional[float] = None, max_si
             raise ValueError(f"scale must be positive, got {scale}")
         return float(scale)
     if max_size is not None:
+        if max_size <= 0:
+            raise ValueError(f"max_size must be positive, got {max_size}")
         return min(1.0, max_size / max(height, width))
     return 1.0
 
@@ -75,6 +77,7 @@ class Predictor:
         self.scale, self.max_size = scale, max_size
         self.device = next(model.parameters()).device
         autocast(self.device, precision)  # validates the name
+        resize_factor(1, 1, scale, max_size)  # and the sizes, once rather than per pair
 
     def __call__(self, left: np.ndarray, right: np.ndarray) -> Prediction:
         h, w = left.shape[:2]

@@ -122,6 +122,10 @@ def test_predict_argument_errors(tmp_path, checkpoint, capsys):
     assert "need --calib" in capsys.readouterr().err
     assert main([*args, "--focal", "100"]) == 2
     assert "--focal and --baseline go together" in capsys.readouterr().err
+    for option in ("--scale", "--max_size"):
+        assert main([*args, option, "0"]) == 2
+        err = capsys.readouterr().err
+        assert err.startswith(f"error: {option[2:]} must be positive, got 0") and "pairs failed" not in err
     assert main([*args, "--device", "gpu"]) == 2
     assert "unknown device 'gpu'; use auto, cpu, cuda or cuda:N" in capsys.readouterr().err
 
