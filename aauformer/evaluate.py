@@ -31,9 +31,9 @@ ALL_NOC = {
     "things_subset": ("finite GT", "all, minus disparity_occlusions/left/*.png", "EPE, bad-1"),
     "kitti15": ("disp_occ_0 > 0", "disp_noc_0 > 0", "D1 (all, noc)"),
     "kitti12": ("disp_occ > 0", "disp_noc > 0", "bad-3 = Out-All / Out-Noc (3 px)"),
-    **{f"middlebury_{r}": ("mask0nocc != 0 and finite disp0GT", "mask0nocc == 255", "bad-2 (noc)") for r in "QHF"},
+    **{f"middlebury_{r}": ("finite disp0GT", "mask0nocc == 255", "bad-2 (noc)") for r in "QHF"},
     "middlebury2014": ("finite disp0", "all, minus pixels failing the disp0/disp1 check (> 1 px)", "bad-2"),
-    "eth3d": ("mask0nocc != 0 and finite disp0GT", "mask0nocc == 255", "bad-1 (noc)"),
+    "eth3d": ("finite disp0GT", "mask0nocc == 255", "bad-1 (noc)"),
     "folder": ("disparity > 0 and finite", "all, minus the occlusion files (or derived occlusion)", ""),
     "synthetic": ("every pixel (exact GT)", "all, minus the exact occlusion mask", ""),
     "motorcycle": ("finite GT (inf = none); the pair ships no occlusion mask", None, "EPE, bad-2, bad-3"),
@@ -68,8 +68,9 @@ def evaluate(args: argparse.Namespace) -> dict:
     count = len(dataset) if args.limit is None else min(args.limit, len(dataset))
     max_disp = args.max_disp if args.max_disp is not None else DEFAULT_MAX_DISP.get(args.dataset)
     masks = mask_descriptions(args.dataset, max_disp)
-    info = {"dataset": args.dataset, "split": args.split, "images": count, "method": args.method,
-            "masks": masks, "max_disp": max_disp}
+    split = args.split or (DATASETS[args.dataset][2] if args.dataset in DATASETS else None)
+    info = {"dataset": args.dataset, "data_root": args.data_root, "split": split, "images": count,
+            "method": args.method, "masks": masks, "max_disp": max_disp}
     if args.method == "aauformer":
         device = resolve_device(args.device)
         model, trained = load_model(args.checkpoint, device, args.backend, args.model)
@@ -86,6 +87,8 @@ def evaluate(args: argparse.Namespace) -> dict:
     for index in range(count):
         sample = dataset[index]
         left, right = _image(sample["left"]), _image(sample["right"])
+        if index == 0 and args.method == "aauformer":
+            predictor(left, right)  # warm-up (allocator, kernel compilation), left out of the time
         start = time.perf_counter()
         if args.method == "aauformer":
             pred = predictor(left, right)
@@ -113,7 +116,8 @@ def evaluate(args: argparse.Namespace) -> dict:
 
 
 def format_table(result: dict) -> str:
-    lines = [f"{result['dataset']} ({result['images']} images), method {result['method']}"]
+    split = f" {result['split']}" if result["split"] else ""
+    lines = [f"{result['dataset']}{split} ({result['images']} images), method {result['method']}"]
     if result["method"] == "aauformer":
         lines[0] += (f", {'trained checkpoint ' + str(result['checkpoint']) if result['trained'] else 'UNTRAINED weights'}"
                      f", stride {result['stride']}, {result['precision']}, {result['device']}")

@@ -308,7 +308,7 @@ def _train(cfg: TrainConfig, proc: _Process) -> dict:
         out.mkdir(parents=True, exist_ok=True)
         (out / "config.json").write_text(json.dumps(dataclasses.asdict(cfg), indent=2))
         log = CSVLog(out / "log.csv", LOG_COLUMNS, keep_until=start_step)
-        events = EventWriter(out)
+        events = EventWriter(out, start_step + 1)
         from tqdm import tqdm
 
         bar = tqdm(total=cfg.steps, initial=start_step, disable=not cfg.progress, desc="train", unit="step")
@@ -425,7 +425,11 @@ def config_from_args(args: argparse.Namespace) -> TrainConfig:
 
 
 def run(args: argparse.Namespace) -> int:
-    result = train(config_from_args(args))
+    try:
+        result = train(config_from_args(args))
+    except (OSError, ValueError) as err:  # missing data or checkpoints, bad settings: the reason, no traceback
+        print(f"error: {err}", file=sys.stderr)
+        return 2
     if result["checkpoint"] is not None:
         print(f"last checkpoint: {result['checkpoint']}")
     return 0

@@ -1,7 +1,9 @@
 """The command line end to end: predict, evaluate, demo."""
+import argparse
 import json
 import subprocess
 import sys
+import time
 from pathlib import Path
 
 import numpy as np
@@ -9,12 +11,12 @@ import pytest
 import torch
 
 import aauformer
-from aauformer import io
+from aauformer import evaluate, io
 from aauformer.cli import main
 from aauformer.inference import Predictor
 from aauformer.model import Prediction
 from aauformer.predict import output_stems
-from tests.stereo_files import pair, write_png
+from tests.stereo_files import pair, write_pfm, write_png
 
 ROOT = Path(__file__).resolve().parent.parent
 MIDDLEBURY_CALIB = "cam0=[80 0 19.5; 0 80 11.5; 0 0 1]\ncam1=[80 0 21.5; 0 80 11.5; 0 0 1]\ndoffs=2\nbaseline=120\n"
@@ -25,6 +27,12 @@ def checkpoint(tmp_path_factory):
     torch.manual_seed(0)
     model = aauformer.build_model("base", embed_dim=16, num_heads=(1, 2, 4, 8), cal_blocks=2)
     return str(aauformer.save_checkpoint(model, tmp_path_factory.mktemp("ckpt") / "tiny.safetensors"))
+
+
+def evaluate_args(*argv) -> argparse.Namespace:
+    parser = argparse.ArgumentParser()
+    evaluate.add_arguments(parser)
+    return parser.parse_args(argv)
 
 
 def scenes(root: Path, names, calib=True):
@@ -99,6 +107,9 @@ def test_predict_never_overwrites_inputs(tmp_path, checkpoint, capsys):
                  "--stride", "4", "--device", "cpu"])
     assert code == 1 and "refusing to overwrite input" in capsys.readouterr().err
     assert right.read_bytes() == before
+    code = main(["predict", "-l", str(left), "-r", str(right), "-o", str(left), "--checkpoint", checkpoint,
+                 "--device", "cpu"])
+    assert code == 2 and f"output folder {left} is an existing file" in capsys.readouterr().err
 
 
 def test_predict_argument_errors(tmp_path, checkpoint, capsys):
@@ -111,6 +122,12 @@ def test_predict_argument_errors(tmp_path, checkpoint, capsys):
     assert "need --calib" in capsys.readouterr().err
     assert main([*args, "--focal", "100"]) == 2
     assert "--focal and --baseline go together" in capsys.readouterr().err
+    for option in ("--scale", "--max_size"):
+        assert main([*args, option, "0"]) == 2
+        err = capsys.readouterr().err
+        assert err.startswith(f"error: {option[2:]} must be positive, got 0") and "pairs failed" not in err
+    assert main([*args, "--device", "gpu"]) == 2
+    assert "unknown device 'gpu'; use auto, cpu, cuda or cuda:N" in capsys.readouterr().err
 
 
 class ConstantModel(torch.nn.Module):
@@ -154,6 +171,22 @@ def test_evaluate_synthetic_states_masks_and_writes_json(tmp_path, checkpoint, c
     assert result["results"]["noc"]["pooled"]["pixels"] < result["results"]["all"]["pooled"]["pixels"]
 
 
+def test_evaluate_time_leaves_out_the_warm_up(monkeypatch, checkpoint):
+    class SlowFirstCall(ConstantModel):
+        def __init__(self, *args, **kwargs):
+            super().__init__()
+
+        def __call__(self, left, right):
+            if not self.seen:
+                time.sleep(1.0)  # e.g. Triton compiling its kernels
+            return self.predict(left, right, None)
+
+    monkeypatch.setattr(evaluate, "Predictor", SlowFirstCall)
+    result = evaluate.evaluate(evaluate_args("--dataset", "synthetic", "--synthetic_size", "32x64",
+                                             "--synthetic_length", "2", "--checkpoint", checkpoint, "--device", "cpu"))
+    assert result["seconds_per_image"] < 0.5
+
+
 def test_evaluate_sgbm_on_the_motorcycle(tmp_path, capsys):
     pytest.importorskip("skimage")
     out = tmp_path / "sgbm.json"
@@ -165,6 +198,25 @@ def test_evaluate_sgbm_on_the_motorcycle(tmp_path, capsys):
     assert result["sgbm"]["P1"] == 216 and result["sgbm"]["num_disparities"] == 64
     # the reference measurement (stereo-ecosystem.md §5)
     assert result["results"]["all"]["mean"]["epe"] == pytest.approx(1.54, abs=0.1)
+
+
+def test_evaluate_states_the_split_it_scored(tmp_path, capsys):
+    p = pair(7)
+    write_png(tmp_path / "frames_cleanpass" / "TEST" / "A" / "0000" / "left" / "0006.png", p["left"])
+    write_png(tmp_path / "frames_cleanpass" / "TEST" / "A" / "0000" / "right" / "0006.png", p["right"])
+    write_pfm(tmp_path / "disparity" / "TEST" / "A" / "0000" / "left" / "0006.pfm", p["disp_left"])
+    out = tmp_path / "things.json"
+    assert main(["evaluate", "--dataset", "things", "--data_root", str(tmp_path), "--method", "sgbm",
+                 "--sgbm_disparities", "16", "--json", str(out)]) == 0
+    assert capsys.readouterr().out.startswith("things TEST (1 images)")
+    result = json.loads(out.read_text())
+    assert (result["split"], result["data_root"]) == ("TEST", str(tmp_path))
+
+
+def test_evaluate_sgbm_on_images_narrower_than_its_range(capsys):
+    assert main(["evaluate", "--dataset", "synthetic", "--synthetic_size", "32x64", "--synthetic_length", "1",
+                 "--method", "sgbm", "--sgbm_disparities", "64"]) == 2
+    assert "SGBM needs images wider than min_disparity + num_disparities = 64 px, got 64 px" in capsys.readouterr().err
 
 
 def test_demo_outputs(tmp_path, checkpoint, capsys):
