@@ -84,4 +84,8 @@ PAPER_PARAMETERS_M = {"base": 10.8, "middle": 20.3, "large": 29.8}
 def preset(name: str, **overrides) -> AAUformerConfig:
     if name not in PRESETS:
         raise ValueError(f"model name must be one of {tuple(PRESETS)}, got {name!r}")
+    unknown = sorted(set(overrides) - {f.name for f in dataclasses.fields(AAUformerConfig)})
+    if unknown:
+        known = ", ".join(f.name for f in dataclasses.fields(AAUformerConfig))
+        raise ValueError(f"unknown model config field(s) {', '.join(unknown)}; the fields are: {known}")
     return AAUformerConfig(**{**PRESETS[name], **overrides})

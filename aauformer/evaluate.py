@@ -17,6 +17,8 @@ from typing import Optional
 import numpy as np
 import torch
 
+from aau_kernels.dispatch import backend_for
+
 from .cli import parse_range, parse_size
 from .config import STRIDES
 from .data import DATASETS, SyntheticConfig, build_dataset
@@ -64,6 +66,8 @@ def _image(t: torch.Tensor) -> np.ndarray:
 
 
 def evaluate(args: argparse.Namespace) -> dict:
+    if args.limit is not None and args.limit < 1:
+        raise ValueError(f"--limit must be at least 1, got {args.limit}")
     dataset = _dataset(args)
     count = len(dataset) if args.limit is None else min(args.limit, len(dataset))
     max_disp = args.max_disp if args.max_disp is not None else DEFAULT_MAX_DISP.get(args.dataset)
@@ -76,7 +80,8 @@ def evaluate(args: argparse.Namespace) -> dict:
         model, trained = load_model(args.checkpoint, device, args.backend, args.model)
         predictor = Predictor(model, args.stride, args.precision, args.scale, args.max_size)
         info |= {"checkpoint": args.checkpoint, "trained": trained, "stride": args.stride,
-                 "precision": args.precision, "device": str(device), "backend": args.backend}
+                 "precision": args.precision, "device": str(device),
+                 "backend": backend_for(device, args.backend)}
     else:
         sgbm = SGBMParams(num_disparities=args.sgbm_disparities, block_size=args.sgbm_block)
         info |= {"sgbm": sgbm.describe(), "sgbm_scoring": "row-filled (dense)" if args.sgbm_fill else

@@ -200,7 +200,8 @@ def predict_pairs(pairs: Sequence[tuple[Path, Path]], predictor: Predictor, out_
                 raise ValueError(f"refusing to overwrite input {clash[0]}; choose another --output_dir")
             left, right = read_stereo_pair(left_path, right_path)
             h, w = left.shape[:2]
-            calib = calib_source.for_image(left_path, h, w) if calib_source and calib_source.given else None
+            wants_calib = calib_source is not None and calib_source.given and any(o in NEEDS_CALIBRATION for o in outputs)
+            calib = calib_source.for_image(left_path, h, w) if wants_calib else None
             start = time.perf_counter()
             pred = predictor(left, right)
             result["seconds"] = time.perf_counter() - start

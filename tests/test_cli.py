@@ -10,6 +10,7 @@ import numpy as np
 import pytest
 import torch
 
+import aau_kernels as ak
 import aauformer
 from aauformer import evaluate, io
 from aauformer.cli import main
@@ -166,9 +167,25 @@ def test_evaluate_synthetic_states_masks_and_writes_json(tmp_path, checkpoint, c
     assert "occlusion IoU" in table and "EPE px" in table
     result = json.loads(out.read_text())
     assert result["images"] == 2 and result["trained"] is True
+    assert result["backend"] == ("cpp" if "cpp" in ak.available_backends() else "torch")  # what auto chose
     epes = [image["all"]["epe"] for image in result["per_image"]]
     assert result["results"]["all"]["mean"]["epe"] == pytest.approx(np.mean(epes))
     assert result["results"]["noc"]["pooled"]["pixels"] < result["results"]["all"]["pooled"]["pixels"]
+
+
+def test_evaluate_limit_must_be_positive(capsys):
+    assert main(["evaluate", "--dataset", "synthetic", "--synthetic_size", "32x64", "--limit", "0"]) == 2
+    assert "--limit must be at least 1" in capsys.readouterr().err
+
+
+def test_predict_without_depth_outputs_needs_no_calibration_file(tmp_path, checkpoint):
+    scenes(tmp_path / "data", ["Piano"], calib=False)
+    out = tmp_path / "out"
+    code = main(["predict", "-l", str(tmp_path / "data" / "Piano" / "im0.png"), "-r", str(tmp_path / "data" / "Piano" / "im1.png"),
+                 "-o", str(out), "--checkpoint", checkpoint, "--stride", "4", "--device", "cpu", "--calib", "auto",
+                 "--save", "png", "npy"])
+    assert code == 0
+    assert sorted(p.name for p in out.iterdir()) == ["Piano.npy", "Piano_disp.png"]
 
 
 def test_evaluate_time_leaves_out_the_warm_up(monkeypatch, checkpoint):

@@ -143,3 +143,8 @@ def test_predict_never_returns_negative_disparity(rng):
     pred = model.predict(left, right, stride=4)
     assert pred.disparity.min() >= 0
     np.testing.assert_allclose(pred.disparity, raw[0].clamp_min(0).numpy(), rtol=1e-5, atol=1e-4)
+
+
+def test_unknown_config_field_is_a_clear_error():
+    with pytest.raises(ValueError, match="unknown model config field.*embed_dims"):
+        a.build_model("base", embed_dims=16)
