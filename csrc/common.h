@@ -32,34 +32,103 @@ inline int64_t round_up(int64_t x, int64_t multiple) {
 constexpr int64_t kLanes = 16;   // column tile: one AVX-512 (two AVX2) float vectors
 constexpr int64_t kRowTile = 4;  // rows per tile: four independent accumulator chains
 
-// exp for float written so that GCC vectorises loops that call it (std::exp does not vectorise
-// without -ffast-math, which would also break the -inf handling). Cephes' expf: x = k·ln2 + r,
-// |r| <= ln2/2, a degree-6 polynomial for e^r (about 2 ulp), 2^k assembled in the exponent bits.
-// Inputs below -87 (the float range, -inf included) give exactly 0.
+// Cephes' expf: x = k·ln2 + r, |r| <= ln2/2, a degree-6 polynomial for e^r (about 2 ulp), 2^k assembled
+// in the exponent bits; inputs below -87 (the float range, -inf included) give exactly 0. Plain C, so
+// that GCC vectorises loops that call it (std::exp does not vectorise without -ffast-math, which would
+// also break the -inf handling); exp_fast(Lanes<float>) below is the same computation on a vector.
+namespace cephes {
+constexpr float kLog2e = 1.44269504088896341f;
+constexpr float kLn2Hi = 0.693359375f;
+constexpr float kLn2Lo = -2.12194440e-4f;
+constexpr float kRound = 12582912.0f;  // 1.5·2^23: adding and subtracting rounds to an integer
+constexpr float kLow = -87.0f, kHigh = 88.0f;
+constexpr float kPoly[6] = {1.9875691500e-4f, 1.3981999507e-3f, 8.3334519073e-3f,
+                            4.1665795894e-2f, 1.6666665459e-1f, 5.0000001201e-1f};
+}  // namespace cephes
+
 inline float exp_fast(float x) {
-  constexpr float kLog2e = 1.44269504088896341f;
-  constexpr float kLn2Hi = 0.693359375f;
-  constexpr float kLn2Lo = -2.12194440e-4f;
-  constexpr float kRound = 12582912.0f;  // 1.5·2^23: adding and subtracting rounds to an integer
-  const float clamped = std::min(std::max(x, -87.0f), 88.0f);
+  using namespace cephes;
+  const float clamped = std::min(std::max(x, kLow), kHigh);
   const float k = (clamped * kLog2e + kRound) - kRound;
   const float r = (clamped - k * kLn2Hi) - k * kLn2Lo;
-  float p = 1.9875691500e-4f;
-  p = p * r + 1.3981999507e-3f;
-  p = p * r + 8.3334519073e-3f;
-  p = p * r + 4.1665795894e-2f;
-  p = p * r + 1.6666665459e-1f;
-  p = p * r + 5.0000001201e-1f;
+  float p = kPoly[0];
+  for (int i = 1; i < 6; ++i) p = p * r + kPoly[i];
   p = p * r * r + r + 1.0f;
   const int32_t bits = (static_cast<int32_t>(k) + 127) << 23;
   float two_k;
   std::memcpy(&two_k, &bits, sizeof(two_k));
-  return x < -87.0f ? 0.0f : p * two_k;
+  return x < kLow ? 0.0f : p * two_k;
 }
 
 // float64 is the test path: exactness over speed.
 inline double exp_fast(double x) {
   return std::exp(x);
+}
+
+// kLanes consecutive elements as one GCC vector value: a single AVX-512 register for float (the
+// compiler splits it where the target has narrower vectors). Used where the auto-vectoriser's
+// choices are not good enough: register tiles (GCC's default tuning on this class of CPU prefers
+// 256-bit vectors for auto-vectorised loops) and the exp of whole score rows.
+template <typename T>
+struct LaneVector;
+template <>
+struct LaneVector<float> {
+  typedef float type __attribute__((vector_size(kLanes * sizeof(float))));
+  typedef int32_t bits __attribute__((vector_size(kLanes * sizeof(float))));
+};
+template <>
+struct LaneVector<double> {
+  typedef double type __attribute__((vector_size(kLanes * sizeof(double))));
+  typedef int64_t bits __attribute__((vector_size(kLanes * sizeof(double))));
+};
+template <typename T>
+using Lanes = typename LaneVector<T>::type;
+
+template <typename T>
+inline Lanes<T> load_lanes(const T* p) {
+  Lanes<T> v;
+  std::memcpy(&v, p, sizeof(v));
+  return v;
+}
+template <typename T>
+inline void store_lanes(T* p, Lanes<T> v) {
+  std::memcpy(p, &v, sizeof(v));
+}
+template <typename T>
+inline Lanes<T> splat(T x) {
+  Lanes<T> v;
+  for (int64_t i = 0; i < kLanes; ++i) v[i] = x;
+  return v;
+}
+// Σ of the lanes, in lane order.
+template <typename T>
+inline T lane_sum(Lanes<T> v) {
+  T sum = 0;
+  for (int64_t i = 0; i < kLanes; ++i) sum += v[i];
+  return sum;
+}
+
+// exp_fast(float) on every lane.
+inline Lanes<float> exp_fast(Lanes<float> x) {
+  using namespace cephes;
+  using Bits = LaneVector<float>::bits;
+  const Lanes<float> low = splat(kLow), high = splat(kHigh);
+  Lanes<float> clamped = x < low ? low : x;
+  clamped = clamped > high ? high : clamped;
+  const Lanes<float> k = (clamped * kLog2e + kRound) - kRound;
+  const Lanes<float> r = (clamped - k * kLn2Hi) - k * kLn2Lo;
+  Lanes<float> p = splat(kPoly[0]);
+  for (int i = 1; i < 6; ++i) p = p * r + kPoly[i];
+  p = p * r * r + r + 1.0f;
+  const Bits bits = (__builtin_convertvector(k, Bits) + 127) << 23;
+  Lanes<float> two_k;
+  std::memcpy(&two_k, &bits, sizeof(two_k));
+  return x < low ? splat(0.0f) : p * two_k;
+}
+
+inline Lanes<double> exp_fast(Lanes<double> x) {
+  for (int64_t i = 0; i < kLanes; ++i) x[i] = std::exp(x[i]);
+  return x;
 }
 
 // max over j in [begin, end) of value(j). Written as a select (GCC vectorises the reduction in
@@ -107,41 +176,111 @@ inline void axpy(T* __restrict__ y, T a, const T* __restrict__ x, int64_t n) {
   for (int64_t j = 0; j < n; ++j) y[j] += a * x[j];
 }
 
+// One R × V·kLanes tile of C (+)= A·B with A(i, l) = a[i·a_row + l·a_col]: R·V vector
+// accumulators held in registers over the whole depth loop, each step one broadcast of A per row
+// and V vector loads of B.
+template <int R, int V, typename T>
+inline void gemm_tile(int64_t depth, const T* a, int64_t a_row, int64_t a_col, const T* b, int64_t ldb, T* c,
+                      int64_t ldc, bool accumulate) {
+  Lanes<T> acc[R][V];
+#pragma GCC unroll 8
+  for (int i = 0; i < R; ++i)
+#pragma GCC unroll 4
+    for (int j = 0; j < V; ++j) acc[i][j] = accumulate ? load_lanes(c + i * ldc + j * kLanes) : Lanes<T>{};
+  for (int64_t l = 0; l < depth; ++l) {
+    Lanes<T> bl[V];
+#pragma GCC unroll 4
+    for (int j = 0; j < V; ++j) bl[j] = load_lanes(b + l * ldb + j * kLanes);
+#pragma GCC unroll 8
+    for (int i = 0; i < R; ++i) {
+      const T ail = a[i * a_row + l * a_col];
+#pragma GCC unroll 4
+      for (int j = 0; j < V; ++j) acc[i][j] += ail * bl[j];
+    }
+  }
+#pragma GCC unroll 8
+  for (int i = 0; i < R; ++i)
+#pragma GCC unroll 4
+    for (int j = 0; j < V; ++j) store_lanes(c + i * ldc + j * kLanes, acc[i][j]);
+}
+
 // C[i][j] (+)= Σ_l A(i, l)·B[l][j] for i < rows, j < cols, where A(i, l) = a[i·a_row + l·a_col]
 // (a_row = 1 reads A transposed). rows must be a multiple of kRowTile and cols of kLanes (the
-// callers pad their buffers with zeros); each kRowTile × kLanes tile of C is accumulated in
-// registers over the whole depth loop. This is the building block of the attention kernels:
-// scores, weighted sums and all their gradients are such products of per-thread buffers.
+// callers pad their buffers with zeros). This is the building block of the attention kernels:
+// scores, weighted sums and all their gradients are such products of per-thread buffers. Wide
+// products (score rows) go in 4 × 64 tiles, narrow ones (channel rows) in 8 × 16 tiles: 16 or 8
+// independent accumulators hide the FMA latency, and the loads per FMA stay within what the core
+// issues. Each element of C is summed over l in order, whatever the tile.
 template <typename T>
 inline void small_gemm(int64_t rows, int64_t cols, int64_t depth, const T* a, int64_t a_row, int64_t a_col,
                        const T* b, int64_t ldb, T* c, int64_t ldc, bool accumulate) {
-  for (int64_t i0 = 0; i0 < rows; i0 += kRowTile) {
-    for (int64_t j0 = 0; j0 < cols; j0 += kLanes) {
-      T acc[kRowTile][kLanes];
-      for (int64_t ii = 0; ii < kRowTile; ++ii)
-        for (int64_t jj = 0; jj < kLanes; ++jj) acc[ii][jj] = accumulate ? c[(i0 + ii) * ldc + j0 + jj] : T(0);
-      for (int64_t l = 0; l < depth; ++l) {
-        const T* bl = b + l * ldb + j0;
-        for (int64_t ii = 0; ii < kRowTile; ++ii) {
-          const T ail = a[(i0 + ii) * a_row + l * a_col];
-#pragma omp simd
-          for (int64_t jj = 0; jj < kLanes; ++jj) acc[ii][jj] += ail * bl[jj];
-        }
-      }
-      for (int64_t ii = 0; ii < kRowTile; ++ii)
-        for (int64_t jj = 0; jj < kLanes; ++jj) c[(i0 + ii) * ldc + j0 + jj] = acc[ii][jj];
-    }
+  constexpr int64_t kWide = 4 * kLanes;
+  int64_t j0 = 0;
+  for (; j0 + kWide <= cols; j0 += kWide)
+    for (int64_t i0 = 0; i0 < rows; i0 += kRowTile)
+      gemm_tile<kRowTile, 4>(depth, a + i0 * a_row, a_row, a_col, b + j0, ldb, c + i0 * ldc + j0, ldc, accumulate);
+  for (; j0 < cols; j0 += kLanes) {
+    int64_t i0 = 0;
+    for (; i0 + 2 * kRowTile <= rows; i0 += 2 * kRowTile)
+      gemm_tile<2 * kRowTile, 1>(depth, a + i0 * a_row, a_row, a_col, b + j0, ldb, c + i0 * ldc + j0, ldc,
+                                 accumulate);
+    for (; i0 < rows; i0 += kRowTile)
+      gemm_tile<kRowTile, 1>(depth, a + i0 * a_row, a_row, a_col, b + j0, ldb, c + i0 * ldc + j0, ldc, accumulate);
   }
 }
 
-// dst[j] = src[j·stride], j < n (contiguous fast path for stride 1).
+// dst[j] = src[j·stride], j < n; whole vectors where the row is contiguous (the rows are a vector
+// or two long: a call to memcpy, which GCC makes of a plain copy loop, costs more than the copy).
 template <typename T>
 inline void gather(T* __restrict__ dst, const T* __restrict__ src, int64_t n, int64_t stride) {
-  if (stride == 1) {
-    std::memcpy(dst, src, n * sizeof(T));
-  } else {
-    for (int64_t j = 0; j < n; ++j) dst[j] = src[j * stride];
+  int64_t j = 0;
+  if (stride == 1)
+    for (; j + kLanes <= n; j += kLanes) store_lanes(dst + j, load_lanes(src + j));
+  for (; j < n; ++j) dst[j] = src[j * stride];
+}
+
+// dst[j·stride] = src[j], j < n (as gather).
+template <typename T>
+inline void scatter(T* __restrict__ dst, const T* __restrict__ src, int64_t n, int64_t stride) {
+  int64_t j = 0;
+  if (stride == 1)
+    for (; j + kLanes <= n; j += kLanes) store_lanes(dst + j, load_lanes(src + j));
+  for (; j < n; ++j) dst[j * stride] = src[j];
+}
+
+// dst[j][i] = src[i][j] for one kLanes × kLanes block (rows of stride lds and ldd), in registers:
+// four stages of two-source lane shuffles, stage `bit` exchanging that bit of the row index with
+// the same bit of the column index between rows i and i | bit.
+template <typename T>
+inline void transpose_block(const T* src, int64_t lds, T* dst, int64_t ldd) {
+  using Index = typename LaneVector<T>::bits;
+  Lanes<T> r[kLanes];
+#pragma GCC unroll 16
+  for (int64_t i = 0; i < kLanes; ++i) r[i] = load_lanes(src + i * lds);
+#pragma GCC unroll 4
+  for (int64_t bit = 1; bit < kLanes; bit <<= 1) {
+    Index low, high;  // lanes of the new rows i and i | bit, from (r[i], r[i | bit]) numbered 0..2·kLanes−1
+    for (int64_t j = 0; j < kLanes; ++j) {
+      low[j] = (j & bit) ? kLanes + (j ^ bit) : j;
+      high[j] = (j & bit) ? kLanes + j : (j ^ bit);
+    }
+#pragma GCC unroll 16
+    for (int64_t i = 0; i < kLanes; ++i) {
+      if (i & bit) continue;
+      const Lanes<T> a = r[i], b = r[i | bit];
+      r[i] = __builtin_shuffle(a, b, low);
+      r[i | bit] = __builtin_shuffle(a, b, high);
+    }
   }
+#pragma GCC unroll 16
+  for (int64_t i = 0; i < kLanes; ++i) store_lanes(dst + i * ldd, r[i]);
+}
+
+// dst[c][t] = src[t][c] for t < rows, c < cols (multiples of kLanes; rows of stride lds and ldd).
+template <typename T>
+inline void transpose(const T* src, int64_t lds, T* dst, int64_t ldd, int64_t rows, int64_t cols) {
+  for (int64_t t0 = 0; t0 < rows; t0 += kLanes)
+    for (int64_t c0 = 0; c0 < cols; c0 += kLanes) transpose_block(src + t0 * lds + c0, lds, dst + c0 * ldd + t0, ldd);
 }
 
 // Deterministic reductions into small shared parameters (bias tables, position tables, phi):

@@ -51,13 +51,16 @@ struct WindowTokens {
   void locate(const WindowGrid& g, int64_t window) {
     batch_index = window / (g.rows * g.cols);
     const int64_t wy = window / g.cols % g.rows, wx = window % g.cols;
-    for (int64_t t = 0; t < g.tokens(); ++t) {
-      const int64_t py = wy * g.m + t / g.m, px = wx * g.m + t % g.m;
-      y[t] = (py + g.sigma) % g.hp;
-      x[t] = (px + g.sigma) % g.wp;
-      const bool valid = y[t] < g.height && x[t] < g.width;
-      const int64_t region = g.sigma > 0 ? g.part(py, g.hp) * 3 + g.part(px, g.wp) : 0;
-      label[t] = valid ? static_cast<int32_t>(region) : -1;
+    for (int64_t ya = 0; ya < g.m; ++ya) {
+      const int64_t py = wy * g.m + ya, yo = (py + g.sigma) % g.hp;
+      const int64_t row_part = g.sigma > 0 ? g.part(py, g.hp) * 3 : 0;
+      for (int64_t xa = 0; xa < g.m; ++xa) {
+        const int64_t px = wx * g.m + xa, xo = (px + g.sigma) % g.wp, t = ya * g.m + xa;
+        y[t] = yo;
+        x[t] = xo;
+        const bool valid = yo < g.height && xo < g.width;
+        label[t] = valid ? static_cast<int32_t>(row_part + (g.sigma > 0 ? g.part(px, g.wp) : 0)) : -1;
+      }
     }
   }
   bool valid(int64_t t) const { return t < static_cast<int64_t>(y.size()) && label[t] >= 0; }
@@ -86,43 +89,81 @@ std::vector<T> expand_bias(const at::Tensor& table, const WindowGrid& g) {
 }
 
 // Per-thread buffers of one window and head. Token rows are padded to nr (a multiple of
-// kRowTile) and channels to dp (a multiple of kLanes), with zeros, as small_gemm needs:
-// row-major [nr][dp] token rows, transposed [d][np] keys/values, [nr][np] score rows (P) and
-// their gradients; `result` holds O in the forward and dQ in the backward.
+// kRowTile; np for keys and values) and channels to dp (a multiple of kLanes), with zeros, as
+// small_gemm needs: row-major [nr][dp] token rows, transposed [dp][np] keys/values, [nr][np] score
+// rows (P) and their gradients; `result` holds O in the forward and dQ in the backward. The
+// backward also keeps the key labels as T (compared lane-wise with a query's label) and the bias
+// gradient summed over the windows of a block, dense [heads][M²][np].
 template <typename T>
 struct WindowBuffers {
   int64_t nr, np, dp;
-  std::vector<T> q, k, v, go, k_t, v_t, scores, grads, result, dk, dv;
+  std::vector<T> q, k, v, go, k_t, v_t, scores, grads, result, dk, dv, key_label, dbias;
   WindowBuffers(const WindowGrid& g, bool backward)
       : nr(round_up(g.tokens(), kRowTile)), np(g.padded_tokens()), dp(round_up(g.dim, kLanes)),
-        q(nr * dp), k(np * dp), v(np * dp), k_t(g.dim * np), scores(nr * np), result(nr * dp) {
+        q(nr * dp), k(np * dp), v(np * dp), k_t(dp * np), scores(nr * np), result(nr * dp) {
     if (backward) {
       go.resize(nr * dp);
-      v_t.resize(g.dim * np);
+      v_t.resize(dp * np);
       grads.resize(nr * np);
       dk.resize(nr * dp);
       dv.resize(nr * dp);
+      key_label.resize(np);
+      dbias.resize(g.heads * g.tokens() * np);
     }
   }
 };
 
-// rows[t][c] = src(token t, head h)[c]·factor for valid tokens, 0 otherwise (rows of stride
-// ld); with `transposed`, also transposed[c][t] (rows of stride np).
+// rows[t][c] = src(token t, head h)[c]·factor for valid tokens, 0 otherwise (rows of stride ld, a
+// multiple of kLanes; the channels beyond d stay zero); with `transposed`, also
+// transposed[c][t] (rows of stride np).
 template <typename T>
 void gather_tokens(const WindowGrid& g, const WindowTokens& tok, const T* src, const Image& s, int64_t h, T factor,
                    T* rows, int64_t ld, T* transposed = nullptr) {
-  const int64_t d = g.dim, np = g.padded_tokens();
   for (int64_t t = 0; t < g.tokens(); ++t) {
     T* r = rows + t * ld;
-    if (tok.valid(t)) {
-      gather(r, src + s.at(tok.batch_index, tok.y[t], tok.x[t], h), d, s.c);
-      if (factor != T(1))
-        for (int64_t c = 0; c < d; ++c) r[c] *= factor;
-    } else {
-      std::fill(r, r + d, T(0));
+    if (!tok.valid(t)) {
+      std::fill(r, r + g.dim, T(0));
+      continue;
     }
-    if (transposed)
-      for (int64_t c = 0; c < d; ++c) transposed[c * np + t] = r[c];
+    gather(r, src + s.at(tok.batch_index, tok.y[t], tok.x[t], h), g.dim, s.c);
+    if (factor != T(1))
+      for (int64_t c = 0; c < ld; c += kLanes) store_lanes(r + c, load_lanes(r + c) * factor);
+  }
+  if (transposed) transpose(rows, ld, transposed, g.padded_tokens(), g.padded_tokens(), ld);
+}
+
+// A tensor whose token rows a kernel reads or writes.
+template <typename T>
+struct TokenRows {
+  const T* data;
+  const Image& strides;
+  bool written;
+};
+
+// Requests the cache lines of every head's row of the window's valid tokens in each tensor
+// (prefetchw for the ones written, into L2 for the ones read). A window's rows are short strided
+// runs that the hardware prefetchers do not follow, so the kernels ask for the next window's rows
+// while they compute on this one. Always inlined: GCC deduces that a function which only
+// prefetches is const and deletes its calls.
+template <typename T, size_t N>
+__attribute__((always_inline)) inline void prefetch_tokens(const WindowGrid& g, const WindowTokens& tok,
+                                                           const TokenRows<T> (&tensors)[N]) {
+  for (const TokenRows<T>& tensor : tensors) {
+    const Image& s = tensor.strides;
+    const int64_t step = std::max<int64_t>(1, 64 / sizeof(T) / std::max<int64_t>(1, s.c));  // elements per line
+    for (int64_t t = 0; t < g.tokens(); ++t) {
+      if (!tok.valid(t)) continue;
+      for (int64_t h = 0; h < g.heads; ++h) {
+        const T* row = tensor.data + s.at(tok.batch_index, tok.y[t], tok.x[t], h);
+        for (int64_t c = 0; c < g.dim + step - 1; c += step) {
+          const T* element = row + std::min(c, g.dim - 1) * s.c;  // the last element's line included
+          if (tensor.written)
+            __builtin_prefetch(element, 1, 3);
+          else
+            __builtin_prefetch(element, 0, 2);
+        }
+      }
+    }
   }
 }
 
@@ -181,10 +222,33 @@ void forward_impl(const at::Tensor& q, const at::Tensor& k, const at::Tensor& v,
         small_gemm(buf.nr, dp, n, buf.scores.data(), np, int64_t(1), buf.v.data(), dp, buf.result.data(), dp, false);
         for (int64_t a = 0; a < n; ++a)
           if (tok.valid(a))
-            std::copy_n(buf.result.data() + a * dp, d, op + so.at(tok.batch_index, tok.y[a], tok.x[a], h));
+            scatter(op + so.at(tok.batch_index, tok.y[a], tok.x[a], h), buf.result.data() + a * dp, d, so.c);
       }
     }
   });
+}
+
+// Row a of the backward's softmax step. In: s = q_a·K (scaled), g = dO_a·Vᵀ; out: s = P_a, g = dS_a,
+// and dS_a added to the row's bias gradient. P = exp(S + bias − lse) on the keys of a's region (0
+// elsewhere) and dS = P ⊙ (dP − δ) with δ = Σ_b P dP: one pass computes P and δ, a second dS,
+// both over a row that stays in L1.
+template <typename T>
+void softmax_backward_row(T* s, T* g, const T* bias_row, const T* key_label, T label, T lse, T* dbias_row,
+                          int64_t np) {
+  const Lanes<T> query_label = splat(label), excluded = splat(neg_inf<T>()), shift = splat(lse);
+  Lanes<T> delta_lanes = {};
+  for (int64_t j = 0; j < np; j += kLanes) {
+    const Lanes<T> logits = load_lanes(s + j) + load_lanes(bias_row + j);
+    const Lanes<T> p = exp_fast((load_lanes(key_label + j) == query_label ? logits : excluded) - shift);
+    store_lanes(s + j, p);
+    delta_lanes += p * load_lanes(g + j);
+  }
+  const T delta = lane_sum<T>(delta_lanes);
+  for (int64_t j = 0; j < np; j += kLanes) {
+    const Lanes<T> ds = load_lanes(s + j) * (load_lanes(g + j) - delta);
+    store_lanes(g + j, ds);
+    store_lanes(dbias_row + j, load_lanes(dbias_row + j) + ds);
+  }
 }
 
 template <typename T>
@@ -198,30 +262,42 @@ void backward_impl(const at::Tensor& grad_out, const at::Tensor& q, const at::Te
   const T *gp = grad_out.data_ptr<T>(), *qp = q.data_ptr<T>(), *kp = k.data_ptr<T>(), *vp = v.data_ptr<T>();
   const T* lp = lse.data_ptr<T>();
   T *dqp = dq.data_ptr<T>(), *dkp = dk.data_ptr<T>(), *dvp = dv.data_ptr<T>();
+  const T scale_t = static_cast<T>(scale);
 
-  // d logits summed per block of windows as a dense [heads][M²][np] array (cheap vector adds),
-  // folded into the (2M−1)² table once at the end.
+  // Bias gradient: per block of windows, the d logits are summed as a dense [heads][M²][np] array
+  // (vector adds), then folded into the block's [(2M−1)², heads] partial table; the partials are
+  // added in block order at the end.
   const Blocks blocks(g.windows(), 4, 32);
-  const int64_t dbias_size = g.heads * n * np;
-  std::vector<T> dbias(blocks.count * dbias_size, T(0));
+  const int64_t table_size = dtable.numel();
+  std::vector<T> partials(blocks.count * table_size, T(0));
+
+  const TokenRows<T> tensors[] = {{qp, sq, false}, {kp, sk, false}, {vp, sv, false}, {gp, sg, false},
+                                  {dqp, sdq, true},  {dkp, sdk, true}, {dvp, sdv, true}};
 
   at::parallel_for(0, blocks.count, 1, [&](int64_t first, int64_t last) {
-    WindowTokens tok(g);
+    WindowTokens tok(g), next(g);
     WindowBuffers<T> buf(g, true);
-    const int64_t dp = buf.dp, nr = buf.nr;
+    const int64_t dp = buf.dp, nr = buf.nr, end = blocks.end(last - 1, g.windows());
+    next.locate(g, blocks.begin(first));
     for (int64_t blk = first; blk < last; ++blk) {
-      T* dbias_blk = dbias.data() + blk * dbias_size;
       for (int64_t w = blocks.begin(blk); w < blocks.end(blk, g.windows()); ++w) {
-        tok.locate(g, w);
+        std::swap(tok, next);
+        if (w + 1 < end) {
+          next.locate(g, w + 1);
+          prefetch_tokens(g, next, tensors);
+        }
+        for (int64_t b = 0; b < np; ++b) buf.key_label[b] = static_cast<T>(tok.label[b]);
         for (int64_t h = 0; h < g.heads; ++h) {
-          gather_tokens(g, tok, qp, sq, h, static_cast<T>(scale), buf.q.data(), dp);
+          const T* bias_head = bias.data() + h * n * np;
+          T* dbias_head = buf.dbias.data() + h * n * np;
+          gather_tokens(g, tok, qp, sq, h, scale_t, buf.q.data(), dp);
           gather_tokens(g, tok, kp, sk, h, T(1), buf.k.data(), dp, buf.k_t.data());
           gather_tokens(g, tok, vp, sv, h, T(1), buf.v.data(), dp, buf.v_t.data());
           gather_tokens(g, tok, gp, sg, h, T(1), buf.go.data(), dp);
-          // P = exp(S − lse), recomputed; dP = dO·Vᵀ
-          window_scores(g, tok, buf, bias.data() + h * n * np);
+          // S = Q·Kᵀ (bias added per row below), dP = dO·Vᵀ
+          small_gemm(nr, np, d, buf.q.data(), dp, int64_t(1), buf.k_t.data(), np, buf.scores.data(), np, false);
           small_gemm(nr, np, d, buf.go.data(), dp, int64_t(1), buf.v_t.data(), np, buf.grads.data(), np, false);
-          // dS = P ⊙ (dP − Σ_b P dP)   (Σ_b P dP = dO_a·O_a)
+          // scores -> P, grads -> dS; padded queries get zero rows
           for (int64_t a = 0; a < nr; ++a) {
             T* p = buf.scores.data() + a * np;
             T* ds = buf.grads.data() + a * np;
@@ -230,11 +306,8 @@ void backward_impl(const at::Tensor& grad_out, const at::Tensor& q, const at::Te
               std::fill(ds, ds + np, T(0));
               continue;
             }
-            exp_shifted_sum(p, np, lp[tok.flat(g, a, h)]);
-            const T row_dot = dot(p, ds, np);
-#pragma omp simd
-            for (int64_t b = 0; b < np; ++b) ds[b] = p[b] * (ds[b] - row_dot);
-            axpy(dbias_blk + (h * n + a) * np, T(1), ds, np);
+            softmax_backward_row(p, ds, bias_head + a * np, buf.key_label.data(), buf.key_label[a],
+                                 lp[tok.flat(g, a, h)], dbias_head + a * np, np);
           }
           // dQ = scale·dS·K, dK = dSᵀ·(scale·Q), dV = Pᵀ·dO
           small_gemm(nr, dp, n, buf.grads.data(), np, int64_t(1), buf.k.data(), dp, buf.result.data(), dp, false);
@@ -242,23 +315,28 @@ void backward_impl(const at::Tensor& grad_out, const at::Tensor& q, const at::Te
           small_gemm(nr, dp, n, buf.scores.data(), int64_t(1), np, buf.go.data(), dp, buf.dv.data(), dp, false);
           for (int64_t t = 0; t < n; ++t) {
             if (!tok.valid(t)) continue;
-            T* dqt = dqp + sdq.at(tok.batch_index, tok.y[t], tok.x[t], h);
-            for (int64_t c = 0; c < d; ++c) dqt[c] = buf.result[t * dp + c] * static_cast<T>(scale);
-            std::copy_n(buf.dk.data() + t * dp, d, dkp + sdk.at(tok.batch_index, tok.y[t], tok.x[t], h));
-            std::copy_n(buf.dv.data() + t * dp, d, dvp + sdv.at(tok.batch_index, tok.y[t], tok.x[t], h));
+            T* dqt = buf.result.data() + t * dp;
+            for (int64_t c = 0; c < d; ++c) dqt[c] *= scale_t;
+            scatter(dqp + sdq.at(tok.batch_index, tok.y[t], tok.x[t], h), dqt, d, sdq.c);
+            scatter(dkp + sdk.at(tok.batch_index, tok.y[t], tok.x[t], h), buf.dk.data() + t * dp, d, sdk.c);
+            scatter(dvp + sdv.at(tok.batch_index, tok.y[t], tok.x[t], h), buf.dv.data() + t * dp, d, sdv.c);
           }
         }
       }
+      // fold the block's dense bias gradient into its table partial, leaving it zero
+      T* partial = partials.data() + blk * table_size;
+      for (int64_t h = 0; h < g.heads; ++h)
+        for (int64_t a = 0; a < n; ++a) {
+          T* row = buf.dbias.data() + (h * n + a) * np;
+          for (int64_t b = 0; b < n; ++b) {
+            partial[relative_index(a, b, g.m) * g.heads + h] += row[b];
+            row[b] = T(0);
+          }
+        }
     }
   });
 
-  std::vector<T> total(dbias_size);
-  sum_partials(dbias.data(), blocks.count, dbias_size, total.data());
-  T* dt = dtable.data_ptr<T>();
-  std::fill(dt, dt + dtable.numel(), T(0));
-  for (int64_t h = 0; h < g.heads; ++h)
-    for (int64_t a = 0; a < n; ++a)
-      for (int64_t b = 0; b < n; ++b) dt[relative_index(a, b, g.m) * g.heads + h] += total[(h * n + a) * np + b];
+  sum_partials(partials.data(), blocks.count, table_size, dtable.data_ptr<T>());
 }
 
 void check_inputs(const at::Tensor& q, const at::Tensor& k, const at::Tensor& v, const at::Tensor& table,
