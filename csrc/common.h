@@ -16,6 +16,7 @@
 #include <cstdint>
 #include <cstring>
 #include <limits>
+#include <utility>
 #include <vector>
 
 namespace aau {
@@ -94,18 +95,30 @@ template <typename T>
 inline void store_lanes(T* p, Lanes<T> v) {
   std::memcpy(p, &v, sizeof(v));
 }
+// x in every lane (x − 0 is exact, −0 and ±inf included, and compiles to a broadcast).
 template <typename T>
 inline Lanes<T> splat(T x) {
-  Lanes<T> v;
-  for (int64_t i = 0; i < kLanes; ++i) v[i] = x;
-  return v;
+  return x - Lanes<T>{};
 }
-// Σ of the lanes, in lane order.
+
+// Lane shuffles with their indices fixed at compile time (a pack over the lane numbers J), so
+// that each is a single permute instruction.
+using LaneNumbers = std::make_integer_sequence<int64_t, kLanes>;
+
+// v + v rotated down by `Width` lanes.
+template <int64_t Width, typename V, int64_t... J>
+inline V add_rotated(V v, std::integer_sequence<int64_t, J...>) {
+  return v + __builtin_shufflevector(v, v, ((J + Width) % kLanes)...);
+}
+
+// Σ of the lanes, as a fixed tree (4 dependent adds instead of 16; the same bits on every call).
 template <typename T>
 inline T lane_sum(Lanes<T> v) {
-  T sum = 0;
-  for (int64_t i = 0; i < kLanes; ++i) sum += v[i];
-  return sum;
+  v = add_rotated<8>(v, LaneNumbers{});
+  v = add_rotated<4>(v, LaneNumbers{});
+  v = add_rotated<2>(v, LaneNumbers{});
+  v = add_rotated<1>(v, LaneNumbers{});
+  return v[0];
 }
 
 // exp_fast(float) on every lane.
@@ -248,30 +261,34 @@ inline void scatter(T* __restrict__ dst, const T* __restrict__ src, int64_t n, i
   for (; j < n; ++j) dst[j * stride] = src[j];
 }
 
+// One stage of the block transpose below: exchanges bit `Bit` of the row index with the same bit
+// of the column index between rows a (bit clear) and b (bit set).
+template <int64_t Bit, typename V, int64_t... J>
+inline void exchange_bit(V& a, V& b, std::integer_sequence<int64_t, J...>) {
+  const V low = __builtin_shufflevector(a, b, ((J & Bit) ? kLanes + (J ^ Bit) : J)...);
+  const V high = __builtin_shufflevector(a, b, ((J & Bit) ? kLanes + J : (J ^ Bit))...);
+  a = low;
+  b = high;
+}
+
+template <int64_t Bit, typename V>
+inline void exchange_bit_all_rows(V (&r)[kLanes]) {
+#pragma GCC unroll 16
+  for (int64_t i = 0; i < kLanes; ++i)
+    if (!(i & Bit)) exchange_bit<Bit>(r[i], r[i | Bit], LaneNumbers{});
+}
+
 // dst[j][i] = src[i][j] for one kLanes × kLanes block (rows of stride lds and ldd), in registers:
-// four stages of two-source lane shuffles, stage `bit` exchanging that bit of the row index with
-// the same bit of the column index between rows i and i | bit.
+// four stages of two-source lane shuffles.
 template <typename T>
 inline void transpose_block(const T* src, int64_t lds, T* dst, int64_t ldd) {
-  using Index = typename LaneVector<T>::bits;
   Lanes<T> r[kLanes];
 #pragma GCC unroll 16
   for (int64_t i = 0; i < kLanes; ++i) r[i] = load_lanes(src + i * lds);
-#pragma GCC unroll 4
-  for (int64_t bit = 1; bit < kLanes; bit <<= 1) {
-    Index low, high;  // lanes of the new rows i and i | bit, from (r[i], r[i | bit]) numbered 0..2·kLanes−1
-    for (int64_t j = 0; j < kLanes; ++j) {
-      low[j] = (j & bit) ? kLanes + (j ^ bit) : j;
-      high[j] = (j & bit) ? kLanes + j : (j ^ bit);
-    }
-#pragma GCC unroll 16
-    for (int64_t i = 0; i < kLanes; ++i) {
-      if (i & bit) continue;
-      const Lanes<T> a = r[i], b = r[i | bit];
-      r[i] = __builtin_shuffle(a, b, low);
-      r[i | bit] = __builtin_shuffle(a, b, high);
-    }
-  }
+  exchange_bit_all_rows<1>(r);
+  exchange_bit_all_rows<2>(r);
+  exchange_bit_all_rows<4>(r);
+  exchange_bit_all_rows<8>(r);
 #pragma GCC unroll 16
   for (int64_t i = 0; i < kLanes; ++i) store_lanes(dst + i * ldd, r[i]);
 }

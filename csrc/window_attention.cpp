@@ -7,6 +7,7 @@
 // for M = 7). The backward recomputes P from the saved per-query log-sum-exp; the bias-table
 // gradient is summed per block of windows (common.h).
 #include "common.h"
+#include <immintrin.h>
 
 namespace aau {
 namespace {
@@ -70,21 +71,25 @@ struct WindowTokens {
   }
 };
 
-// Table row of the offset between tokens a = (ya, xa) and b = (yb, xb) of an M×M window.
-inline int64_t relative_index(int64_t a, int64_t b, int64_t m) {
-  return (a / m - b / m + m - 1) * (2 * m - 1) + (a % m - b % m + m - 1);
+// [a][b] -> table row of the offset between tokens a = (ya, xa) and b = (yb, xb) of an M×M window.
+std::vector<int32_t> relative_index(int64_t m) {
+  std::vector<int32_t> index(m * m * m * m);
+  for (int64_t a = 0; a < m * m; ++a)
+    for (int64_t b = 0; b < m * m; ++b)
+      index[a * m * m + b] = static_cast<int32_t>((a / m - b / m + m - 1) * (2 * m - 1) + (a % m - b % m + m - 1));
+  return index;
 }
 
 // bias[h][a][b] = table[relative_index(a, b), h], rows padded to np.
 template <typename T>
-std::vector<T> expand_bias(const at::Tensor& table, const WindowGrid& g) {
+std::vector<T> expand_bias(const at::Tensor& table, const WindowGrid& g, const std::vector<int32_t>& rel) {
   const int64_t n = g.tokens(), np = g.padded_tokens();
   const T* tp = table.data_ptr<T>();
   std::vector<T> bias(g.heads * n * np, T(0));
   for (int64_t h = 0; h < g.heads; ++h)
     for (int64_t a = 0; a < n; ++a)
       for (int64_t b = 0; b < n; ++b)
-        bias[(h * n + a) * np + b] = tp[relative_index(a, b, g.m) * table.stride(0) + h * table.stride(1)];
+        bias[(h * n + a) * np + b] = tp[rel[a * n + b] * table.stride(0) + h * table.stride(1)];
   return bias;
 }
 
@@ -132,6 +137,21 @@ void gather_tokens(const WindowGrid& g, const WindowTokens& tok, const T* src, c
   if (transposed) transpose(rows, ld, transposed, g.padded_tokens(), g.padded_tokens(), ld);
 }
 
+
+// Writes one output row: a whole aligned 64-byte line of float goes out as a non-temporal store.
+template <typename T>
+inline void write_row(T* dst, const T* src, int64_t n, int64_t stride) {
+#if defined(__AVX512F__)
+  if constexpr (std::is_same_v<T, float>) {
+    if (n == 16 && stride == 1 && (reinterpret_cast<uintptr_t>(dst) & 63) == 0) {
+      _mm512_stream_ps(dst, _mm512_loadu_ps(src));
+      return;
+    }
+  }
+#endif
+  scatter(dst, src, n, stride);
+}
+
 // A tensor whose token rows a kernel reads or writes.
 template <typename T>
 struct TokenRows {
@@ -140,29 +160,28 @@ struct TokenRows {
   bool written;
 };
 
-// Requests the cache lines of every head's row of the window's valid tokens in each tensor
-// (prefetchw for the ones written, into L2 for the ones read). A window's rows are short strided
-// runs that the hardware prefetchers do not follow, so the kernels ask for the next window's rows
-// while they compute on this one. Always inlined: GCC deduces that a function which only
-// prefetches is const and deletes its calls.
+// Requests the cache lines of token t's head-h row in each tensor (prefetchw for the ones written,
+// into L2 for the ones read), if t is valid. A window's rows are short strided runs that the
+// hardware prefetchers do not follow, so the kernels ask for the next window's rows while they
+// compute on this one, a token at a time inside the compute loops: a burst of prefetches would
+// stall on the core's few outstanding misses instead of overlapping the arithmetic. Always
+// inlined: GCC deduces that a function which only prefetches is const and deletes its calls.
 template <typename T, size_t N>
-__attribute__((always_inline)) inline void prefetch_tokens(const WindowGrid& g, const WindowTokens& tok,
-                                                           const TokenRows<T> (&tensors)[N]) {
+__attribute__((always_inline)) inline void prefetch_token(const WindowTokens& tok, int64_t t, int64_t h, int64_t dim,
+                                                          const TokenRows<T> (&tensors)[N]) {
+  constexpr uintptr_t kLine = 64;
+  if (!tok.valid(t)) return;
   for (const TokenRows<T>& tensor : tensors) {
     const Image& s = tensor.strides;
-    const int64_t step = std::max<int64_t>(1, 64 / sizeof(T) / std::max<int64_t>(1, s.c));  // elements per line
-    for (int64_t t = 0; t < g.tokens(); ++t) {
-      if (!tok.valid(t)) continue;
-      for (int64_t h = 0; h < g.heads; ++h) {
-        const T* row = tensor.data + s.at(tok.batch_index, tok.y[t], tok.x[t], h);
-        for (int64_t c = 0; c < g.dim + step - 1; c += step) {
-          const T* element = row + std::min(c, g.dim - 1) * s.c;  // the last element's line included
-          if (tensor.written)
-            __builtin_prefetch(element, 1, 3);
-          else
-            __builtin_prefetch(element, 0, 2);
-        }
-      }
+    const T* row = tensor.data + s.at(tok.batch_index, tok.y[t], tok.x[t], h);
+    // the lines from the row's first to its last element; channel by channel if not contiguous
+    const uintptr_t first = reinterpret_cast<uintptr_t>(row), last = reinterpret_cast<uintptr_t>(row + (dim - 1) * s.c);
+    const uintptr_t step = s.c == 1 ? kLine : std::max<uintptr_t>(1, s.c * sizeof(T));  // s.c = 0: one element
+    for (uintptr_t address = s.c == 1 ? first & ~(kLine - 1) : first; address <= last; address += step) {
+      if (tensor.written)
+        __builtin_prefetch(reinterpret_cast<const void*>(address), 1, 3);
+      else
+        __builtin_prefetch(reinterpret_cast<const void*>(address), 0, 2);
     }
   }
 }
@@ -190,7 +209,8 @@ void forward_impl(const at::Tensor& q, const at::Tensor& k, const at::Tensor& v,
                   const at::Tensor& out, const at::Tensor& lse, int64_t window, int64_t shift, double scale) {
   const WindowGrid g(q, window, shift);
   const int64_t n = g.tokens(), np = g.padded_tokens(), d = g.dim;
-  const std::vector<T> bias = expand_bias<T>(table, g);
+  const std::vector<int32_t> rel = relative_index(g.m);
+  const std::vector<T> bias = expand_bias<T>(table, g, rel);
   const Image sq(q), sk(k), sv(v), so(out);
   const T *qp = q.data_ptr<T>(), *kp = k.data_ptr<T>(), *vp = v.data_ptr<T>();
   T *op = out.data_ptr<T>(), *lp = lse.data_ptr<T>();
@@ -257,7 +277,8 @@ void backward_impl(const at::Tensor& grad_out, const at::Tensor& q, const at::Te
                    const at::Tensor& dv, const at::Tensor& dtable, int64_t window, int64_t shift, double scale) {
   const WindowGrid g(q, window, shift);
   const int64_t n = g.tokens(), np = g.padded_tokens(), d = g.dim;
-  const std::vector<T> bias = expand_bias<T>(table, g);
+  const std::vector<int32_t> rel = relative_index(g.m);
+  const std::vector<T> bias = expand_bias<T>(table, g, rel);
   const Image sg(grad_out), sq(q), sk(k), sv(v), sdq(dq), sdk(dk), sdv(dv);
   const T *gp = grad_out.data_ptr<T>(), *qp = q.data_ptr<T>(), *kp = k.data_ptr<T>(), *vp = v.data_ptr<T>();
   const T* lp = lse.data_ptr<T>();
@@ -271,8 +292,7 @@ void backward_impl(const at::Tensor& grad_out, const at::Tensor& q, const at::Te
   const int64_t table_size = dtable.numel();
   std::vector<T> partials(blocks.count * table_size, T(0));
 
-  const TokenRows<T> tensors[] = {{qp, sq, false}, {kp, sk, false}, {vp, sv, false}, {gp, sg, false},
-                                  {dqp, sdq, true},  {dkp, sdk, true}, {dvp, sdv, true}};
+  const TokenRows<T> tensors[] = {{qp, sq, false}, {kp, sk, false}, {vp, sv, false}, {gp, sg, false}};
 
   at::parallel_for(0, blocks.count, 1, [&](int64_t first, int64_t last) {
     WindowTokens tok(g), next(g);
@@ -282,10 +302,8 @@ void backward_impl(const at::Tensor& grad_out, const at::Tensor& q, const at::Te
     for (int64_t blk = first; blk < last; ++blk) {
       for (int64_t w = blocks.begin(blk); w < blocks.end(blk, g.windows()); ++w) {
         std::swap(tok, next);
-        if (w + 1 < end) {
-          next.locate(g, w + 1);
-          prefetch_tokens(g, next, tensors);
-        }
+        const bool prefetch = w + 1 < end;
+        if (prefetch) next.locate(g, w + 1);
         for (int64_t b = 0; b < np; ++b) buf.key_label[b] = static_cast<T>(tok.label[b]);
         for (int64_t h = 0; h < g.heads; ++h) {
           const T* bias_head = bias.data() + h * n * np;
@@ -299,6 +317,7 @@ void backward_impl(const at::Tensor& grad_out, const at::Tensor& q, const at::Te
           small_gemm(nr, np, d, buf.go.data(), dp, int64_t(1), buf.v_t.data(), np, buf.grads.data(), np, false);
           // scores -> P, grads -> dS; padded queries get zero rows
           for (int64_t a = 0; a < nr; ++a) {
+            if (prefetch) prefetch_token(next, a, h, d, tensors);
             T* p = buf.scores.data() + a * np;
             T* ds = buf.grads.data() + a * np;
             if (!tok.valid(a)) {
@@ -317,19 +336,20 @@ void backward_impl(const at::Tensor& grad_out, const at::Tensor& q, const at::Te
             if (!tok.valid(t)) continue;
             T* dqt = buf.result.data() + t * dp;
             for (int64_t c = 0; c < d; ++c) dqt[c] *= scale_t;
-            scatter(dqp + sdq.at(tok.batch_index, tok.y[t], tok.x[t], h), dqt, d, sdq.c);
-            scatter(dkp + sdk.at(tok.batch_index, tok.y[t], tok.x[t], h), buf.dk.data() + t * dp, d, sdk.c);
-            scatter(dvp + sdv.at(tok.batch_index, tok.y[t], tok.x[t], h), buf.dv.data() + t * dp, d, sdv.c);
+            write_row(dqp + sdq.at(tok.batch_index, tok.y[t], tok.x[t], h), dqt, d, sdq.c);
+            write_row(dkp + sdk.at(tok.batch_index, tok.y[t], tok.x[t], h), buf.dk.data() + t * dp, d, sdk.c);
+            write_row(dvp + sdv.at(tok.batch_index, tok.y[t], tok.x[t], h), buf.dv.data() + t * dp, d, sdv.c);
           }
         }
       }
+      _mm_sfence();
       // fold the block's dense bias gradient into its table partial, leaving it zero
       T* partial = partials.data() + blk * table_size;
       for (int64_t h = 0; h < g.heads; ++h)
         for (int64_t a = 0; a < n; ++a) {
           T* row = buf.dbias.data() + (h * n + a) * np;
           for (int64_t b = 0; b < n; ++b) {
-            partial[relative_index(a, b, g.m) * g.heads + h] += row[b];
+            partial[rel[a * n + b] * g.heads + h] += row[b];
             row[b] = T(0);
           }
         }
