@@ -11,7 +11,12 @@
 #include <ATen/Parallel.h>
 #include <ATen/core/Tensor.h>
 
+#if defined(__AVX512F__)
+#include <immintrin.h>
+#endif
+
 #include <algorithm>
+#include <type_traits>
 #include <cmath>
 #include <cstdint>
 #include <cstring>
@@ -105,19 +110,32 @@ inline Lanes<T> splat(T x) {
 // that each is a single permute instruction.
 using LaneNumbers = std::make_integer_sequence<int64_t, kLanes>;
 
-// v + v rotated down by `Width` lanes.
+// v rotated down by `Width` lanes.
 template <int64_t Width, typename V, int64_t... J>
-inline V add_rotated(V v, std::integer_sequence<int64_t, J...>) {
-  return v + __builtin_shufflevector(v, v, ((J + Width) % kLanes)...);
+inline V rotated(V v, std::integer_sequence<int64_t, J...>) {
+  return __builtin_shufflevector(v, v, ((J + Width) % kLanes)...);
 }
 
-// Σ of the lanes, as a fixed tree (4 dependent adds instead of 16; the same bits on every call).
+// Σ and max of the lanes, as fixed trees (4 dependent steps instead of 16; the same bits on every
+// call).
 template <typename T>
 inline T lane_sum(Lanes<T> v) {
-  v = add_rotated<8>(v, LaneNumbers{});
-  v = add_rotated<4>(v, LaneNumbers{});
-  v = add_rotated<2>(v, LaneNumbers{});
-  v = add_rotated<1>(v, LaneNumbers{});
+  v += rotated<8>(v, LaneNumbers{});
+  v += rotated<4>(v, LaneNumbers{});
+  v += rotated<2>(v, LaneNumbers{});
+  v += rotated<1>(v, LaneNumbers{});
+  return v[0];
+}
+template <typename T>
+inline T lane_max(Lanes<T> v) {
+  Lanes<T> r = rotated<8>(v, LaneNumbers{});
+  v = v > r ? v : r;
+  r = rotated<4>(v, LaneNumbers{});
+  v = v > r ? v : r;
+  r = rotated<2>(v, LaneNumbers{});
+  v = v > r ? v : r;
+  r = rotated<1>(v, LaneNumbers{});
+  v = v > r ? v : r;
   return v[0];
 }
 
@@ -155,23 +173,6 @@ inline T max_over(int64_t begin, int64_t end, const Value& value) {
     m = m > x ? m : x;
   }
   return m;
-}
-
-template <typename T>
-inline T max_of(const T* x, int64_t n) {
-  return max_over<T>(0, n, [x](int64_t j) { return x[j]; });
-}
-
-// x[j] <- exp(x[j] - shift); returns the sum (x may hold -inf, which becomes 0).
-template <typename T>
-inline T exp_shifted_sum(T* x, int64_t n, T shift) {
-  T sum = 0;
-#pragma omp simd reduction(+ : sum)
-  for (int64_t j = 0; j < n; ++j) {
-    x[j] = exp_fast(x[j] - shift);
-    sum += x[j];
-  }
-  return sum;
 }
 
 template <typename T>
@@ -259,6 +260,28 @@ inline void scatter(T* __restrict__ dst, const T* __restrict__ src, int64_t n, i
   if (stride == 1)
     for (; j + kLanes <= n; j += kLanes) store_lanes(dst + j, load_lanes(src + j));
   for (; j < n; ++j) dst[j * stride] = src[j];
+}
+
+// An output row written once and not read back: where it is one aligned 64-byte line of float
+// (d = 16), a non-temporal store (AVX-512), which writes the line without first reading it from
+// memory; otherwise as scatter. stream_fence() orders these stores before the kernel returns.
+template <typename T>
+inline void stream_row(T* dst, const T* src, int64_t n, int64_t stride) {
+#if defined(__AVX512F__)
+  if constexpr (std::is_same_v<T, float>) {
+    if (n == kLanes && stride == 1 && reinterpret_cast<uintptr_t>(dst) % 64 == 0) {
+      _mm512_stream_ps(dst, _mm512_loadu_ps(src));
+      return;
+    }
+  }
+#endif
+  scatter(dst, src, n, stride);
+}
+
+inline void stream_fence() {
+#if defined(__AVX512F__)
+  _mm_sfence();
+#endif
 }
 
 // One stage of the block transpose below: exchanges bit `Bit` of the row index with the same bit

@@ -7,7 +7,6 @@
 // for M = 7). The backward recomputes P from the saved per-query log-sum-exp; the bias-table
 // gradient is summed per block of windows (common.h).
 #include "common.h"
-#include <immintrin.h>
 
 namespace aau {
 namespace {
@@ -96,8 +95,8 @@ std::vector<T> expand_bias(const at::Tensor& table, const WindowGrid& g, const s
 // Per-thread buffers of one window and head. Token rows are padded to nr (a multiple of
 // kRowTile; np for keys and values) and channels to dp (a multiple of kLanes), with zeros, as
 // small_gemm needs: row-major [nr][dp] token rows, transposed [dp][np] keys/values, [nr][np] score
-// rows (P) and their gradients; `result` holds O in the forward and dQ in the backward. The
-// backward also keeps the key labels as T (compared lane-wise with a query's label) and the bias
+// rows (P) and their gradients; `result` holds O in the forward and dQ in the backward; the key
+// labels as T (compared lane-wise with a query's label). The backward also keeps the bias
 // gradient summed over the windows of a block, dense [heads][M²][np].
 template <typename T>
 struct WindowBuffers {
@@ -105,16 +104,18 @@ struct WindowBuffers {
   std::vector<T> q, k, v, go, k_t, v_t, scores, grads, result, dk, dv, key_label, dbias;
   WindowBuffers(const WindowGrid& g, bool backward)
       : nr(round_up(g.tokens(), kRowTile)), np(g.padded_tokens()), dp(round_up(g.dim, kLanes)),
-        q(nr * dp), k(np * dp), v(np * dp), k_t(dp * np), scores(nr * np), result(nr * dp) {
+        q(nr * dp), k(np * dp), v(np * dp), k_t(dp * np), scores(nr * np), result(nr * dp), key_label(np) {
     if (backward) {
       go.resize(nr * dp);
       v_t.resize(dp * np);
       grads.resize(nr * np);
       dk.resize(nr * dp);
       dv.resize(nr * dp);
-      key_label.resize(np);
       dbias.resize(g.heads * g.tokens() * np);
     }
+  }
+  void set_labels(const WindowTokens& tok) {
+    for (int64_t b = 0; b < np; ++b) key_label[b] = static_cast<T>(tok.label[b]);
   }
 };
 
@@ -138,34 +139,20 @@ void gather_tokens(const WindowGrid& g, const WindowTokens& tok, const T* src, c
 }
 
 
-// Writes one output row: a whole aligned 64-byte line of float goes out as a non-temporal store.
-template <typename T>
-inline void write_row(T* dst, const T* src, int64_t n, int64_t stride) {
-#if defined(__AVX512F__)
-  if constexpr (std::is_same_v<T, float>) {
-    if (n == 16 && stride == 1 && (reinterpret_cast<uintptr_t>(dst) & 63) == 0) {
-      _mm512_stream_ps(dst, _mm512_loadu_ps(src));
-      return;
-    }
-  }
-#endif
-  scatter(dst, src, n, stride);
-}
-
-// A tensor whose token rows a kernel reads or writes.
+// A tensor whose token rows a kernel reads.
 template <typename T>
 struct TokenRows {
   const T* data;
   const Image& strides;
-  bool written;
 };
 
-// Requests the cache lines of token t's head-h row in each tensor (prefetchw for the ones written,
-// into L2 for the ones read), if t is valid. A window's rows are short strided runs that the
-// hardware prefetchers do not follow, so the kernels ask for the next window's rows while they
-// compute on this one, a token at a time inside the compute loops: a burst of prefetches would
-// stall on the core's few outstanding misses instead of overlapping the arithmetic. Always
-// inlined: GCC deduces that a function which only prefetches is const and deletes its calls.
+// Requests the cache lines of token t's head-h row in each tensor, into L2, if t is valid. A
+// window's rows are short strided runs that the hardware prefetchers do not follow, so the
+// kernels ask for the next window's rows while they compute on this one, a token at a time inside
+// the row loops: a burst of prefetches would stall on the core's few outstanding misses instead
+// of overlapping the arithmetic. (Outputs are not prefetched: stream_row writes them without
+// reading.) Always inlined: GCC deduces that a function which only prefetches is const and
+// deletes its calls.
 template <typename T, size_t N>
 __attribute__((always_inline)) inline void prefetch_token(const WindowTokens& tok, int64_t t, int64_t h, int64_t dim,
                                                           const TokenRows<T> (&tensors)[N]) {
@@ -177,31 +164,40 @@ __attribute__((always_inline)) inline void prefetch_token(const WindowTokens& to
     // the lines from the row's first to its last element; channel by channel if not contiguous
     const uintptr_t first = reinterpret_cast<uintptr_t>(row), last = reinterpret_cast<uintptr_t>(row + (dim - 1) * s.c);
     const uintptr_t step = s.c == 1 ? kLine : std::max<uintptr_t>(1, s.c * sizeof(T));  // s.c = 0: one element
-    for (uintptr_t address = s.c == 1 ? first & ~(kLine - 1) : first; address <= last; address += step) {
-      if (tensor.written)
-        __builtin_prefetch(reinterpret_cast<const void*>(address), 1, 3);
-      else
-        __builtin_prefetch(reinterpret_cast<const void*>(address), 0, 2);
-    }
+    for (uintptr_t address = s.c == 1 ? first & ~(kLine - 1) : first; address <= last; address += step)
+      __builtin_prefetch(reinterpret_cast<const void*>(address), 0, 2);
   }
 }
 
-// scores[a][b] = q_a·k_b + bias[a][b] (q pre-scaled) for keys b in query a's region, −inf
-// elsewhere; rows of padded queries are left finite and ignored.
+// Logits of keys j..j+kLanes of row a: S + bias where the key is in a's region, −inf elsewhere.
 template <typename T>
-void window_scores(const WindowGrid& g, const WindowTokens& tok, WindowBuffers<T>& buf, const T* bias_head) {
-  const int64_t np = buf.np;
-  for (int64_t a = 0; a < buf.nr; ++a) {
-    T* s = buf.scores.data() + a * np;
-    if (!tok.valid(a)) {
-      std::fill(s, s + np, T(0));
-      continue;
-    }
-    const T* bias_row = bias_head + a * np;
-    const int32_t la = tok.label[a];
-    for (int64_t b = 0; b < np; ++b) s[b] = tok.label[b] == la ? bias_row[b] : neg_inf<T>();
+inline Lanes<T> masked_logits(const T* s, const T* bias_row, const T* key_label, Lanes<T> query_label, int64_t j) {
+  const Lanes<T> logits = load_lanes(s + j) + load_lanes(bias_row + j);
+  return load_lanes(key_label + j) == query_label ? logits : splat(neg_inf<T>());
+}
+
+// Row a of the forward's softmax, in place: s = q_a·K (scaled) -> P_a = softmax(S + bias) over the
+// keys of a's region. Returns the log-sum-exp. Two passes over the row (logits and their max;
+// exp, its sum and the scaling by 1/sum), kept in L1.
+template <typename T>
+T softmax_forward_row(T* s, const T* bias_row, const T* key_label, T label, int64_t np) {
+  const Lanes<T> query_label = splat(label);
+  Lanes<T> top_lanes = splat(neg_inf<T>());
+  for (int64_t j = 0; j < np; j += kLanes) {
+    const Lanes<T> logits = masked_logits(s, bias_row, key_label, query_label, j);
+    store_lanes(s + j, logits);
+    top_lanes = top_lanes > logits ? top_lanes : logits;
   }
-  small_gemm(buf.nr, np, g.dim, buf.q.data(), buf.dp, int64_t(1), buf.k_t.data(), np, buf.scores.data(), np, true);
+  const T top = lane_max<T>(top_lanes);
+  Lanes<T> sum_lanes = {};
+  for (int64_t j = 0; j < np; j += kLanes) {
+    const Lanes<T> p = exp_fast(load_lanes(s + j) - top);
+    store_lanes(s + j, p);
+    sum_lanes += p;
+  }
+  const T sum = lane_sum<T>(sum_lanes), inv = T(1) / sum;
+  for (int64_t j = 0; j < np; j += kLanes) store_lanes(s + j, load_lanes(s + j) * inv);
+  return top + std::log(sum);
 }
 
 template <typename T>
@@ -215,36 +211,42 @@ void forward_impl(const at::Tensor& q, const at::Tensor& k, const at::Tensor& v,
   const T *qp = q.data_ptr<T>(), *kp = k.data_ptr<T>(), *vp = v.data_ptr<T>();
   T *op = out.data_ptr<T>(), *lp = lse.data_ptr<T>();
 
+  const TokenRows<T> inputs[] = {{qp, sq}, {kp, sk}, {vp, sv}};
+
   at::parallel_for(0, g.windows(), 1, [&](int64_t begin, int64_t end) {
-    WindowTokens tok(g);
+    WindowTokens tok(g), next(g);
     WindowBuffers<T> buf(g, false);
-    const int64_t dp = buf.dp;
+    const int64_t dp = buf.dp, nr = buf.nr;
+    next.locate(g, begin);
     for (int64_t w = begin; w < end; ++w) {
-      tok.locate(g, w);
+      std::swap(tok, next);
+      const bool prefetch = w + 1 < end;
+      if (prefetch) next.locate(g, w + 1);
+      buf.set_labels(tok);
       for (int64_t h = 0; h < g.heads; ++h) {
+        const T* bias_head = bias.data() + h * n * np;
         gather_tokens(g, tok, qp, sq, h, static_cast<T>(scale), buf.q.data(), dp);
         gather_tokens(g, tok, kp, sk, h, T(1), buf.k.data(), dp, buf.k_t.data());
         gather_tokens(g, tok, vp, sv, h, T(1), buf.v.data(), dp);
-        window_scores(g, tok, buf, bias.data() + h * n * np);
-        // softmax rows in place; padded queries get zero rows
-        for (int64_t a = 0; a < buf.nr; ++a) {
+        // S = Q·Kᵀ, then softmax rows in place (bias added there); padded queries get zero rows
+        small_gemm(nr, np, d, buf.q.data(), dp, int64_t(1), buf.k_t.data(), np, buf.scores.data(), np, false);
+        for (int64_t a = 0; a < nr; ++a) {
+          if (prefetch) prefetch_token(next, a, h, d, inputs);
           T* p = buf.scores.data() + a * np;
           if (!tok.valid(a)) {
             std::fill(p, p + np, T(0));
             continue;
           }
-          const T top = max_of(p, np);
-          const T sum = exp_shifted_sum(p, np, top);
-          const T inv = T(1) / sum;
-          for (int64_t b = 0; b < np; ++b) p[b] *= inv;
-          lp[tok.flat(g, a, h)] = top + std::log(sum);
+          lp[tok.flat(g, a, h)] = softmax_forward_row(p, bias_head + a * np, buf.key_label.data(), buf.key_label[a], np);
         }
-        small_gemm(buf.nr, dp, n, buf.scores.data(), np, int64_t(1), buf.v.data(), dp, buf.result.data(), dp, false);
+        // O = P·V
+        small_gemm(nr, dp, n, buf.scores.data(), np, int64_t(1), buf.v.data(), dp, buf.result.data(), dp, false);
         for (int64_t a = 0; a < n; ++a)
           if (tok.valid(a))
-            scatter(op + so.at(tok.batch_index, tok.y[a], tok.x[a], h), buf.result.data() + a * dp, d, so.c);
+            stream_row(op + so.at(tok.batch_index, tok.y[a], tok.x[a], h), buf.result.data() + a * dp, d, so.c);
       }
     }
+    stream_fence();
   });
 }
 
@@ -255,11 +257,10 @@ void forward_impl(const at::Tensor& q, const at::Tensor& k, const at::Tensor& v,
 template <typename T>
 void softmax_backward_row(T* s, T* g, const T* bias_row, const T* key_label, T label, T lse, T* dbias_row,
                           int64_t np) {
-  const Lanes<T> query_label = splat(label), excluded = splat(neg_inf<T>()), shift = splat(lse);
+  const Lanes<T> query_label = splat(label);
   Lanes<T> delta_lanes = {};
   for (int64_t j = 0; j < np; j += kLanes) {
-    const Lanes<T> logits = load_lanes(s + j) + load_lanes(bias_row + j);
-    const Lanes<T> p = exp_fast((load_lanes(key_label + j) == query_label ? logits : excluded) - shift);
+    const Lanes<T> p = exp_fast(masked_logits(s, bias_row, key_label, query_label, j) - lse);
     store_lanes(s + j, p);
     delta_lanes += p * load_lanes(g + j);
   }
@@ -292,7 +293,7 @@ void backward_impl(const at::Tensor& grad_out, const at::Tensor& q, const at::Te
   const int64_t table_size = dtable.numel();
   std::vector<T> partials(blocks.count * table_size, T(0));
 
-  const TokenRows<T> tensors[] = {{qp, sq, false}, {kp, sk, false}, {vp, sv, false}, {gp, sg, false}};
+  const TokenRows<T> inputs[] = {{qp, sq}, {kp, sk}, {vp, sv}, {gp, sg}};
 
   at::parallel_for(0, blocks.count, 1, [&](int64_t first, int64_t last) {
     WindowTokens tok(g), next(g);
@@ -304,7 +305,7 @@ void backward_impl(const at::Tensor& grad_out, const at::Tensor& q, const at::Te
         std::swap(tok, next);
         const bool prefetch = w + 1 < end;
         if (prefetch) next.locate(g, w + 1);
-        for (int64_t b = 0; b < np; ++b) buf.key_label[b] = static_cast<T>(tok.label[b]);
+        buf.set_labels(tok);
         for (int64_t h = 0; h < g.heads; ++h) {
           const T* bias_head = bias.data() + h * n * np;
           T* dbias_head = buf.dbias.data() + h * n * np;
@@ -317,7 +318,7 @@ void backward_impl(const at::Tensor& grad_out, const at::Tensor& q, const at::Te
           small_gemm(nr, np, d, buf.go.data(), dp, int64_t(1), buf.v_t.data(), np, buf.grads.data(), np, false);
           // scores -> P, grads -> dS; padded queries get zero rows
           for (int64_t a = 0; a < nr; ++a) {
-            if (prefetch) prefetch_token(next, a, h, d, tensors);
+            if (prefetch) prefetch_token(next, a, h, d, inputs);
             T* p = buf.scores.data() + a * np;
             T* ds = buf.grads.data() + a * np;
             if (!tok.valid(a)) {
@@ -336,13 +337,12 @@ void backward_impl(const at::Tensor& grad_out, const at::Tensor& q, const at::Te
             if (!tok.valid(t)) continue;
             T* dqt = buf.result.data() + t * dp;
             for (int64_t c = 0; c < d; ++c) dqt[c] *= scale_t;
-            write_row(dqp + sdq.at(tok.batch_index, tok.y[t], tok.x[t], h), dqt, d, sdq.c);
-            write_row(dkp + sdk.at(tok.batch_index, tok.y[t], tok.x[t], h), buf.dk.data() + t * dp, d, sdk.c);
-            write_row(dvp + sdv.at(tok.batch_index, tok.y[t], tok.x[t], h), buf.dv.data() + t * dp, d, sdv.c);
+            stream_row(dqp + sdq.at(tok.batch_index, tok.y[t], tok.x[t], h), dqt, d, sdq.c);
+            stream_row(dkp + sdk.at(tok.batch_index, tok.y[t], tok.x[t], h), buf.dk.data() + t * dp, d, sdk.c);
+            stream_row(dvp + sdv.at(tok.batch_index, tok.y[t], tok.x[t], h), buf.dv.data() + t * dp, d, sdv.c);
           }
         }
       }
-      _mm_sfence();
       // fold the block's dense bias gradient into its table partial, leaving it zero
       T* partial = partials.data() + blk * table_size;
       for (int64_t h = 0; h < g.heads; ++h)
@@ -354,6 +354,7 @@ void backward_impl(const at::Tensor& grad_out, const at::Tensor& q, const at::Te
           }
         }
     }
+    stream_fence();
   });
 
   sum_partials(partials.data(), blocks.count, table_size, dtable.data_ptr<T>());
