@@ -38,36 +38,41 @@ struct WindowGrid {
   int64_t part(int64_t pos, int64_t n) const { return (pos >= n - m) + (pos >= n - sigma); }
 };
 
-// Tokens of one window: original coordinates and region label (−1: padded; −2: the slots beyond
-// M² that pad score rows to whole vectors, never attended). Token t = ya·M + xa sits at rolled
-// position (py, px) = (wy·M + ya, wx·M + xa), i.e. at original ((py + σ) mod Hp, (px + σ) mod Wp).
+// Tokens of one window: region label (−1: padded; −2: the slots beyond M² that pad score rows to
+// whole vectors, never attended), pixel index in [B, H, W] and element offset (head 0, channel 0)
+// in each tensor the kernel touches, computed once per window for all heads. Token t = ya·M + xa
+// sits at rolled position (py, px) = (wy·M + ya, wx·M + xa), i.e. at original
+// ((py + σ) mod Hp, (px + σ) mod Wp).
 struct WindowTokens {
-  int64_t batch_index = 0;
-  std::vector<int64_t> y, x;
   std::vector<int32_t> label;
+  std::vector<int64_t> pixel, offsets;  // offsets: [tensor][token]
+  std::vector<Image> images;
 
-  explicit WindowTokens(const WindowGrid& g) : y(g.tokens()), x(g.tokens()), label(g.padded_tokens(), -2) {}
+  WindowTokens(const WindowGrid& g, std::vector<Image> tensors)
+      : label(g.padded_tokens(), -2), pixel(g.tokens()), offsets(tensors.size() * g.tokens()),
+        images(std::move(tensors)) {}
 
   void locate(const WindowGrid& g, int64_t window) {
-    batch_index = window / (g.rows * g.cols);
+    const int64_t n = g.tokens(), batch_index = window / (g.rows * g.cols);
     const int64_t wy = window / g.cols % g.rows, wx = window % g.cols;
     for (int64_t ya = 0; ya < g.m; ++ya) {
       const int64_t py = wy * g.m + ya, yo = (py + g.sigma) % g.hp;
       const int64_t row_part = g.sigma > 0 ? g.part(py, g.hp) * 3 : 0;
       for (int64_t xa = 0; xa < g.m; ++xa) {
         const int64_t px = wx * g.m + xa, xo = (px + g.sigma) % g.wp, t = ya * g.m + xa;
-        y[t] = yo;
-        x[t] = xo;
         const bool valid = yo < g.height && xo < g.width;
         label[t] = valid ? static_cast<int32_t>(row_part + (g.sigma > 0 ? g.part(px, g.wp) : 0)) : -1;
+        if (!valid) continue;
+        pixel[t] = (batch_index * g.height + yo) * g.width + xo;
+        for (size_t i = 0; i < images.size(); ++i) offsets[i * n + t] = images[i].at(batch_index, yo, xo, 0);
       }
     }
   }
-  bool valid(int64_t t) const { return t < static_cast<int64_t>(y.size()) && label[t] >= 0; }
-  // Index of token t in a contiguous [B, H, W, heads] tensor (the saved log-sum-exp).
-  int64_t flat(const WindowGrid& g, int64_t t, int64_t h) const {
-    return ((batch_index * g.height + y[t]) * g.width + x[t]) * g.heads + h;
-  }
+  bool valid(int64_t t) const { return t < static_cast<int64_t>(pixel.size()) && label[t] >= 0; }
+  // Offset of valid token t, head h, in tensor i.
+  int64_t offset(size_t i, int64_t t, int64_t h) const { return offsets[i * pixel.size() + t] + h * images[i].h; }
+  // Index of valid token t in a contiguous [B, H, W, heads] tensor (the saved log-sum-exp).
+  int64_t flat(const WindowGrid& g, int64_t t, int64_t h) const { return pixel[t] * g.heads + h; }
 };
 
 // [a][b] -> table row of the offset between tokens a = (ya, xa) and b = (yb, xb) of an M×M window.
@@ -119,11 +124,11 @@ struct WindowBuffers {
   }
 };
 
-// rows[t][c] = src(token t, head h)[c]·factor for valid tokens, 0 otherwise (rows of stride ld, a
-// multiple of kLanes; the channels beyond d stay zero); with `transposed`, also
-// transposed[c][t] (rows of stride np).
+// rows[t][c] = tensor i (data src)'s row of token t, head h, times factor for valid tokens, 0
+// otherwise (rows of stride ld, a multiple of kLanes; the channels beyond d stay zero); with
+// `transposed`, also transposed[c][t] (rows of stride np).
 template <typename T>
-void gather_tokens(const WindowGrid& g, const WindowTokens& tok, const T* src, const Image& s, int64_t h, T factor,
+void gather_tokens(const WindowGrid& g, const WindowTokens& tok, size_t i, const T* src, int64_t h, T factor,
                    T* rows, int64_t ld, T* transposed = nullptr) {
   for (int64_t t = 0; t < g.tokens(); ++t) {
     T* r = rows + t * ld;
@@ -131,40 +136,32 @@ void gather_tokens(const WindowGrid& g, const WindowTokens& tok, const T* src, c
       std::fill(r, r + g.dim, T(0));
       continue;
     }
-    gather(r, src + s.at(tok.batch_index, tok.y[t], tok.x[t], h), g.dim, s.c);
+    gather(r, src + tok.offset(i, t, h), g.dim, tok.images[i].c);
     if (factor != T(1))
       for (int64_t c = 0; c < ld; c += kLanes) store_lanes(r + c, load_lanes(r + c) * factor);
   }
   if (transposed) transpose(rows, ld, transposed, g.padded_tokens(), g.padded_tokens(), ld);
 }
 
-
-// A tensor whose token rows a kernel reads.
-template <typename T>
-struct TokenRows {
-  const T* data;
-  const Image& strides;
-};
-
-// Requests the cache lines of token t's head-h row in each tensor, into L2, if t is valid. A
-// window's rows are short strided runs that the hardware prefetchers do not follow, so the
-// kernels ask for the next window's rows while they compute on this one, a token at a time inside
-// the row loops: a burst of prefetches would stall on the core's few outstanding misses instead
-// of overlapping the arithmetic. (Outputs are not prefetched: stream_row writes them without
-// reading.) Always inlined: GCC deduces that a function which only prefetches is const and
-// deletes its calls.
+// Requests the cache lines of token t's head-h row in the first N tensors of tok, into L2, if t
+// is valid. A window's rows are short strided runs that the hardware prefetchers do not follow,
+// so the kernels ask for the next window's rows while they compute on this one, a token at a
+// time inside the row loops: a burst of prefetches would stall on the core's few outstanding
+// misses instead of overlapping the arithmetic. (Outputs are not prefetched: stream_row writes
+// them without reading.) Always inlined: GCC deduces that a function which only prefetches is
+// const and deletes its calls.
 template <typename T, size_t N>
 __attribute__((always_inline)) inline void prefetch_token(const WindowTokens& tok, int64_t t, int64_t h, int64_t dim,
-                                                          const TokenRows<T> (&tensors)[N]) {
+                                                          const T* const (&tensors)[N]) {
   constexpr uintptr_t kLine = 64;
   if (!tok.valid(t)) return;
-  for (const TokenRows<T>& tensor : tensors) {
-    const Image& s = tensor.strides;
-    const T* row = tensor.data + s.at(tok.batch_index, tok.y[t], tok.x[t], h);
+  for (size_t i = 0; i < N; ++i) {
+    const int64_t stride = tok.images[i].c;
+    const T* row = tensors[i] + tok.offset(i, t, h);
     // the lines from the row's first to its last element; channel by channel if not contiguous
-    const uintptr_t first = reinterpret_cast<uintptr_t>(row), last = reinterpret_cast<uintptr_t>(row + (dim - 1) * s.c);
-    const uintptr_t step = s.c == 1 ? kLine : std::max<uintptr_t>(1, s.c * sizeof(T));  // s.c = 0: one element
-    for (uintptr_t address = s.c == 1 ? first & ~(kLine - 1) : first; address <= last; address += step)
+    const uintptr_t first = reinterpret_cast<uintptr_t>(row), last = reinterpret_cast<uintptr_t>(row + (dim - 1) * stride);
+    const uintptr_t step = stride == 1 ? kLine : std::max<uintptr_t>(1, stride * sizeof(T));  // stride 0: one element
+    for (uintptr_t address = stride == 1 ? first & ~(kLine - 1) : first; address <= last; address += step)
       __builtin_prefetch(reinterpret_cast<const void*>(address), 0, 2);
   }
 }
@@ -211,10 +208,10 @@ void forward_impl(const at::Tensor& q, const at::Tensor& k, const at::Tensor& v,
   const T *qp = q.data_ptr<T>(), *kp = k.data_ptr<T>(), *vp = v.data_ptr<T>();
   T *op = out.data_ptr<T>(), *lp = lse.data_ptr<T>();
 
-  const TokenRows<T> inputs[] = {{qp, sq}, {kp, sk}, {vp, sv}};
+  const T* const inputs[] = {qp, kp, vp};  // tensors 0..2 of WindowTokens, then out
 
   at::parallel_for(0, g.windows(), 1, [&](int64_t begin, int64_t end) {
-    WindowTokens tok(g), next(g);
+    WindowTokens tok(g, {sq, sk, sv, so}), next = tok;
     WindowBuffers<T> buf(g, false);
     const int64_t dp = buf.dp, nr = buf.nr;
     next.locate(g, begin);
@@ -225,9 +222,9 @@ void forward_impl(const at::Tensor& q, const at::Tensor& k, const at::Tensor& v,
       buf.set_labels(tok);
       for (int64_t h = 0; h < g.heads; ++h) {
         const T* bias_head = bias.data() + h * n * np;
-        gather_tokens(g, tok, qp, sq, h, static_cast<T>(scale), buf.q.data(), dp);
-        gather_tokens(g, tok, kp, sk, h, T(1), buf.k.data(), dp, buf.k_t.data());
-        gather_tokens(g, tok, vp, sv, h, T(1), buf.v.data(), dp);
+        gather_tokens(g, tok, 0, qp, h, static_cast<T>(scale), buf.q.data(), dp);
+        gather_tokens(g, tok, 1, kp, h, T(1), buf.k.data(), dp, buf.k_t.data());
+        gather_tokens(g, tok, 2, vp, h, T(1), buf.v.data(), dp);
         // S = Q·Kᵀ, then softmax rows in place (bias added there); padded queries get zero rows
         small_gemm(nr, np, d, buf.q.data(), dp, int64_t(1), buf.k_t.data(), np, buf.scores.data(), np, false);
         for (int64_t a = 0; a < nr; ++a) {
@@ -243,7 +240,7 @@ void forward_impl(const at::Tensor& q, const at::Tensor& k, const at::Tensor& v,
         small_gemm(nr, dp, n, buf.scores.data(), np, int64_t(1), buf.v.data(), dp, buf.result.data(), dp, false);
         for (int64_t a = 0; a < n; ++a)
           if (tok.valid(a))
-            stream_row(op + so.at(tok.batch_index, tok.y[a], tok.x[a], h), buf.result.data() + a * dp, d, so.c);
+            stream_row(op + tok.offset(3, a, h), buf.result.data() + a * dp, d, so.c);
       }
     }
     stream_fence();
@@ -293,10 +290,10 @@ void backward_impl(const at::Tensor& grad_out, const at::Tensor& q, const at::Te
   const int64_t table_size = dtable.numel();
   std::vector<T> partials(blocks.count * table_size, T(0));
 
-  const TokenRows<T> inputs[] = {{qp, sq}, {kp, sk}, {vp, sv}, {gp, sg}};
+  const T* const inputs[] = {qp, kp, vp, gp};  // tensors 0..3 of WindowTokens, then dq, dk, dv
 
   at::parallel_for(0, blocks.count, 1, [&](int64_t first, int64_t last) {
-    WindowTokens tok(g), next(g);
+    WindowTokens tok(g, {sq, sk, sv, sg, sdq, sdk, sdv}), next = tok;
     WindowBuffers<T> buf(g, true);
     const int64_t dp = buf.dp, nr = buf.nr, end = blocks.end(last - 1, g.windows());
     next.locate(g, blocks.begin(first));
@@ -309,10 +306,10 @@ void backward_impl(const at::Tensor& grad_out, const at::Tensor& q, const at::Te
         for (int64_t h = 0; h < g.heads; ++h) {
           const T* bias_head = bias.data() + h * n * np;
           T* dbias_head = buf.dbias.data() + h * n * np;
-          gather_tokens(g, tok, qp, sq, h, scale_t, buf.q.data(), dp);
-          gather_tokens(g, tok, kp, sk, h, T(1), buf.k.data(), dp, buf.k_t.data());
-          gather_tokens(g, tok, vp, sv, h, T(1), buf.v.data(), dp, buf.v_t.data());
-          gather_tokens(g, tok, gp, sg, h, T(1), buf.go.data(), dp);
+          gather_tokens(g, tok, 0, qp, h, scale_t, buf.q.data(), dp);
+          gather_tokens(g, tok, 1, kp, h, T(1), buf.k.data(), dp, buf.k_t.data());
+          gather_tokens(g, tok, 2, vp, h, T(1), buf.v.data(), dp, buf.v_t.data());
+          gather_tokens(g, tok, 3, gp, h, T(1), buf.go.data(), dp);
           // S = Q·Kᵀ (bias added per row below), dP = dO·Vᵀ
           small_gemm(nr, np, d, buf.q.data(), dp, int64_t(1), buf.k_t.data(), np, buf.scores.data(), np, false);
           small_gemm(nr, np, d, buf.go.data(), dp, int64_t(1), buf.v_t.data(), np, buf.grads.data(), np, false);
@@ -337,9 +334,9 @@ void backward_impl(const at::Tensor& grad_out, const at::Tensor& q, const at::Te
             if (!tok.valid(t)) continue;
             T* dqt = buf.result.data() + t * dp;
             for (int64_t c = 0; c < d; ++c) dqt[c] *= scale_t;
-            stream_row(dqp + sdq.at(tok.batch_index, tok.y[t], tok.x[t], h), dqt, d, sdq.c);
-            stream_row(dkp + sdk.at(tok.batch_index, tok.y[t], tok.x[t], h), buf.dk.data() + t * dp, d, sdk.c);
-            stream_row(dvp + sdv.at(tok.batch_index, tok.y[t], tok.x[t], h), buf.dv.data() + t * dp, d, sdv.c);
+            stream_row(dqp + tok.offset(4, t, h), dqt, d, sdq.c);
+            stream_row(dkp + tok.offset(5, t, h), buf.dk.data() + t * dp, d, sdk.c);
+            stream_row(dvp + tok.offset(6, t, h), buf.dv.data() + t * dp, d, sdv.c);
           }
         }
       }
