@@ -139,13 +139,14 @@ inline T lane_max(Lanes<T> v) {
   return v[0];
 }
 
-// exp_fast(float) on every lane.
+// exp_fast(float) on every lane (the same results).
 inline Lanes<float> exp_fast(Lanes<float> x) {
   using namespace cephes;
   using Bits = LaneVector<float>::bits;
   const Lanes<float> low = splat(kLow), high = splat(kHigh);
-  Lanes<float> clamped = x < low ? low : x;
-  clamped = clamped > high ? high : clamped;
+  // No clamp at kLow: the inputs it would change give 0 through the final select anyway (what the
+  // polynomial makes of them is discarded); NaN passes through as in the scalar version.
+  const Lanes<float> clamped = x > high ? high : x;
   const Lanes<float> k = (clamped * kLog2e + kRound) - kRound;
   const Lanes<float> r = (clamped - k * kLn2Hi) - k * kLn2Lo;
   Lanes<float> p = splat(kPoly[0]);
