@@ -285,8 +285,9 @@ void backward_impl(const at::Tensor& grad_out, const at::Tensor& q, const at::Te
 
   // Bias gradient: per block of windows, the d logits are summed as a dense [heads][M²][np] array
   // (vector adds), then folded into the block's [(2M−1)², heads] partial table; the partials are
-  // added in block order at the end.
-  const Blocks blocks(g.windows(), 4, 32);
+  // added in block order at the end. At least 8 windows per block: the fold costs about as much
+  // as the adds of 2 windows.
+  const Blocks blocks(g.windows(), 8, 32);
   const int64_t table_size = dtable.numel();
   std::vector<T> partials(blocks.count * table_size, T(0));
 
@@ -344,12 +345,11 @@ void backward_impl(const at::Tensor& grad_out, const at::Tensor& q, const at::Te
       T* partial = partials.data() + blk * table_size;
       for (int64_t h = 0; h < g.heads; ++h)
         for (int64_t a = 0; a < n; ++a) {
-          T* row = buf.dbias.data() + (h * n + a) * np;
-          for (int64_t b = 0; b < n; ++b) {
-            partial[rel[a * n + b] * g.heads + h] += row[b];
-            row[b] = T(0);
-          }
+          const T* row = buf.dbias.data() + (h * n + a) * np;
+          const int32_t* rel_row = rel.data() + a * n;
+          for (int64_t b = 0; b < n; ++b) partial[rel_row[b] * g.heads + h] += row[b];
         }
+      std::fill(buf.dbias.begin(), buf.dbias.end(), T(0));
     }
     stream_fence();
   });
