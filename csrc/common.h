@@ -48,8 +48,8 @@ constexpr float kLn2Hi = 0.693359375f;
 constexpr float kLn2Lo = -2.12194440e-4f;
 constexpr float kRound = 12582912.0f;  // 1.5·2^23: adding and subtracting rounds to an integer
 constexpr float kLow = -87.0f, kHigh = 88.0f;
-constexpr float kPoly[6] = {1.9875691500e-4f, 1.3981999507e-3f, 8.3334519073e-3f,
-                            4.1665795894e-2f, 1.6666665459e-1f, 5.0000001201e-1f};
+constexpr float kP0 = 1.9875691500e-4f, kP1 = 1.3981999507e-3f, kP2 = 8.3334519073e-3f, kP3 = 4.1665795894e-2f,
+                kP4 = 1.6666665459e-1f, kP5 = 5.0000001201e-1f;  // e^r ≈ 1 + r + r²·(kP5 + r·(kP4 + ... r·kP0))
 }  // namespace cephes
 
 inline float exp_fast(float x) {
@@ -57,8 +57,12 @@ inline float exp_fast(float x) {
   const float clamped = std::min(std::max(x, kLow), kHigh);
   const float k = (clamped * kLog2e + kRound) - kRound;
   const float r = (clamped - k * kLn2Hi) - k * kLn2Lo;
-  float p = kPoly[0];
-  for (int i = 1; i < 6; ++i) p = p * r + kPoly[i];
+  float p = kP0;
+  p = p * r + kP1;
+  p = p * r + kP2;
+  p = p * r + kP3;
+  p = p * r + kP4;
+  p = p * r + kP5;
   p = p * r * r + r + 1.0f;
   const int32_t bits = (static_cast<int32_t>(k) + 127) << 23;
   float two_k;
@@ -149,8 +153,12 @@ inline Lanes<float> exp_fast(Lanes<float> x) {
   const Lanes<float> clamped = x > high ? high : x;
   const Lanes<float> k = (clamped * kLog2e + kRound) - kRound;
   const Lanes<float> r = (clamped - k * kLn2Hi) - k * kLn2Lo;
-  Lanes<float> p = splat(kPoly[0]);
-  for (int i = 1; i < 6; ++i) p = p * r + kPoly[i];
+  Lanes<float> p = splat(kP0);
+  p = p * r + kP1;
+  p = p * r + kP2;
+  p = p * r + kP3;
+  p = p * r + kP4;
+  p = p * r + kP5;
   p = p * r * r + r + 1.0f;
   const Bits bits = (__builtin_convertvector(k, Bits) + 127) << 23;
   Lanes<float> two_k;
