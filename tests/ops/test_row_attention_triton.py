@@ -180,9 +180,10 @@ def test_unsupported_calls_fall_back_with_one_warning(rng, monkeypatch):
         warnings.simplefilter("always")
         out = ak.row_attention(q, k, v, pq, pk, backend="triton")
         ak.row_attention(q, k, v, pq, pk, backend="triton")
+    served = "cpp" if q.device.type == "cpu" and "cpp" in ak.available_backends() else "torch"  # the next in line
     assert [str(w.message) for w in caught if "head dim 8" in str(w.message)] == [
         "aau_kernels.row_attention: backend 'triton' cannot serve this call (head dim 8 (supported: (16, 32, 64))); "
-        "using 'torch' instead"
+        f"using '{served}' instead"
     ]
     torch.testing.assert_close(out, ak.row_attention(q, k, v, pq, pk, backend="torch"))
 
