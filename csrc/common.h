@@ -1,6 +1,7 @@
-// Shared pieces of the CPU kernels: the vectorisable exp, row reductions, strided gathers,
-// the fixed blocking used for deterministic reductions, and the kernel entry points that
-// bindings.cpp registers as torch ops.
+// Shared pieces of the CPU kernels: the vectorisable exp, 16-lane vector values (Lanes) with
+// their reductions, the register-tiled small_gemm, strided gathers, streaming row stores and
+// register transposes, the fixed blocking used for deterministic reductions, and the kernel
+// entry points that bindings.cpp registers as torch ops.
 //
 // Every kernel is templated on the compute type (float, or double for the float64 tests) and
 // reads its inputs through their strides; outputs are preallocated contiguous tensors that the
@@ -16,11 +17,11 @@
 #endif
 
 #include <algorithm>
-#include <type_traits>
 #include <cmath>
 #include <cstdint>
 #include <cstring>
 #include <limits>
+#include <type_traits>
 #include <utility>
 #include <vector>
 
@@ -93,6 +94,9 @@ struct LaneVector<double> {
 };
 template <typename T>
 using Lanes = typename LaneVector<T>::type;
+// Without AVX-512, GCC warns that passing or returning a 64-byte vector changes the ABI. Every
+// function taking or returning Lanes is inline, so no such call crosses a translation unit.
+#pragma GCC diagnostic ignored "-Wpsabi"
 
 template <typename T>
 inline Lanes<T> load_lanes(const T* p) {
@@ -101,7 +105,7 @@ inline Lanes<T> load_lanes(const T* p) {
   return v;
 }
 template <typename T>
-inline void store_lanes(T* p, Lanes<T> v) {
+inline void store_lanes(T* p, const Lanes<T>& v) {
   std::memcpy(p, &v, sizeof(v));
 }
 // x in every lane (x − 0 is exact, −0 and ±inf included, and compiles to a broadcast).
@@ -116,14 +120,15 @@ using LaneNumbers = std::make_integer_sequence<int64_t, kLanes>;
 
 // v rotated down by `Width` lanes.
 template <int64_t Width, typename V, int64_t... J>
-inline V rotated(V v, std::integer_sequence<int64_t, J...>) {
+inline V rotated(const V& v, std::integer_sequence<int64_t, J...>) {
   return __builtin_shufflevector(v, v, ((J + Width) % kLanes)...);
 }
 
 // Σ and max of the lanes, as fixed trees (4 dependent steps instead of 16; the same bits on every
 // call).
 template <typename T>
-inline T lane_sum(Lanes<T> v) {
+inline T lane_sum(const Lanes<T>& lanes) {
+  Lanes<T> v = lanes;
   v += rotated<8>(v, LaneNumbers{});
   v += rotated<4>(v, LaneNumbers{});
   v += rotated<2>(v, LaneNumbers{});
@@ -131,7 +136,8 @@ inline T lane_sum(Lanes<T> v) {
   return v[0];
 }
 template <typename T>
-inline T lane_max(Lanes<T> v) {
+inline T lane_max(const Lanes<T>& lanes) {
+  Lanes<T> v = lanes;
   Lanes<T> r = rotated<8>(v, LaneNumbers{});
   v = v > r ? v : r;
   r = rotated<4>(v, LaneNumbers{});
@@ -144,7 +150,7 @@ inline T lane_max(Lanes<T> v) {
 }
 
 // exp_fast(float) on every lane (the same results).
-inline Lanes<float> exp_fast(Lanes<float> x) {
+inline Lanes<float> exp_fast(const Lanes<float>& x) {
   using namespace cephes;
   using Bits = LaneVector<float>::bits;
   const Lanes<float> low = splat(kLow), high = splat(kHigh);
@@ -166,9 +172,10 @@ inline Lanes<float> exp_fast(Lanes<float> x) {
   return x < low ? splat(0.0f) : p * two_k;
 }
 
-inline Lanes<double> exp_fast(Lanes<double> x) {
-  for (int64_t i = 0; i < kLanes; ++i) x[i] = std::exp(x[i]);
-  return x;
+inline Lanes<double> exp_fast(const Lanes<double>& x) {
+  Lanes<double> e;
+  for (int64_t i = 0; i < kLanes; ++i) e[i] = std::exp(x[i]);
+  return e;
 }
 
 // max over j in [begin, end) of value(j). Written as a select (GCC vectorises the reduction in

@@ -2,10 +2,12 @@
 //
 // One task per window (all heads): the window's tokens are found by index arithmetic on the
 // padded, rolled grid (no padded, rolled or partitioned tensor exists), q, k, v of one head are
-// gathered into per-thread buffers padded to whole vectors, and the scores S = Q·Kᵀ + bias, the
-// softmax and O = P·V are computed there (small_gemm register tiles, one [M²][64] score buffer
-// for M = 7). The backward recomputes P from the saved per-query log-sum-exp; the bias-table
-// gradient is summed per block of windows (common.h).
+// gathered into per-thread buffers padded to whole vectors, and the scores S = Q·Kᵀ, the softmax
+// (bias and region mask added row by row, on 16-lane vectors) and O = P·V are computed there
+// (small_gemm register tiles, one [M²][64] score buffer for M = 7). While a window computes, the
+// next window's rows are prefetched a token per softmax row; output rows are streamed. The
+// backward recomputes P from the saved per-query log-sum-exp, gets dP = dO·Vᵀ, then P, δ and
+// dS in one row sweep; the bias-table gradient is summed per block of windows (common.h).
 #include "common.h"
 
 namespace aau {
@@ -168,14 +170,15 @@ __attribute__((always_inline)) inline void prefetch_token(const WindowTokens& to
 
 // Logits of keys j..j+kLanes of row a: S + bias where the key is in a's region, −inf elsewhere.
 template <typename T>
-inline Lanes<T> masked_logits(const T* s, const T* bias_row, const T* key_label, Lanes<T> query_label, int64_t j) {
+inline Lanes<T> masked_logits(const T* s, const T* bias_row, const T* key_label, const Lanes<T>& query_label,
+                              int64_t j) {
   const Lanes<T> logits = load_lanes(s + j) + load_lanes(bias_row + j);
   return load_lanes(key_label + j) == query_label ? logits : splat(neg_inf<T>());
 }
 
 // Row a of the forward's softmax, in place: s = q_a·K (scaled) -> P_a = softmax(S + bias) over the
-// keys of a's region. Returns the log-sum-exp. Two passes over the row (logits and their max;
-// exp, its sum and the scaling by 1/sum), kept in L1.
+// keys of a's region. Returns the log-sum-exp. Three sweeps over the row, in L1: logits and their
+// max; exp and its sum; scaling by 1/sum.
 template <typename T>
 T softmax_forward_row(T* s, const T* bias_row, const T* key_label, T label, int64_t np) {
   const Lanes<T> query_label = splat(label);
@@ -285,8 +288,8 @@ void backward_impl(const at::Tensor& grad_out, const at::Tensor& q, const at::Te
 
   // Bias gradient: per block of windows, the d logits are summed as a dense [heads][M²][np] array
   // (vector adds), then folded into the block's [(2M−1)², heads] partial table; the partials are
-  // added in block order at the end. At least 8 windows per block: the fold costs about as much
-  // as the adds of 2 windows.
+  // added in block order at the end. At least 8 windows per block: the fold (M⁴ scalar adds per
+  // head) costs about a third of a window's work.
   const Blocks blocks(g.windows(), 8, 32);
   const int64_t table_size = dtable.numel();
   std::vector<T> partials(blocks.count * table_size, T(0));
@@ -341,7 +344,7 @@ void backward_impl(const at::Tensor& grad_out, const at::Tensor& q, const at::Te
           }
         }
       }
-      // fold the block's dense bias gradient into its table partial, leaving it zero
+      // fold the block's dense bias gradient into its table partial, then clear it
       T* partial = partials.data() + blk * table_size;
       for (int64_t h = 0; h < g.heads; ++h)
         for (int64_t a = 0; a < n; ++a) {
