@@ -191,6 +191,7 @@ def predict_pairs(pairs: Sequence[tuple[Path, Path]], predictor: Predictor, out_
     ``error``, the others go on. Returns per pair ``left``, ``stem``, ``seconds``, ``paths``."""
     out_dir.mkdir(parents=True, exist_ok=True)
     inputs = {p.resolve() for pair in pairs for p in pair}
+    wants_calib = calib_source is not None and calib_source.given and any(o in NEEDS_CALIBRATION for o in outputs)
     results = []
     for (left_path, right_path), stem in zip(pairs, output_stems([p[0] for p in pairs])):
         result = {"left": left_path, "right": right_path, "stem": stem}
@@ -200,7 +201,6 @@ def predict_pairs(pairs: Sequence[tuple[Path, Path]], predictor: Predictor, out_
                 raise ValueError(f"refusing to overwrite input {clash[0]}; choose another --output_dir")
             left, right = read_stereo_pair(left_path, right_path)
             h, w = left.shape[:2]
-            wants_calib = calib_source is not None and calib_source.given and any(o in NEEDS_CALIBRATION for o in outputs)
             calib = calib_source.for_image(left_path, h, w) if wants_calib else None
             start = time.perf_counter()
             pred = predictor(left, right)
