@@ -204,6 +204,7 @@ def main(argv=None) -> None:
         if "ms" in result:
             row["tflops"] = flops(spec["op"], spec["impl"], spec["pass"], r, heads, w) / (result["ms"] * 1e9)
         rows.append(row)
+        write_results("row_attention", rows, COLUMNS, args.out, "partial: run in progress")
         print(f"{row['op']:13s} {row['shape']:22s} {row['impl']:8s} {row['pass']:7s} "
               f"{row.get('ms', float('nan')):9.3f} ms {row.get('peak_mb', float('nan')):9.1f} MB "
               f"{row.get('error', '')}", flush=True)

@@ -229,6 +229,7 @@ def run(args) -> list[dict]:
                 continue
             rows += measure_group(fns, args, shape_name, dtype_name, gen, hbm)
             torch.cuda.empty_cache()
+            common.write_results("window_attention", rows, COLUMNS, args.out, "partial: run in progress")
     return rows
 
 
