@@ -54,8 +54,25 @@ def test_pfm_errors(tmp_path):
     bad.write_bytes(b"Pf\nfour 4\n-1.0\n")
     with pytest.raises(ValueError, match="malformed"):
         io.read_pfm(bad)
+    bad.write_bytes(b"Pf\n4 4\n")
+    with pytest.raises(ValueError, match="header ends after 3 of 4 fields"):
+        io.read_pfm(bad)
     with pytest.raises(ValueError, match=r"\[H, W\] or \[H, W, 3\]"):
         io.write_pfm(tmp_path / "x.pfm", np.zeros((2, 2, 2)))
+    with pytest.raises(ValueError, match="real numbers"):
+        io.write_pfm(tmp_path / "x.pfm", np.zeros((2, 2), dtype=np.complex64))
+
+
+@pytest.mark.parametrize("header", [b"Pf\n5 3 -1.0\n", b"Pf 5 3\n-1.0\n", b"Pf\r\n5 3\r\n-1.0\n", b"Pf\n5  3\n-1.0 "])
+def test_pfm_reader_accepts_other_header_layouts(tmp_path, rng_np, header):
+    """The fields are whitespace-separated; writers differ in where they break lines. The
+    single byte after the scale ends the header, even when the data starts with a byte that
+    looks like whitespace."""
+    array = rng_np.standard_normal((3, 5)).astype("<f4")
+    array[-1, 0] = np.frombuffer(b"\x20\x0a\x0d\x09", dtype="<f4")[0]  # the first data bytes: whitespace
+    path = tmp_path / "d.pfm"
+    path.write_bytes(header + np.flipud(array).tobytes())
+    np.testing.assert_array_equal(io.read_pfm(path), array)
 
 
 def test_kitti_png_reader_matches_the_format(tmp_path, rng_np):

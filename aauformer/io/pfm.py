@@ -15,14 +15,24 @@ import numpy as np
 PathLike = Union[str, os.PathLike]
 
 
-def _header_line(f, path: Path, what: str) -> str:
-    line = f.readline()
-    if not line:
-        raise ValueError(f"{path} is not a PFM file: missing {what}")
-    try:
-        return line.decode("ascii").strip()
-    except UnicodeDecodeError as err:
-        raise ValueError(f"{path} is not a PFM file: unreadable {what}") from err
+def _header_tokens(f, path: Path) -> list[str]:
+    """The four header fields (magic, width, height, scale). Writers differ in where they break
+    lines (three lines, or ``W H scale`` on one), so fields are read as whitespace-separated
+    tokens; the single whitespace byte after the scale ends the header."""
+    tokens, current = [], b""
+    while len(tokens) < 4:
+        byte = f.read(1)
+        if not byte:
+            raise ValueError(f"{path} is not a PFM file: the header ends after {len(tokens)} of 4 fields")
+        if byte.isspace():
+            if current:
+                tokens.append(current)
+                current = b""
+        elif len(current) > 32 or byte[0] > 127:
+            raise ValueError(f"{path} is not a PFM file: unreadable header")
+        else:
+            current += byte
+    return [t.decode("ascii") for t in tokens]
 
 
 def read_pfm(path: PathLike) -> np.ndarray:
@@ -31,17 +41,19 @@ def read_pfm(path: PathLike) -> np.ndarray:
     if not path.is_file():
         raise FileNotFoundError(f"{path} does not exist")
     with open(path, "rb") as f:
-        magic = _header_line(f, path, "the Pf/PF magic")
+        head = f.read(2)
+        if head not in (b"Pf", b"PF"):  # before tokenising: a binary file may have no whitespace
+            raise ValueError(f"{path} is not a PFM file: header starts with {head!r}, not 'Pf' or 'PF'")
+        f.seek(0)
+        magic, *fields = _header_tokens(f, path)
         if magic not in ("Pf", "PF"):
             raise ValueError(f"{path} is not a PFM file: header starts with {magic[:8]!r}, not 'Pf' or 'PF'")
-        dims = _header_line(f, path, "the width and height").split()
-        scale = _header_line(f, path, "the scale")
         try:
-            width, height = (int(v) for v in dims)
-            scale = float(scale)
+            width, height = int(fields[0]), int(fields[1])
+            scale = float(fields[2])
         except ValueError as err:
-            raise ValueError(f"{path} has a malformed PFM header ({dims!r}, {scale!r})") from err
-        if width <= 0 or height <= 0 or scale == 0:
+            raise ValueError(f"{path} has a malformed PFM header {fields!r}") from err
+        if width <= 0 or height <= 0 or scale == 0 or not np.isfinite(scale):
             raise ValueError(f"{path} has a malformed PFM header: {width}x{height}, scale {scale}")
         channels = 3 if magic == "PF" else 1
         dtype = np.dtype("<f4" if scale < 0 else ">f4")
@@ -60,6 +72,9 @@ def write_pfm(path: PathLike, array: np.ndarray, little_endian: bool = True) -> 
     array = np.asarray(array)
     if array.ndim not in (2, 3) or (array.ndim == 3 and array.shape[2] != 3):
         raise ValueError(f"PFM holds [H, W] or [H, W, 3] arrays, got shape {array.shape}")
+    if not (np.issubdtype(array.dtype, np.floating) or np.issubdtype(array.dtype, np.integer)
+            or array.dtype == np.bool_):
+        raise ValueError(f"PFM holds real numbers, got dtype {array.dtype}")
     magic = "PF" if array.ndim == 3 else "Pf"
     height, width = array.shape[:2]
     dtype = np.dtype("<f4" if little_endian else ">f4")
