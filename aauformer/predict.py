@@ -45,11 +45,17 @@ def output_stems(lefts: Sequence[Path]) -> list[str]:
     named = [parent(p) if p.stem.lower() in GENERIC_STEMS else p.stem for p in lefts]
     stems = [f"{parent(p)}_{stem}" if named.count(stem) > 1 and p.stem.lower() not in GENERIC_STEMS else stem
              for p, stem in zip(lefts, named)]
-    seen: dict[str, int] = {}
+    taken = {stem for stem in stems if stems.count(stem) == 1}  # a numbered name must not take one of these
     unique = []
     for stem in stems:
-        seen[stem] = seen.get(stem, 0) + 1
-        unique.append(stem if stems.count(stem) == 1 else f"{stem}_{seen[stem]}")
+        if stems.count(stem) == 1:
+            unique.append(stem)
+            continue
+        n = 1
+        while f"{stem}_{n}" in taken:
+            n += 1
+        taken.add(f"{stem}_{n}")
+        unique.append(f"{stem}_{n}")
     return unique
 
 
@@ -87,10 +93,11 @@ class CalibrationSource:
         return bool(self.file) or self.focal is not None
 
     def for_image(self, left: Path, height: int, width: int) -> Calibration:
-        if self.file == "auto":
-            return read_calibration(left.parent / "calib.txt")
         if self.file:
-            return read_calibration(self.file)
+            path = left.parent / "calib.txt" if self.file == "auto" else Path(self.file)
+            calib = read_calibration(path)
+            calib.check_image_size(height, width, path)
+            return calib
         cx = (width - 1) / 2 if self.cx is None else self.cx
         cy = (height - 1) / 2 if self.cy is None else self.cy
         return Calibration(fx=self.focal, baseline=self.baseline, cx=cx, cy=cy, doffs=self.doffs)

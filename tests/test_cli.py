@@ -50,6 +50,8 @@ def test_output_stems_avoid_collisions():
     lefts = [Path("mb/Piano/im0.png"), Path("mb/Piano/im0.jpg"), Path("kitti/a/000000_10.png"),
              Path("kitti/b/000000_10.png"), Path("x/left.png"), Path("y/pic.png")]
     assert output_stems(lefts) == ["Piano_1", "Piano_2", "a_000000_10", "b_000000_10", "x", "pic"]
+    # a numbered name never takes the name of another image
+    assert output_stems([Path("x/left.png"), Path("x/im0.png"), Path("y/x_1.png")]) == ["x_2", "x_3", "x_1"]
 
 
 def test_predict_end_to_end(tmp_path, checkpoint, capsys):
@@ -186,6 +188,16 @@ def test_predict_without_depth_outputs_needs_no_calibration_file(tmp_path, check
                  "--save", "png", "npy"])
     assert code == 0
     assert sorted(p.name for p in out.iterdir()) == ["Piano.npy", "Piano_disp.png"]
+
+
+def test_predict_refuses_a_calibration_of_another_resolution(tmp_path, checkpoint, capsys):
+    scenes(tmp_path / "data", ["Piano"], calib=False)
+    (tmp_path / "data" / "Piano" / "calib.txt").write_text(MIDDLEBURY_CALIB + "width=80\nheight=48\n")  # images: 40x24
+    code = main(["predict", "-l", str(tmp_path / "data" / "Piano" / "im0.png"), "-r", str(tmp_path / "data" / "Piano" / "im1.png"),
+                 "-o", str(tmp_path / "out"), "--checkpoint", checkpoint, "--stride", "4", "--device", "cpu",
+                 "--calib", "auto"])
+    assert code == 1
+    assert "is for 80x48 images, the image is 40x24" in capsys.readouterr().err
 
 
 def test_evaluate_time_leaves_out_the_warm_up(monkeypatch, checkpoint):

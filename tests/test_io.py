@@ -175,7 +175,7 @@ def test_middlebury_calib_and_depth_units(tmp_path):
     calib = io.read_calibration(path)
     assert (calib.fx, calib.cx, calib.cy, calib.doffs) == (3997.684, 1176.728, 1011.728, 131.111)
     assert calib.baseline == pytest.approx(0.193001)  # millimetres in the file, metres here
-    assert (calib.ndisp, calib.vmin, calib.vmax) == (280, 31.0, 257.0)
+    assert (calib.ndisp, calib.vmin, calib.vmax, calib.width, calib.height) == (280, 31.0, 257.0, 2964, 1988)
     disp = np.array([[100.0, 0.0, np.inf, -200.0]], np.float32)
     depth = io.disparity_to_depth(disp, calib)
     # Z = baseline * f / (d + doffs): 193.001 mm * 3997.684 / 231.111 = 3338.5 mm
@@ -183,6 +183,10 @@ def test_middlebury_calib_and_depth_units(tmp_path):
     assert np.isnan(depth[0, 1:]).all()
     half = calib.scaled(0.5)
     assert (half.fx, half.doffs, half.ndisp, half.baseline) == (calib.fx / 2, calib.doffs / 2, 140, calib.baseline)
+    assert (half.width, half.height) == (1482, 994)
+    half.check_image_size(994, 1482, path)
+    with pytest.raises(ValueError, match="is for 1482x994 images, the image is 1482x993"):
+        half.check_image_size(993, 1482, path)
     # Disparity halves with the image, so depth is unchanged.
     assert io.disparity_to_depth(disp / 2, half)[0, 0] == pytest.approx(depth[0, 0], rel=1e-6)
 

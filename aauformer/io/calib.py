@@ -35,6 +35,8 @@ class Calibration:
     ndisp: Optional[int] = None  # Middlebury: a bound on the disparity range
     vmin: Optional[float] = None
     vmax: Optional[float] = None
+    width: Optional[int] = None  # Middlebury/ETH3D: the image size the calibration belongs to
+    height: Optional[int] = None
 
     def __post_init__(self):
         if self.fy is None:
@@ -47,8 +49,15 @@ class Calibration:
         """The calibration of the images resized by ``factor`` (pixel quantities scale)."""
         pixel = {k: getattr(self, k) * factor for k in ("fx", "fy", "cx", "cy", "doffs")}
         ranges = {k: None if getattr(self, k) is None else getattr(self, k) * factor for k in ("vmin", "vmax")}
-        ndisp = None if self.ndisp is None else int(round(self.ndisp * factor))
-        return dataclasses.replace(self, **pixel, **ranges, ndisp=ndisp)
+        ints = {k: None if getattr(self, k) is None else int(round(getattr(self, k) * factor))
+                for k in ("ndisp", "width", "height")}
+        return dataclasses.replace(self, **pixel, **ranges, **ints)
+
+    def check_image_size(self, height: int, width: int, source: object) -> None:
+        """A calibration made for another resolution gives wrong depth silently: refuse it."""
+        if (self.width, self.height) != (None, None) and (self.width, self.height) != (width, height):
+            raise ValueError(f"calibration {source} is for {self.width}x{self.height} images, the image is "
+                             f"{width}x{height} (a calib.txt of another resolution of the dataset?)")
 
 
 def _matrix(text: str, key: str, path: Path) -> np.ndarray:
@@ -82,7 +91,8 @@ def read_middlebury_calib(path: PathLike) -> Calibration:
 
     return Calibration(fx=cam0[0, 0], fy=cam0[1, 1], cx=cam0[0, 2], cy=cam0[1, 2], doffs=doffs,
                        baseline=float(values["baseline"]) / 1000.0, ndisp=optional("ndisp", int),
-                       vmin=optional("vmin", float), vmax=optional("vmax", float))
+                       vmin=optional("vmin", float), vmax=optional("vmax", float),
+                       width=optional("width", int), height=optional("height", int))
 
 
 def read_intrinsics_file(path: PathLike) -> Calibration:
