@@ -3,6 +3,7 @@ resizing inputs with the disparity scaled back to the original width."""
 from __future__ import annotations
 
 import contextlib
+import warnings
 from typing import Optional
 
 import cv2
@@ -77,6 +78,9 @@ class Predictor:
         self.scale, self.max_size = scale, max_size
         self.device = next(model.parameters()).device
         autocast(self.device, precision)  # validates the name
+        if self.device.type == "cpu" and precision != "fp32":
+            warnings.warn(f"--precision {precision} on the CPU runs far slower than fp32 (autocast falls back "
+                          "to unfused half-precision kernels there); fp32 is the CPU choice", stacklevel=2)
         resize_factor(1, 1, scale, max_size)  # and the sizes, once rather than per pair
 
     def __call__(self, left: np.ndarray, right: np.ndarray) -> Prediction:

@@ -158,6 +158,11 @@ def test_resized_inputs_give_disparity_in_original_pixels(options, size):
     np.testing.assert_allclose(pred.occlusion, 0.25, rtol=1e-6)
 
 
+def test_half_precision_on_the_cpu_warns():
+    with pytest.warns(UserWarning, match="far slower than fp32"):
+        Predictor(ConstantModel(), precision="bf16")
+
+
 def test_evaluate_synthetic_states_masks_and_writes_json(tmp_path, checkpoint, capsys):
     out = tmp_path / "eval.json"
     code = main(["evaluate", "--dataset", "synthetic", "--synthetic_size", "32x64", "--synthetic_disparity", "1,8",
