@@ -14,6 +14,7 @@ from __future__ import annotations
 import argparse
 import sys
 import time
+from collections import Counter
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Optional, Sequence
@@ -43,12 +44,14 @@ def output_stems(lefts: Sequence[Path]) -> list[str]:
         return p.resolve().parent.name or "pair"
 
     named = [parent(p) if p.stem.lower() in GENERIC_STEMS else p.stem for p in lefts]
-    stems = [f"{parent(p)}_{stem}" if named.count(stem) > 1 and p.stem.lower() not in GENERIC_STEMS else stem
+    named_count = Counter(named)
+    stems = [f"{parent(p)}_{stem}" if named_count[stem] > 1 and p.stem.lower() not in GENERIC_STEMS else stem
              for p, stem in zip(lefts, named)]
-    taken = {stem for stem in stems if stems.count(stem) == 1}  # a numbered name must not take one of these
+    count = Counter(stems)
+    taken = {stem for stem in stems if count[stem] == 1}  # a numbered name must not take one of these
     unique = []
     for stem in stems:
-        if stems.count(stem) == 1:
+        if count[stem] == 1:
             unique.append(stem)
             continue
         n = 1

@@ -1,4 +1,6 @@
 """File formats: PFM, KITTI 16-bit PNG, images, calibration, depth and PLY."""
+import dataclasses
+
 import cv2
 import numpy as np
 import pytest
@@ -53,6 +55,9 @@ def test_pfm_errors(tmp_path):
         io.read_pfm(bad)
     bad.write_bytes(b"Pf\nfour 4\n-1.0\n")
     with pytest.raises(ValueError, match="malformed"):
+        io.read_pfm(bad)
+    bad.write_bytes(b"Pf" + bytes(range(128, 256)) * 4096)  # no whitespace: refused without scanning the file
+    with pytest.raises(ValueError, match="unreadable header"):
         io.read_pfm(bad)
     bad.write_bytes(b"Pf\n4 4\n")
     with pytest.raises(ValueError, match="header ends after 3 of 4 fields"):
@@ -187,6 +192,9 @@ def test_middlebury_calib_and_depth_units(tmp_path):
     half.check_image_size(994, 1482, path)
     with pytest.raises(ValueError, match="is for 1482x994 images, the image is 1482x993"):
         half.check_image_size(993, 1482, path)
+    dataclasses.replace(half, height=None).check_image_size(993, 1482, path)  # only the sizes the file states
+    with pytest.raises(ValueError, match="is for 1482xNone images"):
+        dataclasses.replace(half, height=None).check_image_size(994, 1481, path)
     # Disparity halves with the image, so depth is unchanged.
     assert io.disparity_to_depth(disp / 2, half)[0, 0] == pytest.approx(depth[0, 0], rel=1e-6)
 

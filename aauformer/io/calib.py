@@ -55,7 +55,7 @@ class Calibration:
 
     def check_image_size(self, height: int, width: int, source: object) -> None:
         """A calibration made for another resolution gives wrong depth silently: refuse it."""
-        if (self.width, self.height) != (None, None) and (self.width, self.height) != (width, height):
+        if self.width not in (None, width) or self.height not in (None, height):
             raise ValueError(f"calibration {source} is for {self.width}x{self.height} images, the image is "
                              f"{width}x{height} (a calib.txt of another resolution of the dataset?)")
 

@@ -41,10 +41,6 @@ def read_pfm(path: PathLike) -> np.ndarray:
     if not path.is_file():
         raise FileNotFoundError(f"{path} does not exist")
     with open(path, "rb") as f:
-        head = f.read(2)
-        if head not in (b"Pf", b"PF"):  # before tokenising: a binary file may have no whitespace
-            raise ValueError(f"{path} is not a PFM file: header starts with {head!r}, not 'Pf' or 'PF'")
-        f.seek(0)
         magic, *fields = _header_tokens(f, path)
         if magic not in ("Pf", "PF"):
             raise ValueError(f"{path} is not a PFM file: header starts with {magic[:8]!r}, not 'Pf' or 'PF'")
