@@ -10,10 +10,12 @@ import torch.nn.functional as F
 import aau_kernels as ak
 
 
-def sinusoidal_table(offsets: torch.Tensor, channels: int, temperature: float) -> torch.Tensor:
+def sinusoidal_table(
+    offsets: torch.Tensor, channels: int, temperature: float, dtype: torch.dtype = torch.float32
+) -> torch.Tensor:
     """[len, channels]: sin/cos of ``offsets`` (full-resolution pixels), interleaved per frequency."""
-    freq = temperature ** (-torch.arange(0, channels, 2, dtype=torch.float32, device=offsets.device) / channels)
-    angles = offsets.float()[:, None] * freq[None, :]
+    freq = temperature ** (-torch.arange(0, channels, 2, dtype=dtype, device=offsets.device) / channels)
+    angles = offsets.to(dtype)[:, None] * freq[None, :]
     return torch.stack([angles.sin(), angles.cos()], dim=-1).flatten(1)
 
 
@@ -58,7 +60,9 @@ class CrossAttention(nn.Module):
             zeros = like.new_zeros(self.heads, 2 * width - 1, d)
             return zeros, zeros
         offsets = torch.arange(-(width - 1), width, device=like.device) * pixels_per_step
-        table = sinusoidal_table(offsets, self.dim, self.temperature)
+        weight_dtype = self.qkv.weight.dtype
+        table = sinusoidal_table(offsets, self.dim, self.temperature, torch.promote_types(weight_dtype, torch.float32))
+        table = table.to(weight_dtype)
         pq_pk = self._project(table, slice(0, 2)).view(2 * width - 1, 2, self.heads, d)
         return pq_pk[:, 0].transpose(0, 1), pq_pk[:, 1].transpose(0, 1)
 

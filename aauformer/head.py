@@ -87,7 +87,8 @@ class RegressionHead(nn.Module):
         """scores: [N, h, w, w] matching scores of the valid low-res grid; image: [N, 3, H, W]."""
         n, h, w, _ = scores.shape
         big_h, big_w = image.shape[-2:]
-        log_plan = ak.sinkhorn(scores.reshape(n * h, w, w).float(), self.phi, iters=self.iters, backend=self.backend)
+        dtype = self.phi.dtype  # fp32 under autocast too: the transport runs at parameter precision
+        log_plan = ak.sinkhorn(scores.reshape(n * h, w, w).to(dtype), self.phi, iters=self.iters, backend=self.backend)
         disp_low, occ_low = raw_regression(log_plan.exp(), stride)
         disp_low, occ_low = disp_low.view(n, 1, h, w), occ_low.view(n, 1, h, w)
 
@@ -95,7 +96,7 @@ class RegressionHead(nn.Module):
             t = t.repeat_interleave(stride, dim=2).repeat_interleave(stride, dim=3)
             return t[:, :, :big_h, :big_w]
 
-        disp, occ = self.cal(upsample(disp_low), upsample(occ_low), image.float())
+        disp, occ = self.cal(upsample(disp_low), upsample(occ_low), image.to(dtype))
         return {
             "disp": disp[:, 0],
             "occ": occ[:, 0],

@@ -23,22 +23,29 @@ def run(model, left, right, stride, weights):
 @pytest.mark.skipif(not FUSED, reason="no fused backend available")
 @pytest.mark.parametrize("backend", FUSED)
 @pytest.mark.parametrize("stride", [1, 2, 3, 4])
-def test_fused_backend_matches_torch(rng, backend, stride):
+def test_fused_backend_matches_float64_reference(rng, backend, stride):
+    """The fused fp32 model against the torch backend run in float64 with the same weights.
+
+    An fp32 torch run is no yardstick: its unrolled Sinkhorn backward alone is off by ~4e-3 of the
+    gradient norm in the last blocks, more than the fused backends' own error."""
     torch.manual_seed(0)
-    reference = a.build_model("base", backend="torch", **TINY)
     fused = a.build_model("base", backend=backend, **TINY)
-    fused.load_state_dict(reference.state_dict())
+    reference = a.build_model("base", backend="torch", **TINY).double()
+    reference.load_state_dict(fused.state_dict())
     left, right = (torch.randn(1, 3, 26, 45, generator=rng) for _ in range(2))
     weights = torch.randn(1, 26, 46, 46, generator=rng)
-    out_ref, grads_ref = run(reference, left, right, stride, weights)
+    out_ref, grads_ref = run(reference, left.double(), right.double(), stride, weights.double())
     out, grads = run(fused, left, right, stride, weights)
-    torch.testing.assert_close(out["log_plan"], out_ref["log_plan"], rtol=1e-3, atol=1e-3)
+    assert out["log_plan"].dtype == torch.float32 and out_ref["log_plan"].dtype == torch.float64
+    torch.testing.assert_close(out["log_plan"].double(), out_ref["log_plan"], rtol=1e-3, atol=1e-3)
     same_argmax = out["log_plan"][..., :-1, :-1].argmax(-1) == out_ref["log_plan"][..., :-1, :-1].argmax(-1)
     assert same_argmax.float().mean() > 0.98
-    torch.testing.assert_close(out["disp_low"][same_argmax], out_ref["disp_low"][same_argmax], rtol=1e-3, atol=1e-3)
+    torch.testing.assert_close(
+        out["disp_low"][same_argmax].double(), out_ref["disp_low"][same_argmax], rtol=1e-3, atol=1e-3
+    )
     assert grads.keys() == grads_ref.keys()
     for name in grads_ref:
-        torch.testing.assert_close(grads[name], grads_ref[name], rtol=2e-3, atol=1e-4, msg=name)
+        torch.testing.assert_close(grads[name].double(), grads_ref[name], rtol=2e-3, atol=1e-4, msg=name)
 
 
 def test_backend_field_does_not_change_the_weights():
