@@ -18,6 +18,29 @@ def pytest_collection_modifyitems(config, items):
             item.add_marker(skip)
 
 
+@pytest.fixture(autouse=True, scope="session")
+def interpreter_loop_bounds():
+    """Triton 3.6's interpreter converts a loop bound computed in a kernel with int() of a
+    one-element array, which numpy >= 2.4 rejects (3.9 keeps scalars 0-d). Convert through a
+    flat view instead; compiled kernels are not affected."""
+    try:
+        from triton.runtime import interpreter
+    except ImportError:
+        interpreter = None
+    if torch.cuda.is_available() or not hasattr(interpreter, "_patch_lang_tensor"):
+        yield
+        return
+    original = interpreter._patch_lang_tensor
+
+    def patched(tensor, scope):
+        original(tensor, scope)
+        scope.set_attr(tensor, "__index__", lambda self: int(self.handle.data.reshape(-1)[0]))
+
+    with pytest.MonkeyPatch.context() as mp:
+        mp.setattr(interpreter, "_patch_lang_tensor", patched)
+        yield
+
+
 @pytest.fixture
 def rng():
     """A fresh generator per test: new random inputs on every run, printed seed on failure."""

@@ -101,3 +101,26 @@ def test_compiled_triton_model_gpu():
         compiled = torch.compile(model, fullgraph=True)(left, right, 3)["log_plan"]
     finite = torch.isfinite(eager)
     assert (compiled[finite] - eager[finite]).abs().max().item() < 0.1
+
+
+@pytest.mark.gpu
+@pytest.mark.skipif(torch.cuda.device_count() < 2, reason="needs two GPUs")
+def test_triton_ops_run_on_the_tensors_gpu_not_the_current_one():
+    device = torch.device("cuda", 1)
+    torch.cuda.set_device(0)
+    gen = torch.Generator(device=device).manual_seed(0)
+    q, k, v = (torch.randn(1, 9, 11, 2, 16, generator=gen, device=device) for _ in range(3))
+    table = torch.randn(169, 2, generator=gen, device=device)
+    rq, rk, rv = (torch.randn(3, 2, 21, 16, generator=gen, device=device) for _ in range(3))
+    pq, pk = (torch.randn(2, 41, 16, generator=gen, device=device) for _ in range(2))
+    scores = torch.randn(3, 20, 20, generator=gen, device=device)
+    phi = torch.zeros((), device=device)
+    calls = [
+        lambda b: ak.window_attention(q, k, v, table, window=7, shift=3, backend=b),
+        lambda b: ak.row_attention(rq, rk, rv, pq, pk, mask="lower", backend=b),
+        lambda b: ak.sinkhorn(scores, phi, iters=5, backend=b),
+    ]
+    for call in calls:
+        out = call("triton")
+        assert out.device == device
+        torch.testing.assert_close(out, call("torch"), rtol=2e-3, atol=2e-3)

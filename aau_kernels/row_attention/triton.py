@@ -30,7 +30,6 @@ excluded. Its backward is the attention backward with dS = the incoming gradient
 """
 from __future__ import annotations
 
-import os
 from typing import Optional
 
 import torch
@@ -38,6 +37,7 @@ import triton
 import triton.language as tl
 
 from .. import dispatch
+from ..triton_common import interpreting, on_device_of
 
 LOG2E = 1.4426950408889634
 MASK_CODES = {None: 0, "lower": 1, "upper": 2}
@@ -491,10 +491,6 @@ def _logits_fwd_kernel(
 # ----------------------------------------------------------------------------------------------
 
 
-def _interpreting() -> bool:
-    return os.environ.get("TRITON_INTERPRET", "0") == "1"
-
-
 def _alloc(shape, dtype, device) -> torch.Tensor:
     """Every buffer the kernels write (tests replace this to poison them with NaN)."""
     return torch.empty(shape, dtype=dtype, device=device)
@@ -507,18 +503,28 @@ def _like_rows(x: torch.Tensor, dtype=None) -> torch.Tensor:
     return _alloc((r, w, heads, d), dtype or x.dtype, x.device).transpose(1, 2)
 
 
+INTERPRETER_BLOCK = 16  # tile width under TRITON_INTERPRET=1 (any power of two >= 16)
+
+
 class _Config:
     """Launch parameters: BLOCK queries/keys per tile, dtype fed to tl.dot, its precision.
 
-    64-wide tiles with 8 warps for head dim 16 in half precision (the model's case); 32-wide
-    tiles with 4 warps otherwise, where 64-wide tiles spill registers (ptxas, sm_90).
+    Chosen by ptxas spills (sm_90, Triton 3.6; bench/NOTES.md): 64-wide tiles with 8 warps for
+    head dim 16 in half precision (the model's case), 32-wide tiles with 4 warps for other half
+    precision head dims; float32 spills kilobytes at 32-wide tiles, so 16-wide ones (8 warps at
+    d = 64). The interpreter runs INTERPRETER_BLOCK-wide tiles (tests widen them).
     """
 
     def __init__(self, q: torch.Tensor):
-        interpret = _interpreting()
-        wide = q.shape[-1] == 16 and q.dtype != torch.float32
-        self.block = 16 if interpret else (64 if wide else 32)
-        self.num_warps = 8 if self.block == 64 else 4
+        interpret = interpreting()
+        d = q.shape[-1]
+        if interpret:
+            self.block = INTERPRETER_BLOCK
+        elif q.dtype == torch.float32:
+            self.block = 16
+        else:
+            self.block = 64 if d == 16 else 32
+        self.num_warps = 8 if self.block == 64 or (q.dtype == torch.float32 and d > 32) else 4
         self.num_stages = 2
         # The interpreter's bf16 tl.dot is broken: it gets float32 tiles. float32 inputs use
         # 3×TF32 on tensor cores (about float32 accuracy).
@@ -536,7 +542,7 @@ _TL_DTYPES = {torch.float16: tl.float16, torch.bfloat16: tl.bfloat16, torch.floa
 def _rows_per_program(rows: int, programs_per_row: int, device: torch.device) -> int:
     """Rows a query-side backward program loops over: enough programs to fill the GPU, as
     few as that allows (each program writes one band partial per tile pair)."""
-    if _interpreting():
+    if interpreting():
         return min(rows, 2)
     target = 8 * torch.cuda.get_device_properties(device).multi_processor_count
     chunks = max(1, min(rows, target // max(1, programs_per_row)))
@@ -645,18 +651,6 @@ def _backward(q, k, v, pq, pk, do, out, lse, dl, scale: float, kv_len: int, mask
     return dq, dk, dv, dpq, dpk
 
 
-def _device_guard(t: torch.Tensor):
-    return torch.cuda.device(t.device) if t.device.type == "cuda" else _NullContext()
-
-
-class _NullContext:
-    def __enter__(self):
-        return None
-
-    def __exit__(self, *exc):
-        return False
-
-
 def _attention_forward(q, k, v, pq, pk, scale: float, kv_len: int, mask: Optional[str]):
     r, heads, wq, d = q.shape
     cfg = _Config(q)
@@ -664,7 +658,7 @@ def _attention_forward(q, k, v, pq, pk, scale: float, kv_len: int, mask: Optiona
     lse = _alloc((r, heads, wq), torch.float32, q.device)
     grid = (r * heads * triton.cdiv(wq, cfg.block),)
     pq, pk = _tables_like(q, pq, pk)
-    with _device_guard(q):
+    with on_device_of(q):
         _attention_fwd_kernel[grid](
             q, k, v, pq, pk, out, lse, *_strides(q, k, v, pq, pk, out),
             heads, wq, k.shape[2], kv_len, pq.shape[1], scale * LOG2E, **cfg.constexprs(d, mask))
@@ -678,7 +672,7 @@ def _logits_forward(q, k, pq, pk, scale: float, kv_len: int, mask: Optional[str]
     out = _alloc((r, wq, wk), torch.float32, q.device)
     grid = (r * triton.cdiv(wq, cfg.block) * triton.cdiv(wk, cfg.block),)
     pq, pk = _tables_like(q, pq, pk)
-    with _device_guard(q):
+    with on_device_of(q):
         _logits_fwd_kernel[grid](
             q, k, pq, pk, out, *_strides(q, k, pq, pk, out),
             heads, wq, wk, kv_len, pq.shape[1], scale, **cfg.constexprs(d, mask))
@@ -709,14 +703,14 @@ def _(q, k, v, pq, pk, scale, kv_len, mask):
 def _row_attention_bwd_op(do: Tensor, q: Tensor, k: Tensor, v: Tensor, pq: Tensor, pk: Tensor, out: Tensor,
                           lse: Tensor, scale: float, kv_len: int,
                           mask: Optional[str]) -> tuple[Tensor, Tensor, Tensor, Tensor, Tensor]:
-    with _device_guard(q):
+    with on_device_of(q):
         return _backward(q, k, v, pq, pk, do, out, lse, None, scale, kv_len, mask)
 
 
 @_row_attention_bwd_op.register_fake
 def _(do, q, k, v, pq, pk, out, lse, scale, kv_len, mask):
     rows = [t.new_empty(t.shape[0], t.shape[2], t.shape[1], t.shape[3]).transpose(1, 2) for t in (q, k, v)]
-    return (*rows, torch.empty_like(pq), torch.empty_like(pk))
+    return (*rows, pq.new_empty(pq.shape), pk.new_empty(pk.shape))
 
 
 def _row_attention_setup(ctx, inputs, output):
@@ -748,7 +742,7 @@ def _(q, k, pq, pk, scale, kv_len, mask):
 @torch.library.custom_op("aau_kernels::row_logits_triton_bwd", mutates_args=())
 def _row_logits_bwd_op(dl: Tensor, q: Tensor, k: Tensor, pq: Tensor, pk: Tensor, scale: float, kv_len: int,
                        mask: Optional[str]) -> tuple[Tensor, Tensor, Tensor, Tensor]:
-    with _device_guard(q):
+    with on_device_of(q):
         dq, dk, _, dpq, dpk = _backward(q, k, None, pq, pk, None, None, None, dl, scale, kv_len, mask)
     return dq, dk, dpq, dpk
 
@@ -756,7 +750,7 @@ def _row_logits_bwd_op(dl: Tensor, q: Tensor, k: Tensor, pq: Tensor, pk: Tensor,
 @_row_logits_bwd_op.register_fake
 def _(dl, q, k, pq, pk, scale, kv_len, mask):
     rows = [t.new_empty(t.shape[0], t.shape[2], t.shape[1], t.shape[3]).transpose(1, 2) for t in (q, k)]
-    return (*rows, torch.empty_like(pq), torch.empty_like(pk))
+    return (*rows, pq.new_empty(pq.shape), pk.new_empty(pk.shape))
 
 
 def _row_logits_setup(ctx, inputs, output):
@@ -779,6 +773,12 @@ _row_logits_op.register_autograd(_row_logits_grad, setup_context=_row_logits_set
 
 
 def row_attention(q, k, v, pq, pk, *, scale: float, kv_len: Optional[int], mask: Optional[str]) -> Tensor:
+    # The kernels' running max assumes scale > 0. The logits are linear in (q, pq), so a scale
+    # below 0 is its magnitude on (−q, −pq) and scale 0 is scale 1 on zeros (autograd included).
+    if scale < 0:
+        q, pq, scale = -q, -pq, -scale
+    elif scale == 0:
+        q, pq, scale = q * 0, pq * 0, 1.0
     return _row_attention_op(q, k, v, pq, pk, scale, k.shape[2] if kv_len is None else kv_len, mask)[0]
 
 
@@ -788,7 +788,7 @@ def row_logits(q, k, pq, pk, *, scale: float, kv_len: Optional[int], mask: Optio
 
 def unsupported(q, *tensors, scale, kv_len, mask) -> Optional[str]:
     """Why this backend cannot serve the call, or None."""
-    if q.device.type != "cuda" and not _interpreting():
+    if q.device.type != "cuda" and not interpreting():
         return f"tensors on {q.device.type}; it needs CUDA (or TRITON_INTERPRET=1)"
     if q.dtype not in DTYPES:
         return f"dtype {q.dtype} (supported: float16, bfloat16, float32)"

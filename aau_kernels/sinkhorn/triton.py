@@ -35,7 +35,6 @@ All statistics are float32; scores may be float32, float16 or bfloat16 (read as 
 from __future__ import annotations
 
 import math
-import os
 from typing import Optional
 
 import torch
@@ -44,6 +43,7 @@ import triton.language as tl
 from triton.language.extra import libdevice
 
 from .. import dispatch
+from ..triton_common import interpreting, on_device_of
 
 LOG2E = tl.constexpr(1.4426950408889634)
 LN2 = tl.constexpr(0.6931471805599453)
@@ -53,7 +53,7 @@ STRIP_ELEMS = 4096
 SCORE_TILE = (32, 128)
 MAX_COLUMNS = 8192  # m + 1 beyond this would need a column-tiled row pass
 # Kernels are built for the interpreter when TRITON_INTERPRET=1 is set at import time.
-INTERPRETING = os.environ.get("TRITON_INTERPRET", "0") == "1"
+INTERPRETING = interpreting()
 _INTERPRETED = tl.constexpr(INTERPRETING)
 
 
@@ -327,16 +327,17 @@ def sinkhorn_fwd(scores: torch.Tensor, phi: torch.Tensor,
     column range ``[R, n, 2]`` (int32 [lo, hi)) of every score row."""
     r, n, m = scores.shape
     device = scores.device
-    log_plan = _empty((r, n + 1, m + 1), torch.float32, device)
-    u = _empty((r, iters + 1, n + 1), torch.float32, device)
-    v = _empty((r, iters + 1, m + 1), torch.float32, device)
-    live = _empty((r, n, 2), torch.int32, device)
-    block_i, block_j, num_warps = _blocks(n, m)
-    _sinkhorn_fwd_kernel[(r,)](
-        scores, phi, log_plan, u, v, live, n, m, iters, *_logs(n, m), *scores.stride(),
-        BLOCK_I=block_i, BLOCK_J=block_j, num_warps=num_warps,
-    )
-    return log_plan, u, v, live
+    with on_device_of(scores):
+        log_plan = _empty((r, n + 1, m + 1), torch.float32, device)
+        u = _empty((r, iters + 1, n + 1), torch.float32, device)
+        v = _empty((r, iters + 1, m + 1), torch.float32, device)
+        live = _empty((r, n, 2), torch.int32, device)
+        block_i, block_j, num_warps = _blocks(n, m)
+        _sinkhorn_fwd_kernel[(r,)](
+            scores, phi, log_plan, u, v, live, n, m, iters, *_logs(n, m), *scores.stride(),
+            BLOCK_I=block_i, BLOCK_J=block_j, num_warps=num_warps,
+        )
+        return log_plan, u, v, live
 
 
 @sinkhorn_fwd.register_fake
@@ -353,25 +354,26 @@ def sinkhorn_bwd(grad: torch.Tensor, scores: torch.Tensor, phi: torch.Tensor, u:
     """Gradients w.r.t. scores (dtype of scores) and phi (shape and dtype of phi)."""
     r, n, m = scores.shape
     device = scores.device
-    du = _empty((r, iters, n + 1), torch.float32, device)
-    dv = _empty((r, iters, m + 1), torch.float32, device)
-    block_i, block_j, num_warps = _blocks(n, m)
-    args = (n, m, iters, *_logs(n, m), *scores.stride(), *grad.stride())
-    if iters > 0:
-        _sinkhorn_bwd_replay_kernel[(r,)](
-            scores, phi, grad, u, v, live, du, dv, *args,
-            BLOCK_I=block_i, BLOCK_J=block_j, num_warps=num_warps,
+    with on_device_of(scores):
+        du = _empty((r, iters, n + 1), torch.float32, device)
+        dv = _empty((r, iters, m + 1), torch.float32, device)
+        block_i, block_j, num_warps = _blocks(n, m)
+        args = (n, m, iters, *_logs(n, m), *scores.stride(), *grad.stride())
+        if iters > 0:
+            _sinkhorn_bwd_replay_kernel[(r,)](
+                scores, phi, grad, u, v, live, du, dv, *args,
+                BLOCK_I=block_i, BLOCK_J=block_j, num_warps=num_warps,
+            )
+        tile_i = min(SCORE_TILE[0], triton.next_power_of_2(n + 1))
+        tile_j = min(SCORE_TILE[1], triton.next_power_of_2(m + 1))
+        grid = (r * triton.cdiv(n + 1, tile_i), triton.cdiv(m + 1, tile_j))
+        d_scores = _empty((r, n, m), scores.dtype, device)
+        d_phi_parts = _empty(grid, torch.float32, device)
+        _sinkhorn_bwd_scores_kernel[grid](
+            scores, phi, grad, u, v, live, du, dv, d_scores, d_phi_parts, *args,
+            TILE_I=tile_i, TILE_J=tile_j, num_warps=_num_warps(tile_i * tile_j),
         )
-    tile_i = min(SCORE_TILE[0], triton.next_power_of_2(n + 1))
-    tile_j = min(SCORE_TILE[1], triton.next_power_of_2(m + 1))
-    grid = (r * triton.cdiv(n + 1, tile_i), triton.cdiv(m + 1, tile_j))
-    d_scores = _empty((r, n, m), scores.dtype, device)
-    d_phi_parts = _empty(grid, torch.float32, device)
-    _sinkhorn_bwd_scores_kernel[grid](
-        scores, phi, grad, u, v, live, du, dv, d_scores, d_phi_parts, *args,
-        TILE_I=tile_i, TILE_J=tile_j, num_warps=_num_warps(tile_i * tile_j),
-    )
-    return d_scores, d_phi_parts.sum().to(phi.dtype).reshape(phi.shape)
+        return d_scores, d_phi_parts.sum().to(phi.dtype).reshape(phi.shape)
 
 
 @sinkhorn_bwd.register_fake

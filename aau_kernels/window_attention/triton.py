@@ -33,7 +33,6 @@ half-precision tiles are cast to float32 before ``tl.dot`` (the interpreter's bf
 """
 from __future__ import annotations
 
-import os
 from typing import Optional
 
 import torch
@@ -41,11 +40,12 @@ import triton
 import triton.language as tl
 
 from .. import dispatch
+from ..triton_common import interpreting, on_device_of
 
 LOG2E = 1.4426950408889634
 LOG2E_CONSTEXPR = tl.constexpr(LOG2E)
 # Triton decides at decoration time (this import) whether kernels run in the interpreter.
-INTERPRET = os.environ.get("TRITON_INTERPRET", "0").lower() in ("1", "true", "on")
+INTERPRET = interpreting()
 MAX_WINDOW = 8  # M² ≤ 64 tokens: one register tile
 MAX_HEAD_DIM = 64
 REGIONS = tl.constexpr(16)  # one-hot width for Swin's 9 region labels (tl.dot needs K ≥ 16)
@@ -350,7 +350,8 @@ def _backward(grad_out, q, k, v, table, window: int, shift: int, scale: float):
 def window_attention_op(
     q: torch.Tensor, k: torch.Tensor, v: torch.Tensor, table: torch.Tensor, window: int, shift: int, scale: float
 ) -> torch.Tensor:
-    return _forward(q, k, v, table, window, shift, scale)
+    with on_device_of(q):
+        return _forward(q, k, v, table, window, shift, scale)
 
 
 @window_attention_op.register_fake
@@ -363,7 +364,8 @@ def window_attention_bwd_op(
     grad_out: torch.Tensor, q: torch.Tensor, k: torch.Tensor, v: torch.Tensor, table: torch.Tensor,
     window: int, shift: int, scale: float,
 ) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor, torch.Tensor]:
-    return _backward(grad_out, q, k, v, table, window, shift, scale)
+    with on_device_of(q):
+        return _backward(grad_out, q, k, v, table, window, shift, scale)
 
 
 @window_attention_bwd_op.register_fake

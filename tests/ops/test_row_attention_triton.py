@@ -23,27 +23,6 @@ DEVICE = "cuda" if GPU else "cpu"
 TOL = {torch.float32: 1e-4, torch.float16: 5e-3, torch.bfloat16: 3e-2}  # of max |reference|
 
 
-@pytest.fixture(autouse=True, scope="module")
-def interpreter_loop_bounds():
-    """Triton 3.6's interpreter converts a loop bound computed in the kernel with int() of a
-    one-element array, which numpy 2.4 rejects (3.9 keeps scalars 0-d). Convert through a 0-d
-    view instead, for this module only; compiled kernels are not affected."""
-    from triton.runtime import interpreter
-
-    if GPU or not hasattr(interpreter, "_patch_lang_tensor"):
-        yield
-        return
-    original = interpreter._patch_lang_tensor
-
-    def patched(tensor, scope):
-        original(tensor, scope)
-        scope.set_attr(tensor, "__index__", lambda self: int(self.handle.data.reshape(-1)[0]))
-
-    with pytest.MonkeyPatch.context() as mp:
-        mp.setattr(interpreter, "_patch_lang_tensor", patched)
-        yield
-
-
 @pytest.fixture(autouse=True)
 def nan_buffers(monkeypatch):
     """Poison every output and scratch buffer of the backend."""
@@ -77,13 +56,13 @@ def assert_close(actual, expected, tol, name):
     assert err <= bound, f"{name}: max error {err:.3g} > {bound:.3g}"
 
 
-def check_attention(rng, case, dtype, device, tol, table_dtype=None):
+def check_attention(rng, case, dtype, device, tol, table_dtype=None, scale=None):
     r, heads, wq, wk, d, p, kv_len, mask = case
     tensors = inputs(rng, r, heads, wq, wk, d, p, dtype, device, table_dtype)
     grad_out = torch.randn(r, heads, wq, d, generator=rng).to(device, dtype)
-    out, grads = grads_of(lambda *a: ak.row_attention(*a, kv_len=kv_len, mask=mask, backend="triton"),
-                          tensors, grad_out)
-    ref, ref_grads = grads_of(lambda *a: ak.row_attention(*a, kv_len=kv_len, mask=mask, backend="torch"),
+    options = dict(scale=scale, kv_len=kv_len, mask=mask)
+    out, grads = grads_of(lambda *a: ak.row_attention(*a, **options, backend="triton"), tensors, grad_out)
+    ref, ref_grads = grads_of(lambda *a: ak.row_attention(*a, **options, backend="torch"),
                               [t.double() for t in tensors], grad_out.double())
     assert out.dtype == dtype and all(g.dtype == t.dtype for g, t in zip(grads, tensors))
     assert_close(out, ref, tol, "out")
@@ -91,13 +70,13 @@ def check_attention(rng, case, dtype, device, tol, table_dtype=None):
         assert_close(g, rg, tol, name)
 
 
-def check_logits(rng, case, dtype, device, tol, table_dtype=None):
+def check_logits(rng, case, dtype, device, tol, table_dtype=None, scale=None):
     r, heads, wq, wk, d, p, kv_len, mask = case
     q, k, _, pq, pk = inputs(rng, r, heads, wq, wk, d, p, dtype, device, table_dtype)
     grad_out = torch.randn(r, wq, wk, generator=rng, dtype=torch.float32).to(device)  # also at excluded pairs
-    out, grads = grads_of(lambda *a: ak.row_logits(*a, kv_len=kv_len, mask=mask, backend="triton"),
-                          (q, k, pq, pk), grad_out)
-    ref, ref_grads = grads_of(lambda *a: ak.row_logits(*a, kv_len=kv_len, mask=mask, backend="torch"),
+    options = dict(scale=scale, kv_len=kv_len, mask=mask)
+    out, grads = grads_of(lambda *a: ak.row_logits(*a, **options, backend="triton"), (q, k, pq, pk), grad_out)
+    ref, ref_grads = grads_of(lambda *a: ak.row_logits(*a, **options, backend="torch"),
                               [t.double() for t in (q, k, pq, pk)], grad_out.double())
     assert out.dtype == torch.float32
     excluded = torch.isinf(ref)
@@ -128,6 +107,25 @@ def test_row_attention(rng, case):
 @pytest.mark.parametrize("case", CASES)
 def test_row_logits(rng, case):
     check_logits(rng, case, torch.float32, DEVICE, TOL[torch.float32])
+
+
+@pytest.mark.parametrize("block", [32, 64])
+def test_wide_tiles(rng, monkeypatch, block):
+    """The GPU's 32- and 64-wide tiles (band skews, tile skipping, table partials) in the
+    interpreter: two to three tiles with ragged edges."""
+    monkeypatch.setattr(row_triton, "INTERPRETER_BLOCK", block)
+    case = (2, 2, 2 * block + 11, 2 * block - 5, 16, 2 * block + 20, 2 * block - 9, "lower")
+    check_attention(rng, case, torch.float32, DEVICE, TOL[torch.float32])
+    check_logits(rng, case, torch.float32, DEVICE, TOL[torch.float32])
+    check_attention(rng, (1, 1, block + 3, block + 3, 32, block + 3, None, "upper"), torch.float32, DEVICE,
+                    TOL[torch.float32])
+
+
+@pytest.mark.parametrize("scale", [-0.4, 0.0])
+def test_non_positive_scale(rng, scale):
+    case = (2, 2, 37, 30, 16, 40, 25, "lower")
+    check_attention(rng, case, torch.float32, DEVICE, TOL[torch.float32], scale=scale)
+    check_logits(rng, case, torch.float32, DEVICE, TOL[torch.float32], scale=scale)
 
 
 @pytest.mark.parametrize("dtype", [torch.float16, torch.bfloat16])
@@ -171,6 +169,23 @@ def test_custom_ops_pass_opcheck(rng):
     q, k, v, pq, pk = (t.requires_grad_(True) for t in inputs(rng, 1, 1, 5, 5, 16, 5, torch.float32, DEVICE))
     torch.library.opcheck(row_triton._row_attention_op, (q, k, v, pq, pk, 0.25, 4, "lower"))
     torch.library.opcheck(row_triton._row_logits_op, (q, k, pq, pk, 0.25, 5, None))
+
+
+def test_backward_fakes_match_strided_tables(rng):
+    """The model passes pq, pk as transposed (and flipped) views of one projection; the
+    backward ops' fake outputs must have the real outputs' strides, or torch.compile's
+    training graph fails its stride check."""
+    q, k, v, _, _ = inputs(rng, 1, 2, 7, 7, 16, 7, torch.float32, DEVICE)
+    pq, pk = torch.randn(13, 2, 2, 16, generator=rng).to(DEVICE).unbind(1)
+    pq, pk = pq.transpose(0, 1), pk.transpose(0, 1).flip(1)
+    assert not (pq.is_contiguous() or pk.is_contiguous())
+    out, lse = row_triton._row_attention_op(q, k, v, pq, pk, 0.25, 7, "lower")
+    do = torch.randn_like(out)
+    torch.library.opcheck(row_triton._row_attention_bwd_op, (do, q, k, v, pq, pk, out, lse, 0.25, 7, "lower"),
+                          test_utils=("test_schema", "test_faketensor"))
+    dl = torch.randn(1 * 7, 7, 7, generator=rng).to(DEVICE)
+    torch.library.opcheck(row_triton._row_logits_bwd_op, (dl, q, k, pq, pk, 0.25, 7, None),
+                          test_utils=("test_schema", "test_faketensor"))
 
 
 def test_unsupported_calls_fall_back_with_one_warning(rng, monkeypatch):
