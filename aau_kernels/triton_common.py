@@ -2,14 +2,15 @@
 from __future__ import annotations
 
 import contextlib
+import os
 
 import torch
-import triton
 
 
 def interpreting() -> bool:
-    """Whether kernels run in Triton's CPU interpreter (``TRITON_INTERPRET``, read as Triton reads it)."""
-    return bool(triton.knobs.runtime.interpret)
+    """Whether kernels run in Triton's CPU interpreter. Read from the environment as Triton
+    does (not through ``triton.knobs``, which torch.compile cannot trace)."""
+    return os.environ.get("TRITON_INTERPRET", "0").lower() in ("1", "true", "on")
 
 
 def on_device_of(t: torch.Tensor):

@@ -188,6 +188,28 @@ def test_backward_fakes_match_strided_tables(rng):
                           test_utils=("test_schema", "test_faketensor"))
 
 
+def test_compiled_training_step_with_strided_tables(rng):
+    """torch.compile (Inductor) of forward and backward with the model's table views. Its
+    caches are off: a graph cached before a change to a fake would hide that change."""
+    q, k, v, _, _ = inputs(rng, 2, 2, 19, 19, 16, 19, torch.float32, DEVICE)
+    packed = torch.randn(37, 2, 2, 16, generator=rng).to(DEVICE)
+
+    def step(q, k, v, packed):
+        pq, pk = packed[:, 0].transpose(0, 1), packed[:, 1].transpose(0, 1)
+        out = ak.row_attention(q, k, v, pq.flip(1), pk.flip(1), mask="lower", backend="triton")
+        logits = ak.row_logits(q, k, pq, pk, mask="lower", backend="triton")
+        return out.square().sum() + logits.clamp_min(-1e4).sum()
+
+    leaves = [t.detach().requires_grad_(True) for t in (q, k, v, packed)]
+    with torch._inductor.config.patch(force_disable_caches=True):
+        compiled = torch.compile(step, fullgraph=True)(*leaves)
+        compiled_grads = torch.autograd.grad(compiled, leaves)
+    eager = step(*leaves)
+    torch.testing.assert_close(compiled, eager)
+    for a, b in zip(compiled_grads, torch.autograd.grad(eager, leaves)):
+        torch.testing.assert_close(a, b)
+
+
 def test_unsupported_calls_fall_back_with_one_warning(rng, monkeypatch):
     monkeypatch.setattr(dispatch, "_warned", set())
     q, k, v, pq, pk = inputs(rng, 1, 2, 6, 6, 8, 6, torch.float32, DEVICE)  # head dim 8
