@@ -56,19 +56,34 @@ def register(op: str, backend: str, fn: Callable, unsupported: Optional[Callable
 OPTIONAL_MODULES = ("triton", "aau_kernels._C")
 
 
+# Why the built extension did not load, once it failed (the cpp backend is then off).
+_extension_error: Optional[str] = None
+
+
 def load_backends(package: str) -> None:
     """Import ``<package>.triton`` and ``<package>.cpp``, which register those backends.
 
     A backend whose module, or whose dependency (Triton, the built extension), is missing is
-    skipped; any other import error propagates.
+    skipped. An extension that is there but does not load (built against another torch, say)
+    turns the cpp backend off with one warning. Any other import error propagates.
     """
+    global _extension_error
     for backend in ("triton", "cpp"):
         module = f"{package}.{backend}"
+        if backend == "cpp" and _extension_error:
+            continue
         try:
             importlib.import_module(module)
         except ModuleNotFoundError as err:
             if err.name not in OPTIONAL_MODULES + (module,):
                 raise
+        except ImportError as err:
+            if not os.path.basename(err.path or "").startswith("_C."):
+                raise
+            _extension_error = f"{err.path}: {err}"
+            warnings.warn(f"aau_kernels: the C++ extension does not load, so the cpp backend is off ({err}). "
+                          "Rebuild it against the installed torch: pip install --no-build-isolation -e .",
+                          stacklevel=2)
 
 
 def _check_name(name: str, what: str) -> str:

@@ -78,3 +78,35 @@ def test_missing_backend_falls_back(monkeypatch):
     monkeypatch.setattr(dispatch, "_registry", registry)
     with pytest.warns(RuntimeWarning, match="triton backend is not installed"):
         ak.sinkhorn(torch.randn(1, 2, 2), torch.tensor(0.0), backend="triton")
+
+
+def _fake_ops_package(root, name, cpp_source):
+    pkg = root / name
+    pkg.mkdir()
+    (pkg / "__init__.py").write_text("")
+    (pkg / "cpp.py").write_text(cpp_source)
+    return name
+
+
+def test_an_extension_that_does_not_load_turns_cpp_off_with_one_warning(tmp_path, monkeypatch):
+    """A built _C that fails to load (e.g. built against another torch: undefined symbol)."""
+    monkeypatch.syspath_prepend(str(tmp_path))
+    monkeypatch.setattr(dispatch, "_extension_error", None)
+    so = tmp_path / "_C.cpython-311-x86_64-linux-gnu.so"
+    broken = f"raise ImportError('undefined symbol: _ZN5torch', name='_C', path={str(so)!r})\n"
+    packages = [_fake_ops_package(tmp_path, f"fake_op_{n}", broken) for n in range(2)]
+    with warnings.catch_warnings(record=True) as caught:
+        warnings.simplefilter("always")
+        for package in packages:
+            dispatch.load_backends(package)
+    messages = [str(w.message) for w in caught if "C++ extension" in str(w.message)]
+    assert len(messages) == 1 and "undefined symbol" in messages[0] and "pip install" in messages[0]
+    assert "undefined symbol" in dispatch._extension_error
+
+
+def test_other_import_errors_of_a_backend_propagate(tmp_path, monkeypatch):
+    monkeypatch.syspath_prepend(str(tmp_path))
+    monkeypatch.setattr(dispatch, "_extension_error", None)
+    package = _fake_ops_package(tmp_path, "fake_op_bad", "from math import no_such_name\n")
+    with pytest.raises(ImportError, match="no_such_name"):
+        dispatch.load_backends(package)

@@ -303,11 +303,11 @@ class _Geometry:
 def _plan(g: _Geometry, device: torch.device, programs_per_sm: int) -> tuple[int, int]:
     """(windows per program, window groups per head) for about programs_per_sm programs per
     SM; the trip count is rounded to a power of two so that few kernel variants get compiled."""
-    if device.type == "cuda":
+    if INTERPRET:
+        groups = INTERPRETER_GROUPS
+    else:
         sms = torch.cuda.get_device_properties(device).multi_processor_count
         groups = max(1, programs_per_sm * sms // g.heads)
-    else:
-        groups = INTERPRETER_GROUPS
     per_program = triton.next_power_of_2(-(-g.n_windows // groups))
     return per_program, -(-g.n_windows // per_program)
 

@@ -1,0 +1,191 @@
+"""Compile every Triton kernel launch of the three ops for an H100 (sm_90a), without a GPU.
+
+    python -m bench.sm90 [--cases model|all] [--out DIR]   # -> sm90_<cases>_triton<version>.json/.md
+
+Each case calls an op's host code on CPU tensors; every kernel launch it makes is compiled
+(Triton -> PTX -> cubin with Triton's own ptxas) instead of run, so no output is computed.
+For each launch it records the shared memory, the registers and spill bytes per thread that
+`ptxas -v` reports, and the grid, and marks a launch that fails to compile, needs more shared
+memory than an H100 block may have (227 KB), or exceeds a grid limit. `model` is the
+model's configurations (bf16 and fp32, head dim 16) at 960×540; `all` adds fp16 and head
+dims 32 and 64. Exit status 1 when any launch fails those checks.
+
+The compile hook uses Triton internals (JITFunction's argument binding, as `run` does):
+checked with Triton 3.6 and 3.9. Host heuristics that ask for the SM count get an H100 SXM's
+132 SMs.
+"""
+from __future__ import annotations
+
+import os
+import sys
+
+if "aau_kernels" in sys.modules and os.environ.get("TRITON_INTERPRET", "0") != "0":
+    raise RuntimeError("bench.sm90 must be imported before aau_kernels: Triton fixes interpreter mode on import")
+os.environ["TRITON_INTERPRET"] = "0"
+
+import argparse  # noqa: E402
+import re  # noqa: E402
+import subprocess  # noqa: E402
+import tempfile  # noqa: E402
+from types import SimpleNamespace  # noqa: E402
+from typing import Callable  # noqa: E402
+
+import torch  # noqa: E402
+import triton  # noqa: E402
+from triton.backends.compiler import GPUTarget  # noqa: E402
+from triton.backends.nvidia.compiler import get_ptxas  # noqa: E402
+from triton.compiler import ASTSource, make_backend  # noqa: E402
+from triton.runtime import jit  # noqa: E402
+
+from aau_kernels.row_attention import triton as row  # noqa: E402
+from aau_kernels.sinkhorn import triton as sinkhorn  # noqa: E402
+from aau_kernels.window_attention import triton as window  # noqa: E402
+from bench import common  # noqa: E402
+from bench.row_attention import shape as row_shape  # noqa: E402
+from bench.sinkhorn import SHAPES as SINKHORN_SHAPES  # noqa: E402
+from bench.window_attention import SHAPES as WINDOW_SHAPES, WINDOW  # noqa: E402
+
+TARGET = GPUTarget("cuda", 90, 32)
+H100_SMS = 132
+MAX_SHARED = 227 * 1024  # bytes of shared memory one block may use on sm_90
+MAX_GRID = (2**31 - 1, 65535, 65535)
+COLUMNS = ["case", "kernel", "status", "shared_kb", "regs", "spill_bytes", "warps", "grid"]
+
+
+def ptxas_report(ptx: str) -> tuple[int, int]:
+    """(registers, spill store bytes) per thread from ``ptxas -v`` on the kernel's PTX."""
+    with tempfile.TemporaryDirectory() as tmp:
+        src = os.path.join(tmp, "kernel.ptx")
+        with open(src, "w") as f:
+            f.write(ptx)
+        done = subprocess.run([get_ptxas(TARGET.arch).path, "-v", "--gpu-name=sm_90a", src, "-o", src + ".o"],
+                              capture_output=True, text=True, check=True)
+    log = done.stdout + done.stderr
+    return int(re.findall(r"Used (\d+) registers", log)[-1]), int(re.findall(r"(\d+) bytes spill stores", log)[-1])
+
+
+class Recorder:
+    """Replaces JITFunction.run: compile for TARGET, record, launch nothing."""
+
+    def __init__(self):
+        self.case = ""
+        self.rows: list[dict] = []
+
+    def __call__(self, fn, *args, grid, warmup, **kwargs):
+        row = {"case": self.case, "kernel": fn.__name__}
+        try:
+            backend = make_backend(TARGET)
+            binder = jit.create_function_from_signature(fn.signature, fn.params, backend)
+            bound, specialization, options = binder(*args, **kwargs)
+            options, signature, constexprs, attrs = fn._pack_args(backend, kwargs, bound, specialization, options)
+            kernel = triton.compile(ASTSource(fn, signature, constexprs, attrs), target=TARGET,
+                                    options=options.__dict__)
+            regs, spills = ptxas_report(kernel.asm["ptx"])
+            grid = tuple(grid(bound) if callable(grid) else grid)
+            shared = kernel.metadata.shared
+            problems = [f"shared {shared} B > {MAX_SHARED}"] if shared > MAX_SHARED else []
+            problems += [f"grid axis {a} = {n} > {top}" for a, (n, top) in enumerate(zip(grid, MAX_GRID)) if n > top]
+            row.update(status="; ".join(problems) or "ok", shared_kb=round(shared / 1024, 1), regs=regs,
+                       spill_bytes=spills, warps=options.num_warps, grid="×".join(map(str, grid)))
+        except Exception as err:  # a kernel that does not compile is a result
+            row.update(status=f"compile error: {type(err).__name__}: {str(err).strip()[:300]}")
+        self.rows.append(row)
+        print(f"{row['case']:<34} {row['kernel']:<30} {row['status']:<6} regs {row.get('regs', '-')!s:>4} "
+              f"spill {row.get('spill_bytes', '-')!s:>5} shared {row.get('shared_kb', '-')} KB grid {row.get('grid', '-')}",
+              flush=True)
+
+
+def window_cases(dtypes, head_dims) -> list[tuple[str, Callable]]:
+    cases = []
+    for name in ("s2l0", "s3l3"):
+        b, h, w, heads = WINDOW_SHAPES[name]
+        for dtype in dtypes:
+            for d in head_dims:
+                q, k, v, grad = (torch.empty(b, h, w, heads, d, dtype=dtype) for _ in range(4))
+                table = torch.empty((2 * WINDOW - 1) ** 2, heads)
+                label = f"window {name} {_short(dtype)} d{d}"
+                cases += [
+                    (label, lambda q=q, k=k, v=v, t=table: window._forward(q, k, v, t, WINDOW, WINDOW // 2, 0.25)),
+                    (label + " bwd", lambda g=grad, q=q, k=k, v=v, t=table:
+                        window._backward(g, q, k, v, t, WINDOW, WINDOW // 2, 0.25)),
+                ]
+    return cases
+
+
+def row_cases(dtypes, head_dims) -> list[tuple[str, Callable]]:
+    cases = []
+    for stride, level in ((2, 0), (1, 0)):
+        r, heads, w = row_shape(stride, level)
+        for dtype in dtypes:
+            for d in head_dims:
+                q, k, v, do, out = (torch.empty(r, heads, w, d, dtype=dtype) for _ in range(5))
+                pq, pk = (torch.empty(heads, 2 * w - 1, d, dtype=torch.float32) for _ in range(2))
+                lse = torch.empty(r, heads, w)
+                dl = torch.empty(r, w, w)
+                label = f"row s{stride}l{level} {_short(dtype)} d{d}"
+                cases += [
+                    (label, lambda q=q, k=k, v=v, pq=pq, pk=pk: row._attention_forward(q, k, v, pq, pk, 0.25, w, None)),
+                    (label + " bwd", lambda q=q, k=k, v=v, pq=pq, pk=pk, do=do, out=out, lse=lse:
+                        row._backward(q, k, v, pq, pk, do, out, lse, None, 0.25, w, None)),
+                    (label + " logits", lambda q=q, k=k, pq=pq, pk=pk: row._logits_forward(q, k, pq, pk, 0.25, w, "lower")),
+                    (label + " logits bwd", lambda q=q, k=k, pq=pq, pk=pk, dl=dl:
+                        row._backward(q, k, None, pq, pk, None, None, None, dl, 0.25, w, "lower")),
+                ]
+    return cases
+
+
+def sinkhorn_cases() -> list[tuple[str, Callable]]:
+    cases = []
+    for name, r, n, m in SINKHORN_SHAPES:
+        scores, phi = torch.empty(r, n, m), torch.zeros(())
+        u, v = torch.empty(r, 11, n + 1), torch.empty(r, 11, m + 1)
+        live, grad = torch.empty(r, n, 2, dtype=torch.int32), torch.empty(r, n + 1, m + 1)
+        cases.append((f"sinkhorn {name}", lambda s=scores: sinkhorn.sinkhorn_fwd(s, phi, 10)))
+        cases.append((f"sinkhorn {name} bwd", lambda s=scores, u=u, v=v, live=live, g=grad:
+                      sinkhorn.sinkhorn_bwd(g, s, phi, u, v, live, 10)))
+    return cases
+
+
+def _short(dtype: torch.dtype) -> str:
+    return {torch.bfloat16: "bf16", torch.float16: "fp16", torch.float32: "fp32"}[dtype]
+
+
+def cases(which: str) -> list[tuple[str, Callable]]:
+    if which == "model":
+        dtypes, head_dims = (torch.bfloat16, torch.float32), (16,)
+    else:
+        dtypes, head_dims = (torch.bfloat16, torch.float16, torch.float32), (16, 32, 64)
+    return window_cases(dtypes, head_dims) + row_cases(dtypes, head_dims) + sinkhorn_cases()
+
+
+def compile_all(which: str) -> list[dict]:
+    recorder = Recorder()
+    saved_run, saved_props = jit.JITFunction.run, torch.cuda.get_device_properties
+    jit.JITFunction.run = lambda fn, *a, grid, warmup, **kw: recorder(fn, *a, grid=grid, warmup=warmup, **kw)
+    torch.cuda.get_device_properties = lambda *a, **kw: SimpleNamespace(multi_processor_count=H100_SMS)
+    try:
+        for label, call in cases(which):
+            recorder.case = label
+            call()
+    finally:
+        jit.JITFunction.run, torch.cuda.get_device_properties = saved_run, saved_props
+    return recorder.rows
+
+
+def main(argv=None) -> int:
+    parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+    parser.add_argument("--cases", choices=("model", "all"), default="model")
+    parser.add_argument("--out", default=None, help="results folder (default bench/results)")
+    args = parser.parse_args(argv)
+    rows = compile_all(args.cases)
+    notes = (f"sm_90a compile of every kernel launch ({args.cases} cases), no GPU: ptxas registers and spill "
+             "stores per thread, shared memory per block, launch grid.")
+    version = ".".join(triton.__version__.split(".")[:2])
+    common.write_results(f"sm90_{args.cases}_triton{version}", rows, COLUMNS, args.out, notes)
+    failed = [r for r in rows if r["status"] != "ok"]
+    print(f"{len(rows)} launches compiled, {len(failed)} failed the checks")
+    return 1 if failed else 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
