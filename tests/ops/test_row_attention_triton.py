@@ -188,6 +188,7 @@ def test_backward_fakes_match_strided_tables(rng):
                           test_utils=("test_schema", "test_faketensor"))
 
 
+@pytest.mark.filterwarnings("ignore:dynamo_pgo force disabled", "ignore:`torch.jit.script_method` is deprecated")
 def test_compiled_training_step_with_strided_tables(rng):
     """torch.compile (Inductor) of forward and backward with the model's table views. Its
     caches are off: a graph cached before a change to a fake would hide that change."""
