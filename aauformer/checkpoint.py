@@ -1,6 +1,7 @@
 """Checkpoints as one safetensors file: weights plus the config as JSON metadata (no pickle)."""
 from __future__ import annotations
 
+import dataclasses
 import json
 import os
 from pathlib import Path
@@ -61,10 +62,14 @@ def load_checkpoint(path: Union[str, os.PathLike], map_location: Union[str, torc
     from .model import AAUformer
 
     cfg, state, _ = read_checkpoint(path)
-    for key, value in overrides.items():
-        if not hasattr(cfg, key):
-            raise ValueError(f"unknown AAUformerConfig field {key!r}")
-        setattr(cfg, key, value)
-    model = AAUformer(cfg)
-    model.load_state_dict(state)
+    unknown = sorted(set(overrides) - {f.name for f in dataclasses.fields(cfg)})
+    if unknown:
+        raise ValueError(f"unknown AAUformerConfig field(s) {', '.join(map(repr, unknown))}")
+    model = AAUformer(dataclasses.replace(cfg, **overrides))
+    try:
+        model.load_state_dict(state)
+    except RuntimeError as err:
+        changed = {k: v for k, v in overrides.items() if getattr(cfg, k) != v}
+        raise ValueError(f"{path}: the override(s) {changed} change the model's weights; only settings that keep "
+                         f"them (e.g. backend, sinkhorn_iters) can change a checkpoint's model") from err
     return model.to(map_location)

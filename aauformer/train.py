@@ -28,9 +28,9 @@ import torch
 import torch.distributed as dist
 from safetensors import safe_open
 from safetensors.torch import save_file
-from torch.utils.data import DataLoader, Sampler
+from torch.utils.data import DataLoader, Sampler, default_collate
 
-from .checkpoint import read_checkpoint, save_checkpoint
+from .checkpoint import load_checkpoint, save_checkpoint
 from .cli import parse_override, parse_range, parse_size
 from .config import STRIDES
 from .data import (ColorJitter, Compose, RandomCrop, RightImageJitter, SyntheticConfig, build_dataset)
@@ -173,6 +173,15 @@ def save_training_checkpoint(path: Path, model: AAUformer, optimizer: torch.opti
     return save_checkpoint(model, path, overwrite=True, metadata={"step": step})
 
 
+def _checkpoints(folder: Path) -> list[Path]:
+    """The ``step_N.safetensors`` weights in ``folder``, by step."""
+    return sorted((p for p in folder.glob("step_*.safetensors") if ".state." not in p.name), key=_step_of)
+
+
+def _step_of(weights: Path) -> int:
+    return int(weights.name[len("step_"):].split(".")[0])
+
+
 def _find_checkpoint(resume: str) -> Path:
     path = Path(resume)
     if path.is_file():
@@ -181,7 +190,7 @@ def _find_checkpoint(resume: str) -> Path:
                                     "use it with --init_checkpoint to fine-tune instead")
         return path
     folder = path / "checkpoints"
-    found = sorted(p for p in folder.glob("step_*.safetensors") if ".state." not in p.name and _state_path(p).is_file())
+    found = [p for p in _checkpoints(folder) if _state_path(p).is_file()]
     if not found:
         raise FileNotFoundError(f"no checkpoint to resume in {folder}")
     return found[-1]
@@ -204,6 +213,8 @@ def load_training_state(path: Path, optimizer: torch.optim.Optimizer) -> int:
     for group, saved in zip(current, groups):
         saved["params"] = group["params"]
         saved["betas"] = tuple(saved["betas"])
+        # lr and weight decay are the run's settings (the saved ones unless overridden now)
+        saved["lr"], saved["weight_decay"] = group["lr"], group["weight_decay"]
     optimizer.load_state_dict({"state": state, "param_groups": groups})
     torch.set_rng_state(tensors["rng.torch"])
     if "rng.cuda" in tensors and torch.cuda.is_available():
@@ -227,7 +238,7 @@ def _run_folder(cfg: TrainConfig) -> Path:
 
 
 def _prune(folder: Path, keep: int) -> None:
-    weights = sorted(p for p in folder.glob("step_*.safetensors") if ".state." not in p.name)
+    weights = _checkpoints(folder)
     for old in weights[:-keep] if keep else []:
         old.unlink()
         _state_path(old).unlink(missing_ok=True)
@@ -244,6 +255,14 @@ def _dataset(cfg: TrainConfig):
     return build_dataset(cfg.dataset, cfg.data_root, train=True, split=cfg.split,
                          transform=Compose(*transforms) if transforms else None, synthetic=synthetic,
                          length=cfg.synthetic_length, seed=cfg.seed)
+
+
+def _collate(samples: list[dict]) -> dict:
+    sizes = sorted({tuple(sample["left"].shape[-2:]) for sample in samples})
+    if len(sizes) > 1:
+        shown = ", ".join(f"{h}x{w}" for h, w in sizes)
+        raise ValueError(f"a batch mixes image sizes ({shown}): pass --crop HxW, or --batch_size 1 per process")
+    return default_collate(samples)
 
 
 def _per_sample_loss(criterion: AAUformerLoss, outputs: dict, batch: dict) -> dict:
@@ -280,10 +299,7 @@ def _train(cfg: TrainConfig, proc: _Process) -> dict:
     torch.manual_seed(cfg.seed)
     resume_from = _find_checkpoint(cfg.resume) if cfg.resume is not None else None
     if resume_from or cfg.init_checkpoint:
-        model_cfg, weights, _ = read_checkpoint(resume_from or cfg.init_checkpoint)
-        model_cfg.backend = backend
-        model = AAUformer(model_cfg)
-        model.load_state_dict(weights)
+        model = load_checkpoint(resume_from or cfg.init_checkpoint, **{**cfg.model_overrides, "backend": backend})
     else:
         model = build_model(cfg.model, **{**cfg.model_overrides, "backend": backend})
     model.to(proc.device).train()
@@ -291,6 +307,10 @@ def _train(cfg: TrainConfig, proc: _Process) -> dict:
     start_step = load_training_state(resume_from, optimizer) if resume_from else 0
     if start_step >= cfg.steps:
         raise ValueError(f"the checkpoint is at step {start_step}; pass --steps larger than that to continue")
+    later = [p.name for p in _checkpoints(ckpt_dir) if _step_of(p) > start_step]
+    if later:
+        raise FileExistsError(f"{ckpt_dir} holds checkpoints after step {start_step} ({', '.join(later)}); resuming "
+                              f"there would mix two histories: pass --out NEW_FOLDER to branch off, or remove them")
     net = model
     if proc.world > 1:
         net = torch.nn.parallel.DistributedDataParallel(
@@ -300,7 +320,7 @@ def _train(cfg: TrainConfig, proc: _Process) -> dict:
     sampler = StreamBatchSampler(len(dataset), cfg.seed, batch_size, proc.rank, proc.world, start_step, cfg.steps)
     # Its own generator: the loader's worker seeds must not consume the global RNG (restored on resume).
     loader = DataLoader(dataset, batch_sampler=sampler, num_workers=cfg.workers, pin_memory=proc.device.type == "cuda",
-                        generator=torch.Generator().manual_seed(cfg.seed))
+                        collate_fn=_collate, generator=torch.Generator().manual_seed(cfg.seed))
     criterion = AAUformerLoss()
     main = proc.rank == 0
     log = events = bar = None
@@ -416,6 +436,10 @@ def config_from_args(args: argparse.Namespace) -> TrainConfig:
     given = {f.name: getattr(args, f.name) for f in dataclasses.fields(TrainConfig) if hasattr(args, f.name)}
     if "model_overrides" in given:
         given["model_overrides"] = dict(given["model_overrides"])
+    for source in ("init_checkpoint", "resume"):
+        if source in given and "model" in given:
+            raise ValueError(f"--model with --{source}: the checkpoint's config defines the model "
+                             "(--set changes settings that keep its weights, e.g. sinkhorn_iters)")
     values = {}
     if "resume" in given:
         values = saved_train_config(given["resume"])

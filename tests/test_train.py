@@ -1,5 +1,6 @@
 """Training: optimizer settings, exact resume, logs, and DDP equivalence on CPU (gloo)."""
 import dataclasses
+import json
 import os
 import shutil
 import subprocess
@@ -9,9 +10,11 @@ from pathlib import Path
 import numpy as np
 import pytest
 import torch
+from safetensors import safe_open
 from safetensors.torch import load_file
 
 from aauformer import train as tr
+from aauformer.checkpoint import read_checkpoint
 from aauformer.runlog import read_csv_log, read_events
 
 TINY_MODEL = {"embed_dim": 16, "num_heads": (1, 2, 4, 8), "cal_blocks": 2}
@@ -148,3 +151,49 @@ def test_two_process_ddp_matches_one_process(tmp_path):
     differ = max((one[k] - two[k]).abs().max().item() for k in one)
     assert moved > 1e-4  # three AdamW steps at lr 1e-4 move the weights ...
     assert differ < 2e-5, differ  # ... and both runs move them alike
+
+
+def test_resume_applies_the_given_learning_rates_and_weight_decay(tmp_path):
+    tr.train(tiny(tmp_path, steps=2))
+    args = ["--resume", str(tmp_path), "--steps", "3", "--lr", "5e-5", "--head_lr", "1e-5", "--weight_decay", "0.5"]
+    assert tr.main(args) == 0
+    row = read_csv_log(tmp_path / "log.csv")[-1]
+    assert row["step"] == 3 and row["lr"] == 5e-5 and row["head_lr"] == 1e-5
+    cfg = tr.saved_train_config(str(tmp_path))
+    assert (cfg["lr"], cfg["head_lr"], cfg["weight_decay"]) == (5e-5, 1e-5, 0.5)
+    with safe_open(str(tmp_path / "checkpoints" / "step_0000003.state.safetensors"), framework="pt") as f:
+        groups = json.loads(f.metadata()["param_groups"])
+    assert [(g["lr"], g["weight_decay"]) for g in groups] == [(5e-5, 0.5), (1e-5, 0.5)]
+
+
+def test_resuming_an_older_checkpoint_does_not_mix_histories(tmp_path):
+    tr.train(tiny(tmp_path / "a"))  # checkpoints at steps 2 and 4
+    older = tmp_path / "a" / "checkpoints" / "step_0000002.safetensors"
+    with pytest.raises(FileExistsError, match="after step 2 .*step_0000004.safetensors.*--out"):
+        tr.train(tiny(tmp_path / "a", resume=str(older), steps=3, keep_checkpoints=1))
+    assert sorted(p.name for p in (tmp_path / "a" / "checkpoints").glob("step_*[0-9].safetensors")) == [
+        "step_0000002.safetensors", "step_0000004.safetensors"]
+    branch = tr.train(tiny(tmp_path / "b", resume=str(older), steps=3, keep_checkpoints=1))
+    assert branch["checkpoint"] == tmp_path / "b" / "checkpoints" / "step_0000003.safetensors"
+    assert branch["checkpoint"].is_file()
+
+
+def test_a_batch_of_mixed_image_sizes_asks_for_a_crop():
+    def sample(h, w):
+        return {"left": torch.zeros(3, h, w), "right": torch.zeros(3, h, w), "disp": torch.zeros(h, w)}
+
+    assert tr._collate([sample(32, 48), sample(32, 48)])["left"].shape == (2, 3, 32, 48)
+    with pytest.raises(ValueError, match=r"mixes image sizes \(32x48, 36x52\): pass --crop HxW"):
+        tr._collate([sample(32, 48), sample(36, 52)])
+
+
+def test_init_checkpoint_takes_settings_that_keep_the_weights(tmp_path, capsys):
+    first = tr.train(tiny(tmp_path / "a", steps=2))
+    tuned = tr.train(tiny(tmp_path / "b", steps=1, save_every=1, init_checkpoint=str(first["checkpoint"]),
+                          model_overrides={**TINY_MODEL, "sinkhorn_iters": 3}))
+    assert read_checkpoint(tuned["checkpoint"])[0].sinkhorn_iters == 3
+    with pytest.raises(ValueError, match="change the model's weights"):
+        tr.train(tiny(tmp_path / "c", steps=1, init_checkpoint=str(first["checkpoint"]),
+                      model_overrides={**TINY_MODEL, "embed_dim": 32}))
+    assert tr.main(["--init_checkpoint", str(first["checkpoint"]), "--model", "large", "--out", str(tmp_path / "d")]) == 2
+    assert "--model with --init_checkpoint" in capsys.readouterr().err
