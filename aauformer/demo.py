@@ -119,7 +119,11 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
 
 
 def run(args: argparse.Namespace) -> int:
-    run_demo(args.output_dir, args.checkpoint, args.stride, args.device, args.backend, args.precision)
+    try:
+        run_demo(args.output_dir, args.checkpoint, args.stride, args.device, args.backend, args.precision)
+    except (OSError, ValueError) as err:  # a missing checkpoint, an unavailable device: the reason, no traceback
+        print(f"error: {err}", file=sys.stderr)
+        return 2
     return 0
 
 

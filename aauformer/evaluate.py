@@ -40,7 +40,8 @@ ALL_NOC = {
     "synthetic": ("every pixel (exact GT)", "all, minus the exact occlusion mask", ""),
     "motorcycle": ("finite GT (inf = none); the pair ships no occlusion mask", None, "EPE, bad-2, bad-3"),
 }
-DEFAULT_MAX_DISP = {"things": 192.0, "things_subset": 192.0}  # the usual SceneFlow evaluation range
+ALL_NOC |= {f"{name}_final": ALL_NOC[name] for name in ("things", "things_subset")}  # finalpass images, same GT
+DEFAULT_MAX_DISP = {name: 192.0 for name in ALL_NOC if name.startswith("things")}  # the usual SceneFlow range
 COLUMNS = ("images", "density", "epe", "bad1", "bad2", "bad3", "d1")
 
 
@@ -133,11 +134,13 @@ def format_table(result: dict) -> str:
     _, _, official = ALL_NOC[result["dataset"]]
     if official:
         lines.append(f"benchmark metric: {official}")
-    header = ["mask", "images", "density %", "EPE px", "bad-1 %", "bad-2 %", "bad-3 %", "D1 %"]
+    # KITTI's devkit pools D1 over all pixels of all images; Middlebury and ETH3D average images.
+    header = ["mask", "over", "images", "density %", "EPE px", "bad-1 %", "bad-2 %", "bad-3 %", "D1 %"]
     rows = []
     for name in result["masks"]:
-        mean = result["results"][name]["mean"]
-        rows.append([name] + [str(mean["images"])] + [f"{mean[k]:.2f}" for k in COLUMNS[1:]])
+        mean, pooled = result["results"][name]["mean"], result["results"][name]["pooled"]
+        rows.append([name, "image mean", str(mean["images"])] + [f"{mean[k]:.2f}" for k in COLUMNS[1:]])
+        rows.append([name, "all pixels", str(mean["images"])] + [f"{pooled[k]:.2f}" for k in COLUMNS[1:]])
     widths = [max(len(r[i]) for r in [header, *rows]) for i in range(len(header))]
     lines.append("  ".join(h.rjust(w) for h, w in zip(header, widths)))
     lines += ["  ".join(c.rjust(w) for c, w in zip(r, widths)) for r in rows]

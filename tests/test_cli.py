@@ -253,6 +253,11 @@ def test_evaluate_sgbm_on_images_narrower_than_its_range(capsys):
     assert "SGBM needs images wider than min_disparity + num_disparities = 64 px, got 64 px" in capsys.readouterr().err
 
 
+def test_demo_errors_are_one_line(tmp_path, capsys):
+    assert main(["demo", "-o", str(tmp_path), "--checkpoint", str(tmp_path / "none.safetensors")]) == 2
+    assert f"error: checkpoint {tmp_path / 'none.safetensors'} does not exist" in capsys.readouterr().err
+
+
 def test_demo_outputs(tmp_path, checkpoint, capsys):
     pytest.importorskip("skimage")
     pytest.importorskip("matplotlib")

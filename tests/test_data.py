@@ -49,7 +49,9 @@ def test_flyingthings3d(tmp_path):
         check_sample(ds[i], p["left"], p["right"], p["disp_left"], valid,
                      derived_occlusion(p["disp_left"], p["disp_right"]), name)
     with pytest.raises(ValueError, match="no samples found under .*frames_finalpass"):
-        data.FlyingThings3D(tmp_path, "train", image_pass="final")
+        data.build_dataset("things_final", tmp_path, train=True)
+    (tmp_path / "frames_cleanpass").rename(tmp_path / "frames_finalpass")
+    assert len(data.build_dataset("things_final", tmp_path, train=True)) == 3
 
 
 def test_flyingthings3d_subset_ships_occlusion(tmp_path):
@@ -67,6 +69,17 @@ def test_flyingthings3d_subset_ships_occlusion(tmp_path):
     check_sample(ds[0], p["left"], p["right"], p["disp_left"], np.ones(p["disp_left"].shape, bool), p["occ_left"],
                  "0000000")
     assert len(data.build_dataset("things_subset", tmp_path, train=True)) == 2
+    for split in ("train", "val"):
+        (tmp_path / split / "image_clean").rename(tmp_path / split / "image_final")
+    assert len(data.build_dataset("things_subset_final", tmp_path, train=True)) == 2
+
+
+def test_existing_files_with_glob_characters_are_files_not_patterns(tmp_path):
+    literal = tmp_path / "left[1].png"
+    write_png(literal, pair(0)["left"])
+    write_png(tmp_path / "left1.png", pair(1)["left"])
+    assert data.expand_paths(str(literal)) == [literal]
+    assert data.expand_paths(str(tmp_path / "left[1].png").replace("[1]", "[0-9]")) == [tmp_path / "left1.png"]
 
 
 @pytest.mark.parametrize("year", [2015, 2012])

@@ -280,7 +280,7 @@ def expand_paths(spec: Union[PathLike, Sequence[PathLike]], extensions: Sequence
     path = Path(spec)
     if path.is_dir():
         return sorted(p for p in path.iterdir() if p.suffix.lower() in extensions and p.is_file())
-    if glob.has_magic(str(spec)):
+    if glob.has_magic(str(spec)) and not path.is_file():  # a real file named "left[1].png" is itself
         return _sorted_glob(str(spec))
     return [path]
 
@@ -366,7 +366,9 @@ def _folder(root: Path, split: Optional[str], transform: Optional[Transform] = N
 # name -> (builder(root, split, transform=...), default training split, default evaluation split)
 DATASETS = {
     "things": (FlyingThings3D, "TRAIN", "TEST"),
+    "things_final": (partial(FlyingThings3D, image_pass="final"), "TRAIN", "TEST"),
     "things_subset": (FlyingThings3DSubset, "train", "val"),
+    "things_subset_final": (partial(FlyingThings3DSubset, image_pass="final"), "train", "val"),
     "kitti15": (Kitti2015, "training", "training"),
     "kitti12": (Kitti2012, "training", "training"),
     **{f"middlebury_{r}": (partial(MiddEval3, resolution=r), "training", "training") for r in "QHF"},
