@@ -1,4 +1,4 @@
-"""Command-line entry point: ``aauformer {train,evaluate,predict,demo}`` (also
+"""Command-line entry point: ``aauformer {train,evaluate,predict,demo,export}`` (also
 ``python -m aauformer ...``), and the argument types the commands share."""
 from __future__ import annotations
 
@@ -12,6 +12,7 @@ COMMANDS = {
     "evaluate": ("evaluate", "EPE, bad-1/2/3, D1 and occlusion IoU on a data set"),
     "predict": ("predict", "disparity, occlusion, depth and point clouds for your own pairs"),
     "demo": ("demo", "the bundled Middlebury motorcycle pair, beside OpenCV SGBM"),
+    "export": ("export", "an ONNX graph for one input size, checked in onnxruntime"),
 }
 
 
