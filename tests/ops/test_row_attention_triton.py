@@ -56,6 +56,19 @@ def assert_close(actual, expected, tol, name):
     assert err <= bound, f"{name}: max error {err:.3g} > {bound:.3g}"
 
 
+def assert_compiled_matches_eager(step, tensors):
+    """torch.compile(fullgraph) of ``step`` and its gradients equal eager. Inductor's caches are
+    off: a graph cached before a change to a fake would hide that change."""
+    leaves = [t.detach().requires_grad_(True) for t in tensors]
+    with torch._inductor.config.patch(force_disable_caches=True):
+        compiled = torch.compile(step, fullgraph=True)(*leaves)
+        compiled_grads = torch.autograd.grad(compiled, leaves)
+    eager = step(*leaves)
+    torch.testing.assert_close(compiled, eager)
+    for a, b in zip(compiled_grads, torch.autograd.grad(eager, leaves)):
+        torch.testing.assert_close(a, b)
+
+
 def check_attention(rng, case, dtype, device, tol, table_dtype=None, scale=None):
     r, heads, wq, wk, d, p, kv_len, mask = case
     tensors = inputs(rng, r, heads, wq, wk, d, p, dtype, device, table_dtype)
@@ -190,8 +203,7 @@ def test_backward_fakes_match_strided_tables(rng):
 
 @pytest.mark.filterwarnings("ignore:dynamo_pgo force disabled", "ignore:`torch.jit.script_method` is deprecated")
 def test_compiled_training_step_with_strided_tables(rng):
-    """torch.compile (Inductor) of forward and backward with the model's table views. Its
-    caches are off: a graph cached before a change to a fake would hide that change."""
+    """torch.compile (Inductor) of forward and backward with the model's table views."""
     q, k, v, _, _ = inputs(rng, 2, 2, 19, 19, 16, 19, torch.float32, DEVICE)
     packed = torch.randn(37, 2, 2, 16, generator=rng).to(DEVICE)
 
@@ -201,14 +213,7 @@ def test_compiled_training_step_with_strided_tables(rng):
         logits = ak.row_logits(q, k, pq, pk, mask="lower", backend="triton")
         return out.square().sum() + logits.clamp_min(-1e4).sum()
 
-    leaves = [t.detach().requires_grad_(True) for t in (q, k, v, packed)]
-    with torch._inductor.config.patch(force_disable_caches=True):
-        compiled = torch.compile(step, fullgraph=True)(*leaves)
-        compiled_grads = torch.autograd.grad(compiled, leaves)
-    eager = step(*leaves)
-    torch.testing.assert_close(compiled, eager)
-    for a, b in zip(compiled_grads, torch.autograd.grad(eager, leaves)):
-        torch.testing.assert_close(a, b)
+    assert_compiled_matches_eager(step, (q, k, v, packed))
 
 
 def test_unsupported_calls_fall_back_with_one_warning(rng, monkeypatch):
@@ -279,10 +284,4 @@ def test_gpu_compiles_without_graph_breaks(rng):
         return ak.row_attention(q, k, v, pq, pk, backend="triton").sum() + ak.row_logits(
             q, k, pq, pk, mask="lower", backend="triton").clamp_min(-1e4).sum()
 
-    leaves = [t.detach().requires_grad_(True) for t in (q, k, v, pq, pk)]
-    compiled = torch.compile(step, fullgraph=True)(*leaves)
-    compiled_grads = torch.autograd.grad(compiled, leaves)
-    eager = step(*leaves)
-    torch.testing.assert_close(compiled, eager)
-    for a, b in zip(compiled_grads, torch.autograd.grad(eager, leaves)):
-        torch.testing.assert_close(a, b)
+    assert_compiled_matches_eager(step, (q, k, v, pq, pk))
