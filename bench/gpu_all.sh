@@ -6,10 +6,12 @@
 #
 #   bash bench/gpu_all.sh [OUT]                 # everything (about 25 min on an H100)
 #   STAGES="tests kernels" bash bench/gpu_all.sh OUT
+#   WINDOW_ARGS="--budget-s 60" MODEL_ARGS="--strides 2 3 --no-train" bash bench/gpu_all.sh OUT
 #
 # Stages run in the order build, tests, kernels, model; each step has its own time limit
 # (seconds, from the environment: BUILD_S, TEST_S, KERNEL_S, MODEL_S) so that one slow step
-# cannot starve the rest, and each writes its log before the next starts.
+# cannot starve the rest, and each writes its log before the next starts. WINDOW_ARGS, ROW_ARGS,
+# SINKHORN_ARGS and MODEL_ARGS pass extra options to the benchmarks (a subset for a short lease).
 set -u
 cd "$(dirname "$0")/.."
 OUT=$(mkdir -p "${1:-bench/results}" && cd "${1:-bench/results}" && pwd)
@@ -42,11 +44,11 @@ for stage in $STAGES; do
       wait
       step test_cpp "${TEST_S:-600}" $PY -m pytest tests/ops/test_cpp.py -q -p no:cacheprovider -rfE ;;
     kernels)
-      step bench_window "${KERNEL_S:-600}" $PY -m bench.window_attention --out "$OUT"
-      step bench_row "${KERNEL_S:-600}" $PY -m bench.row_attention --out "$OUT"
-      step bench_sinkhorn "${KERNEL_S:-600}" $PY -m bench.sinkhorn --out "$OUT" ;;
+      step bench_window "${KERNEL_S:-600}" $PY -m bench.window_attention --out "$OUT" ${WINDOW_ARGS:-}
+      step bench_row "${KERNEL_S:-600}" $PY -m bench.row_attention --out "$OUT" ${ROW_ARGS:-}
+      step bench_sinkhorn "${KERNEL_S:-600}" $PY -m bench.sinkhorn --out "$OUT" ${SINKHORN_ARGS:-} ;;
     model)
-      step bench_model "${MODEL_S:-1500}" $PY bench/model.py --out "$OUT" ;;
+      step bench_model "${MODEL_S:-1500}" $PY bench/model.py --out "$OUT" ${MODEL_ARGS:-} ;;
     *)
       echo "unknown stage: $stage (build, tests, kernels, model)" >&2; exit 2 ;;
   esac
