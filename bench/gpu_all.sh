@@ -7,11 +7,17 @@
 #   bash bench/gpu_all.sh [OUT]                 # everything (about 25 min on an H100)
 #   STAGES="tests kernels" bash bench/gpu_all.sh OUT
 #   WINDOW_ARGS="--budget-s 60" MODEL_ARGS="--strides 2 3 --no-train" bash bench/gpu_all.sh OUT
+#   ARCHIVE=/tmp/out/results.tgz bash bench/gpu_all.sh OUT   # OUT packed after every step
 #
-# Stages run in the order build, tests, kernels, model; each step has its own time limit
+# STAGES picks any of build, tests, kernels, model. The build (CPU only) runs beside the GPU
+# test suites, which are compile-bound and also run side by side; the benchmarks run one at a
+# time after them, so that nothing else competes for the GPU. Each step has its own time limit
 # (seconds, from the environment: BUILD_S, TEST_S, KERNEL_S, MODEL_S) so that one slow step
-# cannot starve the rest, and each writes its log before the next starts. WINDOW_ARGS, ROW_ARGS,
-# SINKHORN_ARGS and MODEL_ARGS pass extra options to the benchmarks (a subset for a short lease).
+# cannot starve the rest, and each writes its log before the next starts; with pytest-timeout
+# installed, no single test runs longer than PER_TEST_S. WINDOW_ARGS, ROW_ARGS, SINKHORN_ARGS
+# and MODEL_ARGS pass extra options to the benchmarks (a subset for a short lease). ARCHIVE (a
+# path outside OUT), when set, is rewritten atomically with all of OUT after every step, so a
+# run cut off at any point still hands back what it finished.
 set -u
 cd "$(dirname "$0")/.."
 OUT=$(mkdir -p "${1:-bench/results}" && cd "${1:-bench/results}" && pwd)
@@ -24,32 +30,53 @@ step() {  # step NAME SECONDS COMMAND... : run with a time limit, log to OUT/NAM
   shift 2
   timeout "$limit" "$@" > "$OUT/$name.log" 2>&1
   echo "$name: rc=$? ($((SECONDS - start)) s)" | tee -a "$OUT/steps.txt"
+  if [ -n "${ARCHIVE:-}" ]; then
+    tar czf "$ARCHIVE.$name.part" -C "$OUT" . && mv -f "$ARCHIVE.$name.part" "$ARCHIVE"
+  fi
 }
 
+has_stage() { case " $STAGES " in *" $1 "*) return 0 ;; *) return 1 ;; esac; }
+
 {
-  nvidia-smi --query-gpu=name,driver_version,memory.total --format=csv
+  nvidia-smi --query-gpu=name,driver_version,memory.total,clocks.max.sm --format=csv
   $PY -c "import sys, torch, triton; print(sys.version); print('torch', torch.__version__, 'triton', triton.__version__, torch.cuda.get_device_name())"
+  echo "cpus $(nproc)"
 } > "$OUT/environment.txt" 2>&1
 
 for stage in $STAGES; do
   case $stage in
-    build)
-      step build "${BUILD_S:-300}" $PY setup.py build_ext --inplace ;;
-    tests)
-      # The Triton suites compile many kernels: run them side by side (the GPU is not the limit).
-      for suite in tests/ops/test_window_attention_triton.py tests/ops/test_sinkhorn_triton.py \
-                   tests/ops/test_row_attention_triton.py tests/test_backends.py tests/test_tools_gpu.py; do
-        step "$(basename "$suite" .py)" "${TEST_S:-600}" $PY -m pytest "$suite" -q -m gpu -p no:cacheprovider -rfE &
-      done
-      wait
-      step test_cpp "${TEST_S:-600}" $PY -m pytest tests/ops/test_cpp.py -q -p no:cacheprovider -rfE ;;
-    kernels)
-      step bench_window "${KERNEL_S:-600}" $PY -m bench.window_attention --out "$OUT" ${WINDOW_ARGS:-}
-      step bench_row "${KERNEL_S:-600}" $PY -m bench.row_attention --out "$OUT" ${ROW_ARGS:-}
-      step bench_sinkhorn "${KERNEL_S:-600}" $PY -m bench.sinkhorn --out "$OUT" ${SINKHORN_ARGS:-} ;;
-    model)
-      step bench_model "${MODEL_S:-1500}" $PY bench/model.py --out "$OUT" ${MODEL_ARGS:-} ;;
-    *)
-      echo "unknown stage: $stage (build, tests, kernels, model)" >&2; exit 2 ;;
+    build|tests|kernels|model) ;;
+    *) echo "unknown stage: $stage (build, tests, kernels, model)" >&2; exit 2 ;;
   esac
 done
+
+build_pid=
+if has_stage build; then
+  { step build "${BUILD_S:-300}" $PY setup.py build_ext --inplace
+    has_stage tests && step test_cpp "${TEST_S:-600}" $PY -m pytest tests/ops/test_cpp.py -q -p no:cacheprovider -rfE
+  } &
+  build_pid=$!
+fi
+
+if has_stage tests; then
+  per_test=()
+  $PY -c "import pytest_timeout" 2> /dev/null && per_test=(--timeout "${PER_TEST_S:-150}")
+  suite_pids=()
+  for suite in tests/ops/test_window_attention_triton.py tests/ops/test_sinkhorn_triton.py \
+               tests/ops/test_row_attention_triton.py tests/test_backends.py tests/test_tools_gpu.py; do
+    step "$(basename "$suite" .py)" "${TEST_S:-600}" \
+      $PY -m pytest "$suite" -q -m gpu -p no:cacheprovider -rfE "${per_test[@]}" &
+    suite_pids+=($!)
+  done
+  wait "${suite_pids[@]}"
+fi
+[ -n "$build_pid" ] && wait "$build_pid"
+
+if has_stage kernels; then
+  step bench_window "${KERNEL_S:-600}" $PY -m bench.window_attention --out "$OUT" ${WINDOW_ARGS:-}
+  step bench_row "${KERNEL_S:-600}" $PY -m bench.row_attention --out "$OUT" ${ROW_ARGS:-}
+  step bench_sinkhorn "${KERNEL_S:-600}" $PY -m bench.sinkhorn --out "$OUT" ${SINKHORN_ARGS:-}
+fi
+if has_stage model; then
+  step bench_model "${MODEL_S:-1500}" $PY bench/model.py --out "$OUT" ${MODEL_ARGS:-}
+fi
