@@ -46,6 +46,8 @@ def parse_override(text: str) -> tuple[str, object]:
 
 
 def main(argv=None) -> int:
+    """Parse and run one command. Bad input (a missing file, a wrong setting, an unavailable
+    device: ``OSError`` or ``ValueError``) ends it with one ``error:`` line and exit code 2."""
     parser = argparse.ArgumentParser(prog="aauformer", description="AAUformer stereo matching")
     commands = parser.add_subparsers(dest="command", required=True)
     modules = {}
@@ -54,7 +56,16 @@ def main(argv=None) -> int:
         sub = commands.add_parser(name, help=help_text, description=modules[name].__doc__.split("\n\n")[0])
         modules[name].add_arguments(sub)
     args = parser.parse_args(argv)
-    return modules[args.command].run(args)
+    try:
+        return modules[args.command].run(args)
+    except (OSError, ValueError) as err:
+        print(f"error: {err}", file=sys.stderr)
+        return 2
+
+
+def command_main(command: str) -> int:
+    """``python -m aauformer.<command> ARGS`` (and ``torchrun -m``): ``aauformer <command> ARGS``."""
+    return main([command, *sys.argv[1:]])
 
 
 if __name__ == "__main__":

@@ -18,6 +18,7 @@ import numpy as np
 
 import aau_kernels as ak
 
+from .cli import command_main
 from .config import STRIDES
 from .data.motorcycle import MOTORCYCLE_CALIBRATION, motorcycle_files, motorcycle_ground_truth
 from .inference import BACKENDS, PRECISIONS, Predictor, load_model, resolve_device
@@ -119,19 +120,9 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
 
 
 def run(args: argparse.Namespace) -> int:
-    try:
-        run_demo(args.output_dir, args.checkpoint, args.stride, args.device, args.backend, args.precision)
-    except (OSError, ValueError) as err:  # a missing checkpoint, an unavailable device: the reason, no traceback
-        print(f"error: {err}", file=sys.stderr)
-        return 2
+    run_demo(args.output_dir, args.checkpoint, args.stride, args.device, args.backend, args.precision)
     return 0
 
 
-def main(argv=None) -> int:
-    parser = argparse.ArgumentParser(prog="aauformer demo", description=__doc__.split("\n\n")[0])
-    add_arguments(parser)
-    return run(parser.parse_args(argv))
-
-
 if __name__ == "__main__":
-    sys.exit(main())
+    sys.exit(command_main("demo"))

@@ -19,7 +19,7 @@ import torch
 
 from aau_kernels.dispatch import backend_for
 
-from .cli import parse_range, parse_size
+from .cli import command_main, parse_range, parse_size
 from .config import STRIDES
 from .data import DATASETS, SyntheticConfig, build_dataset
 from .data.motorcycle import MotorcycleDataset
@@ -192,11 +192,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
 
 
 def run(args: argparse.Namespace) -> int:
-    try:
-        result = evaluate(args)
-    except (OSError, ValueError) as err:
-        print(f"error: {err}", file=sys.stderr)
-        return 2
+    result = evaluate(args)
     print(format_table(result))
     if args.json:
         Path(args.json).parent.mkdir(parents=True, exist_ok=True)
@@ -205,11 +201,5 @@ def run(args: argparse.Namespace) -> int:
     return 0
 
 
-def main(argv=None) -> int:
-    parser = argparse.ArgumentParser(prog="aauformer evaluate", description=__doc__.split("\n\n")[0])
-    add_arguments(parser)
-    return run(parser.parse_args(argv))
-
-
 if __name__ == "__main__":
-    sys.exit(main())
+    sys.exit(command_main("evaluate"))

@@ -20,7 +20,7 @@ from pathlib import Path
 import numpy as np
 import torch
 
-from .cli import parse_size
+from .cli import command_main, parse_size
 from .config import STRIDES
 from .imaging import normalize
 from .inference import load_model
@@ -89,19 +89,15 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
 def run(args: argparse.Namespace) -> int:
     path = Path(args.output)
     height, width = args.size
-    try:
-        if path.exists() and not args.overwrite:
-            raise ValueError(f"{path} exists; pass --overwrite to replace it")
-        if min(height, width) < 16 or args.batch < 1:
-            raise ValueError(f"need H, W >= 16 and --batch >= 1, got {height}x{width}, batch {args.batch}")
-        model, trained = load_model(args.checkpoint, torch.device("cpu"), "torch", args.model)
-        print(f"exporting AAUformer ({'trained' if trained else 'UNTRAINED weights'}) at {height}x{width}, "
-              f"stride {args.stride}, batch {args.batch}, opset {OPSET} -> {path}", file=sys.stderr)
-        path.parent.mkdir(parents=True, exist_ok=True)
-        export_onnx(model, path, height, width, args.stride, args.batch)
-    except (OSError, ValueError) as err:
-        print(f"error: {err}", file=sys.stderr)
-        return 2
+    if path.exists() and not args.overwrite:
+        raise ValueError(f"{path} exists; pass --overwrite to replace it")
+    if min(height, width) < 16 or args.batch < 1:
+        raise ValueError(f"need H, W >= 16 and --batch >= 1, got {height}x{width}, batch {args.batch}")
+    model, trained = load_model(args.checkpoint, torch.device("cpu"), "torch", args.model)
+    print(f"exporting AAUformer ({'trained' if trained else 'UNTRAINED weights'}) at {height}x{width}, "
+          f"stride {args.stride}, batch {args.batch}, opset {OPSET} -> {path}", file=sys.stderr)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    export_onnx(model, path, height, width, args.stride, args.batch)
     print(f"wrote {path} ({path.stat().st_size / 2**20:.1f} MB)")
     if args.check:
         try:
@@ -116,11 +112,5 @@ def run(args: argparse.Namespace) -> int:
     return 0
 
 
-def main(argv=None) -> int:
-    parser = argparse.ArgumentParser(prog="aauformer export", description=__doc__.split("\n\n")[0])
-    add_arguments(parser)
-    return run(parser.parse_args(argv))
-
-
 if __name__ == "__main__":
-    sys.exit(main())
+    sys.exit(command_main("export"))

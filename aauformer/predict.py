@@ -21,6 +21,7 @@ from typing import Optional, Sequence
 
 import numpy as np
 
+from .cli import command_main
 from .config import STRIDES
 from .data.datasets import expand_paths
 from .inference import BACKENDS, PRECISIONS, Predictor, load_model, resolve_device
@@ -167,22 +168,18 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
 
 
 def run(args: argparse.Namespace) -> int:
-    try:
-        calib_source = CalibrationSource(args.calib, args.focal, args.baseline, args.doffs, args.cx, args.cy)
-        outputs = list(args.save or (*DEFAULT_OUTPUTS, *(NEEDS_CALIBRATION if calib_source.given else ())))
-        if any(o in NEEDS_CALIBRATION for o in outputs) and not calib_source.given:
-            raise ValueError("depth and ply outputs need --calib or --focal/--baseline")
-        pairs = pair_inputs(args.left, args.right)
-        out_dir = Path(args.output_dir)
-        if out_dir.exists() and not out_dir.is_dir():
-            raise ValueError(f"output folder {out_dir} is an existing file")
-        out_dir.mkdir(parents=True, exist_ok=True)
-        device = resolve_device(args.device)
-        model, trained = load_model(args.checkpoint, device, args.backend, args.model)
-        predictor = Predictor(model, args.stride, args.precision, args.scale, args.max_size)
-    except (OSError, ValueError) as err:
-        print(f"error: {err}", file=sys.stderr)
-        return 2
+    calib_source = CalibrationSource(args.calib, args.focal, args.baseline, args.doffs, args.cx, args.cy)
+    outputs = list(args.save or (*DEFAULT_OUTPUTS, *(NEEDS_CALIBRATION if calib_source.given else ())))
+    if any(o in NEEDS_CALIBRATION for o in outputs) and not calib_source.given:
+        raise ValueError("depth and ply outputs need --calib or --focal/--baseline")
+    pairs = pair_inputs(args.left, args.right)
+    out_dir = Path(args.output_dir)
+    if out_dir.exists() and not out_dir.is_dir():
+        raise ValueError(f"output folder {out_dir} is an existing file")
+    out_dir.mkdir(parents=True, exist_ok=True)
+    device = resolve_device(args.device)
+    model, trained = load_model(args.checkpoint, device, args.backend, args.model)
+    predictor = Predictor(model, args.stride, args.precision, args.scale, args.max_size)
     if not trained:
         print("warning: no --checkpoint given; the weights are UNTRAINED (random), so the outputs are not "
               "stereo estimates", file=sys.stderr)
@@ -226,11 +223,5 @@ def predict_pairs(pairs: Sequence[tuple[Path, Path]], predictor: Predictor, out_
     return results
 
 
-def main(argv=None) -> int:
-    parser = argparse.ArgumentParser(prog="aauformer predict", description=__doc__.split("\n\n")[0])
-    add_arguments(parser)
-    return run(parser.parse_args(argv))
-
-
 if __name__ == "__main__":
-    sys.exit(main())
+    sys.exit(command_main("predict"))

@@ -31,7 +31,7 @@ from safetensors.torch import save_file
 from torch.utils.data import DataLoader, Sampler, default_collate
 
 from .checkpoint import load_checkpoint, save_checkpoint
-from .cli import parse_override, parse_range, parse_size
+from .cli import command_main, parse_override, parse_range, parse_size
 from .config import STRIDES
 from .data import (ColorJitter, Compose, RandomCrop, RightImageJitter, SyntheticConfig, build_dataset)
 from .data.datasets import DATASETS
@@ -449,21 +449,11 @@ def config_from_args(args: argparse.Namespace) -> TrainConfig:
 
 
 def run(args: argparse.Namespace) -> int:
-    try:
-        result = train(config_from_args(args))
-    except (OSError, ValueError) as err:  # missing data or checkpoints, bad settings: the reason, no traceback
-        print(f"error: {err}", file=sys.stderr)
-        return 2
+    result = train(config_from_args(args))
     if result["checkpoint"] is not None:
         print(f"last checkpoint: {result['checkpoint']}")
     return 0
 
 
-def main(argv=None) -> int:
-    parser = argparse.ArgumentParser(prog="aauformer train", description=__doc__.split("\n\n")[0])
-    add_arguments(parser)
-    return run(parser.parse_args(argv))
-
-
 if __name__ == "__main__":
-    sys.exit(main())
+    sys.exit(command_main("train"))

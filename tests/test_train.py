@@ -15,6 +15,7 @@ from safetensors.torch import load_file
 
 from aauformer import train as tr
 from aauformer.checkpoint import read_checkpoint
+from aauformer.cli import main as cli_main
 from aauformer.runlog import read_csv_log, read_events
 
 TINY_MODEL = {"embed_dim": 16, "num_heads": (1, 2, 4, 8), "cal_blocks": 2}
@@ -74,7 +75,7 @@ def test_resume_reproduces_the_loss_sequence(tmp_path):
     shutil.copytree(tmp_path / "a", tmp_path / "b")
     for p in (tmp_path / "b" / "checkpoints").glob("step_0000004*"):
         p.unlink()
-    assert tr.main(["--resume", str(tmp_path / "b")]) == 0
+    assert cli_main(["train", "--resume", str(tmp_path / "b")]) == 0
     log_a, log_b = read_csv_log(tmp_path / "a" / "log.csv"), read_csv_log(tmp_path / "b" / "log.csv")
     assert [r["step"] for r in log_b] == [1, 2, 3, 4]  # rows after the resumed step were dropped, then rewritten
     for a, b in zip(log_a, log_b):
@@ -100,11 +101,12 @@ def test_resume_reproduces_the_loss_sequence(tmp_path):
 
 
 def test_command_line_errors_are_one_line(tmp_path, capsys):
-    assert tr.main(["--dataset", "kitti15", "--data_root", str(tmp_path / "none"), "--out", str(tmp_path)]) == 2
+    assert cli_main(["train", "--dataset", "kitti15", "--data_root", str(tmp_path / "none"),
+                     "--out", str(tmp_path)]) == 2
     assert f"error: data root {tmp_path / 'none'} does not exist" in capsys.readouterr().err
-    assert tr.main(["--resume", str(tmp_path)]) == 2
+    assert cli_main(["train", "--resume", str(tmp_path)]) == 2
     assert f"error: no checkpoint to resume in {tmp_path / 'checkpoints'}" in capsys.readouterr().err
-    assert tr.main(["--device", "gpu", "--out", str(tmp_path)]) == 2
+    assert cli_main(["train", "--device", "gpu", "--out", str(tmp_path)]) == 2
     assert "error: unknown device 'gpu'" in capsys.readouterr().err
 
 
@@ -156,7 +158,7 @@ def test_two_process_ddp_matches_one_process(tmp_path):
 def test_resume_applies_the_given_learning_rates_and_weight_decay(tmp_path):
     tr.train(tiny(tmp_path, steps=2))
     args = ["--resume", str(tmp_path), "--steps", "3", "--lr", "5e-5", "--head_lr", "1e-5", "--weight_decay", "0.5"]
-    assert tr.main(args) == 0
+    assert cli_main(["train", *args]) == 0
     row = read_csv_log(tmp_path / "log.csv")[-1]
     assert row["step"] == 3 and row["lr"] == 5e-5 and row["head_lr"] == 1e-5
     cfg = tr.saved_train_config(str(tmp_path))
@@ -195,5 +197,6 @@ def test_init_checkpoint_takes_settings_that_keep_the_weights(tmp_path, capsys):
     with pytest.raises(ValueError, match="change the model's weights"):
         tr.train(tiny(tmp_path / "c", steps=1, init_checkpoint=str(first["checkpoint"]),
                       model_overrides={**TINY_MODEL, "embed_dim": 32}))
-    assert tr.main(["--init_checkpoint", str(first["checkpoint"]), "--model", "large", "--out", str(tmp_path / "d")]) == 2
+    assert cli_main(["train", "--init_checkpoint", str(first["checkpoint"]), "--model", "large",
+                     "--out", str(tmp_path / "d")]) == 2
     assert "--model with --init_checkpoint" in capsys.readouterr().err
