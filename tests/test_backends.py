@@ -32,8 +32,11 @@ def test_fused_backend_matches_float64_reference(rng, backend, stride):
     fused = a.build_model("base", backend=backend, **TINY)
     reference = a.build_model("base", backend="torch", **TINY).double()
     reference.load_state_dict(fused.state_dict())
-    left, right = (torch.randn(1, 3, 26, 45, generator=rng) for _ in range(2))
-    weights = torch.randn(1, 26, 46, 46, generator=rng)
+    # Stride 1 on a smaller pair: about the token grid of stride 2 on the larger one, which keeps
+    # the Triton interpreter's run short; every stride still sees odd sizes and padding.
+    height, width = (17, 23) if stride == 1 else (26, 45)
+    left, right = (torch.randn(1, 3, height, width, generator=rng) for _ in range(2))
+    weights = torch.randn(1, height, width + 1, width + 1, generator=rng)
     out_ref, grads_ref = run(reference, left.double(), right.double(), stride, weights.double())
     out, grads = run(fused, left, right, stride, weights)
     assert out["log_plan"].dtype == torch.float32 and out_ref["log_plan"].dtype == torch.float64
