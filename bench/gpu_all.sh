@@ -21,6 +21,9 @@
 set -u
 cd "$(dirname "$0")/.."
 OUT=$(mkdir -p "${1:-bench/results}" && cd "${1:-bench/results}" && pwd)
+case "$(realpath -m "${ARCHIVE:-/}")/" in
+  "$OUT"/*) echo "ARCHIVE must lie outside OUT ($OUT), got $ARCHIVE" >&2; exit 2 ;;
+esac
 STAGES=${STAGES:-build tests kernels model}
 PY=${PYTHON:-python3}
 export PYTHONUNBUFFERED=1
@@ -50,13 +53,11 @@ for stage in $STAGES; do
   esac
 done
 
-build_pid=
-if has_stage build; then
-  { step build "${BUILD_S:-300}" $PY setup.py build_ext --inplace
-    has_stage tests && step test_cpp "${TEST_S:-600}" $PY -m pytest tests/ops/test_cpp.py -q -p no:cacheprovider -rfE
-  } &
-  build_pid=$!
-fi
+# The CPU side (build, then the C++ tests) runs beside the GPU suites.
+{ has_stage build && step build "${BUILD_S:-300}" $PY setup.py build_ext --inplace
+  has_stage tests && step test_cpp "${TEST_S:-600}" $PY -m pytest tests/ops/test_cpp.py -q -p no:cacheprovider -rfE
+} &
+cpu_side=$!
 
 if has_stage tests; then
   per_test=()
@@ -70,7 +71,7 @@ if has_stage tests; then
   done
   wait "${suite_pids[@]}"
 fi
-[ -n "$build_pid" ] && wait "$build_pid"
+wait "$cpu_side"
 
 if has_stage kernels; then
   step bench_window "${KERNEL_S:-600}" $PY -m bench.window_attention --out "$OUT" ${WINDOW_ARGS:-}

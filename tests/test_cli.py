@@ -185,6 +185,14 @@ def test_evaluate_limit_must_be_positive(capsys):
     assert "--limit must be at least 1" in capsys.readouterr().err
 
 
+def test_command_module_goes_through_the_error_boundary():
+    """``python -m aauformer.evaluate`` in a fresh interpreter: bad input is one line and exit code 2."""
+    run = subprocess.run([sys.executable, "-m", "aauformer.evaluate", "--dataset", "synthetic", "--limit", "0"],
+                         capture_output=True, text=True, cwd=ROOT, timeout=300)
+    assert run.returncode == 2, run.stderr
+    assert run.stderr.strip().splitlines() == ["error: --limit must be at least 1, got 0"]
+
+
 def test_predict_without_depth_outputs_needs_no_calibration_file(tmp_path, checkpoint):
     scenes(tmp_path / "data", ["Piano"], calib=False)
     out = tmp_path / "out"
