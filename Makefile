@@ -6,6 +6,9 @@ TORCH ?= torch==2.13.0
 VENV ?= .venv
 PY := $(VENV)/bin/python
 STAMP := $(VENV)/.installed
+# pytest-xdist workers for `make test` (the suite is bound by the single-threaded Triton
+# interpreter, so one worker a core roughly halves it on two cores)
+TEST_WORKERS ?= auto
 
 .PHONY: install demo test clean
 
@@ -22,7 +25,7 @@ demo: install
 	$(PY) -m aauformer demo
 
 test: install
-	$(PY) -m pytest -q
+	$(PY) -m pytest -q -n $(TEST_WORKERS) --dist worksteal
 
 clean:
 	rm -rf $(VENV) build *.egg-info demo_output
