@@ -342,8 +342,9 @@ def run_backward_with_threads(threads, fn):
 
 
 @needs_ext
-def test_shared_parameter_gradients_are_deterministic(rng):
-    """Table and phi gradients: the same bits on every run and for any thread count."""
+def test_outputs_and_gradients_are_deterministic(rng):
+    """Outputs and every gradient, the table and phi ones included: the same bits on every run
+    and for any thread count (the other tests may run on one thread, under pytest-xdist)."""
     win = [t.float().requires_grad_(True) for t in window_inputs(rng, 2, 30, 33, 2, 4, 7)]
     row = [t.float().requires_grad_(True) for t in row_inputs(rng, 40, 2, 23, 23, 4, 23)]
     sink = [torch.randn(40, 17, 17, generator=rng, requires_grad=True), torch.tensor(0.1, requires_grad=True)]
@@ -354,7 +355,7 @@ def test_shared_parameter_gradients_are_deterministic(rng):
         s = ak.row_logits(row[0], row[1], row[3], row[4], mask="upper", backend="cpp")
         t = ak.sinkhorn(*sink, backend="cpp")
         outs = (w.sin().sum(), r.sin().sum(), s.masked_fill(torch.isinf(s), 0).sin().sum(), t.exp().sin().sum())
-        return torch.autograd.grad(outs, [win[3], row[3], row[4], sink[1]])
+        return (w, r, s, t) + torch.autograd.grad(outs, win + row + sink)
 
     runs = [run_backward_with_threads(threads, table_grads) for threads in (1, 2, 2, 3)]
     for run in runs[1:]:
