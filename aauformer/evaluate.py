@@ -66,6 +66,39 @@ def _image(t: torch.Tensor) -> np.ndarray:
     return t.permute(1, 2, 0).round().clamp(0, 255).to(torch.uint8).numpy()
 
 
+def score_images(dataset, count: int, masks: dict, max_disp: Optional[float], predict, *, warm_up: bool = False,
+                 progress: bool = False, verbose: bool = False, desc: str = "evaluate") -> tuple[dict, list, float]:
+    """Score ``predict(left, right) -> (disparity, occlusion probability or None)`` (uint8 RGB
+    arrays in) on the first ``count`` samples of ``dataset``, on the ``masks`` named by
+    :func:`mask_descriptions`. Returns (summary, per-image records, seconds spent predicting);
+    ``warm_up`` runs the first pair once untimed (allocator, kernel compilation)."""
+    from tqdm import tqdm
+
+    scores = MetricAccumulator()
+    seconds = 0.0
+    for index in tqdm(range(count), desc=desc, unit="pair", disable=not progress, leave=False):
+        sample = dataset[index]
+        left, right = _image(sample["left"]), _image(sample["right"])
+        if index == 0 and warm_up:
+            predict(left, right)
+        start = time.perf_counter()
+        disparity, occ_prob = predict(left, right)
+        seconds += time.perf_counter() - start
+        gt, valid, occ = sample["disp"].numpy(), sample["valid"].numpy(), sample["occ"].numpy()
+        if max_disp is not None:
+            valid = valid & (gt < max_disp)
+        image_masks = {"all": valid}
+        has_occ = "noc" in masks
+        if has_occ:
+            image_masks["noc"] = valid & ~occ
+        record = scores.add(sample["name"], disparity, gt, image_masks, occ_prob if has_occ else None,
+                            occ if has_occ else None, valid)
+        if verbose:
+            print(f"{sample['name']}: " + ", ".join(f"{m} EPE {record[m]['epe']:.3f}" for m in image_masks),
+                  file=sys.stderr)
+    return scores.summary(), scores.images, seconds
+
+
 def evaluate(args: argparse.Namespace) -> dict:
     if args.limit is not None and args.limit < 1:
         raise ValueError(f"--limit must be at least 1, got {args.limit}")
@@ -83,41 +116,23 @@ def evaluate(args: argparse.Namespace) -> dict:
         info |= {"checkpoint": args.checkpoint, "trained": trained, "stride": args.stride,
                  "precision": args.precision, "device": str(device),
                  "backend": backend_for(device, args.backend)}
+
+        def predict(left, right):
+            pred = predictor(left, right)
+            return pred.disparity, pred.occlusion
     else:
         sgbm = SGBMParams(num_disparities=args.sgbm_disparities, block_size=args.sgbm_block)
         info |= {"sgbm": sgbm.describe(), "sgbm_scoring": "row-filled (dense)" if args.sgbm_fill else
                  "predicted pixels only (see density)"}
 
-    scores = MetricAccumulator()
-    seconds = 0.0
-    for index in range(count):
-        sample = dataset[index]
-        left, right = _image(sample["left"]), _image(sample["right"])
-        if index == 0 and args.method == "aauformer":
-            predictor(left, right)  # warm-up (allocator, kernel compilation), left out of the time
-        start = time.perf_counter()
-        if args.method == "aauformer":
-            pred = predictor(left, right)
-            disparity, occ_prob = pred.disparity, pred.occlusion
-        else:
-            disparity, occ_prob = sgbm_disparity(left, right, sgbm), None
-            if args.sgbm_fill:
-                disparity = fill_row_holes(disparity)
-        seconds += time.perf_counter() - start
-        gt, valid, occ = sample["disp"].numpy(), sample["valid"].numpy(), sample["occ"].numpy()
-        if max_disp is not None:
-            valid = valid & (gt < max_disp)
-        image_masks = {"all": valid}
-        if "noc" in masks:
-            image_masks["noc"] = valid & ~occ
-        has_occ = "noc" in masks
-        record = scores.add(sample["name"], disparity, gt, image_masks, occ_prob if has_occ else None,
-                            occ if has_occ else None, valid)
-        if args.verbose:
-            print(f"{sample['name']}: " + ", ".join(f"{m} EPE {record[m]['epe']:.3f}" for m in image_masks),
-                  file=sys.stderr)
-    summary = scores.summary()
-    info |= {"seconds_per_image": seconds / max(count, 1), "results": summary, "per_image": scores.images}
+        def predict(left, right):
+            disparity = sgbm_disparity(left, right, sgbm)
+            return (fill_row_holes(disparity) if args.sgbm_fill else disparity), None
+
+    summary, per_image, seconds = score_images(dataset, count, masks, max_disp, predict,
+                                               warm_up=args.method == "aauformer", progress=args.progress,
+                                               verbose=args.verbose)
+    info |= {"seconds_per_image": seconds / max(count, 1), "results": summary, "per_image": per_image}
     return info
 
 
@@ -189,6 +204,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--synthetic_length", type=int, default=20)
     parser.add_argument("--json", default=None, help="write the full result (per image too) to this file")
     parser.add_argument("-v", "--verbose", action="store_true", help="print each image's EPE")
+    parser.add_argument("--no_progress", dest="progress", action="store_false", help="no tqdm progress bar")
 
 
 def run(args: argparse.Namespace) -> int:

@@ -16,6 +16,7 @@ from __future__ import annotations
 import argparse
 import dataclasses
 import json
+import math
 import os
 import sys
 import time
@@ -33,17 +34,22 @@ from torch.utils.data import DataLoader, Sampler, default_collate
 from .checkpoint import load_checkpoint, save_checkpoint
 from .cli import command_main, parse_override, parse_range, parse_size
 from .config import STRIDES
-from .data import (ColorJitter, Compose, RandomCrop, RightImageJitter, SyntheticConfig, build_dataset)
+from .data import (ColorJitter, Compose, RandomCrop, RightImageJitter, StereoSubset, SyntheticConfig, build_dataset,
+                   holdout_indices)
 from .data.datasets import DATASETS
+from .evaluate import DEFAULT_MAX_DISP, mask_descriptions, score_images
 from .imaging import normalize
-from .inference import BACKENDS, resolve_device
+from .inference import BACKENDS, Predictor, resolve_device
 from .loss import AAUformerLoss
 from .model import AAUformer, build_model
-from .runlog import CSVLog, EventWriter
+from .runlog import CSVLog, EventWriter, read_csv_log
 
 LOSS_TERMS = ("total", "rr", "l1_raw", "l1", "occ_bce")
 LOG_COLUMNS = ("step", *LOSS_TERMS, "grad_norm", "lr", "head_lr", "samples_per_s", "skipped")
+VAL_METRICS = ("epe", "bad1", "bad3", "d1")
+VAL_COLUMNS = ("step", *(f"{k}_{mask}" for mask in ("all", "noc") for k in VAL_METRICS), "occ_iou", "seconds")
 HEAD_PREFIX = "head."
+BEST = "best.safetensors"
 
 
 @dataclass
@@ -77,6 +83,10 @@ class TrainConfig:
     keep_checkpoints: int = 0  # keep only the newest N checkpoints; 0 keeps all
     log_every: int = 1
     progress: bool = True
+    val_every: int = 0  # validate every N steps and at the end; 0: never
+    val_holdout: int = 0  # validate on this many training pairs, left out of training
+    val_split: Optional[str] = None  # else on this split (default: the data set's evaluation split)
+    val_limit: int = 100  # at most this many pairs of val_split, evenly spaced
 
     def __post_init__(self):
         if self.stride not in STRIDES:
@@ -87,6 +97,12 @@ class TrainConfig:
             raise ValueError(f"backend must be one of {BACKENDS}, got {self.backend!r}")
         if self.steps < 1 or self.save_every < 1 or self.log_every < 1:
             raise ValueError("steps, save_every and log_every must be >= 1")
+        if self.val_every < 0 or self.val_holdout < 0 or self.val_limit < 1:
+            raise ValueError("val_every and val_holdout must be >= 0, val_limit >= 1")
+        if (self.val_holdout or self.val_split) and not self.val_every:
+            raise ValueError("--val_holdout and --val_split need --val_every N (how often to validate)")
+        if self.val_holdout and self.val_split:
+            raise ValueError("give --val_holdout or --val_split, not both")
 
 
 # --- distributed setup -----------------------------------------------------------------------
@@ -257,6 +273,69 @@ def _dataset(cfg: TrainConfig):
                          length=cfg.synthetic_length, seed=cfg.seed)
 
 
+def _split_of(cfg: TrainConfig, split: Optional[str], train: bool) -> Optional[str]:
+    """The split a data set is read from (None where there is none: synthetic, a list file)."""
+    if cfg.dataset not in DATASETS or (cfg.dataset == "folder" and Path(cfg.data_root or "").is_file()):
+        return None
+    return split or DATASETS[cfg.dataset][1 if train else 2]
+
+
+def _datasets(cfg: TrainConfig):
+    """(training set, validation set or None). A held-out validation set is drawn from the
+    training set with the run's seed, so a resumed run holds out the same pairs."""
+    train_set = _dataset(cfg)
+    if not cfg.val_every:
+        return train_set, None
+    if cfg.val_holdout:
+        kept, held = holdout_indices(len(train_set), cfg.val_holdout, cfg.seed)
+        return StereoSubset(train_set, kept, train_set.transform), StereoSubset(train_set, held)
+    val_split, train_split = _split_of(cfg, cfg.val_split, False), _split_of(cfg, cfg.split, True)
+    if cfg.dataset != "synthetic" and val_split == train_split:
+        where = f"split {val_split}" if val_split else "the same files"
+        raise ValueError(f"validating {cfg.dataset} on {where} would score the training pairs: pass --val_holdout N "
+                         "to leave N of them out of training (the paper holds out 20 KITTI pairs) or --val_split")
+    synthetic = SyntheticConfig(height=cfg.synthetic_size[0], width=cfg.synthetic_size[1],
+                                min_disparity=cfg.synthetic_disparity[0], max_disparity=cfg.synthetic_disparity[1])
+    val_set = build_dataset(cfg.dataset, cfg.data_root, train=False, split=cfg.val_split, synthetic=synthetic,
+                            length=cfg.val_limit, seed=cfg.seed)
+    if len(val_set) > cfg.val_limit:
+        val_set = StereoSubset(val_set, [i * len(val_set) // cfg.val_limit for i in range(cfg.val_limit)])
+    return train_set, val_set
+
+
+def _validate(model: AAUformer, val_set, cfg: TrainConfig, precision: str) -> dict:
+    """One row of val.csv: image-mean EPE, bad-1, bad-3 and D1 on the data set's masks (the
+    ones ``aauformer evaluate`` reports), occlusion IoU where it has occlusion GT."""
+    max_disp = DEFAULT_MAX_DISP.get(cfg.dataset)
+    masks = mask_descriptions(cfg.dataset, max_disp)
+    predictor = Predictor(model, cfg.stride, precision)
+
+    def predict(left, right):
+        pred = predictor(left, right)
+        return pred.disparity, pred.occlusion
+
+    summary, _, seconds = score_images(val_set, len(val_set), masks, max_disp, predict, progress=cfg.progress,
+                                       desc="validate")
+    row = dict.fromkeys(VAL_COLUMNS[1:], float("nan"))
+    for mask in masks:
+        row |= {f"{k}_{mask}": summary[mask]["mean"][k] for k in VAL_METRICS}
+    if "occ_iou" in summary:
+        row["occ_iou"] = summary["occ_iou"]["mean"]
+    return row | {"seconds": seconds}
+
+
+def _best_epe(out: Path, start_step: int) -> float:
+    """The lowest validation EPE of the run up to ``start_step``, if checkpoints/best is from it."""
+    best, log = out / "checkpoints" / BEST, out / "val.csv"
+    if not best.is_file() or not log.is_file():
+        return math.inf
+    with safe_open(str(best), framework="pt") as f:
+        if int(f.metadata().get("step", start_step + 1)) > start_step:
+            return math.inf  # from the steps being redone: the next validation replaces it
+    epes = [row["epe_all"] for row in read_csv_log(log) if row["step"] <= start_step]
+    return min((e for e in epes if math.isfinite(e)), default=math.inf)
+
+
 def _collate(samples: list[dict]) -> dict:
     sizes = sorted({tuple(sample["left"].shape[-2:]) for sample in samples})
     if len(sizes) > 1:
@@ -316,18 +395,22 @@ def _train(cfg: TrainConfig, proc: _Process) -> dict:
         net = torch.nn.parallel.DistributedDataParallel(
             model, device_ids=[proc.device.index] if proc.device.type == "cuda" else None)
 
-    dataset = _dataset(cfg)
+    dataset, val_set = _datasets(cfg)
     sampler = StreamBatchSampler(len(dataset), cfg.seed, batch_size, proc.rank, proc.world, start_step, cfg.steps)
     # Its own generator: the loader's worker seeds must not consume the global RNG (restored on resume).
     loader = DataLoader(dataset, batch_sampler=sampler, num_workers=cfg.workers, pin_memory=proc.device.type == "cuda",
                         collate_fn=_collate, generator=torch.Generator().manual_seed(cfg.seed))
     criterion = AAUformerLoss()
     main = proc.rank == 0
-    log = events = bar = None
+    log = val_log = events = bar = None
+    best_epe = math.inf
     if main:
         out.mkdir(parents=True, exist_ok=True)
         (out / "config.json").write_text(json.dumps(dataclasses.asdict(cfg), indent=2))
         log = CSVLog(out / "log.csv", LOG_COLUMNS, keep_until=start_step)
+        if val_set is not None:
+            best_epe = _best_epe(out, start_step)
+            val_log = CSVLog(out / "val.csv", VAL_COLUMNS, keep_until=start_step)
         events = EventWriter(out, start_step + 1)
         from tqdm import tqdm
 
@@ -336,6 +419,9 @@ def _train(cfg: TrainConfig, proc: _Process) -> dict:
               f"{cfg.dataset} ({len(dataset)} samples), {proc.world} process(es) on {proc.device}, batch {batch_size}, "
               f"stride {cfg.stride}, {precision}, backend {cfg.backend}, steps {start_step + 1}..{cfg.steps} -> {out}",
               file=sys.stderr)
+        if val_set is not None:
+            print(f"validating on {len(val_set)} pairs every {cfg.val_every} steps -> {out / 'val.csv'}, "
+                  f"{ckpt_dir / BEST} (lowest EPE, all pixels)", file=sys.stderr)
 
     losses, checkpoint = [], None
     tick = time.perf_counter()
@@ -371,6 +457,20 @@ def _train(cfg: TrainConfig, proc: _Process) -> dict:
             if main:
                 bar.update(1)
                 bar.set_postfix(loss=f"{values['total']:.4f}")
+            if val_set is not None and (step % cfg.val_every == 0 or step == cfg.steps):
+                if main:
+                    row = _validate(model, val_set, cfg, precision)
+                    val_log.write({"step": step, **row})
+                    events.scalars(step, {f"val/{k}": v for k, v in row.items() if math.isfinite(v)})
+                    bar.write(f"step {step}: validation EPE {row['epe_all']:.3f} px, D1 {row['d1_all']:.2f} % "
+                              f"(all pixels, {len(val_set)} pairs)", file=sys.stderr)
+                    if row["epe_all"] < best_epe:
+                        best_epe = row["epe_all"]
+                        save_checkpoint(model, ckpt_dir / BEST, overwrite=True,
+                                        metadata={"step": step, "val_epe_all": best_epe})
+                if proc.world > 1:
+                    dist.barrier()
+                tick = time.perf_counter()
             if step % cfg.save_every == 0 or step == cfg.steps:
                 if main:
                     checkpoint = save_training_checkpoint(ckpt_dir / f"step_{step:07d}.safetensors", model, optimizer,
@@ -384,6 +484,8 @@ def _train(cfg: TrainConfig, proc: _Process) -> dict:
             bar.close()
             log.close()
             events.close()
+            if val_log is not None:
+                val_log.close()
     return {"losses": losses, "checkpoint": checkpoint, "out": out}
 
 
@@ -429,6 +531,15 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     option("--keep_checkpoints", type=int, help="keep only the newest N checkpoints (default: all)")
     option("--log_every", type=int, help="CSV/TensorBoard interval in steps (default 1)")
     option("--no_progress", dest="progress", action="store_false", help="no tqdm progress bar")
+    option("--val_every", type=int, metavar="N", help="validate every N steps and at the end (default: never): "
+                                                      "val.csv, val/* TensorBoard scalars, checkpoints/best.safetensors "
+                                                      "(lowest EPE over all pixels)")
+    option("--val_holdout", type=int, metavar="N", help="validate on N training pairs drawn with --seed and left out "
+                                                        "of training (the paper's KITTI fine-tuning holds out 20)")
+    option("--val_split", help="validate on this split of --dataset (default: its evaluation split; refused where "
+                               "that is the training split)")
+    option("--val_limit", type=int, metavar="N", help=f"at most N pairs of the validation split, evenly spaced "
+                                                      f"(default {d.val_limit}; a holdout is used whole)")
 
 
 def config_from_args(args: argparse.Namespace) -> TrainConfig:

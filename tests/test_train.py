@@ -13,10 +13,12 @@ import torch
 from safetensors import safe_open
 from safetensors.torch import load_file
 
-from aauformer import train as tr
+from aauformer import evaluate, train as tr
 from aauformer.checkpoint import read_checkpoint
 from aauformer.cli import main as cli_main
 from aauformer.runlog import read_csv_log, read_events
+from tests.stereo_files import pair, write_png
+from tests.test_cli import evaluate_args
 
 TINY_MODEL = {"embed_dim": 16, "num_heads": (1, 2, 4, 8), "cal_blocks": 2}
 ROOT = Path(__file__).resolve().parent.parent
@@ -200,3 +202,73 @@ def test_init_checkpoint_takes_settings_that_keep_the_weights(tmp_path, capsys):
     assert cli_main(["train", "--init_checkpoint", str(first["checkpoint"]), "--model", "large",
                      "--out", str(tmp_path / "d")]) == 2
     assert "--model with --init_checkpoint" in capsys.readouterr().err
+
+
+def test_validation_scores_the_checkpoints_like_evaluate_and_keeps_the_best(tmp_path):
+    plain = tr.train(tiny(tmp_path / "plain"))
+    run = tmp_path / "val"
+    validated = tr.train(tiny(run, val_every=2, val_limit=3))
+    assert validated["losses"] == plain["losses"]  # validating does not disturb the training stream
+    rows = read_csv_log(run / "val.csv")
+    assert [r["step"] for r in rows] == [2, 4]
+    for row in rows:  # synthetic pairs have exact GT and occlusion: every column is filled
+        assert all(np.isfinite(row[k]) for k in tr.VAL_COLUMNS), row
+        assert 0 <= row["bad3_all"] <= row["bad1_all"] <= 100 and 0 <= row["occ_iou"] <= 1
+
+    # Each row is what `aauformer evaluate` reports for that step's checkpoint on the same pairs.
+    for row in rows:
+        ckpt = run / "checkpoints" / f"step_{row['step']:07d}.safetensors"
+        result = evaluate.evaluate(evaluate_args(
+            "--dataset", "synthetic", "--synthetic_size", "32x64", "--synthetic_disparity", "1.0,8.0",
+            "--synthetic_length", "3", "--stride", "4", "--device", "cpu", "--checkpoint", str(ckpt), "--no_progress"))
+        for mask in ("all", "noc"):
+            mean = result["results"][mask]["mean"]
+            assert all(mean[k] == pytest.approx(row[f"{k}_{mask}"], rel=1e-6) for k in tr.VAL_METRICS), (mask, row)
+
+    best_row = min(rows, key=lambda r: r["epe_all"])
+    best = run / "checkpoints" / tr.BEST
+    with safe_open(str(best), framework="pt") as f:
+        assert int(f.metadata()["step"]) == best_row["step"]
+    weights = load_file(str(run / "checkpoints" / f"step_{best_row['step']:07d}.safetensors"))
+    assert all(torch.equal(t, load_file(str(best))[k]) for k, t in weights.items())
+
+    # A resumed run redoes the validation of the steps it redoes, once.
+    shutil.copytree(run, tmp_path / "resumed")
+    for p in (tmp_path / "resumed" / "checkpoints").glob("step_0000004*"):
+        p.unlink()
+    tr.train(tiny(tmp_path / "resumed", resume=str(tmp_path / "resumed"), val_every=2, val_limit=3))
+    again = read_csv_log(tmp_path / "resumed" / "val.csv")
+    assert [r["step"] for r in again] == [2, 4]
+    np.testing.assert_allclose([r["epe_all"] for r in again], [r["epe_all"] for r in rows], rtol=1e-6)
+    scalars = dict(read_events(tmp_path / "resumed"))
+    assert scalars[4]["val/epe_all"] == pytest.approx(rows[1]["epe_all"], rel=1e-6)
+
+
+def test_validation_holdout_and_split_choice(tmp_path):
+    cfg = tiny(tmp_path, synthetic_length=7, val_every=2, val_holdout=3)
+    train_set, val_set = tr._datasets(cfg)
+    train_names = {train_set[i]["name"] for i in range(len(train_set))}
+    val_names = {val_set[i]["name"] for i in range(len(val_set))}
+    assert len(train_names) == 4 and len(val_names) == 3 and not train_names & val_names
+    assert train_names | val_names == {f"synthetic_{i:06d}" for i in range(7)}
+    assert val_names == {tr._datasets(cfg)[1][i]["name"] for i in range(3)}  # the same pairs every time
+    assert val_set[0]["left"].shape[-2:] == (32, 64)  # validation pairs are not cropped or jittered
+    loaded = train_set.base.load(val_set.indices[0])["left"]
+    np.testing.assert_array_equal(val_set[0]["left"].permute(1, 2, 0).numpy(), loaded)
+
+    # A data set whose evaluation split is its training split must hold pairs out.
+    folder = tmp_path / "pairs"
+    for i in range(3):
+        sample = pair(i)
+        write_png(folder / "left" / f"{i}.png", sample["left"])
+        write_png(folder / "right" / f"{i}.png", sample["right"])
+    with pytest.raises(ValueError, match="would score the training pairs: pass --val_holdout N"):
+        tr._datasets(tiny(tmp_path, dataset="folder", data_root=str(folder), val_every=2))
+    kept, held = tr._datasets(tiny(tmp_path, dataset="folder", data_root=str(folder), val_every=2, val_holdout=1))
+    assert (len(kept), len(held)) == (2, 1)
+    with pytest.raises(ValueError, match="cannot hold out 3 of 3"):
+        tr._datasets(tiny(tmp_path, dataset="folder", data_root=str(folder), val_every=2, val_holdout=3))
+    with pytest.raises(ValueError, match="need --val_every"):
+        tiny(tmp_path, val_holdout=2)
+    with pytest.raises(ValueError, match="not both"):
+        tiny(tmp_path, val_every=1, val_holdout=2, val_split="val")

@@ -86,6 +86,28 @@ class StereoDataset(Dataset):
         return _to_tensors(sample)
 
 
+class StereoSubset(StereoDataset):
+    """The samples ``indices`` of ``base`` (their untransformed loads), under its own ``transform``."""
+
+    def __init__(self, base: StereoDataset, indices: Sequence[int], transform: Optional[Transform] = None):
+        super().__init__(transform)
+        self.base, self.indices = base, [int(i) for i in indices]
+
+    def __len__(self) -> int:
+        return len(self.indices)
+
+    def load(self, index: int) -> dict:
+        return self.base.load(self.indices[index])
+
+
+def holdout_indices(size: int, count: int, seed: int) -> tuple[list[int], list[int]]:
+    """(kept, held out): ``count`` of ``range(size)`` drawn with ``seed``, both sorted."""
+    if not 0 < count < size:
+        raise ValueError(f"cannot hold out {count} of {size} samples (need 0 < count < {size})")
+    held = set(np.random.default_rng([seed, size]).permutation(size)[:count].tolist())
+    return [i for i in range(size) if i not in held], sorted(held)
+
+
 class FileStereoDataset(StereoDataset):
     """A data set of :class:`PairFiles`; 16-bit PNG disparities are divided by ``png_scale``."""
 
