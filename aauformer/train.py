@@ -72,6 +72,8 @@ class TrainConfig:
     lr: float = 1e-4  # everything outside the regression head
     head_lr: float = 2e-4  # regression head (Sinkhorn phi, context adjustment layer)
     weight_decay: float = 1e-4
+    lr_decay: float = 1.0  # both learning rates times lr_decay every lr_decay_every steps (STTR: 0.99 an epoch)
+    lr_decay_every: Optional[int] = None  # default: the steps of one epoch
     clip: float = 0.1  # max gradient norm (STTR's value); 0 disables clipping
     precision: str = "auto"  # bf16 on CUDA, fp32 on CPU
     stride: int = 3
@@ -97,6 +99,8 @@ class TrainConfig:
             raise ValueError(f"backend must be one of {BACKENDS}, got {self.backend!r}")
         if self.steps < 1 or self.save_every < 1 or self.log_every < 1:
             raise ValueError("steps, save_every and log_every must be >= 1")
+        if not 0 < self.lr_decay <= 1 or (self.lr_decay_every is not None and self.lr_decay_every < 1):
+            raise ValueError("lr_decay must be in (0, 1] and lr_decay_every >= 1")
         if self.val_every < 0 or self.val_holdout < 0 or self.val_limit < 1:
             raise ValueError("val_every and val_holdout must be >= 0, val_limit >= 1")
         if (self.val_holdout or self.val_split) and not self.val_every:
@@ -401,6 +405,7 @@ def _train(cfg: TrainConfig, proc: _Process) -> dict:
     loader = DataLoader(dataset, batch_sampler=sampler, num_workers=cfg.workers, pin_memory=proc.device.type == "cuda",
                         collate_fn=_collate, generator=torch.Generator().manual_seed(cfg.seed))
     criterion = AAUformerLoss()
+    decay_every = cfg.lr_decay_every or max(1, math.ceil(len(dataset) / batch_size))
     main = proc.rank == 0
     log = val_log = events = bar = None
     best_epe = math.inf
@@ -431,6 +436,10 @@ def _train(cfg: TrainConfig, proc: _Process) -> dict:
             with torch.autocast(proc.device.type, dtype=torch.bfloat16, enabled=precision == "bf16"):
                 outputs = net(normalize(batch["left"]), normalize(batch["right"]), cfg.stride)
             terms = _per_sample_loss(criterion, outputs, batch)
+            # A function of the step alone, so a resumed run needs no scheduler state.
+            factor = cfg.lr_decay ** ((step - 1) // decay_every)
+            for group, base_lr in zip(optimizer.param_groups, (cfg.lr, cfg.head_lr)):
+                group["lr"] = base_lr * factor
             optimizer.zero_grad(set_to_none=True)
             terms["total"].backward()
             max_norm = cfg.clip if cfg.clip > 0 else float("inf")
@@ -520,6 +529,10 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     option("--lr", type=float, help=f"AdamW learning rate outside the regression head (default {d.lr:g})")
     option("--head_lr", type=float, help=f"learning rate of head.* (default {d.head_lr:g})")
     option("--weight_decay", type=float, help=f"default {d.weight_decay:g}")
+    option("--lr_decay", type=float, metavar="GAMMA", help="multiply both learning rates by GAMMA every "
+                                                          "--lr_decay_every steps (default 1: constant; STTR: 0.99)")
+    option("--lr_decay_every", type=int, metavar="N", help="steps between decays (default: one epoch of the "
+                                                           "training set)")
     option("--clip", type=float, help=f"max gradient norm, 0 = off (default {d.clip:g})")
     option("--precision", choices=("auto", "fp32", "bf16"), help="auto: bf16 autocast on CUDA, fp32 on CPU")
     option("--stride", type=int, choices=STRIDES, help=f"attention stride (default {d.stride})")

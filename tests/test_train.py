@@ -272,3 +272,23 @@ def test_validation_holdout_and_split_choice(tmp_path):
         tiny(tmp_path, val_holdout=2)
     with pytest.raises(ValueError, match="not both"):
         tiny(tmp_path, val_every=1, val_holdout=2, val_split="val")
+
+
+def test_learning_rate_decay_follows_the_step_and_survives_a_resume(tmp_path):
+    tr.train(tiny(tmp_path / "a", steps=5, save_every=2, lr_decay=0.5, lr_decay_every=2))
+    rows = read_csv_log(tmp_path / "a" / "log.csv")
+    np.testing.assert_allclose([r["lr"] for r in rows], [1e-4, 1e-4, 5e-5, 5e-5, 2.5e-5], rtol=1e-12)
+    np.testing.assert_allclose([r["head_lr"] for r in rows], [2e-4, 2e-4, 1e-4, 1e-4, 5e-5], rtol=1e-12)
+    shutil.copytree(tmp_path / "a", tmp_path / "b")
+    for p in (tmp_path / "b" / "checkpoints").glob("step_000000[45]*"):
+        p.unlink()
+    tr.train(tiny(tmp_path / "b", resume=str(tmp_path / "b"), steps=5, save_every=2, lr_decay=0.5, lr_decay_every=2))
+    again = read_csv_log(tmp_path / "b" / "log.csv")
+    assert [r["lr"] for r in again] == [r["lr"] for r in rows]
+    assert [r["total"] for r in again] == [r["total"] for r in rows]
+    # By default a decay happens once an epoch: 5 samples at batch 2 are 3 steps.
+    tr.train(tiny(tmp_path / "c", steps=4, save_every=4, synthetic_length=5, lr_decay=0.9))
+    np.testing.assert_allclose([r["lr"] for r in read_csv_log(tmp_path / "c" / "log.csv")],
+                               [1e-4, 1e-4, 1e-4, 9e-5], rtol=1e-12)
+    with pytest.raises(ValueError, match="lr_decay must be in"):
+        tiny(tmp_path, lr_decay=1.5)
