@@ -36,11 +36,13 @@ ALL_NOC = {
     **{f"middlebury_{r}": ("finite disp0GT", "mask0nocc == 255", "bad-2 (noc)") for r in "QHF"},
     "middlebury2014": ("finite disp0", "all, minus pixels failing the disp0/disp1 check (> 1 px)", "bad-2"),
     "eth3d": ("finite disp0GT", "mask0nocc == 255", "bad-1 (noc)"),
+    "sintel": ("disparity > 0", "all, minus occlusions/ and outofframe/", "EPE, bad-3 (as STTR reports)"),
     "folder": ("disparity > 0 and finite", "all, minus the occlusion files (or derived occlusion)", ""),
     "synthetic": ("every pixel (exact GT)", "all, minus the exact occlusion mask", ""),
     "motorcycle": ("finite GT (inf = none); the pair ships no occlusion mask", None, "EPE, bad-2, bad-3"),
 }
 ALL_NOC |= {f"{name}_final": ALL_NOC[name] for name in ("things", "things_subset")}  # finalpass images, same GT
+ALL_NOC["sintel_clean"] = ALL_NOC["sintel"]
 DEFAULT_MAX_DISP = {name: 192.0 for name in ALL_NOC if name.startswith("things")}  # the usual SceneFlow range
 COLUMNS = ("images", "density", "epe", "bad1", "bad2", "bad3", "d1")
 

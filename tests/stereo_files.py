@@ -42,6 +42,12 @@ def kitti_png(disp: np.ndarray) -> np.ndarray:
     return np.where(valid, np.round(np.where(valid, disp, 0) * 256), 0).astype(np.uint16)
 
 
+def sintel_png(disp: np.ndarray) -> np.ndarray:
+    """Sintel's encoding as its SDK writes it: RGB bytes of d / 4, d · 2⁶ mod 256, d · 2¹⁴ mod 256."""
+    d = np.asarray(disp, np.float64)
+    return np.stack([d / 4, (d * 2**6) % 256, (d * 2**14) % 256], axis=-1).astype(np.uint8)
+
+
 def pair(seed: int, config: SyntheticConfig = TINY) -> dict:
     return synthetic_pair(config, seed=seed)
 

@@ -5,7 +5,7 @@ import torch
 
 from aauformer import data
 from aauformer.loss import occlusion_from_disparity
-from tests.stereo_files import TINY, kitti_png, pair, sparse, write_pfm, write_png
+from tests.stereo_files import TINY, kitti_png, pair, sintel_png, sparse, write_pfm, write_png
 
 
 def out_of_frame(disp, valid):
@@ -109,6 +109,32 @@ def test_kitti(tmp_path, year):
     test = (data.Kitti2015 if year == 2015 else data.Kitti2012)(tmp_path, "testing")
     sample = test[1]
     assert not sample["valid"].any() and not sample["occ"].any() and (sample["disp"] == 0).all()
+
+
+@pytest.mark.parametrize("image_pass", ["final", "clean"])
+def test_sintel_decodes_rgb_disparity_and_joins_both_masks(tmp_path, image_pass):
+    base = tmp_path / "training"
+    expected = []
+    for n, scene in enumerate(("alley_1", "bamboo_2")):
+        p = pair(20 + n)
+        write_png(base / f"{image_pass}_left" / scene / "frame_0001.png", p["left"])
+        write_png(base / f"{image_pass}_right" / scene / "frame_0001.png", p["right"])
+        disp = p["disp_left"] + 130.3  # past 4 · 2⁶ = 256: every byte carries part of it
+        write_png(base / "disparities" / scene / "frame_0001.png", sintel_png(disp))
+        occluded = p["occ_left"]
+        leaving = np.zeros_like(occluded)
+        leaving[:, :3] = True  # Sintel's own out-of-frame mask, not derived here
+        write_png(base / "occlusions" / scene / "frame_0001.png", occluded.astype(np.uint8) * 255)
+        write_png(base / "outofframe" / scene / "frame_0001.png", leaving.astype(np.uint8) * 255)
+        expected.append((p, disp, occluded | leaving, f"{scene}_frame_0001"))
+    ds = data.build_dataset("sintel" if image_pass == "final" else "sintel_clean", tmp_path, train=True)
+    assert len(ds) == 2
+    for sample, (p, disp, occ, name) in zip((ds[0], ds[1]), expected):
+        valid = np.ones(disp.shape, bool)
+        assert np.abs(sample["disp"].numpy() - disp).max() <= 2**-14 + 1e-5  # the encoding truncates
+        check_sample(sample, p["left"], p["right"], sample["disp"].numpy(), valid, occ, name)
+    with pytest.raises(ValueError, match="not an 8-bit RGB Sintel disparity PNG"):
+        ds.read_disparity(write_png(tmp_path / "gray.png", np.zeros((4, 4), np.uint16)))
 
 
 def middlebury_gt(p, seed):

@@ -25,7 +25,7 @@ import numpy as np
 import torch
 from torch.utils.data import Dataset
 
-from ..io import IMAGE_EXTENSIONS, KITTI_SCALE, read_disparity, read_stereo_pair
+from ..io import IMAGE_EXTENSIONS, KITTI_SCALE, read_disparity, read_sintel_disparity, read_stereo_pair
 from ..io.disparity import DISPARITY_EXTENSIONS
 from ..loss import occlusion_from_disparity
 from .augment import mark_out_of_frame
@@ -242,6 +242,36 @@ class Kitti2012(_Kitti):
     left_dir, right_dir, occ_dir, noc_dir = "colored_0", "colored_1", "disp_occ", "disp_noc"
 
 
+class Sintel(FileStereoDataset):
+    """MPI Sintel stereo: ``training/{clean,final}_{left,right}/<scene>/frame_NNNN.png``,
+    ``disparities/`` (RGB-encoded, :func:`~aauformer.io.read_sintel_disparity`), ``occlusions/``
+    (white = occluded in the right view) and ``outofframe/`` (white = leaves the right frame);
+    occluded = either."""
+
+    def __init__(self, root: PathLike, split: str = "training", image_pass: str = "final",
+                 transform: Optional[Transform] = None):
+        base = Path(root) / split
+        images = base / f"{image_pass}_left"
+        pairs, self.out_of_frame = [], []
+        for left in _sorted_glob(str(images / "*" / "*.png")):
+            scene = left.parent.name
+            disp = _existing(base / "disparities" / scene / left.name)
+            pairs.append(PairFiles(left, base / f"{image_pass}_right" / scene / left.name, f"{scene}_{left.stem}",
+                                   disp, occ=_existing(base / "occlusions" / scene / left.name) if disp else None))
+            self.out_of_frame.append(_existing(base / "outofframe" / scene / left.name) if disp else None)
+        super().__init__(pairs, transform, description=f"under {images}")
+
+    def read_disparity(self, path: Path) -> np.ndarray:
+        return read_sintel_disparity(path)
+
+    def load(self, index: int) -> dict:
+        sample = super().load(index)
+        mask = self.out_of_frame[index]
+        if mask is not None:
+            sample["occ"] |= sample["valid"] & (self._checked(_read_mask(mask), sample["occ"].shape, mask) > 0)
+        return sample
+
+
 def _scene_pairs(scenes: Sequence[Path], gt_root: Callable[[Path], Path], left: str = "im0.png",
                  right: str = "im1.png") -> list[PairFiles]:
     """Middlebury/ETH3D scene folders: ``im0.png``, ``im1.png``, ``disp0GT.pfm`` and
@@ -396,6 +426,8 @@ DATASETS = {
     **{f"middlebury_{r}": (partial(MiddEval3, resolution=r), "training", "training") for r in "QHF"},
     "middlebury2014": (Middlebury2014, "perfect", "perfect"),
     "eth3d": (ETH3D, "training", "training"),
+    "sintel": (Sintel, "training", "training"),
+    "sintel_clean": (partial(Sintel, image_pass="clean"), "training", "training"),
     "folder": (_folder, None, None),
 }
 

@@ -1,4 +1,5 @@
-"""Disparity maps on disk: KITTI 16-bit PNG, PFM, numpy; one reader that picks by extension.
+"""Disparity maps on disk: KITTI 16-bit PNG, PFM, numpy; one reader that picks by extension;
+MPI Sintel's RGB-encoded PNG.
 
 In memory a disparity map is float32 [H, W] in pixels of the left view; pixels without a value
 are 0 or non-finite (``aauformer.loss.valid_disparity`` is the test used everywhere).
@@ -45,6 +46,21 @@ def write_disparity_png(path: PathLike, disparity: np.ndarray, scale: float = KI
     if not cv2.imwrite(str(path), np.where(valid, values, 0).astype(np.uint16)):
         raise OSError(f"could not write {path}")
     return path
+
+
+def read_sintel_disparity(path: PathLike) -> np.ndarray:
+    """MPI Sintel's RGB-encoded disparity PNG: d = 4·R + G / 2⁶ + B / 2¹⁴ (0 = no data)."""
+    path = Path(path)
+    if not path.is_file():
+        raise FileNotFoundError(f"{path} does not exist")
+    raw = cv2.imread(str(path), cv2.IMREAD_UNCHANGED)
+    if raw is None:
+        raise ValueError(f"{path} is not a readable PNG")
+    if raw.dtype != np.uint8 or raw.ndim != 3 or raw.shape[2] != 3:
+        raise ValueError(f"{path} is not an 8-bit RGB Sintel disparity PNG ({raw.dtype}, "
+                         f"{raw.shape[2] if raw.ndim == 3 else 1} channel(s))")
+    b, g, r = (raw[..., c].astype(np.float64) for c in range(3))  # OpenCV reads BGR
+    return (4 * r + g / 2**6 + b / 2**14).astype(np.float32)
 
 
 def read_disparity(path: PathLike, png_scale: float = KITTI_SCALE) -> np.ndarray:
