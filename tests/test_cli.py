@@ -185,6 +185,12 @@ def test_evaluate_limit_must_be_positive(capsys):
     assert "--limit must be at least 1" in capsys.readouterr().err
 
 
+def test_every_data_set_states_what_its_masks_score():
+    for name in ("synthetic", "motorcycle", *aauformer.data.DATASETS):
+        masks = evaluate.mask_descriptions(name, None)
+        assert masks["all"] and all(masks.values()), name
+
+
 def test_command_module_goes_through_the_error_boundary():
     """``python -m aauformer.evaluate`` in a fresh interpreter: bad input is one line and exit code 2."""
     run = subprocess.run([sys.executable, "-m", "aauformer.evaluate", "--dataset", "synthetic", "--limit", "0"],
