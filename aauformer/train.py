@@ -34,8 +34,8 @@ from torch.utils.data import DataLoader, Sampler, default_collate
 from .checkpoint import load_checkpoint, save_checkpoint
 from .cli import command_main, parse_override, parse_range, parse_size
 from .config import STRIDES
-from .data import (ColorJitter, Compose, RandomCrop, RightImageJitter, StereoSubset, SyntheticConfig, build_dataset,
-                   holdout_indices)
+from .data import (ColorJitter, Compose, RandomCrop, RightImageJitter, StereoSubset, SyntheticConfig, ViewSwap,
+                   build_dataset, holdout_indices)
 from .data.datasets import DATASETS
 from .evaluate import DEFAULT_MAX_DISP, mask_descriptions, score_images
 from .imaging import normalize
@@ -267,7 +267,8 @@ def _prune(folder: Path, keep: int) -> None:
 # --- the loop ---------------------------------------------------------------------------------
 
 def _dataset(cfg: TrainConfig):
-    transforms = [RandomCrop(*cfg.crop)] if cfg.crop else []
+    transforms = [ViewSwap()] if cfg.augment else []  # first: it mirrors whole views
+    transforms += [RandomCrop(*cfg.crop)] if cfg.crop else []
     if cfg.augment:
         transforms += [RightImageJitter(), ColorJitter()]
     synthetic = SyntheticConfig(height=cfg.synthetic_size[0], width=cfg.synthetic_size[1],
@@ -520,7 +521,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     option("--data_root", help="data set folder")
     option("--split", help="data set split (default: its training split)")
     option("--crop", type=parse_size, metavar="HxW", help="random crop (STTR pretraining: 360x640)")
-    option("--no_augment", dest="augment", action="store_false", help="no colour or right-image jitter")
+    option("--no_augment", dest="augment", action="store_false", help="no view swap, colour or right-image jitter")
     option("--synthetic_size", type=parse_size, metavar="HxW", help="synthetic image size (default 96x160)")
     option("--synthetic_disparity", type=parse_range, metavar="MIN,MAX", help="synthetic disparity range (default 2,24)")
     option("--synthetic_length", type=int, help=f"synthetic pairs per epoch (default {d.synthetic_length})")

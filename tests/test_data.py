@@ -317,3 +317,52 @@ def test_right_image_jitter_moves_only_the_right_view():
     np.testing.assert_allclose(still["right"], sample["right"], atol=1e-3)
     skipped = data.RightImageJitter(prob=0.0)(dict(sample), np.random.default_rng(1))
     assert skipped["right"] is sample["right"]
+
+
+def test_view_swap_mirrors_both_views_and_takes_the_right_ground_truth():
+    config = data.SyntheticConfig(height=40, width=72, min_disparity=2.0, max_disparity=12.0)
+    swap = data.ViewSwap(prob=1.0)
+    plain = data.SyntheticStereo(3, config)
+    swapping = data.SyntheticStereo(3, config, transform=swap)
+    assert not plain.right_view and swapping.right_view
+    assert "disp_right" not in plain.load(0)
+    p = data.synthetic_pair(config, seed=1)
+    sample = swapping[1]
+    np.testing.assert_array_equal(sample["left"].permute(1, 2, 0).numpy(), p["right"][:, ::-1])
+    np.testing.assert_array_equal(sample["right"].permute(1, 2, 0).numpy(), p["left"][:, ::-1])
+    np.testing.assert_array_equal(sample["disp"].numpy(), p["disp_right"][:, ::-1])
+    mirrored_occ = p["occ_right"][:, ::-1]
+    x = np.arange(config.width)[None, :]
+    assert not (mirrored_occ ^ (mirrored_occ | (x - p["disp_right"][:, ::-1] < 0))).any()  # ships out-of-frame
+    np.testing.assert_array_equal(sample["occ"].numpy(), mirrored_occ)
+
+    # Without a shipped right-view mask the occlusion is derived from both mirrored disparities:
+    # it agrees with the exact mask, which it would not if a mirror or a sign were wrong.
+    raw = swapping.load(1)
+    derived = swap({k: v for k, v in raw.items() if k != "occ_right"}, np.random.default_rng(0))["occ"]
+    assert (derived == mirrored_occ).mean() > 0.985 and (derived & mirrored_occ).sum() > 0.95 * mirrored_occ.sum()
+    unmirrored = derived_occlusion(np.ascontiguousarray(p["disp_right"][:, ::-1]), p["disp_left"])
+    assert (unmirrored == mirrored_occ).mean() < 0.9
+
+    kept = data.ViewSwap(prob=0.0)(raw, np.random.default_rng(0))
+    assert "disp_right" not in kept and "occ_right" not in kept
+    np.testing.assert_array_equal(kept["left"], raw["left"])
+    no_right = plain.load(1)
+    assert data.ViewSwap(prob=1.0)(no_right, np.random.default_rng(0))["left"] is no_right["left"]
+    assert data.sttr_augmentation(16, 32).needs_right_view
+
+
+def test_view_swap_reads_the_right_view_files(tmp_path):
+    p = pair(3)
+    base = tmp_path / "train"
+    write_png(base / "image_clean" / "left" / "0000000.png", p["left"])
+    write_png(base / "image_clean" / "right" / "0000000.png", p["right"])
+    write_pfm(base / "disparity" / "left" / "0000000.pfm", p["disp_left"])
+    write_pfm(base / "disparity" / "right" / "0000000.pfm", p["disp_right"])
+    write_png(base / "disparity_occlusions" / "left" / "0000000.png", p["occ_left"].astype(np.uint8) * 255)
+    write_png(base / "disparity_occlusions" / "right" / "0000000.png", p["occ_right"].astype(np.uint8) * 255)
+    swapped = data.build_dataset("things_subset", tmp_path, train=True, transform=data.ViewSwap(prob=1.0))[0]
+    np.testing.assert_array_equal(swapped["left"].permute(1, 2, 0).numpy(), p["right"][:, ::-1])
+    np.testing.assert_allclose(swapped["disp"].numpy(), p["disp_right"][:, ::-1])
+    np.testing.assert_array_equal(swapped["occ"].numpy(), p["occ_right"][:, ::-1])
+    assert "disp_right" not in data.build_dataset("things_subset", tmp_path, train=True).load(0)

@@ -1,6 +1,7 @@
-"""Training augmentations in the manner of STTR: random crop, colour changes applied to both
-views or (with some probability) to each view separately, and a small vertical shift and
-rotation of the right image only (imperfect rectification).
+"""Training augmentations in the manner of STTR: a mirrored view swap where the right view's
+ground truth exists, random crop, colour changes applied to both views or (with some
+probability) to each view separately, and a small vertical shift and rotation of the right
+image only (imperfect rectification).
 
 A transform takes a sample (``left``/``right`` float32 [H, W, 3] in [0, 255], ``disp`` float32
 [H, W], ``valid``/``occ`` bool [H, W]) and a ``numpy.random.Generator`` and returns the new
@@ -9,9 +10,13 @@ sample; all randomness comes from that generator, so a sample is reproducible fr
 from __future__ import annotations
 
 from dataclasses import dataclass
+from typing import ClassVar
 
 import cv2
 import numpy as np
+import torch
+
+from ..loss import occlusion_from_disparity
 
 
 def mark_out_of_frame(sample: dict) -> dict:
@@ -24,11 +29,42 @@ def mark_out_of_frame(sample: dict) -> dict:
 class Compose:
     def __init__(self, *transforms):
         self.transforms = transforms
+        self.needs_right_view = any(getattr(t, "needs_right_view", False) for t in transforms)
 
     def __call__(self, sample: dict, rng: np.random.Generator) -> dict:
         for transform in self.transforms:
             sample = transform(sample, rng)
         return sample
+
+
+def _mirror(array: np.ndarray) -> np.ndarray:
+    return np.ascontiguousarray(array[:, ::-1])
+
+
+@dataclass
+class ViewSwap:
+    """With probability ``prob``, mirror both views and swap them (STTR's flip): the mirrored
+    right view is the new left one, its ground truth the right view's (``disp_right``, and
+    ``occ_right`` or else the occlusion derived from both disparities). Samples without
+    right-view ground truth pass unchanged. Put it first: it consumes the right-view keys."""
+
+    prob: float = 0.5
+    needs_right_view: ClassVar[bool] = True
+
+    def __call__(self, sample: dict, rng: np.random.Generator) -> dict:
+        sample = dict(sample)
+        disp_right, occ_right = sample.pop("disp_right", None), sample.pop("occ_right", None)
+        if disp_right is None or rng.random() >= self.prob:
+            return sample
+        disp, disp_other = _mirror(disp_right), _mirror(sample["disp"])
+        valid = np.isfinite(disp) & (disp > 0)
+        if occ_right is None:
+            occ = occlusion_from_disparity(torch.from_numpy(disp), torch.from_numpy(disp_other)).numpy()
+        else:
+            occ = _mirror(occ_right)
+        swapped = {**sample, "left": _mirror(sample["right"]), "right": _mirror(sample["left"]),
+                   "disp": np.where(valid, disp, 0).astype(np.float32), "valid": valid, "occ": valid & occ}
+        return mark_out_of_frame(swapped)
 
 
 @dataclass
@@ -115,5 +151,5 @@ class RightImageJitter:
 
 
 def sttr_augmentation(crop_height: int, crop_width: int) -> Compose:
-    """Random crop, right-image jitter, then colour changes (the order STTR uses)."""
-    return Compose(RandomCrop(crop_height, crop_width), RightImageJitter(), ColorJitter())
+    """View swap, random crop, right-image jitter, then colour changes (the order STTR uses)."""
+    return Compose(ViewSwap(), RandomCrop(crop_height, crop_width), RightImageJitter(), ColorJitter())

@@ -49,6 +49,7 @@ class PairFiles:
     disp: Optional[Path] = None
     disp_right: Optional[Path] = None
     occ: Optional[Path] = None
+    occ_right: Optional[Path] = None  # the right view's own occlusion mask (nonzero = occluded)
     nocc_mask: Optional[Path] = None
     noc_disp: Optional[Path] = None
 
@@ -75,6 +76,12 @@ class StereoDataset(Dataset):
 
     def load(self, index: int) -> dict:
         raise NotImplementedError
+
+    @property
+    def right_view(self) -> bool:
+        """Whether ``load`` adds the right view's ground truth (``disp_right``, raw, and
+        ``occ_right`` where the set ships it): when the transform asks for it (:class:`ViewSwap`)."""
+        return bool(getattr(self.transform, "needs_right_view", False))
 
     def __getitem__(self, item) -> dict:
         index, seed = item if isinstance(item, tuple) else (item, None)
@@ -134,6 +141,9 @@ class FileStereoDataset(StereoDataset):
         else:
             disp = self._checked(self.read_disparity(pair.disp), shape, pair.disp)
         valid = np.isfinite(disp) & (disp > 0)
+        right_disp = None
+        if pair.disp_right is not None and (self.right_view or not (pair.nocc_mask or pair.occ or pair.noc_disp)):
+            right_disp = self._checked(self.read_disparity(pair.disp_right), shape, pair.disp_right)
         if pair.nocc_mask is not None:
             # As the benchmarks' own evaluators: every finite GT pixel counts, only 255 is matched.
             occ = valid & (self._checked(_read_mask(pair.nocc_mask), shape, pair.nocc_mask) != 255)
@@ -143,13 +153,14 @@ class FileStereoDataset(StereoDataset):
             noc = self._checked(self.read_disparity(pair.noc_disp), shape, pair.noc_disp)
             occ = valid & ~(np.isfinite(noc) & (noc > 0))
         else:
-            disp_right = None
-            if pair.disp_right is not None:
-                disp_right = torch.from_numpy(self._checked(self.read_disparity(pair.disp_right), shape, pair.disp_right))
+            disp_right = None if right_disp is None else torch.from_numpy(right_disp)
             occ = occlusion_from_disparity(torch.from_numpy(disp), disp_right).numpy()
-        disp = np.where(valid, disp, 0).astype(np.float32)
-        sample = {"left": left.astype(np.float32), "right": right.astype(np.float32), "disp": disp,
-                  "valid": valid, "occ": occ, "name": pair.name}
+        sample = {"left": left.astype(np.float32), "right": right.astype(np.float32),
+                  "disp": np.where(valid, disp, 0).astype(np.float32), "valid": valid, "occ": occ, "name": pair.name}
+        if self.right_view and right_disp is not None:
+            sample["disp_right"] = right_disp
+            if pair.occ_right is not None:
+                sample["occ_right"] = self._checked(_read_mask(pair.occ_right), shape, pair.occ_right) > 0
         return mark_out_of_frame(sample)
 
     @staticmethod
@@ -206,9 +217,14 @@ class FlyingThings3DSubset(FileStereoDataset):
                  transform: Optional[Transform] = None):
         base = Path(root) / split.lower()
         images = base / f"image_{image_pass}"
-        pairs = [PairFiles(left, images / "right" / left.name, left.stem, base / "disparity" / "left" / f"{left.stem}.pfm",
-                           occ=base / "disparity_occlusions" / "left" / f"{left.stem}.png")
-                 for left in _sorted_glob(str(images / "left" / "*.png"))]
+        def files(view, name):
+            return base / "disparity" / view / f"{name}.pfm", base / "disparity_occlusions" / view / f"{name}.png"
+
+        pairs = []
+        for left in _sorted_glob(str(images / "left" / "*.png")):
+            (disp, occ), (disp_right, occ_right) = files("left", left.stem), files("right", left.stem)
+            pairs.append(PairFiles(left, images / "right" / left.name, left.stem, disp, _existing(disp_right), occ,
+                                   _existing(occ_right)))
         super().__init__(pairs, transform, description=f"under {images}")
 
     def read_disparity(self, path: Path) -> np.ndarray:
@@ -395,9 +411,12 @@ class SyntheticStereo(StereoDataset):
 
     def load(self, index: int) -> dict:
         pair = synthetic_pair(self.config, seed=self.seed + index)
-        return {"left": pair["left"].astype(np.float32), "right": pair["right"].astype(np.float32),
-                "disp": pair["disp_left"], "valid": np.ones(pair["disp_left"].shape, bool),
-                "occ": pair["occ_left"], "name": f"synthetic_{self.seed + index:06d}"}
+        sample = {"left": pair["left"].astype(np.float32), "right": pair["right"].astype(np.float32),
+                  "disp": pair["disp_left"], "valid": np.ones(pair["disp_left"].shape, bool),
+                  "occ": pair["occ_left"], "name": f"synthetic_{self.seed + index:06d}"}
+        if self.right_view:
+            sample |= {"disp_right": pair["disp_right"], "occ_right": pair["occ_right"]}
+        return sample
 
 
 EVAL_SEED_OFFSET = 1_000_000  # synthetic evaluation pairs never coincide with training pairs
