@@ -12,7 +12,7 @@ import math
 import sys
 import time
 from pathlib import Path
-from typing import Optional
+from typing import Optional, Sequence
 
 import numpy as np
 import torch
@@ -68,20 +68,21 @@ def _image(t: torch.Tensor) -> np.ndarray:
     return t.permute(1, 2, 0).round().clamp(0, 255).to(torch.uint8).numpy()
 
 
-def score_images(dataset, count: int, masks: dict, max_disp: Optional[float], predict, *, warm_up: bool = False,
-                 progress: bool = False, verbose: bool = False, desc: str = "evaluate") -> tuple[dict, list, float]:
+def score_images(dataset, indices: Sequence[int], masks: dict, max_disp: Optional[float], predict, *,
+                 warm_up: bool = False, progress: bool = False, verbose: bool = False,
+                 desc: str = "evaluate") -> tuple[dict, list, float]:
     """Score ``predict(left, right) -> (disparity, occlusion probability or None)`` (uint8 RGB
-    arrays in) on the first ``count`` samples of ``dataset``, on the ``masks`` named by
+    arrays in) on the samples ``indices`` of ``dataset``, on the ``masks`` named by
     :func:`mask_descriptions`. Returns (summary, per-image records, seconds spent predicting);
     ``warm_up`` runs the first pair once untimed (allocator, kernel compilation)."""
     from tqdm import tqdm
 
     scores = MetricAccumulator()
     seconds = 0.0
-    for index in tqdm(range(count), desc=desc, unit="pair", disable=not progress, leave=False):
+    for position, index in enumerate(tqdm(indices, desc=desc, unit="pair", disable=not progress, leave=False)):
         sample = dataset[index]
         left, right = _image(sample["left"]), _image(sample["right"])
-        if index == 0 and warm_up:
+        if position == 0 and warm_up:
             predict(left, right)
         start = time.perf_counter()
         disparity, occ_prob = predict(left, right)
@@ -131,7 +132,7 @@ def evaluate(args: argparse.Namespace) -> dict:
             disparity = sgbm_disparity(left, right, sgbm)
             return (fill_row_holes(disparity) if args.sgbm_fill else disparity), None
 
-    summary, per_image, seconds = score_images(dataset, count, masks, max_disp, predict,
+    summary, per_image, seconds = score_images(dataset, range(count), masks, max_disp, predict,
                                                warm_up=args.method == "aauformer", progress=args.progress,
                                                verbose=args.verbose)
     info |= {"seconds_per_image": seconds / max(count, 1), "results": summary, "per_image": per_image}

@@ -100,14 +100,26 @@ class MetricAccumulator:
     def summary(self) -> dict:
         """``{mask: {"mean": {...}, "pooled": {...}}, "occ_iou": {...}}``; image means skip
         images without scored pixels."""
-        result = {}
-        for mask_name, pooled in self._pooled.items():
-            records = [r[mask_name] for r in self.images if r[mask_name]["pixels"]]
-            keys = ("epe", *(f"bad{t:g}" for t in self.thresholds), "d1", "density")
-            mean = {k: float(np.mean([r[k] for r in records])) if records else float("nan") for k in keys}
-            result[mask_name] = {"mean": mean | {"images": len(records)}, "pooled": _summary(pooled, self.thresholds)}
-        ious = [r["occ_iou"] for r in self.images if "occ_iou" in r and np.isfinite(r["occ_iou"])]
-        if any("occ_iou" in r for r in self.images):
-            result["occ_iou"] = {"mean": float(np.mean(ious)) if ious else float("nan"),
+        means = image_means(self.images, self.thresholds)
+        result = {mask_name: {"mean": means[mask_name], "pooled": _summary(pooled, self.thresholds)}
+                  for mask_name, pooled in self._pooled.items()}
+        if "occ_iou" in means:
+            result["occ_iou"] = {"mean": means["occ_iou"],
                                  "pooled": self._occ[0] / self._occ[1] if self._occ[1] else float("nan")}
         return result
+
+
+def image_means(images: list[dict], thresholds=THRESHOLDS) -> dict:
+    """From per-image records (:meth:`MetricAccumulator.add`, e.g. gathered from several
+    processes): per mask the mean over the images with scored pixels, with their count, and
+    the mean occlusion IoU where the records have one."""
+    result = {}
+    keys = ("epe", *(f"bad{t:g}" for t in thresholds), "d1", "density")
+    for mask_name in (k for k in (images[0] if images else {}) if k not in ("name", "occ_iou")):
+        records = [r[mask_name] for r in images if r[mask_name]["pixels"]]
+        mean = {k: float(np.mean([r[k] for r in records])) if records else float("nan") for k in keys}
+        result[mask_name] = mean | {"images": len(records)}
+    if any("occ_iou" in r for r in images):
+        ious = [r["occ_iou"] for r in images if "occ_iou" in r and np.isfinite(r["occ_iou"])]
+        result["occ_iou"] = float(np.mean(ious)) if ious else float("nan")
+    return result

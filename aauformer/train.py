@@ -38,6 +38,7 @@ from .data import (ColorJitter, Compose, RandomCrop, RightImageJitter, StereoSub
                    build_dataset, holdout_indices)
 from .data.datasets import DATASETS
 from .evaluate import DEFAULT_MAX_DISP, mask_descriptions, score_images
+from .metrics import image_means
 from .imaging import normalize
 from .inference import BACKENDS, Predictor, resolve_device
 from .loss import AAUformerLoss
@@ -64,6 +65,7 @@ class TrainConfig:
     split: Optional[str] = None
     crop: Optional[tuple] = None  # (height, width)
     augment: bool = True
+    view_swap: float = 0.5  # probability of the mirrored view swap (with augment; where right-view GT exists)
     synthetic_size: tuple = (96, 160)
     synthetic_disparity: tuple = (2.0, 24.0)
     synthetic_length: int = 10000
@@ -99,6 +101,8 @@ class TrainConfig:
             raise ValueError(f"backend must be one of {BACKENDS}, got {self.backend!r}")
         if self.steps < 1 or self.save_every < 1 or self.log_every < 1:
             raise ValueError("steps, save_every and log_every must be >= 1")
+        if not 0 <= self.view_swap <= 1:
+            raise ValueError(f"view_swap is a probability, got {self.view_swap}")
         if not 0 < self.lr_decay <= 1 or (self.lr_decay_every is not None and self.lr_decay_every < 1):
             raise ValueError("lr_decay must be in (0, 1] and lr_decay_every >= 1")
         if self.val_every < 0 or self.val_holdout < 0 or self.val_limit < 1:
@@ -267,7 +271,7 @@ def _prune(folder: Path, keep: int) -> None:
 # --- the loop ---------------------------------------------------------------------------------
 
 def _dataset(cfg: TrainConfig):
-    transforms = [ViewSwap()] if cfg.augment else []  # first: it mirrors whole views
+    transforms = [ViewSwap(cfg.view_swap)] if cfg.augment and cfg.view_swap else []  # first: it mirrors whole views
     transforms += [RandomCrop(*cfg.crop)] if cfg.crop else []
     if cfg.augment:
         transforms += [RightImageJitter(), ColorJitter()]
@@ -278,11 +282,9 @@ def _dataset(cfg: TrainConfig):
                          length=cfg.synthetic_length, seed=cfg.seed)
 
 
-def _split_of(cfg: TrainConfig, split: Optional[str], train: bool) -> Optional[str]:
-    """The split a data set is read from (None where there is none: synthetic, a list file)."""
-    if cfg.dataset not in DATASETS or (cfg.dataset == "folder" and Path(cfg.data_root or "").is_file()):
-        return None
-    return split or DATASETS[cfg.dataset][1 if train else 2]
+def _left_images(dataset) -> set:
+    """The left image files of a file-based data set (empty for synthetic pairs)."""
+    return {pair.left.resolve() for pair in getattr(dataset, "pairs", ())}
 
 
 def _datasets(cfg: TrainConfig):
@@ -294,23 +296,28 @@ def _datasets(cfg: TrainConfig):
     if cfg.val_holdout:
         kept, held = holdout_indices(len(train_set), cfg.val_holdout, cfg.seed)
         return StereoSubset(train_set, kept, train_set.transform), StereoSubset(train_set, held)
-    val_split, train_split = _split_of(cfg, cfg.val_split, False), _split_of(cfg, cfg.split, True)
-    if cfg.dataset != "synthetic" and val_split == train_split:
-        where = f"split {val_split}" if val_split else "the same files"
-        raise ValueError(f"validating {cfg.dataset} on {where} would score the training pairs: pass --val_holdout N "
-                         "to leave N of them out of training (the paper holds out 20 KITTI pairs) or --val_split")
     synthetic = SyntheticConfig(height=cfg.synthetic_size[0], width=cfg.synthetic_size[1],
                                 min_disparity=cfg.synthetic_disparity[0], max_disparity=cfg.synthetic_disparity[1])
     val_set = build_dataset(cfg.dataset, cfg.data_root, train=False, split=cfg.val_split, synthetic=synthetic,
                             length=cfg.val_limit, seed=cfg.seed)
+    shared = _left_images(train_set) & _left_images(val_set)
+    if shared:
+        raise ValueError(f"the validation split of {cfg.dataset} shares {len(shared)} of its {len(val_set)} pairs with "
+                         "the training split: pass --val_holdout N to leave N training pairs out (the paper holds out "
+                         "20 KITTI pairs) or a disjoint --val_split")
+    if not val_set[0]["valid"].any():
+        raise ValueError(f"the validation split of {cfg.dataset} has no ground truth (its first pair has none): "
+                         "pass a split with ground truth or --val_holdout N")
     if len(val_set) > cfg.val_limit:
         val_set = StereoSubset(val_set, [i * len(val_set) // cfg.val_limit for i in range(cfg.val_limit)])
     return train_set, val_set
 
 
-def _validate(model: AAUformer, val_set, cfg: TrainConfig, precision: str) -> dict:
+def _validate(model: AAUformer, val_set, cfg: TrainConfig, precision: str, proc: _Process) -> dict:
     """One row of val.csv: image-mean EPE, bad-1, bad-3 and D1 on the data set's masks (the
-    ones ``aauformer evaluate`` reports), occlusion IoU where it has occlusion GT."""
+    ones ``aauformer evaluate`` reports), occlusion IoU where it has occlusion GT. Each rank
+    scores every world-th pair; the per-image records are gathered on every rank."""
+    start = time.perf_counter()
     max_disp = DEFAULT_MAX_DISP.get(cfg.dataset)
     masks = mask_descriptions(cfg.dataset, max_disp)
     predictor = Predictor(model, cfg.stride, precision)
@@ -319,14 +326,21 @@ def _validate(model: AAUformer, val_set, cfg: TrainConfig, precision: str) -> di
         pred = predictor(left, right)
         return pred.disparity, pred.occlusion
 
-    summary, _, seconds = score_images(val_set, len(val_set), masks, max_disp, predict, progress=cfg.progress,
-                                       desc="validate")
+    _, records, _ = score_images(val_set, range(proc.rank, len(val_set), proc.world), masks, max_disp, predict,
+                                 progress=cfg.progress and proc.rank == 0, desc="validate")
+    if proc.world > 1:
+        gathered = [None] * proc.world
+        dist.all_gather_object(gathered, records)
+        records = [record for part in gathered for record in part]
+    means = image_means(records)
+    if not means["all"]["images"]:
+        raise ValueError(f"no validation pair has ground truth to score ({len(val_set)} pairs)")
     row = dict.fromkeys(VAL_COLUMNS[1:], float("nan"))
     for mask in masks:
-        row |= {f"{k}_{mask}": summary[mask]["mean"][k] for k in VAL_METRICS}
-    if "occ_iou" in summary:
-        row["occ_iou"] = summary["occ_iou"]["mean"]
-    return row | {"seconds": seconds}
+        row |= {f"{k}_{mask}": means[mask][k] for k in VAL_METRICS}
+    if "occ_iou" in means:
+        row["occ_iou"] = means["occ_iou"]
+    return row | {"seconds": time.perf_counter() - start}
 
 
 def _best_epe(out: Path, start_step: int) -> float:
@@ -467,9 +481,17 @@ def _train(cfg: TrainConfig, proc: _Process) -> dict:
             if main:
                 bar.update(1)
                 bar.set_postfix(loss=f"{values['total']:.4f}")
-            if val_set is not None and (step % cfg.val_every == 0 or step == cfg.steps):
+            paused = time.perf_counter()  # checkpoints and validation are left out of the throughput
+            if step % cfg.save_every == 0 or step == cfg.steps:
                 if main:
-                    row = _validate(model, val_set, cfg, precision)
+                    checkpoint = save_training_checkpoint(ckpt_dir / f"step_{step:07d}.safetensors", model, optimizer,
+                                                          step, cfg)
+                    _prune(ckpt_dir, cfg.keep_checkpoints)
+                if proc.world > 1:
+                    dist.barrier()
+            if val_set is not None and (step % cfg.val_every == 0 or step == cfg.steps):
+                row = _validate(model, val_set, cfg, precision, proc)
+                if main:
                     val_log.write({"step": step, **row})
                     events.scalars(step, {f"val/{k}": v for k, v in row.items() if math.isfinite(v)})
                     bar.write(f"step {step}: validation EPE {row['epe_all']:.3f} px, D1 {row['d1_all']:.2f} % "
@@ -478,17 +500,7 @@ def _train(cfg: TrainConfig, proc: _Process) -> dict:
                         best_epe = row["epe_all"]
                         save_checkpoint(model, ckpt_dir / BEST, overwrite=True,
                                         metadata={"step": step, "val_epe_all": best_epe})
-                if proc.world > 1:
-                    dist.barrier()
-                tick = time.perf_counter()
-            if step % cfg.save_every == 0 or step == cfg.steps:
-                if main:
-                    checkpoint = save_training_checkpoint(ckpt_dir / f"step_{step:07d}.safetensors", model, optimizer,
-                                                          step, cfg)
-                    _prune(ckpt_dir, cfg.keep_checkpoints)
-                if proc.world > 1:
-                    dist.barrier()
-                tick = time.perf_counter()  # throughput excludes checkpoint writing
+            tick += time.perf_counter() - paused
     finally:
         if main:
             bar.close()
@@ -522,6 +534,8 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     option("--split", help="data set split (default: its training split)")
     option("--crop", type=parse_size, metavar="HxW", help="random crop (STTR pretraining: 360x640)")
     option("--no_augment", dest="augment", action="store_false", help="no view swap, colour or right-image jitter")
+    option("--view_swap", type=float, metavar="P", help=f"probability of swapping the mirrored views where the set "
+                                                        f"has right-view ground truth (default {d.view_swap:g}; 0: never)")
     option("--synthetic_size", type=parse_size, metavar="HxW", help="synthetic image size (default 96x160)")
     option("--synthetic_disparity", type=parse_range, metavar="MIN,MAX", help="synthetic disparity range (default 2,24)")
     option("--synthetic_length", type=int, help=f"synthetic pairs per epoch (default {d.synthetic_length})")
@@ -569,6 +583,7 @@ def config_from_args(args: argparse.Namespace) -> TrainConfig:
     if "resume" in given:
         values = saved_train_config(given["resume"])
         values.pop("out", None)  # a copied run folder resumes in place
+        values.setdefault("view_swap", 0.0)  # runs saved before the view swap existed keep their stream
         values["crop"] = tuple(values["crop"]) if values.get("crop") else None
     return TrainConfig(**{**values, **given})
 

@@ -325,7 +325,7 @@ def test_view_swap_mirrors_both_views_and_takes_the_right_ground_truth():
     plain = data.SyntheticStereo(3, config)
     swapping = data.SyntheticStereo(3, config, transform=swap)
     assert not plain.right_view and swapping.right_view
-    assert "disp_right" not in plain.load(0)
+    assert "disp_right" not in plain.load(0) and "disp_right" in plain.load(0, right_view=True)
     p = data.synthetic_pair(config, seed=1)
     sample = swapping[1]
     np.testing.assert_array_equal(sample["left"].permute(1, 2, 0).numpy(), p["right"][:, ::-1])
@@ -338,7 +338,7 @@ def test_view_swap_mirrors_both_views_and_takes_the_right_ground_truth():
 
     # Without a shipped right-view mask the occlusion is derived from both mirrored disparities:
     # it agrees with the exact mask, which it would not if a mirror or a sign were wrong.
-    raw = swapping.load(1)
+    raw = swapping.load(1, right_view=True)
     derived = swap({k: v for k, v in raw.items() if k != "occ_right"}, np.random.default_rng(0))["occ"]
     assert (derived == mirrored_occ).mean() > 0.985 and (derived & mirrored_occ).sum() > 0.95 * mirrored_occ.sum()
     unmirrored = derived_occlusion(np.ascontiguousarray(p["disp_right"][:, ::-1]), p["disp_left"])
@@ -350,6 +350,9 @@ def test_view_swap_mirrors_both_views_and_takes_the_right_ground_truth():
     no_right = plain.load(1)
     assert data.ViewSwap(prob=1.0)(no_right, np.random.default_rng(0))["left"] is no_right["left"]
     assert data.sttr_augmentation(16, 32).needs_right_view
+    # A subset's own transform decides: it swaps over a plain base.
+    subset = data.StereoSubset(plain, [2, 1], transform=swap)[1]
+    np.testing.assert_array_equal(subset["disp"].numpy(), p["disp_right"][:, ::-1])
 
 
 def test_view_swap_reads_the_right_view_files(tmp_path):
@@ -365,4 +368,11 @@ def test_view_swap_reads_the_right_view_files(tmp_path):
     np.testing.assert_array_equal(swapped["left"].permute(1, 2, 0).numpy(), p["right"][:, ::-1])
     np.testing.assert_allclose(swapped["disp"].numpy(), p["disp_right"][:, ::-1])
     np.testing.assert_array_equal(swapped["occ"].numpy(), p["occ_right"][:, ::-1])
-    assert "disp_right" not in data.build_dataset("things_subset", tmp_path, train=True).load(0)
+    plain = data.build_dataset("things_subset", tmp_path, train=True)
+    assert "disp_right" not in plain.load(0)
+    # Without a view swap the right-view files are not even read (a broken one does not matter).
+    (base / "disparity" / "right" / "0000000.pfm").write_bytes(b"broken")
+    with pytest.raises(ValueError):
+        data.build_dataset("things_subset", tmp_path, train=True, transform=data.ViewSwap())[0]
+    swapping = data.build_dataset("things_subset", tmp_path, train=True, transform=data.ViewSwap())
+    np.testing.assert_array_equal(data.StereoSubset(swapping, [0])[0]["disp"].numpy(), plain[0]["disp"].numpy())

@@ -1,6 +1,8 @@
 """Training: optimizer settings, exact resume, logs, and DDP equivalence on CPU (gloo)."""
+import argparse
 import dataclasses
 import json
+import math
 import os
 import shutil
 import subprocess
@@ -17,7 +19,7 @@ from aauformer import evaluate, train as tr
 from aauformer.checkpoint import read_checkpoint
 from aauformer.cli import main as cli_main
 from aauformer.runlog import read_csv_log, read_events
-from tests.stereo_files import pair, write_png
+from tests.stereo_files import pair, write_pfm, write_png
 from tests.test_cli import evaluate_args
 
 TINY_MODEL = {"embed_dim": 16, "num_heads": (1, 2, 4, 8), "cal_blocks": 2}
@@ -38,7 +40,8 @@ def cli_args(cfg: tr.TrainConfig) -> list[str]:
             "--synthetic_size", "x".join(map(str, cfg.synthetic_size)),
             "--synthetic_disparity", ",".join(map(str, cfg.synthetic_disparity)), "--stride", str(cfg.stride),
             "--batch_size", str(cfg.batch_size), "--workers", "0", "--no_progress", "--steps", str(cfg.steps),
-            "--save_every", str(cfg.save_every), "--seed", str(cfg.seed)]
+            "--save_every", str(cfg.save_every), "--seed", str(cfg.seed), "--val_every", str(cfg.val_every),
+            "--val_limit", str(cfg.val_limit)]
 
 
 def test_param_groups_follow_the_paper():
@@ -137,8 +140,9 @@ def test_bf16_autocast_step_on_cpu(tmp_path):
 
 
 def test_two_process_ddp_matches_one_process(tmp_path):
-    """torchrun with 2 gloo processes × 1 sample = 1 process × 2 samples: same losses and weights."""
-    single = tiny(tmp_path / "one", steps=3, save_every=3)
+    """torchrun with 2 gloo processes × 1 sample = 1 process × 2 samples: same losses, weights
+    and validation (the two processes score alternate pairs)."""
+    single = tiny(tmp_path / "one", steps=3, save_every=3, val_every=3, val_limit=3)
     tr.train(single)
     env = {**os.environ, "OMP_NUM_THREADS": "1", "PYTHONPATH": str(ROOT)}
     ddp = dataclasses.replace(single, out=str(tmp_path / "two"))
@@ -155,6 +159,9 @@ def test_two_process_ddp_matches_one_process(tmp_path):
     differ = max((one[k] - two[k]).abs().max().item() for k in one)
     assert moved > 1e-4  # three AdamW steps at lr 1e-4 move the weights ...
     assert differ < 2e-5, differ  # ... and both runs move them alike
+    [val_one], [val_two] = read_csv_log(tmp_path / "one" / "val.csv"), read_csv_log(tmp_path / "two" / "val.csv")
+    for key in ("epe_all", "bad1_all", "epe_noc", "occ_iou"):
+        assert val_two[key] == pytest.approx(val_one[key], rel=1e-3), key
 
 
 def test_resume_applies_the_given_learning_rates_and_weight_decay(tmp_path):
@@ -245,25 +252,32 @@ def test_validation_scores_the_checkpoints_like_evaluate_and_keeps_the_best(tmp_
 
 
 def test_validation_holdout_and_split_choice(tmp_path):
-    cfg = tiny(tmp_path, synthetic_length=7, val_every=2, val_holdout=3)
+    cfg = tiny(tmp_path, synthetic_length=7, val_every=2, val_holdout=3, crop=(16, 32))
     train_set, val_set = tr._datasets(cfg)
     train_names = {train_set[i]["name"] for i in range(len(train_set))}
     val_names = {val_set[i]["name"] for i in range(len(val_set))}
     assert len(train_names) == 4 and len(val_names) == 3 and not train_names & val_names
     assert train_names | val_names == {f"synthetic_{i:06d}" for i in range(7)}
     assert val_names == {tr._datasets(cfg)[1][i]["name"] for i in range(3)}  # the same pairs every time
+    assert train_set[0]["left"].shape[-2:] == (16, 32)
     assert val_set[0]["left"].shape[-2:] == (32, 64)  # validation pairs are not cropped or jittered
     loaded = train_set.base.load(val_set.indices[0])["left"]
     np.testing.assert_array_equal(val_set[0]["left"].permute(1, 2, 0).numpy(), loaded)
 
-    # A data set whose evaluation split is its training split must hold pairs out.
+    # A data set whose evaluation split is (or overlaps) its training split must hold pairs out.
     folder = tmp_path / "pairs"
     for i in range(3):
         sample = pair(i)
         write_png(folder / "left" / f"{i}.png", sample["left"])
         write_png(folder / "right" / f"{i}.png", sample["right"])
-    with pytest.raises(ValueError, match="would score the training pairs: pass --val_holdout N"):
+        write_pfm(folder / "disparity" / f"{i}.pfm", sample["disp_left"])
+        if i < 2:  # a split without ground truth
+            write_png(folder / "nogt" / "left" / f"{i}.png", sample["left"])
+            write_png(folder / "nogt" / "right" / f"{i}.png", sample["right"])
+    with pytest.raises(ValueError, match="shares 3 of its 3 pairs with the training split: pass --val_holdout N"):
         tr._datasets(tiny(tmp_path, dataset="folder", data_root=str(folder), val_every=2))
+    with pytest.raises(ValueError, match="has no ground truth"):
+        tr._datasets(tiny(tmp_path, dataset="folder", data_root=str(folder), val_every=2, val_split="nogt"))
     kept, held = tr._datasets(tiny(tmp_path, dataset="folder", data_root=str(folder), val_every=2, val_holdout=1))
     assert (len(kept), len(held)) == (2, 1)
     with pytest.raises(ValueError, match="cannot hold out 3 of 3"):
@@ -292,3 +306,27 @@ def test_learning_rate_decay_follows_the_step_and_survives_a_resume(tmp_path):
                                [1e-4, 1e-4, 1e-4, 9e-5], rtol=1e-12)
     with pytest.raises(ValueError, match="lr_decay must be in"):
         tiny(tmp_path, lr_decay=1.5)
+
+
+def test_best_checkpoint_survives_a_resume_only_from_its_own_history(tmp_path):
+    from aauformer.checkpoint import save_checkpoint
+
+    model = tr.build_model("base", **TINY_MODEL)
+    (tmp_path / "val.csv").write_text("step,epe_all\n2,3.5\n4,2.5\n6,3.0\n")
+    assert tr._best_epe(tmp_path, 6) == math.inf  # no best checkpoint yet
+    save_checkpoint(model, tmp_path / "checkpoints" / tr.BEST, metadata={"step": 4})
+    assert tr._best_epe(tmp_path, 6) == 2.5
+    assert tr._best_epe(tmp_path, 4) == 2.5
+    assert tr._best_epe(tmp_path, 2) == math.inf  # best is from a step being redone: the next validation replaces it
+
+
+def test_a_run_saved_before_the_view_swap_resumes_without_it(tmp_path, monkeypatch):
+    saved = dataclasses.asdict(tiny(tmp_path))
+    del saved["view_swap"]
+    monkeypatch.setattr(tr, "saved_train_config", lambda resume: dict(saved))
+    parser = argparse.ArgumentParser()
+    tr.add_arguments(parser)
+    assert tr.config_from_args(parser.parse_args(["--resume", str(tmp_path)])).view_swap == 0.0
+    assert tr.config_from_args(parser.parse_args(["--resume", str(tmp_path), "--view_swap", "0.3"])).view_swap == 0.3
+    assert tr.config_from_args(parser.parse_args([])).view_swap == 0.5
+    assert not any(isinstance(t, tr.ViewSwap) for t in tr._dataset(tiny(tmp_path, view_swap=0.0)).transform.transforms)

@@ -74,27 +74,29 @@ class StereoDataset(Dataset):
     def __init__(self, transform: Optional[Transform] = None):
         self.transform = transform
 
-    def load(self, index: int) -> dict:
+    def load(self, index: int, right_view: bool = False) -> dict:
+        """Sample ``index``, untransformed; ``right_view`` adds the right view's ground truth where
+        the set has it (``disp_right`` as read, and ``occ_right`` where the set ships one)."""
         raise NotImplementedError
 
     @property
     def right_view(self) -> bool:
-        """Whether ``load`` adds the right view's ground truth (``disp_right``, raw, and
-        ``occ_right`` where the set ships it): when the transform asks for it (:class:`ViewSwap`)."""
+        """Whether the transform uses the right view's ground truth (:class:`ViewSwap`)."""
         return bool(getattr(self.transform, "needs_right_view", False))
 
     def __getitem__(self, item) -> dict:
         index, seed = item if isinstance(item, tuple) else (item, None)
         if not 0 <= index < len(self):
             raise IndexError(f"index {index} out of range for {type(self).__name__} of {len(self)} samples")
-        sample = self.load(index)
+        sample = self.load(index, self.right_view)
         if self.transform is not None:
             sample = self.transform(sample, np.random.default_rng(seed))
         return _to_tensors(sample)
 
 
 class StereoSubset(StereoDataset):
-    """The samples ``indices`` of ``base`` (their untransformed loads), under its own ``transform``."""
+    """The samples ``indices`` of ``base`` (their untransformed loads), under its own ``transform``
+    (which alone decides whether the right view's ground truth is read)."""
 
     def __init__(self, base: StereoDataset, indices: Sequence[int], transform: Optional[Transform] = None):
         super().__init__(transform)
@@ -103,8 +105,8 @@ class StereoSubset(StereoDataset):
     def __len__(self) -> int:
         return len(self.indices)
 
-    def load(self, index: int) -> dict:
-        return self.base.load(self.indices[index])
+    def load(self, index: int, right_view: bool = False) -> dict:
+        return self.base.load(self.indices[index], right_view)
 
 
 def holdout_indices(size: int, count: int, seed: int) -> tuple[list[int], list[int]]:
@@ -132,7 +134,7 @@ class FileStereoDataset(StereoDataset):
     def read_disparity(self, path: Path) -> np.ndarray:
         return read_disparity(path, self.png_scale)
 
-    def load(self, index: int) -> dict:
+    def load(self, index: int, right_view: bool = False) -> dict:
         pair = self.pairs[index]
         left, right = read_stereo_pair(pair.left, pair.right)
         shape = left.shape[:2]
@@ -142,7 +144,7 @@ class FileStereoDataset(StereoDataset):
             disp = self._checked(self.read_disparity(pair.disp), shape, pair.disp)
         valid = np.isfinite(disp) & (disp > 0)
         right_disp = None
-        if pair.disp_right is not None and (self.right_view or not (pair.nocc_mask or pair.occ or pair.noc_disp)):
+        if pair.disp_right is not None and (right_view or not (pair.nocc_mask or pair.occ or pair.noc_disp)):
             right_disp = self._checked(self.read_disparity(pair.disp_right), shape, pair.disp_right)
         if pair.nocc_mask is not None:
             # As the benchmarks' own evaluators: every finite GT pixel counts, only 255 is matched.
@@ -157,7 +159,7 @@ class FileStereoDataset(StereoDataset):
             occ = occlusion_from_disparity(torch.from_numpy(disp), disp_right).numpy()
         sample = {"left": left.astype(np.float32), "right": right.astype(np.float32),
                   "disp": np.where(valid, disp, 0).astype(np.float32), "valid": valid, "occ": occ, "name": pair.name}
-        if self.right_view and right_disp is not None:
+        if right_view and right_disp is not None:
             sample["disp_right"] = right_disp
             if pair.occ_right is not None:
                 sample["occ_right"] = self._checked(_read_mask(pair.occ_right), shape, pair.occ_right) > 0
@@ -280,8 +282,8 @@ class Sintel(FileStereoDataset):
     def read_disparity(self, path: Path) -> np.ndarray:
         return read_sintel_disparity(path)
 
-    def load(self, index: int) -> dict:
-        sample = super().load(index)
+    def load(self, index: int, right_view: bool = False) -> dict:
+        sample = super().load(index, right_view)
         mask = self.out_of_frame[index]
         if mask is not None:
             sample["occ"] |= sample["valid"] & (self._checked(_read_mask(mask), sample["occ"].shape, mask) > 0)
@@ -409,12 +411,12 @@ class SyntheticStereo(StereoDataset):
     def __len__(self) -> int:
         return self.length
 
-    def load(self, index: int) -> dict:
+    def load(self, index: int, right_view: bool = False) -> dict:
         pair = synthetic_pair(self.config, seed=self.seed + index)
         sample = {"left": pair["left"].astype(np.float32), "right": pair["right"].astype(np.float32),
                   "disp": pair["disp_left"], "valid": np.ones(pair["disp_left"].shape, bool),
                   "occ": pair["occ_left"], "name": f"synthetic_{self.seed + index:06d}"}
-        if self.right_view:
+        if right_view:
             sample |= {"disp_right": pair["disp_right"], "occ_right": pair["occ_right"]}
         return sample
 

@@ -48,7 +48,7 @@ class MotorcycleDataset(StereoDataset):
     def __len__(self) -> int:
         return 1
 
-    def load(self, index: int) -> dict:
+    def load(self, index: int, right_view: bool = False) -> dict:
         left, right, gt = _skimage().data.stereo_motorcycle()
         valid = np.isfinite(gt) & (gt > 0)
         disp = np.where(valid, gt, 0).astype(np.float32)
