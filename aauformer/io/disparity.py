@@ -20,18 +20,23 @@ KITTI_SCALE = 256.0
 DISPARITY_EXTENSIONS = (".pfm", ".png", ".npy", ".npz")
 
 
-def read_disparity_png(path: PathLike, scale: float = KITTI_SCALE) -> np.ndarray:
-    """A 16-bit PNG disparity map: d = value / ``scale`` (KITTI: 256), value 0 = no data -> 0."""
+def _read_png(path: PathLike, dtype, channels: int, kind: str) -> np.ndarray:
+    """The PNG's array as stored (OpenCV: colour as BGR), checked to be ``channels`` of ``dtype``."""
     path = Path(path)
     if not path.is_file():
         raise FileNotFoundError(f"{path} does not exist")
     raw = cv2.imread(str(path), cv2.IMREAD_UNCHANGED)
     if raw is None:
         raise ValueError(f"{path} is not a readable PNG")
-    if raw.dtype != np.uint16 or raw.ndim != 2:
-        raise ValueError(f"{path} is not a 16-bit single-channel disparity PNG "
-                         f"({raw.dtype}, {raw.shape[2] if raw.ndim == 3 else 1} channel(s))")
-    return raw.astype(np.float32) / scale
+    found = raw.shape[2] if raw.ndim == 3 else 1
+    if raw.dtype != dtype or found != channels:
+        raise ValueError(f"{path} is not {kind} ({raw.dtype}, {found} channel(s))")
+    return raw
+
+
+def read_disparity_png(path: PathLike, scale: float = KITTI_SCALE) -> np.ndarray:
+    """A 16-bit PNG disparity map: d = value / ``scale`` (KITTI: 256), value 0 = no data -> 0."""
+    return _read_png(path, np.uint16, 1, "a 16-bit single-channel disparity PNG").astype(np.float32) / scale
 
 
 def write_disparity_png(path: PathLike, disparity: np.ndarray, scale: float = KITTI_SCALE) -> Path:
@@ -50,16 +55,8 @@ def write_disparity_png(path: PathLike, disparity: np.ndarray, scale: float = KI
 
 def read_sintel_disparity(path: PathLike) -> np.ndarray:
     """MPI Sintel's RGB-encoded disparity PNG: d = 4·R + G / 2⁶ + B / 2¹⁴ (0 = no data)."""
-    path = Path(path)
-    if not path.is_file():
-        raise FileNotFoundError(f"{path} does not exist")
-    raw = cv2.imread(str(path), cv2.IMREAD_UNCHANGED)
-    if raw is None:
-        raise ValueError(f"{path} is not a readable PNG")
-    if raw.dtype != np.uint8 or raw.ndim != 3 or raw.shape[2] != 3:
-        raise ValueError(f"{path} is not an 8-bit RGB Sintel disparity PNG ({raw.dtype}, "
-                         f"{raw.shape[2] if raw.ndim == 3 else 1} channel(s))")
-    b, g, r = (raw[..., c].astype(np.float64) for c in range(3))  # OpenCV reads BGR
+    raw = _read_png(path, np.uint8, 3, "an 8-bit RGB Sintel disparity PNG")
+    b, g, r = (raw[..., c].astype(np.float64) for c in range(3))
     return (4 * r + g / 2**6 + b / 2**14).astype(np.float32)
 
 
