@@ -41,9 +41,10 @@ ALL_NOC = {
     "synthetic": ("every pixel (exact GT)", "all, minus the exact occlusion mask", ""),
     "motorcycle": ("finite GT (inf = none); the pair ships no occlusion mask", None, "EPE, bad-2, bad-3"),
 }
-ALL_NOC |= {f"{name}_final": ALL_NOC[name] for name in ("things", "things_subset")}  # finalpass images, same GT
+ALL_NOC["sceneflow"] = ALL_NOC["things"]  # its evaluation split is FlyingThings3D's TEST
+ALL_NOC |= {f"{name}_final": ALL_NOC[name] for name in ("things", "things_subset", "sceneflow")}  # same GT
 ALL_NOC["sintel_clean"] = ALL_NOC["sintel"]
-DEFAULT_MAX_DISP = {name: 192.0 for name in ALL_NOC if name.startswith("things")}  # the usual SceneFlow range
+DEFAULT_MAX_DISP = {name: 192.0 for name in ALL_NOC if name.startswith(("things", "sceneflow"))}  # the usual range
 COLUMNS = ("images", "density", "epe", "bad1", "bad2", "bad3", "d1")
 
 

@@ -1,4 +1,6 @@
 """Data set loaders on tiny trees in the real on-disk layouts, augmentations, synthetic data set."""
+from pathlib import Path
+
 import numpy as np
 import pytest
 import torch
@@ -52,6 +54,40 @@ def test_flyingthings3d(tmp_path):
         data.build_dataset("things_final", tmp_path, train=True)
     (tmp_path / "frames_cleanpass").rename(tmp_path / "frames_finalpass")
     assert len(data.build_dataset("things_final", tmp_path, train=True)) == 3
+
+
+def test_sceneflow_joins_flyingthings_monkaa_and_driving(tmp_path):
+    """torchvision's layout: FlyingThings3D (TRAIN/TEST), Monkaa (<scene>) and Driving
+    (<focal>/<direction>/<speed>) under one root, each with frames_*pass and disparity."""
+    parts = {"FlyingThings3D": [("TRAIN", "A", "0000"), ("TEST", "A", "0001")],
+             "Monkaa": [("eating_x2",), ("flower_storm_x2",)],
+             "Driving": [("15mm_focallength", "scene_forwards", "fast")]}
+    written, seed = {}, 30
+    for part, paths in parts.items():
+        for path in paths:
+            p = pair(seed)
+            seed += 1
+            frames = tmp_path / part / "frames_cleanpass" / Path(*path)
+            write_png(frames / "left" / "0006.png", p["left"])
+            write_png(frames / "right" / "0006.png", p["right"])
+            write_pfm(tmp_path / part / "disparity" / Path(*path) / "left" / "0006.pfm", p["disp_left"])
+            write_pfm(tmp_path / part / "disparity" / Path(*path) / "right" / "0006.pfm", p["disp_right"])
+            split = path[0] if part == "FlyingThings3D" else "TRAIN"
+            written.setdefault(split, []).append(("_".join((*path[part == "FlyingThings3D":], "0006")), p))
+    train = data.build_dataset("sceneflow", tmp_path, train=True)
+    test = data.build_dataset("sceneflow", tmp_path, train=False)
+    assert [len(train), len(test)] == [4, 1]
+    for ds, split in ((train, "TRAIN"), (test, "TEST")):
+        for i, (name, p) in enumerate(written[split]):
+            valid = np.ones(p["disp_left"].shape, bool)
+            check_sample(ds[i], p["left"], p["right"], p["disp_left"], valid,
+                         derived_occlusion(p["disp_left"], p["disp_right"]), name)
+    swapped = data.build_dataset("sceneflow", tmp_path, train=True, transform=data.ViewSwap(prob=1.0))[3]
+    np.testing.assert_allclose(swapped["disp"].numpy(), written["TRAIN"][3][1]["disp_right"][:, ::-1])
+    (tmp_path / "FlyingThings3D" / "frames_cleanpass").rename(tmp_path / "FlyingThings3D" / "frames_finalpass")
+    assert len(data.build_dataset("sceneflow_final", tmp_path, train=False)) == 1
+    with pytest.raises(ValueError, match="no samples found under .*Monkaa.*frames_finalpass"):
+        data.build_dataset("sceneflow_final", tmp_path, train=True)
 
 
 def test_flyingthings3d_subset_ships_occlusion(tmp_path):

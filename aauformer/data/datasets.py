@@ -187,27 +187,62 @@ def _existing(path: Path) -> Optional[Path]:
     return path if path.is_file() else None
 
 
-class FlyingThings3D(FileStereoDataset):
-    """SceneFlow FlyingThings3D: ``frames_{cleanpass,finalpass}/{TRAIN,TEST}/{A,B,C}/NNNN/
-    {left,right}/NNNN.png`` and ``disparity/...pfm`` (960×540). Occlusion from the left/right
-    disparity check (the full set ships none; see :class:`FlyingThings3DSubset`)."""
+class SceneFlowFrames(FileStereoDataset):
+    """A SceneFlow part (FlyingThings3D, Monkaa, Driving): ``frames_{cleanpass,finalpass}/
+    [split/]<path>/{left,right}/NNNN.png`` and ``disparity/[split/]<path>/{left,right}/NNNN.pfm``
+    (960×540), any ``<path>`` depth. Occlusion from the left/right disparity check (the full
+    sets ship none; see :class:`FlyingThings3DSubset`)."""
 
-    def __init__(self, root: PathLike, split: str = "TRAIN", image_pass: str = "clean",
+    def __init__(self, root: PathLike, split: Optional[str] = None, image_pass: str = "clean",
                  transform: Optional[Transform] = None):
-        root, split = Path(root), split.upper()
-        frames = root / f"frames_{image_pass}pass" / split
+        root, sub = Path(root), Path(split or "")
+        frames = root / f"frames_{image_pass}pass" / sub
         pairs = []
-        for left in _sorted_glob(str(frames / "*" / "*" / "left" / "*.png")):
-            rel = left.relative_to(frames)
-            scene = rel.parts[:2]
-            disp_dir = root / "disparity" / split / Path(*scene)
-            pairs.append(PairFiles(left, left.parent.parent / "right" / left.name, "_".join([*scene, left.stem]),
+        for left in _sorted_glob(str(frames / "**" / "left" / "*.png")):
+            scene = left.parent.parent.relative_to(frames)
+            disp_dir = root / "disparity" / sub / scene
+            pairs.append(PairFiles(left, left.parent.parent / "right" / left.name, "_".join([*scene.parts, left.stem]),
                                    disp_dir / "left" / f"{left.stem}.pfm",
                                    _existing(disp_dir / "right" / f"{left.stem}.pfm")))
         super().__init__(pairs, transform, description=f"under {frames}")
 
     def read_disparity(self, path: Path) -> np.ndarray:
         return np.abs(super().read_disparity(path))  # as torchvision does: a guard against signed maps
+
+
+class FlyingThings3D(SceneFlowFrames):
+    """SceneFlow FlyingThings3D: ``frames_*pass/{TRAIN,TEST}/{A,B,C}/NNNN/{left,right}/*.png``."""
+
+    def __init__(self, root: PathLike, split: str = "TRAIN", image_pass: str = "clean",
+                 transform: Optional[Transform] = None):
+        super().__init__(root, split.upper(), image_pass, transform)
+
+
+class StereoConcat(StereoDataset):
+    """The samples of ``parts`` one after another (their untransformed loads), under ``transform``."""
+
+    def __init__(self, parts: Sequence[StereoDataset], transform: Optional[Transform] = None):
+        super().__init__(transform)
+        self.parts = list(parts)
+        self.pairs = [pair for part in self.parts for pair in getattr(part, "pairs", ())]
+        self._ends = np.cumsum([len(part) for part in self.parts])
+
+    def __len__(self) -> int:
+        return int(self._ends[-1]) if len(self._ends) else 0
+
+    def load(self, index: int, right_view: bool = False) -> dict:
+        part = int(np.searchsorted(self._ends, index, side="right"))
+        start = int(self._ends[part - 1]) if part else 0
+        return self.parts[part].load(index - start, right_view)
+
+
+def _sceneflow(root: Path, split: str, image_pass: str = "clean", transform: Optional[Transform] = None):
+    """``root/{FlyingThings3D,Monkaa,Driving}`` (torchvision's layout): TRAIN is all three,
+    TEST FlyingThings3D's test split (the others have none)."""
+    parts = [FlyingThings3D(root / "FlyingThings3D", split, image_pass)]
+    if split.upper() == "TRAIN":
+        parts += [SceneFlowFrames(root / name, None, image_pass) for name in ("Monkaa", "Driving")]
+    return StereoConcat(parts, transform)
 
 
 class FlyingThings3DSubset(FileStereoDataset):
@@ -440,6 +475,8 @@ def _folder(root: Path, split: Optional[str], transform: Optional[Transform] = N
 DATASETS = {
     "things": (FlyingThings3D, "TRAIN", "TEST"),
     "things_final": (partial(FlyingThings3D, image_pass="final"), "TRAIN", "TEST"),
+    "sceneflow": (_sceneflow, "TRAIN", "TEST"),
+    "sceneflow_final": (partial(_sceneflow, image_pass="final"), "TRAIN", "TEST"),
     "things_subset": (FlyingThings3DSubset, "train", "val"),
     "things_subset_final": (partial(FlyingThings3DSubset, image_pass="final"), "train", "val"),
     "kitti15": (Kitti2015, "training", "training"),
