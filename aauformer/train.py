@@ -270,15 +270,18 @@ def _prune(folder: Path, keep: int) -> None:
 
 # --- the loop ---------------------------------------------------------------------------------
 
+def _synthetic(cfg: TrainConfig) -> SyntheticConfig:
+    return SyntheticConfig(height=cfg.synthetic_size[0], width=cfg.synthetic_size[1],
+                           min_disparity=cfg.synthetic_disparity[0], max_disparity=cfg.synthetic_disparity[1])
+
+
 def _dataset(cfg: TrainConfig):
     transforms = [ViewSwap(cfg.view_swap)] if cfg.augment and cfg.view_swap else []  # first: it mirrors whole views
     transforms += [RandomCrop(*cfg.crop)] if cfg.crop else []
     if cfg.augment:
         transforms += [RightImageJitter(), ColorJitter()]
-    synthetic = SyntheticConfig(height=cfg.synthetic_size[0], width=cfg.synthetic_size[1],
-                                min_disparity=cfg.synthetic_disparity[0], max_disparity=cfg.synthetic_disparity[1])
     return build_dataset(cfg.dataset, cfg.data_root, train=True, split=cfg.split,
-                         transform=Compose(*transforms) if transforms else None, synthetic=synthetic,
+                         transform=Compose(*transforms) if transforms else None, synthetic=_synthetic(cfg),
                          length=cfg.synthetic_length, seed=cfg.seed)
 
 
@@ -296,9 +299,7 @@ def _datasets(cfg: TrainConfig):
     if cfg.val_holdout:
         kept, held = holdout_indices(len(train_set), cfg.val_holdout, cfg.seed)
         return StereoSubset(train_set, kept, train_set.transform), StereoSubset(train_set, held)
-    synthetic = SyntheticConfig(height=cfg.synthetic_size[0], width=cfg.synthetic_size[1],
-                                min_disparity=cfg.synthetic_disparity[0], max_disparity=cfg.synthetic_disparity[1])
-    val_set = build_dataset(cfg.dataset, cfg.data_root, train=False, split=cfg.val_split, synthetic=synthetic,
+    val_set = build_dataset(cfg.dataset, cfg.data_root, train=False, split=cfg.val_split, synthetic=_synthetic(cfg),
                             length=cfg.val_limit, seed=cfg.seed)
     shared = _left_images(train_set) & _left_images(val_set)
     if shared:
@@ -534,8 +535,9 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     option("--split", help="data set split (default: its training split)")
     option("--crop", type=parse_size, metavar="HxW", help="random crop (STTR pretraining: 360x640)")
     option("--no_augment", dest="augment", action="store_false", help="no view swap, colour or right-image jitter")
-    option("--view_swap", type=float, metavar="P", help=f"probability of swapping the mirrored views where the set "
-                                                        f"has right-view ground truth (default {d.view_swap:g}; 0: never)")
+    option("--view_swap", type=float, metavar="P",
+           help=f"probability of swapping the mirrored views where the set has right-view ground truth "
+                f"(default {d.view_swap:g}; 0: never)")
     option("--synthetic_size", type=parse_size, metavar="HxW", help="synthetic image size (default 96x160)")
     option("--synthetic_disparity", type=parse_range, metavar="MIN,MAX", help="synthetic disparity range (default 2,24)")
     option("--synthetic_length", type=int, help=f"synthetic pairs per epoch (default {d.synthetic_length})")
@@ -559,9 +561,9 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     option("--keep_checkpoints", type=int, help="keep only the newest N checkpoints (default: all)")
     option("--log_every", type=int, help="CSV/TensorBoard interval in steps (default 1)")
     option("--no_progress", dest="progress", action="store_false", help="no tqdm progress bar")
-    option("--val_every", type=int, metavar="N", help="validate every N steps and at the end (default: never): "
-                                                      "val.csv, val/* TensorBoard scalars, checkpoints/best.safetensors "
-                                                      "(lowest EPE over all pixels)")
+    option("--val_every", type=int, metavar="N",
+           help="validate every N steps and at the end (default: never): val.csv, val/* TensorBoard scalars, "
+                "checkpoints/best.safetensors (lowest EPE over all pixels)")
     option("--val_holdout", type=int, metavar="N", help="validate on N training pairs drawn with --seed and left out "
                                                         "of training (the paper's KITTI fine-tuning holds out 20)")
     option("--val_split", help="validate on this split of --dataset (default: its evaluation split; refused where "

@@ -37,18 +37,18 @@ Transform = Callable[[dict, np.random.Generator], dict]
 
 @dataclass
 class PairFiles:
-    """The files of one sample. At most one of the occlusion sources is set:
-    ``occ`` (a mask image, nonzero = occluded), ``nocc_mask`` (Middlebury/ETH3D ``mask0nocc``:
-    255 = not occluded; Middlebury marks occluded pixels 128 and those without ground truth 0)
-    or ``noc_disp`` (KITTI: a pixel with
-    ground truth in ``disp`` but not in ``noc_disp`` is occluded)."""
+    """The files of one sample. At most one of the occlusion sources is set: ``occ`` (a mask
+    image, nonzero = occluded, or several whose union is, e.g. Sintel's ``occlusions`` and
+    ``outofframe``), ``nocc_mask`` (Middlebury/ETH3D ``mask0nocc``: 255 = not occluded;
+    Middlebury marks occluded pixels 128 and those without ground truth 0) or ``noc_disp``
+    (KITTI: a pixel with ground truth in ``disp`` but not in ``noc_disp`` is occluded)."""
 
     left: Path
     right: Path
     name: str
     disp: Optional[Path] = None
     disp_right: Optional[Path] = None
-    occ: Optional[Path] = None
+    occ: Union[Path, Sequence[Path], None] = None
     occ_right: Optional[Path] = None  # the right view's own occlusion mask (nonzero = occluded)
     nocc_mask: Optional[Path] = None
     noc_disp: Optional[Path] = None
@@ -150,7 +150,8 @@ class FileStereoDataset(StereoDataset):
             # As the benchmarks' own evaluators: every finite GT pixel counts, only 255 is matched.
             occ = valid & (self._checked(_read_mask(pair.nocc_mask), shape, pair.nocc_mask) != 255)
         elif pair.occ is not None:
-            occ = valid & (self._checked(_read_mask(pair.occ), shape, pair.occ) > 0)
+            masks = [pair.occ] if isinstance(pair.occ, Path) else pair.occ
+            occ = valid & np.logical_or.reduce([self._checked(_read_mask(m), shape, m) > 0 for m in masks])
         elif pair.noc_disp is not None:
             noc = self._checked(self.read_disparity(pair.noc_disp), shape, pair.noc_disp)
             occ = valid & ~(np.isfinite(noc) & (noc > 0))
@@ -254,14 +255,11 @@ class FlyingThings3DSubset(FileStereoDataset):
                  transform: Optional[Transform] = None):
         base = Path(root) / split.lower()
         images = base / f"image_{image_pass}"
-        def files(view, name):
-            return base / "disparity" / view / f"{name}.pfm", base / "disparity_occlusions" / view / f"{name}.png"
-
-        pairs = []
-        for left in _sorted_glob(str(images / "left" / "*.png")):
-            (disp, occ), (disp_right, occ_right) = files("left", left.stem), files("right", left.stem)
-            pairs.append(PairFiles(left, images / "right" / left.name, left.stem, disp, _existing(disp_right), occ,
-                                   _existing(occ_right)))
+        disparity, occlusion = base / "disparity", base / "disparity_occlusions"
+        pairs = [PairFiles(left, images / "right" / left.name, left.stem, disparity / "left" / f"{left.stem}.pfm",
+                           _existing(disparity / "right" / f"{left.stem}.pfm"),
+                           occlusion / "left" / f"{left.stem}.png", _existing(occlusion / "right" / f"{left.stem}.png"))
+                 for left in _sorted_glob(str(images / "left" / "*.png"))]
         super().__init__(pairs, transform, description=f"under {images}")
 
     def read_disparity(self, path: Path) -> np.ndarray:
@@ -305,24 +303,18 @@ class Sintel(FileStereoDataset):
                  transform: Optional[Transform] = None):
         base = Path(root) / split
         images = base / f"{image_pass}_left"
-        pairs, self.out_of_frame = [], []
+        pairs = []
         for left in _sorted_glob(str(images / "*" / "*.png")):
             scene = left.parent.name
             disp = _existing(base / "disparities" / scene / left.name)
+            masks = [m for m in (base / "occlusions" / scene / left.name, base / "outofframe" / scene / left.name)
+                     if disp and m.is_file()]
             pairs.append(PairFiles(left, base / f"{image_pass}_right" / scene / left.name, f"{scene}_{left.stem}",
-                                   disp, occ=_existing(base / "occlusions" / scene / left.name) if disp else None))
-            self.out_of_frame.append(_existing(base / "outofframe" / scene / left.name) if disp else None)
+                                   disp, occ=masks or None))
         super().__init__(pairs, transform, description=f"under {images}")
 
     def read_disparity(self, path: Path) -> np.ndarray:
         return read_sintel_disparity(path)
-
-    def load(self, index: int, right_view: bool = False) -> dict:
-        sample = super().load(index, right_view)
-        mask = self.out_of_frame[index]
-        if mask is not None:
-            sample["occ"] |= sample["valid"] & (self._checked(_read_mask(mask), sample["occ"].shape, mask) > 0)
-        return sample
 
 
 def _scene_pairs(scenes: Sequence[Path], gt_root: Callable[[Path], Path], left: str = "im0.png",
