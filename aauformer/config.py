@@ -16,8 +16,9 @@ class AAUformerConfig:
     """Hyper-parameters of AAUformer; the defaults are the ``base`` model.
 
     Channels at level ℓ are ``embed_dim · 2^ℓ`` with ``num_heads[ℓ]`` heads (head dim 16 at
-    the defaults). ``blocks_per_rstb`` Swin blocks per RSTB is the only difference between
-    ``base`` (2), ``middle`` (4) and ``large`` (6).
+    the defaults). The three sizes differ in ``blocks_per_rstb`` (``base`` 2, ``middle`` 4,
+    ``large`` 6) and in ``mlp_ratio`` (2, 3, 3.25), chosen so that the parameter counts land at
+    the paper's (``PAPER_PARAMETERS_M``).
     """
 
     embed_dim: int = 48
@@ -75,8 +76,8 @@ class AAUformerConfig:
 
 PRESETS = {
     "base": dict(blocks_per_rstb=2),
-    "middle": dict(blocks_per_rstb=4),
-    "large": dict(blocks_per_rstb=6),
+    "middle": dict(blocks_per_rstb=4, mlp_ratio=3.0),
+    "large": dict(blocks_per_rstb=6, mlp_ratio=3.25),
 }
 PAPER_PARAMETERS_M = {"base": 10.8, "middle": 20.3, "large": 29.8}
 

@@ -56,9 +56,12 @@ def test_every_parameter_gets_a_finite_gradient(rng):
 
 def test_parameter_counts_and_sizes():
     counts = {n: sum(p.numel() for p in a.build_model(n).parameters()) for n in ("base", "middle", "large")}
-    assert abs(counts["base"] / 1e6 - PAPER_PARAMETERS_M["base"]) <= 0.05 * PAPER_PARAMETERS_M["base"]
-    # middle and large add 2 and 4 Swin blocks in each of the 8 RSTBs, nothing else
-    assert counts["middle"] - counts["base"] == (counts["large"] - counts["base"]) // 2
+    for name, count in counts.items():
+        assert abs(count / 1e6 - PAPER_PARAMETERS_M[name]) <= 0.05 * PAPER_PARAMETERS_M[name], (name, count)
+    # the sizes differ in the Swin blocks only: everything outside them is the same
+    outside = {n: sum(v.numel() for k, v in a.build_model(n).state_dict().items() if ".blocks." not in k)
+               for n in counts}
+    assert len(set(outside.values())) == 1, outside
 
 
 def test_eight_cross_blocks_and_skips():
