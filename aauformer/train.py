@@ -50,6 +50,7 @@ LOG_COLUMNS = ("step", *LOSS_TERMS, "grad_norm", "lr", "head_lr", "samples_per_s
 VAL_METRICS = ("epe", "bad1", "bad3", "d1")
 VAL_COLUMNS = ("step", *(f"{k}_{mask}" for mask in ("all", "noc") for k in VAL_METRICS), "occ_iou", "seconds")
 HEAD_PREFIX = "head."
+LR_SCHEDULES = ("step", "cosine")
 BEST = "best.safetensors"
 
 
@@ -76,6 +77,8 @@ class TrainConfig:
     weight_decay: float = 1e-4
     lr_decay: float = 1.0  # both learning rates times lr_decay every lr_decay_every steps (STTR: 0.99 an epoch)
     lr_decay_every: Optional[int] = None  # default: the steps of one epoch
+    lr_schedule: str = "step"  # "step": the lr_decay steps above; "cosine": from the rate to 0 at `steps`
+    warmup: int = 0  # linear warm-up of both rates over the first N steps
     clip: float = 0.1  # max gradient norm (STTR's value); 0 disables clipping
     precision: str = "auto"  # bf16 on CUDA, fp32 on CPU
     stride: int = 3
@@ -105,12 +108,29 @@ class TrainConfig:
             raise ValueError(f"view_swap is a probability, got {self.view_swap}")
         if not 0 < self.lr_decay <= 1 or (self.lr_decay_every is not None and self.lr_decay_every < 1):
             raise ValueError("lr_decay must be in (0, 1] and lr_decay_every >= 1")
+        if self.lr_schedule not in LR_SCHEDULES:
+            raise ValueError(f"lr_schedule must be one of {LR_SCHEDULES}, got {self.lr_schedule!r}")
+        if self.lr_schedule == "cosine" and (self.lr_decay != 1 or self.lr_decay_every is not None):
+            raise ValueError("--lr_decay/--lr_decay_every belong to --lr_schedule step, not cosine")
+        if not 0 <= self.warmup < self.steps:
+            raise ValueError(f"warmup must be in [0, steps), got {self.warmup} with steps {self.steps}")
         if self.val_every < 0 or self.val_holdout < 0 or self.val_limit < 1:
             raise ValueError("val_every and val_holdout must be >= 0, val_limit >= 1")
         if (self.val_holdout or self.val_split) and not self.val_every:
             raise ValueError("--val_holdout and --val_split need --val_every N (how often to validate)")
         if self.val_holdout and self.val_split:
             raise ValueError("give --val_holdout or --val_split, not both")
+
+
+def lr_factor(cfg: TrainConfig, step: int, decay_every: int) -> float:
+    """Both learning rates at ``step`` (1-based) as a fraction of ``lr``/``head_lr``: a linear
+    warm-up, then the schedule. A function of the step alone, so a resume needs no scheduler state."""
+    if step <= cfg.warmup:
+        return step / cfg.warmup
+    if cfg.lr_schedule == "cosine":
+        progress = (step - cfg.warmup - 1) / (cfg.steps - cfg.warmup)
+        return 0.5 * (1 + math.cos(math.pi * progress))
+    return cfg.lr_decay ** ((step - 1) // decay_every)
 
 
 # --- distributed setup -----------------------------------------------------------------------
@@ -452,8 +472,7 @@ def _train(cfg: TrainConfig, proc: _Process) -> dict:
             with torch.autocast(proc.device.type, dtype=torch.bfloat16, enabled=precision == "bf16"):
                 outputs = net(normalize(batch["left"]), normalize(batch["right"]), cfg.stride)
             terms = _per_sample_loss(criterion, outputs, batch)
-            # A function of the step alone, so a resumed run needs no scheduler state.
-            factor = cfg.lr_decay ** ((step - 1) // decay_every)
+            factor = lr_factor(cfg, step, decay_every)
             for group, base_lr in zip(optimizer.param_groups, (cfg.lr, cfg.head_lr)):
                 group["lr"] = base_lr * factor
             optimizer.zero_grad(set_to_none=True)
@@ -550,6 +569,10 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
                                                           "--lr_decay_every steps (default 1: constant; STTR: 0.99)")
     option("--lr_decay_every", type=int, metavar="N", help="steps between decays (default: one epoch of the "
                                                            "training set)")
+    option("--lr_schedule", choices=LR_SCHEDULES,
+           help="step: the --lr_decay steps (default); cosine: half a cosine from the rate towards 0 at "
+                "--steps (so a resume with more --steps stretches what is left)")
+    option("--warmup", type=int, metavar="N", help="raise both rates linearly over the first N steps (default 0)")
     option("--clip", type=float, help=f"max gradient norm, 0 = off (default {d.clip:g})")
     option("--precision", choices=("auto", "fp32", "bf16"), help="auto: bf16 autocast on CUDA, fp32 on CPU")
     option("--stride", type=int, choices=STRIDES, help=f"attention stride (default {d.stride})")

@@ -308,6 +308,29 @@ def test_learning_rate_decay_follows_the_step_and_survives_a_resume(tmp_path):
         tiny(tmp_path, lr_decay=1.5)
 
 
+def test_warmup_and_cosine_schedule(tmp_path):
+    steps, warmup = 9, 3
+    expected = [s / warmup for s in range(1, warmup + 1)]
+    expected += [0.5 + 0.5 * np.cos(np.pi * k / (steps - warmup)) for k in range(steps - warmup)]
+    cfg = tiny(tmp_path / "a", steps=steps, warmup=warmup, lr_schedule="cosine", save_every=steps)
+    np.testing.assert_allclose([tr.lr_factor(cfg, s, 1) for s in range(1, steps + 1)], expected, rtol=1e-12)
+    assert expected[warmup] == 1 and 0 < expected[-1] < 0.1  # peak right after the warm-up, near 0 at the end
+    # warm-up in front of the step decay; the decay keeps counting from step 1
+    stepped = tiny(tmp_path, steps=6, warmup=2, lr_decay=0.5, lr_decay_every=2)
+    assert [tr.lr_factor(stepped, s, 2) for s in range(1, 7)] == [0.5, 1, 0.5, 0.5, 0.25, 0.25]
+    short = dataclasses.replace(cfg, steps=4)  # the logged rates are the factor times each group's base
+    tr.train(short)
+    rows = read_csv_log(tmp_path / "a" / "log.csv")
+    np.testing.assert_allclose([r["lr"] for r in rows], [1e-4 * tr.lr_factor(short, s, 1) for s in range(1, 5)])
+    np.testing.assert_allclose([r["head_lr"] for r in rows], [2e-4 * tr.lr_factor(short, s, 1) for s in range(1, 5)])
+    with pytest.raises(ValueError, match="belong to --lr_schedule step"):
+        tiny(tmp_path, lr_schedule="cosine", lr_decay=0.9)
+    with pytest.raises(ValueError, match="warmup must be in"):
+        tiny(tmp_path, steps=3, warmup=3)
+    with pytest.raises(ValueError, match="lr_schedule must be one of"):
+        tiny(tmp_path, lr_schedule="linear")
+
+
 def test_best_checkpoint_survives_a_resume_only_from_its_own_history(tmp_path):
     from aauformer.checkpoint import save_checkpoint
 
