@@ -33,6 +33,7 @@ ALL_NOC = {
     "things_subset": ("finite GT", "all, minus disparity_occlusions/left/*.png", "EPE, bad-1"),
     "kitti15": ("disp_occ_0 > 0", "disp_noc_0 > 0", "D1 (all, noc)"),
     "kitti12": ("disp_occ > 0", "disp_noc > 0", "bad-3 = Out-All / Out-Noc (3 px)"),
+    "kitti": ("disp_occ(_0) > 0", "disp_noc(_0) > 0", "D1 (2015), bad-3 (2012)"),
     **{f"middlebury_{r}": ("finite disp0GT", "mask0nocc == 255", "bad-2 (noc)") for r in "QHF"},
     "middlebury2014": ("finite disp0", "all, minus pixels failing the disp0/disp1 check (> 1 px)", "bad-2"),
     "eth3d": ("finite disp0GT", "mask0nocc == 255", "bad-1 (noc)"),

@@ -118,26 +118,33 @@ def test_existing_files_with_glob_characters_are_files_not_patterns(tmp_path):
     assert data.expand_paths(str(tmp_path / "left[1].png").replace("[1]", "[0-9]")) == [tmp_path / "left1.png"]
 
 
-@pytest.mark.parametrize("year", [2015, 2012])
-def test_kitti(tmp_path, year):
+def write_kitti(root, year, seed):
+    """Two KITTI training pairs (plus the second frames and a testing split, which are not
+    samples); returns (pair, quantised disparity, valid, occluded, name) per sample."""
     left_dir, right_dir, occ_dir, noc_dir = (("image_2", "image_3", "disp_occ_0", "disp_noc_0") if year == 2015
                                              else ("colored_0", "colored_1", "disp_occ", "disp_noc"))
     expected = []
     for n in range(2):
-        p = pair(10 + n)
+        p = pair(seed + n)
         name = f"{n:06d}_10"
-        base = tmp_path / "training"
+        base = root / "training"
         write_png(base / left_dir / f"{name}.png", p["left"])
         write_png(base / left_dir / f"{n:06d}_11.png", p["left"])  # the second frame: not a sample
         write_png(base / right_dir / f"{name}.png", p["right"])
-        disp = sparse(p["disp_left"], n)
+        disp = sparse(p["disp_left"], seed + n)
         write_png(base / occ_dir / f"{name}.png", kitti_png(disp))
         write_png(base / noc_dir / f"{name}.png", kitti_png(np.where(p["occ_left"], 0, disp)))
         quantised = kitti_png(disp).astype(np.float32) / 256
         valid = quantised > 0
         expected.append((p, quantised, valid, valid & p["occ_left"], name))
-        write_png(tmp_path / "testing" / left_dir / f"{name}.png", p["left"])
-        write_png(tmp_path / "testing" / right_dir / f"{name}.png", p["right"])
+        write_png(root / "testing" / left_dir / f"{name}.png", p["left"])
+        write_png(root / "testing" / right_dir / f"{name}.png", p["right"])
+    return expected
+
+
+@pytest.mark.parametrize("year", [2015, 2012])
+def test_kitti(tmp_path, year):
+    expected = write_kitti(tmp_path, year, 10)
     ds = data.build_dataset(f"kitti{year % 100}", tmp_path, train=True)
     assert len(ds) == 2
     for i, (p, disp, valid, occ, name) in enumerate(expected):
@@ -145,6 +152,17 @@ def test_kitti(tmp_path, year):
     test = (data.Kitti2015 if year == 2015 else data.Kitti2012)(tmp_path, "testing")
     sample = test[1]
     assert not sample["valid"].any() and not sample["occ"].any() and (sample["disp"] == 0).all()
+
+
+def test_kitti_2012_and_2015_together_keep_their_names_apart(tmp_path):
+    expected = [(year, e) for year in (2012, 2015) for e in write_kitti(tmp_path / f"KITTI{year}", year, year)]
+    ds = data.build_dataset("kitti", tmp_path, train=True)
+    assert len(ds) == 4
+    for i, (year, (p, disp, valid, occ, name)) in enumerate(expected):
+        check_sample(ds[i], p["left"], p["right"], disp, valid, occ, f"kitti{year % 100}_{name}")
+    assert len(data.build_dataset("kitti", tmp_path, train=False, split="testing")) == 4
+    with pytest.raises(ValueError, match="2 name prefixes for 1 parts"):
+        data.StereoConcat([ds], prefixes=("a", "b"))
 
 
 @pytest.mark.parametrize("image_pass", ["final", "clean"])

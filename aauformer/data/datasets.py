@@ -220,11 +220,16 @@ class FlyingThings3D(SceneFlowFrames):
 
 
 class StereoConcat(StereoDataset):
-    """The samples of ``parts`` one after another (their untransformed loads), under ``transform``."""
+    """The samples of ``parts`` one after another (their untransformed loads), under ``transform``;
+    ``prefixes`` (one per part) keep sample names apart where the parts' names repeat."""
 
-    def __init__(self, parts: Sequence[StereoDataset], transform: Optional[Transform] = None):
+    def __init__(self, parts: Sequence[StereoDataset], transform: Optional[Transform] = None,
+                 prefixes: Optional[Sequence[str]] = None):
         super().__init__(transform)
         self.parts = list(parts)
+        self.prefixes = list(prefixes) if prefixes is not None else [""] * len(self.parts)
+        if len(self.prefixes) != len(self.parts):
+            raise ValueError(f"{len(self.prefixes)} name prefixes for {len(self.parts)} parts")
         self.pairs = [pair for part in self.parts for pair in getattr(part, "pairs", ())]
         self._ends = np.cumsum([len(part) for part in self.parts])
 
@@ -234,7 +239,9 @@ class StereoConcat(StereoDataset):
     def load(self, index: int, right_view: bool = False) -> dict:
         part = int(np.searchsorted(self._ends, index, side="right"))
         start = int(self._ends[part - 1]) if part else 0
-        return self.parts[part].load(index - start, right_view)
+        sample = self.parts[part].load(index - start, right_view)
+        sample["name"] = self.prefixes[part] + sample["name"]
+        return sample
 
 
 def _sceneflow(root: Path, split: str, image_pass: str = "clean", transform: Optional[Transform] = None):
@@ -291,6 +298,13 @@ class Kitti2012(_Kitti):
     """KITTI 2012: ``colored_0``/``colored_1``, ``disp_occ``/``disp_noc`` (same encoding)."""
 
     left_dir, right_dir, occ_dir, noc_dir = "colored_0", "colored_1", "disp_occ", "disp_noc"
+
+
+def _kitti(root: Path, split: str, transform: Optional[Transform] = None):
+    """``root/KITTI2012`` and ``root/KITTI2015`` together (394 training pairs: the paper's KITTI
+    fine-tuning set); names carry the year, ``kitti12_000000_10``, as both use the same ones."""
+    parts = [Kitti2012(root / "KITTI2012", split), Kitti2015(root / "KITTI2015", split)]
+    return StereoConcat(parts, transform, prefixes=("kitti12_", "kitti15_"))
 
 
 class Sintel(FileStereoDataset):
@@ -473,6 +487,7 @@ DATASETS = {
     "things_subset_final": (partial(FlyingThings3DSubset, image_pass="final"), "train", "val"),
     "kitti15": (Kitti2015, "training", "training"),
     "kitti12": (Kitti2012, "training", "training"),
+    "kitti": (_kitti, "training", "training"),
     **{f"middlebury_{r}": (partial(MiddEval3, resolution=r), "training", "training") for r in "QHF"},
     "middlebury2014": (Middlebury2014, "perfect", "perfect"),
     "eth3d": (ETH3D, "training", "training"),
