@@ -109,6 +109,12 @@ def window_cases(dtypes, head_dims) -> list[tuple[str, Callable]]:
                     (label + " bwd", lambda g=grad, q=q, k=k, v=v, t=table:
                         window._backward(g, q, k, v, t, WINDOW, WINDOW // 2, 0.25)),
                 ]
+    # A direct call of the backward may pass a float32 gradient for half inputs.
+    b, h, w, heads = WINDOW_SHAPES["s3l3"]
+    q, k, v = (torch.empty(b, h, w, heads, head_dims[0], dtype=torch.bfloat16) for _ in range(3))
+    grad, table = torch.empty(q.shape), torch.empty((2 * WINDOW - 1) ** 2, heads)
+    cases.append((f"window s3l3 bf16 d{head_dims[0]} bwd, fp32 grad",
+                  lambda: window._backward(grad, q, k, v, table, WINDOW, WINDOW // 2, 0.25)))
     return cases
 
 

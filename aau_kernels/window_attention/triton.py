@@ -326,6 +326,7 @@ def _forward(q, k, v, table, window: int, shift: int, scale: float) -> torch.Ten
 
 
 def _backward(grad_out, q, k, v, table, window: int, shift: int, scale: float):
+    grad_out = grad_out.to(q.dtype)  # tl.dot needs dO in the dtype of P and V
     g = _Geometry(q, window, shift)
     dq, dk, dv = (_empty(q.shape, q.dtype, q.device) for _ in range(3))
     per_program, groups = _plan(g, q.device, BACKWARD_PROGRAMS_PER_SM)

@@ -136,6 +136,18 @@ def test_table_gradient_is_deterministic(rng, device, shape, dtype):
 
 
 @pytest.mark.parametrize("device", DEVICES)
+def test_backward_op_takes_a_gradient_of_another_dtype(rng, device):
+    """A direct call of the backward op with a float32 gradient for bfloat16 inputs (autograd
+    always passes the output's dtype) gives what the bfloat16 gradient gives."""
+    q, k, v, table = random_inputs(rng, 1, 9, 10, 2, 16, 7, torch.bfloat16, device)
+    grad = torch.randn(q.shape, generator=rng).to(device)
+    mixed = wt.window_attention_bwd_op(grad, q, k, v, table, 7, 3, 0.25)
+    same = wt.window_attention_bwd_op(grad.to(q.dtype), q, k, v, table, 7, 3, 0.25)
+    for name, a, b in zip(("dq", "dk", "dv", "dtable"), mixed, same):
+        assert torch.equal(a, b), name
+
+
+@pytest.mark.parametrize("device", DEVICES)
 def test_custom_op_registration(rng, device):
     """Fake implementations, schema and autograd registration of both ops, and one graph."""
     q, k, v, table = random_inputs(rng, 1, 7, 9, 2, 16, 7, torch.float32, device)
