@@ -55,12 +55,12 @@ def test_every_parameter_gets_a_finite_gradient(rng):
 
 
 def test_parameter_counts_and_sizes():
-    counts = {n: sum(p.numel() for p in a.build_model(n).parameters()) for n in ("base", "middle", "large")}
-    for name, count in counts.items():
+    states = {n: a.build_model(n).state_dict() for n in ("base", "middle", "large")}
+    for name, state in states.items():
+        count = sum(v.numel() for v in state.values())
         assert abs(count / 1e6 - PAPER_PARAMETERS_M[name]) <= 0.05 * PAPER_PARAMETERS_M[name], (name, count)
     # the sizes differ in the Swin blocks only: everything outside them is the same
-    outside = {n: sum(v.numel() for k, v in a.build_model(n).state_dict().items() if ".blocks." not in k)
-               for n in counts}
+    outside = {n: sum(v.numel() for k, v in state.items() if ".blocks." not in k) for n, state in states.items()}
     assert len(set(outside.values())) == 1, outside
 
 

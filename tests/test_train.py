@@ -313,8 +313,9 @@ def test_warmup_and_cosine_schedule(tmp_path):
     expected = [s / warmup for s in range(1, warmup + 1)]
     expected += [0.5 + 0.5 * np.cos(np.pi * k / (steps - warmup)) for k in range(steps - warmup)]
     cfg = tiny(tmp_path / "a", steps=steps, warmup=warmup, lr_schedule="cosine", save_every=steps)
-    np.testing.assert_allclose([tr.lr_factor(cfg, s, 1) for s in range(1, steps + 1)], expected, rtol=1e-12)
-    assert expected[warmup] == 1 and 0 < expected[-1] < 0.1  # peak right after the warm-up, near 0 at the end
+    factors = [tr.lr_factor(cfg, s, 1) for s in range(1, steps + 1)]
+    np.testing.assert_allclose(factors, expected, rtol=1e-12)
+    assert factors[warmup] == 1 and 0 < factors[-1] < 0.1  # peak right after the warm-up, near 0 at the end
     # warm-up in front of the step decay; the decay keeps counting from step 1
     stepped = tiny(tmp_path, steps=6, warmup=2, lr_decay=0.5, lr_decay_every=2)
     assert [tr.lr_factor(stepped, s, 2) for s in range(1, 7)] == [0.5, 1, 0.5, 0.5, 0.25, 0.25]
