@@ -24,7 +24,9 @@ inputs. TFLOP/s counts useful multiply-adds ×2 over the N = R·heads·Wq·Wk qu
 that are kept: with the position terms the forward has four length-d dot products per pair
 (q·k, q·pk, pq·k, p·v: 8d·N) and the backward eight (dP, dV, dQ ×2, dK ×2, dpk, dpq: 16d·N);
 plain attention (sdpa) 4d·N and 8d·N; row_logits three (6d·N) and six (12d·N) with N the
-pairs j ≤ i. Recomputation in the backward is not counted.
+pairs j ≤ i. Recomputation in the backward is not counted. ``rel_err``: the forward output's
+largest error over the first rows against the float64 reference, relative to its largest value
+(sdpa against the reference with zero tables); ``first_s``: that first call (JIT, compile).
 """
 from __future__ import annotations
 
@@ -44,7 +46,7 @@ from bench.common import try_measure, write_results
 D = 16
 HEIGHT, WIDTH = 540, 960
 IMPLS = ("ours", "eager", "compile", "flex", "sdpa")
-COLUMNS = ["op", "shape", "impl", "pass", "ms", "peak_mb", "tflops", "x_ours", "error"]
+COLUMNS = ["op", "shape", "impl", "pass", "ms", "peak_mb", "tflops", "x_ours", "rel_err", "first_s", "error"]
 
 
 def shape(stride: int, level: int) -> tuple[int, int, int]:
@@ -126,6 +128,30 @@ def flops(op: str, impl: str, passes: str, r: int, heads: int, w: int) -> float:
     return per_pair * D * pairs
 
 
+CHECK_ROWS = 4  # rows compared with the float64 reference (rows are independent)
+
+
+def relative_error(op: str, impl: str, fn, tensors) -> float:
+    """max |out − ref| / max |ref| over the first CHECK_ROWS rows, ref the float64 reference
+    (for sdpa: the reference with zero position tables, i.e. plain attention). The call runs
+    with grad enabled, as the timed forward does, so that compiled functions build one graph."""
+    q, k, v, pq, pk = tensors
+    if op == "row_logits":
+        out = fn(q, k, pq, pk)[:CHECK_ROWS].detach().double()
+        ref = reference.row_logits(*(t[:CHECK_ROWS].double() for t in (q, k)), pq.double(), pk.double(),
+                                   scale=D**-0.5, kv_len=None, mask="lower")
+        finite = torch.isfinite(ref)
+        if not torch.equal(finite, torch.isfinite(out)):
+            return float("inf")  # −inf where the mask is not, or the reverse
+        return ((out - ref)[finite].abs().max() / ref[finite].abs().max()).item()
+    out = (fn(q, k, v) if impl == "sdpa" else fn(q, k, v, pq, pk))[:CHECK_ROWS].detach().double()
+    if impl == "sdpa":
+        pq, pk = torch.zeros_like(pq), torch.zeros_like(pk)
+    ref = reference.row_attention(*(t[:CHECK_ROWS].double() for t in (q, k, v)), pq.double(), pk.double(),
+                                  scale=D**-0.5, kv_len=None, mask=None)
+    return ((out - ref).abs().max() / ref.abs().max()).item()
+
+
 def run_one(spec: dict) -> dict:
     """Measure one (op, stride, level, impl, pass) in this process."""
     r, heads, w = shape(spec["stride"], spec["level"])
@@ -137,8 +163,15 @@ def run_one(spec: dict) -> dict:
         fn = logits_fns(spec["impl"])
         inputs = [tensors[i] for i in (0, 1, 3, 4)]
     started = time.perf_counter()
+    try:  # the first call (Triton JIT, torch.compile) happens here, outside the timings
+        check = {"rel_err": relative_error(spec["op"], spec["impl"], fn, tensors)}
+    except Exception as err:  # noqa: BLE001 - a failing forward is a result
+        torch.cuda.empty_cache()
+        return {"error": f"{type(err).__name__}: {str(err).splitlines()[0][:200] if str(err) else ''}",
+                "wall_s": time.perf_counter() - started}
+    check["first_s"] = time.perf_counter() - started
     result = measure(fn, inputs, spec["pass"])
-    result["wall_s"] = time.perf_counter() - started
+    result.update(check, wall_s=time.perf_counter() - started)
     return result
 
 
@@ -207,7 +240,7 @@ def main(argv=None) -> None:
         write_results("row_attention", rows, COLUMNS, args.out, "partial: run in progress")
         print(f"{row['op']:13s} {row['shape']:22s} {row['impl']:8s} {row['pass']:7s} "
               f"{row.get('ms', float('nan')):9.3f} ms {row.get('peak_mb', float('nan')):9.1f} MB "
-              f"{row.get('error', '')}", flush=True)
+              f"rel err {row.get('rel_err', float('nan')):.1e} {row.get('error', '')}", flush=True)
 
     ours = {(r["op"], r["shape"], r["pass"]): r["ms"] for r in rows if r["impl"] == "ours" and "ms" in r}
     for row in rows:
