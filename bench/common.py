@@ -53,13 +53,19 @@ def measure_cuda(fn: Callable[[], object], warmup_ms: int = 50, rep_ms: int = 20
     return {"ms": ms, "peak_mb": peak_mb}
 
 
+def error_text(err: Exception) -> str:
+    """One line for a result row: the exception's type and the start of its first line."""
+    text = str(err)
+    return f"{type(err).__name__}: {text.splitlines()[0][:200] if text else ''}"
+
+
 def try_measure(fn: Callable[[], object], **kwargs) -> dict:
     """:func:`measure_cuda`, recording an error (OOM, unsupported) instead of raising."""
     try:
         return measure_cuda(fn, **kwargs)
     except Exception as err:  # a failing competitor is a result, not a crash of the benchmark
         torch.cuda.empty_cache()
-        return {"error": f"{type(err).__name__}: {str(err).splitlines()[0][:200] if str(err) else ''}"}
+        return {"error": error_text(err)}
 
 
 def markdown_table(rows: list[dict], columns: list[str]) -> str:

@@ -41,7 +41,7 @@ import torch.nn.functional as F
 
 import aau_kernels as ak
 from aau_kernels.row_attention import reference
-from bench.common import try_measure, write_results
+from bench.common import error_text, try_measure, write_results
 
 D = 16
 HEIGHT, WIDTH = 540, 960
@@ -167,8 +167,7 @@ def run_one(spec: dict) -> dict:
         check = {"rel_err": relative_error(spec["op"], spec["impl"], fn, tensors)}
     except Exception as err:  # noqa: BLE001 - a failing forward is a result
         torch.cuda.empty_cache()
-        return {"error": f"{type(err).__name__}: {str(err).splitlines()[0][:200] if str(err) else ''}",
-                "wall_s": time.perf_counter() - started}
+        return {"error": error_text(err), "wall_s": time.perf_counter() - started}
     check["first_s"] = time.perf_counter() - started
     result = measure(fn, inputs, spec["pass"])
     result.update(check, wall_s=time.perf_counter() - started)

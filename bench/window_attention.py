@@ -202,7 +202,7 @@ def measure_group(fns, args, shape_name, dtype_name, gen, hbm) -> list[dict]:
                 row.update(common.try_measure(call, warmup_ms=args.warmup_ms, rep_ms=args.rep_ms))
             except Exception as err:  # noqa: BLE001 - a failing competitor is a result
                 torch.cuda.empty_cache()
-                row["error"] = f"{type(err).__name__}: {str(err).splitlines()[0][:200] if str(err) else ''}"
+                row["error"] = common.error_text(err)
             if "ms" in row:
                 row["gbs"] = (4 if mode == "fwd" else 8) * unit / row["ms"] / 1e6
                 row["pct_hbm"] = 100 * row["gbs"] / hbm
