@@ -15,7 +15,10 @@ row_attention implementations:
   each) and gathered in ``score_mod`` (only at --competitor-shapes; stride 1 runs in a child
   process because a failure there can be an illegal memory access that kills the context);
 - ``sdpa``: ``F.scaled_dot_product_attention`` without position terms: a lower bound, NOT
-  the same function.
+  the same function;
+- ``ours_t32``: ours with 32-wide tiles instead of the 64 it picks for bf16, d = 16 (only at
+  --competitor-shapes): whether the query-side backward's spills at 64 (bench/NOTES.md) cost
+  more than the narrower tiles do.
 row_logits (mask "lower", level 0 only, as the model calls it): ``ours`` and ``eager``.
 
 "fwd" is the forward with inputs that require grad (what training runs); "fwdbwd" adds the
@@ -31,6 +34,7 @@ largest error over the first rows against the float64 reference, relative to its
 from __future__ import annotations
 
 import argparse
+import contextlib
 import json
 import subprocess
 import sys
@@ -40,12 +44,13 @@ import torch
 import torch.nn.functional as F
 
 import aau_kernels as ak
-from aau_kernels.row_attention import reference
+from aau_kernels.row_attention import reference, triton as row_triton
 from bench.common import error_text, try_measure, write_results
 
 D = 16
 HEIGHT, WIDTH = 540, 960
-IMPLS = ("ours", "eager", "compile", "flex", "sdpa")
+IMPLS = ("ours", "eager", "compile", "flex", "sdpa", "ours_t32")
+COMPETITOR_ONLY = ("compile", "flex", "ours_t32")  # run at --competitor-shapes only
 COLUMNS = ["op", "shape", "impl", "pass", "ms", "peak_mb", "tflops", "x_ours", "rel_err", "first_s", "error"]
 
 
@@ -84,7 +89,7 @@ def flex_row_attention(q, k, v, pq, pk):
 
 def attention_fns(impl: str):
     """(callable on (q, k, v, pq, pk), the subset of inputs it uses)."""
-    if impl == "ours":
+    if impl in ("ours", "ours_t32"):
         return lambda *t: ak.row_attention(*t, backend="triton"), slice(0, 5)
     if impl == "eager":
         return lambda q, k, v, pq, pk: reference.row_attention(
@@ -152,8 +157,26 @@ def relative_error(op: str, impl: str, fn, tensors) -> float:
     return ((out - ref).abs().max() / ref.abs().max()).item()
 
 
+@contextlib.contextmanager
+def tile_width(width: int):
+    """Our kernels launch with ``width``-wide tiles inside this block (forward and backward)."""
+    chosen = row_triton.tile_width
+    row_triton.tile_width = lambda dtype, d: width
+    try:
+        yield
+    finally:
+        row_triton.tile_width = chosen
+
+
 def run_one(spec: dict) -> dict:
     """Measure one (op, stride, level, impl, pass) in this process."""
+    if spec["impl"] == "ours_t32":
+        with tile_width(32):
+            return _run_one(spec)
+    return _run_one(spec)
+
+
+def _run_one(spec: dict) -> dict:
     r, heads, w = shape(spec["stride"], spec["level"])
     tensors = make_inputs(r, heads, w)
     if spec["op"] == "row_attention":
@@ -214,7 +237,7 @@ def main(argv=None) -> None:
     for stride in strides:
         for level in levels:
             for impl in impls:
-                if impl in ("compile", "flex") and (stride, level) not in competitors:
+                if impl in COMPETITOR_ONLY and (stride, level) not in competitors:
                     continue
                 if impl == "compile" and stride == 1:
                     continue  # the reference's [R, heads, W, W] intermediates, compiled: minutes, no insight
@@ -282,6 +305,11 @@ def targets(rows: list[dict]) -> list[str]:
             ratio = ours["ms"] / sdpa["ms"]
             lines.append(f"target s2 L0 fwd+bwd within 2x of plain SDPA ({sdpa['ms']:.3f} ms): ours/sdpa = "
                          f"{ratio:.2f} -> {'met' if ratio <= 2 else 'NOT met'}")
+        narrow = find(2, "ours_t32", "fwdbwd")
+        if narrow:
+            better = "32" if narrow["ms"] < ours["ms"] else "64"
+            lines.append(f"tile width at s2 L0 fwd+bwd: 64-wide {ours['ms']:.3f} ms, 32-wide {narrow['ms']:.3f} ms "
+                         f"-> {better}-wide is faster")
     s1 = find(1, "ours", "fwdbwd")
     if s1:
         lines.append(f"target s1 L0 fwd+bwd peak extra < 1 GB: {s1['peak_mb']:.0f} MB -> "

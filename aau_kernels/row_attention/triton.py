@@ -506,6 +506,14 @@ def _like_rows(x: torch.Tensor, dtype=None) -> torch.Tensor:
 INTERPRETER_BLOCK = 16  # tile width under TRITON_INTERPRET=1 (any power of two >= 16)
 
 
+def tile_width(dtype: torch.dtype, d: int) -> int:
+    """Queries/keys per tile on the GPU (see _Config; bench/row_attention.py swaps it to time
+    other widths)."""
+    if dtype == torch.float32:
+        return 16
+    return 64 if d == 16 else 32
+
+
 class _Config:
     """Launch parameters: BLOCK queries/keys per tile, dtype fed to tl.dot, its precision.
 
@@ -518,12 +526,7 @@ class _Config:
     def __init__(self, q: torch.Tensor):
         interpret = interpreting()
         d = q.shape[-1]
-        if interpret:
-            self.block = INTERPRETER_BLOCK
-        elif q.dtype == torch.float32:
-            self.block = 16
-        else:
-            self.block = 64 if d == 16 else 32
+        self.block = INTERPRETER_BLOCK if interpret else tile_width(q.dtype, d)
         self.num_warps = 8 if self.block == 64 or (q.dtype == torch.float32 and d > 32) else 4
         self.num_stages = 2
         # The interpreter's bf16 tl.dot is broken: it gets float32 tiles. float32 inputs use
