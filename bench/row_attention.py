@@ -158,7 +158,7 @@ def relative_error(op: str, impl: str, fn, tensors) -> float:
 
 
 @contextlib.contextmanager
-def tile_width(width: int):
+def forced_tile_width(width: int):
     """Our kernels launch with ``width``-wide tiles inside this block (forward and backward)."""
     chosen = row_triton.tile_width
     row_triton.tile_width = lambda dtype, d: width
@@ -170,13 +170,11 @@ def tile_width(width: int):
 
 def run_one(spec: dict) -> dict:
     """Measure one (op, stride, level, impl, pass) in this process."""
-    if spec["impl"] == "ours_t32":
-        with tile_width(32):
-            return _run_one(spec)
-    return _run_one(spec)
+    with forced_tile_width(32) if spec["impl"] == "ours_t32" else contextlib.nullcontext():
+        return _measure_spec(spec)
 
 
-def _run_one(spec: dict) -> dict:
+def _measure_spec(spec: dict) -> dict:
     r, heads, w = shape(spec["stride"], spec["level"])
     tensors = make_inputs(r, heads, w)
     if spec["op"] == "row_attention":
