@@ -1,6 +1,7 @@
 """Data set loaders on tiny trees in the real on-disk layouts, augmentations, synthetic data set."""
 from pathlib import Path
 
+import cv2
 import numpy as np
 import pytest
 import torch
@@ -278,6 +279,12 @@ def test_folder_and_file_list(tmp_path):
     assert [s["name"] for s in ds] == ["frame2", "frame0"]
     check_sample(ds[0], pairs[2]["left"], pairs[2]["right"], pairs[2]["disp_left"], full,
                  derived_occlusion(pairs[2]["disp_left"]), "frame2")
+    (tmp_path / "tiff").mkdir()
+    for i, p in enumerate(pairs):  # float TIFF disparities, as in STTR's SCARED layout
+        cv2.imwrite(str(tmp_path / "tiff" / f"frame{i}.tiff"), p["disp_left"])
+    tiffs = data.FolderStereo(tmp_path / "left", tmp_path / "right", tmp_path / "tiff")
+    check_sample(tiffs[1], pairs[1]["left"], pairs[1]["right"], pairs[1]["disp_left"], full,
+                 derived_occlusion(pairs[1]["disp_left"]), "frame1")
     globbed = data.FolderStereo(str(tmp_path / "left" / "*.png"), tmp_path / "right")
     assert len(globbed) == 3 and not globbed[0]["valid"].any()
     with pytest.raises(ValueError, match="3 left images but 2 disparity files"):

@@ -124,9 +124,25 @@ def test_read_disparity_by_extension(tmp_path, rng_np):
         io.read_disparity(tmp_path / "two.npz")
     with pytest.raises(ValueError, match="unknown disparity format"):
         io.read_disparity(tmp_path / "d.exr")
-    for suffix in (".pfm", ".png", ".npy"):
+    for suffix in (".pfm", ".png", ".tiff", ".npy"):
         path = io.write_disparity(tmp_path / f"w{suffix}", disp)
         np.testing.assert_allclose(io.read_disparity(path), disp, atol=1 / 512)
+
+
+def test_read_disparity_tiff(tmp_path, rng_np):
+    disp = rng_np.uniform(0, 200, size=(7, 5)).astype(np.float32)
+    disp[2, 3] = np.inf  # no data, kept as stored
+    cv2.imwrite(str(tmp_path / "f.tif"), disp)
+    np.testing.assert_array_equal(io.read_disparity(tmp_path / "f.tif"), disp)
+    np.testing.assert_array_equal(io.read_disparity(io.write_disparity(tmp_path / "w.tiff", disp[:, ::2])), disp[:, ::2])
+    counts = rng_np.integers(0, 65536, size=(7, 5), dtype=np.uint16)
+    cv2.imwrite(str(tmp_path / "u.tiff"), counts)
+    np.testing.assert_allclose(io.read_disparity(tmp_path / "u.tiff", png_scale=100.0), counts / 100.0, rtol=1e-6)
+    cv2.imwrite(str(tmp_path / "rgb.tiff"), np.zeros((4, 4, 3), np.uint8))
+    with pytest.raises(ValueError, match="single-channel float or 16-bit TIFF"):
+        io.read_disparity(tmp_path / "rgb.tiff")
+    with pytest.raises(FileNotFoundError):
+        io.read_disparity(tmp_path / "missing.tiff")
 
 
 def test_read_image_conversions(tmp_path, rng_np):

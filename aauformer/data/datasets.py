@@ -399,8 +399,8 @@ def expand_paths(spec: Union[PathLike, Sequence[PathLike]], extensions: Sequence
 class FolderStereo(FileStereoDataset):
     """Your own data: ``left``/``right`` (and optional ``disparity``, ``disparity_right``,
     ``occlusion``) are folders, globs or lists of files, paired in sorted order. Disparity
-    files may be ``.pfm``, 16-bit ``.png`` (value / ``png_scale``), ``.npy`` or ``.npz``;
-    an occlusion image is nonzero where occluded."""
+    files may be ``.pfm``, 16-bit ``.png`` (value / ``png_scale``), float or 16-bit ``.tiff``,
+    ``.npy`` or ``.npz``; an occlusion image is nonzero where occluded."""
 
     def __init__(self, left, right, disparity=None, occlusion=None, disparity_right=None,
                  transform: Optional[Transform] = None, png_scale: float = KITTI_SCALE):

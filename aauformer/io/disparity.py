@@ -1,5 +1,5 @@
-"""Disparity maps on disk: KITTI 16-bit PNG, PFM, numpy; one reader that picks by extension;
-MPI Sintel's RGB-encoded PNG.
+"""Disparity maps on disk: KITTI 16-bit PNG, PFM, TIFF, numpy; one reader that picks by
+extension; MPI Sintel's RGB-encoded PNG.
 
 In memory a disparity map is float32 [H, W] in pixels of the left view; pixels without a value
 are 0 or non-finite (``aauformer.loss.valid_disparity`` is the test used everywhere).
@@ -17,17 +17,23 @@ from .pfm import read_pfm, write_pfm
 
 PathLike = Union[str, os.PathLike]
 KITTI_SCALE = 256.0
-DISPARITY_EXTENSIONS = (".pfm", ".png", ".npy", ".npz")
+DISPARITY_EXTENSIONS = (".pfm", ".png", ".tif", ".tiff", ".npy", ".npz")
 
 
-def _read_png(path: PathLike, dtype, channels: int, kind: str) -> np.ndarray:
-    """The PNG's array as stored (OpenCV: colour as BGR), checked to be ``channels`` of ``dtype``."""
+def _read_raw(path: PathLike, kind: str) -> np.ndarray:
+    """The image file's array as stored (OpenCV: colour as BGR)."""
     path = Path(path)
     if not path.is_file():
         raise FileNotFoundError(f"{path} does not exist")
     raw = cv2.imread(str(path), cv2.IMREAD_UNCHANGED)
     if raw is None:
-        raise ValueError(f"{path} is not a readable PNG")
+        raise ValueError(f"{path} is not a readable {kind}")
+    return raw
+
+
+def _read_png(path: PathLike, dtype, channels: int, kind: str) -> np.ndarray:
+    """The PNG's array as stored, checked to be ``channels`` of ``dtype``."""
+    raw = _read_raw(path, "PNG")
     found = raw.shape[2] if raw.ndim == 3 else 1
     if raw.dtype != dtype or found != channels:
         raise ValueError(f"{path} is not {kind} ({raw.dtype}, {found} channel(s))")
@@ -60,15 +66,29 @@ def read_sintel_disparity(path: PathLike) -> np.ndarray:
     return (4 * r + g / 2**6 + b / 2**14).astype(np.float32)
 
 
+def read_disparity_tiff(path: PathLike, scale: float = KITTI_SCALE) -> np.ndarray:
+    """A single-channel TIFF disparity map: floating-point values as stored (the layout STTR's
+    SCARED loader reads), 16-bit integers as value / ``scale``."""
+    raw = _read_raw(path, "TIFF")
+    if raw.ndim != 2 or raw.dtype not in (np.float32, np.float64, np.uint16):
+        found = raw.shape[2] if raw.ndim == 3 else 1
+        raise ValueError(f"{path} is not a single-channel float or 16-bit TIFF ({raw.dtype}, {found} channel(s))")
+    if raw.dtype == np.uint16:
+        return raw.astype(np.float32) / scale
+    return raw.astype(np.float32)
+
+
 def read_disparity(path: PathLike, png_scale: float = KITTI_SCALE) -> np.ndarray:
-    """float32 [H, W] from ``.pfm``, 16-bit ``.png`` (value / ``png_scale``), ``.npy`` or ``.npz``
-    (its only array, or ``disparity``/``disp``/``arr_0``)."""
+    """float32 [H, W] from ``.pfm``, 16-bit ``.png`` (value / ``png_scale``), float or 16-bit
+    ``.tif``/``.tiff``, ``.npy`` or ``.npz`` (its only array, or ``disparity``/``disp``/``arr_0``)."""
     path = Path(path)
     suffix = path.suffix.lower()
     if suffix == ".pfm":
         disp = read_pfm(path)
     elif suffix == ".png":
         return read_disparity_png(path, png_scale)
+    elif suffix in (".tif", ".tiff"):
+        return read_disparity_tiff(path, png_scale)
     elif suffix in (".npy", ".npz"):
         if not path.is_file():
             raise FileNotFoundError(f"{path} does not exist")
@@ -89,7 +109,7 @@ def read_disparity(path: PathLike, png_scale: float = KITTI_SCALE) -> np.ndarray
 
 
 def write_disparity(path: PathLike, disparity: np.ndarray) -> Path:
-    """Write by extension: ``.pfm``, ``.png`` (KITTI 16-bit) or ``.npy``."""
+    """Write by extension: ``.pfm``, ``.png`` (KITTI 16-bit), ``.tif``/``.tiff`` (float32) or ``.npy``."""
     path = Path(path)
     suffix = path.suffix.lower()
     disp = np.asarray(disparity, np.float32)
@@ -97,7 +117,11 @@ def write_disparity(path: PathLike, disparity: np.ndarray) -> Path:
         return write_pfm(path, disp)
     if suffix == ".png":
         return write_disparity_png(path, disp)
+    if suffix in (".tif", ".tiff"):
+        if not cv2.imwrite(str(path), np.ascontiguousarray(disp)):
+            raise OSError(f"could not write {path}")
+        return path
     if suffix == ".npy":
         np.save(path, disp)
         return path
-    raise ValueError(f"{path}: unknown disparity format {suffix!r} (expected .pfm, .png or .npy)")
+    raise ValueError(f"{path}: unknown disparity format {suffix!r} (expected .pfm, .png, .tiff or .npy)")
