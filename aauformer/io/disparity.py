@@ -31,12 +31,15 @@ def _read_raw(path: PathLike, kind: str) -> np.ndarray:
     return raw
 
 
+def _channels(raw: np.ndarray) -> int:
+    return raw.shape[2] if raw.ndim == 3 else 1
+
+
 def _read_png(path: PathLike, dtype, channels: int, kind: str) -> np.ndarray:
     """The PNG's array as stored, checked to be ``channels`` of ``dtype``."""
     raw = _read_raw(path, "PNG")
-    found = raw.shape[2] if raw.ndim == 3 else 1
-    if raw.dtype != dtype or found != channels:
-        raise ValueError(f"{path} is not {kind} ({raw.dtype}, {found} channel(s))")
+    if raw.dtype != dtype or _channels(raw) != channels:
+        raise ValueError(f"{path} is not {kind} ({raw.dtype}, {_channels(raw)} channel(s))")
     return raw
 
 
@@ -70,9 +73,8 @@ def read_disparity_tiff(path: PathLike, scale: float = KITTI_SCALE) -> np.ndarra
     """A single-channel TIFF disparity map: floating-point values as stored (the layout STTR's
     SCARED loader reads), 16-bit integers as value / ``scale``."""
     raw = _read_raw(path, "TIFF")
-    if raw.ndim != 2 or raw.dtype not in (np.float32, np.float64, np.uint16):
-        found = raw.shape[2] if raw.ndim == 3 else 1
-        raise ValueError(f"{path} is not a single-channel float or 16-bit TIFF ({raw.dtype}, {found} channel(s))")
+    if _channels(raw) != 1 or raw.dtype not in (np.float32, np.float64, np.uint16):
+        raise ValueError(f"{path} is not a single-channel float or 16-bit TIFF ({raw.dtype}, {_channels(raw)} channel(s))")
     if raw.dtype == np.uint16:
         return raw.astype(np.float32) / scale
     return raw.astype(np.float32)
