@@ -55,17 +55,19 @@ def export_onnx(model: AAUformer, path: Path, height: int, width: int, stride: i
     wrapped = ExportedStereo(reference.cpu(), stride).eval()
     example = tuple(torch.zeros(batch, 3, height, width) for _ in INPUT_NAMES)
     with torch.no_grad():
-        torch.onnx.export(wrapped, example, str(path), dynamo=True, opset_version=OPSET,
+        # One self-contained file: the weights (tens of MB) are far below ONNX's 2 GB limit.
+        torch.onnx.export(wrapped, example, str(path), dynamo=True, opset_version=OPSET, external_data=False,
                           input_names=list(INPUT_NAMES), output_names=list(OUTPUT_NAMES), verbose=False)
     return path
 
 
-def check_onnx(model: AAUformer, path: Path, height: int, width: int, stride: int, seed: int = 0) -> float:
-    """Largest |disparity difference| (px) between onnxruntime and PyTorch on a random pair."""
+def check_onnx(model: AAUformer, path: Path, height: int, width: int, stride: int, batch: int = 1,
+               seed: int = 0) -> float:
+    """Largest |disparity difference| (px) between onnxruntime and PyTorch on a random batch."""
     import onnxruntime
 
     gen = torch.Generator().manual_seed(seed)
-    left, right = (torch.rand(1, 3, height, width, generator=gen) * 255 for _ in INPUT_NAMES)
+    left, right = (torch.rand(batch, 3, height, width, generator=gen) * 255 for _ in INPUT_NAMES)
     session = onnxruntime.InferenceSession(str(path), providers=["CPUExecutionProvider"])
     disparity, _ = session.run(list(OUTPUT_NAMES), {"left": left.numpy(), "right": right.numpy()})
     with torch.no_grad():
@@ -101,11 +103,11 @@ def run(args: argparse.Namespace) -> int:
     print(f"wrote {path} ({path.stat().st_size / 2**20:.1f} MB)")
     if args.check:
         try:
-            error = check_onnx(model, path, height, width, args.stride)
+            error = check_onnx(model, path, height, width, args.stride, args.batch)
         except ImportError:
             print("onnxruntime is not installed: the graph was not checked", file=sys.stderr)
             return 0
-        print(f"onnxruntime vs PyTorch on a random pair: max |disparity difference| {error:.2e} px")
+        print(f"onnxruntime vs PyTorch on random pairs: max |disparity difference| {error:.2e} px")
         if not error < 1e-2:
             print("error: the ONNX graph does not reproduce the model", file=sys.stderr)
             return 1

@@ -24,14 +24,15 @@ def checkpoint(tmp_path_factory):
 @pytest.mark.filterwarnings("ignore:`isinstance\\(treespec, LeafSpec\\)` is deprecated")
 def test_exported_graph_matches_the_model(tmp_path, checkpoint, capsys):
     path = tmp_path / "tiny.onnx"
-    args = ["export", "--checkpoint", checkpoint, "--size", "37x53", "--stride", "4", "-o", str(path)]
+    args = ["export", "--checkpoint", checkpoint, "--size", "37x53", "--stride", "4", "--batch", "2", "-o", str(path)]
     assert main(args) == 0
     assert "max |disparity difference|" in capsys.readouterr().out
+    assert [p.name for p in tmp_path.iterdir()] == ["tiny.onnx"]  # weights inside, no external data file
     session = onnxruntime.InferenceSession(str(path), providers=["CPUExecutionProvider"])
     assert [i.name for i in session.get_inputs()] == ["left", "right"]
-    assert [o.shape for o in session.get_outputs()] == [[1, 37, 53], [1, 37, 53]]
+    assert [o.shape for o in session.get_outputs()] == [[2, 37, 53], [2, 37, 53]]
     gen = torch.Generator().manual_seed(1)
-    left, right = (torch.rand(1, 3, 37, 53, generator=gen) * 255 for _ in range(2))
+    left, right = (torch.rand(2, 3, 37, 53, generator=gen) * 255 for _ in range(2))
     disparity, occlusion = session.run(None, {"left": left.numpy(), "right": right.numpy()})
     model = aauformer.load_checkpoint(checkpoint, backend="torch").eval()
     with torch.no_grad():
