@@ -4,7 +4,8 @@ scikit-image through ``predict``, scored against its ground truth beside OpenCV 
 Outputs in ``demo_output/``: what ``predict`` writes (colour and 16-bit disparity, ``.npy``,
 ``.pfm``, occlusion, depth in metres and a PLY point cloud from the pair's calibration), SGBM's
 disparity, ``comparison.png`` (left image, both disparities, ground truth, error maps) and
-``results.json``. Scores cover all ground-truth pixels (the pair has no occlusion mask).
+``results.json``. Scores cover all ground-truth pixels (the pair has no occlusion mask). A rerun
+replaces an earlier demo's outputs; a folder holding any other file is refused.
 """
 from __future__ import annotations
 
@@ -24,7 +25,7 @@ from .data.motorcycle import MOTORCYCLE_CALIBRATION, motorcycle_files, motorcycl
 from .inference import BACKENDS, PRECISIONS, Predictor, load_model, resolve_device
 from .io import read_image, write_image
 from .metrics import disparity_errors
-from .predict import OUTPUTS, CalibrationSource, predict_pairs
+from .predict import OUTPUTS, CalibrationSource, output_stems, predict_pairs
 from .sgbm import SGBMParams, fill_row_holes, sgbm_disparity
 from .viz import colorize_disparity, comparison_figure, error_image
 
@@ -32,12 +33,26 @@ UNTRAINED = ("WEIGHTS ARE UNTRAINED (random initialisation, seed 0): AAUformer's
              "stereo estimate and its errors are those of noise. Pass --checkpoint with trained weights.")
 # 64 disparities cover the pair's range (7.2 .. 59.9 px).
 DEMO_SGBM = SGBMParams(num_disparities=64, block_size=3)
+OWN_FILES = ("sgbm_disp.png", "sgbm.npy", "comparison.png", "results.json")
+
+
+def check_output_dir(out: Path, stem: str) -> None:
+    """Refuse a folder that holds anything but an earlier demo's outputs, which a rerun replaces."""
+    if out.exists() and not out.is_dir():
+        raise ValueError(f"output folder {out} is an existing file")
+    ours = {f"{stem}{suffix}" for suffix in OUTPUTS.values()} | set(OWN_FILES)
+    foreign = sorted(p.name for p in out.iterdir() if p.name not in ours) if out.exists() else []
+    if foreign:
+        raise ValueError(f"{out} holds files the demo does not write ({', '.join(foreign[:3])}"
+                         f"{', ...' if len(foreign) > 3 else ''}); choose another --output_dir")
 
 
 def run_demo(output_dir: str = "demo_output", checkpoint: str | None = None, stride: int = 3,
              device: str = "auto", backend: str | None = None, precision: str = "fp32") -> dict:
     out = Path(output_dir)
     left_path, right_path = motorcycle_files()
+    [stem] = output_stems([left_path])
+    check_output_dir(out, stem)
     gt = motorcycle_ground_truth()
     max_disp = float(np.nanmax(np.where(np.isfinite(gt), gt, np.nan)))
 
@@ -51,7 +66,7 @@ def run_demo(output_dir: str = "demo_output", checkpoint: str | None = None, str
     [result] = predict_pairs([(left_path, right_path)], predictor, out, tuple(OUTPUTS), source, max_disp=max_disp)
     if "error" in result:
         raise RuntimeError(f"predict failed on the motorcycle pair: {result['error']}")
-    ours = np.load(out / f"{result['stem']}.npy")
+    ours = np.load(out / f"{stem}.npy")
 
     start = time.perf_counter()
     sgbm_raw = sgbm_disparity(left, right, DEMO_SGBM)

@@ -1,8 +1,8 @@
 """``aauformer evaluate``: EPE, bad-1/2/3, KITTI D1 and occlusion IoU on a data set, with the
 masks each number is computed on stated in the output; a table and JSON.
 
-Per mask, the table gives the mean over images (each image weighs the same); the JSON adds
-the value pooled over all pixels and every image's numbers.
+Per mask, the table gives the mean over images (each image weighs the same) and the value
+pooled over all pixels; the JSON adds every image's numbers.
 """
 from __future__ import annotations
 
@@ -208,11 +208,14 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--synthetic_disparity", type=parse_range, default=(2.0, 24.0), metavar="MIN,MAX")
     parser.add_argument("--synthetic_length", type=int, default=20)
     parser.add_argument("--json", default=None, help="write the full result (per image too) to this file")
+    parser.add_argument("--overwrite", action="store_true", help="replace an existing --json file")
     parser.add_argument("-v", "--verbose", action="store_true", help="print each image's EPE")
     parser.add_argument("--no_progress", dest="progress", action="store_false", help="no tqdm progress bar")
 
 
 def run(args: argparse.Namespace) -> int:
+    if args.json and Path(args.json).exists() and not args.overwrite:
+        raise ValueError(f"{args.json} exists; pass --overwrite to replace it")
     result = evaluate(args)
     print(format_table(result))
     if args.json:

@@ -1,6 +1,8 @@
 """Conversion of user images (numpy, PIL, tensors in [0, 255]) to normalised model input."""
 from __future__ import annotations
 
+import warnings
+
 import numpy as np
 import torch
 
@@ -17,12 +19,16 @@ def normalize(images: torch.Tensor) -> torch.Tensor:
 
 def _check_pixels(name: str, dtype, kind: str, maximum) -> None:
     """Pixels are integers or floats in [0, 255]. ``kind`` is numpy's dtype kind; ``maximum()``
-    gives the largest value (asked of integer images only: above 255 they are 16-bit)."""
+    gives the largest value: above 255 an integer image is 16-bit, at most 1 a float one is
+    most likely in [0, 1]."""
     if kind not in "uif":
         raise TypeError(f"{name} has {dtype} pixels; expected uint8 or float values in [0, 255]")
     if kind in "ui" and maximum() > 255:
         raise ValueError(f"{name} has values up to {maximum()}, not 0..255: convert 16-bit images to 8 bits "
                          "(aauformer.io.read_image does)")
+    if kind == "f" and 0 < maximum() <= 1:
+        warnings.warn(f"{name} is a float image with values up to {maximum():g}: pixels are expected in "
+                      "[0, 255]; multiply [0, 1] images by 255", stacklevel=4)
 
 
 def to_batch(image, name: str = "image") -> tuple[torch.Tensor, bool]:
@@ -34,7 +40,7 @@ def to_batch(image, name: str = "image") -> tuple[torch.Tensor, bool]:
     if isinstance(image, torch.Tensor):
         t = image.detach()
         kind = "f" if t.is_floating_point() else "c" if t.is_complex() else "b" if t.dtype == torch.bool else "i"
-        _check_pixels(name, t.dtype, kind, lambda: int(t.max()) if t.numel() else 0)
+        _check_pixels(name, t.dtype, kind, lambda: t.max().item() if t.numel() else 0)
         if t.dim() == 3:
             t, single = t[None], True
         elif t.dim() == 4:
@@ -49,7 +55,7 @@ def to_batch(image, name: str = "image") -> tuple[torch.Tensor, bool]:
     array = np.asarray(image)
     if array.dtype == object or array.ndim not in (2, 3, 4):
         raise ValueError(f"{name} must be an image array HW, HWC or NHWC, got shape {array.shape}")
-    _check_pixels(name, array.dtype, array.dtype.kind, lambda: int(array.max()) if array.size else 0)
+    _check_pixels(name, array.dtype, array.dtype.kind, lambda: array.max().item() if array.size else 0)
     single = array.ndim in (2, 3)
     if array.ndim == 2:
         array = array[..., None]

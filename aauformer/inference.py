@@ -84,6 +84,9 @@ class Predictor:
         resize_factor(1, 1, scale, max_size)  # and the sizes, once rather than per pair
 
     def __call__(self, left: np.ndarray, right: np.ndarray) -> Prediction:
+        if left.shape[:2] != right.shape[:2]:
+            raise ValueError(f"left image is {left.shape[1]}x{left.shape[0]} but right image is "
+                             f"{right.shape[1]}x{right.shape[0]}; a rectified pair has one size")
         h, w = left.shape[:2]
         factor = resize_factor(h, w, self.scale, self.max_size)
         size = (max(MIN_SIZE, round(w * factor)), max(MIN_SIZE, round(h * factor)))

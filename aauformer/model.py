@@ -84,6 +84,13 @@ class AAUformer(nn.Module):
                 raise TypeError(f"{name} must be a floating tensor (ImageNet-normalised), got {t.dtype}")
         if left.shape != right.shape:
             raise ValueError(f"left and right must have the same shape, got {tuple(left.shape)} and {tuple(right.shape)}")
+        weight = self.patch_embed.weight
+        for name, t in (("left", left), ("right", right)):
+            if t.device != weight.device:
+                raise ValueError(f"{name} is on {t.device} but the model is on {weight.device}")
+            if t.dtype != weight.dtype and not torch.is_autocast_enabled(t.device.type):
+                raise TypeError(f"{name} is {t.dtype} but the model's weights are {weight.dtype}; cast the "
+                                "images or the model, or run under torch.autocast")
         if min(left.shape[-2:]) < MIN_SIZE:
             raise ValueError(f"images must be at least {MIN_SIZE}×{MIN_SIZE}, got {tuple(left.shape[-2:])}")
         if stride not in STRIDES:

@@ -63,6 +63,13 @@ def output_stems(lefts: Sequence[Path]) -> list[str]:
     return unique
 
 
+def existing_outputs(pairs: Sequence[tuple[Path, Path]], out_dir: Path, outputs: Sequence[str]) -> list[Path]:
+    """The output files of ``pairs`` already in ``out_dir`` (inputs among them are refused per pair)."""
+    inputs = {p.resolve() for pair in pairs for p in pair}
+    planned = (out_dir / f"{stem}{OUTPUTS[o]}" for stem in output_stems([p[0] for p in pairs]) for o in outputs)
+    return [path for path in planned if path.exists() and path.resolve() not in inputs]
+
+
 def pair_inputs(left: Sequence[str], right: Sequence[str]) -> list[tuple[Path, Path]]:
     lefts, rights = expand_paths(list(left)), expand_paths(list(right))
     if not lefts:
@@ -141,6 +148,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("-l", "--left", "--left_imgs", nargs="+", required=True, help="left images: files, globs, folders")
     parser.add_argument("-r", "--right", "--right_imgs", nargs="+", required=True, help="right images, same forms")
     parser.add_argument("-o", "--output_dir", "--output_directory", default="predictions")
+    parser.add_argument("--overwrite", action="store_true", help="replace output files left by an earlier run")
     parser.add_argument("--checkpoint", "--restore_ckpt", default=None,
                         help="safetensors checkpoint (default: untrained weights, with a warning)")
     parser.add_argument("--model", default="base", choices=("base", "middle", "large"),
@@ -176,6 +184,10 @@ def run(args: argparse.Namespace) -> int:
     out_dir = Path(args.output_dir)
     if out_dir.exists() and not out_dir.is_dir():
         raise ValueError(f"output folder {out_dir} is an existing file")
+    existing = existing_outputs(pairs, out_dir, outputs)
+    if existing and not args.overwrite:
+        raise ValueError(f"{len(existing)} output files exist in {out_dir} (first: {existing[0].name}); "
+                         "pass --overwrite to replace them or choose another --output_dir")
     out_dir.mkdir(parents=True, exist_ok=True)
     device = resolve_device(args.device)
     model, trained = load_model(args.checkpoint, device, args.backend, args.model)

@@ -42,7 +42,7 @@ from .metrics import image_means
 from .imaging import normalize
 from .inference import BACKENDS, Predictor, resolve_device
 from .loss import AAUformerLoss
-from .model import AAUformer, build_model
+from .model import MIN_SIZE, AAUformer, build_model
 from .runlog import CSVLog, EventWriter, read_csv_log
 
 LOSS_TERMS = ("total", "rr", "l1_raw", "l1", "occ_bce")
@@ -120,6 +120,8 @@ class TrainConfig:
             raise ValueError("--val_holdout and --val_split need --val_every N (how often to validate)")
         if self.val_holdout and self.val_split:
             raise ValueError("give --val_holdout or --val_split, not both")
+        if self.crop is not None and min(self.crop) < MIN_SIZE:
+            raise ValueError(f"crop must be at least {MIN_SIZE}x{MIN_SIZE}, got {self.crop[0]}x{self.crop[1]}")
 
 
 def lr_factor(cfg: TrainConfig, step: int, decay_every: int) -> float:

@@ -158,6 +158,13 @@ def test_resized_inputs_give_disparity_in_original_pixels(options, size):
     np.testing.assert_allclose(pred.occlusion, 0.25, rtol=1e-6)
 
 
+def test_predictor_refuses_pairs_of_two_sizes_even_when_resizing():
+    left, right = np.zeros((40, 64, 3), np.uint8), np.zeros((48, 80, 3), np.uint8)
+    for options in ({}, {"scale": 0.5}, {"max_size": 32}):
+        with pytest.raises(ValueError, match="left image is 64x40 but right image is 80x48"):
+            Predictor(ConstantModel(), **options)(left, right)
+
+
 def test_half_precision_on_the_cpu_warns():
     with pytest.warns(UserWarning, match="far slower than fp32"):
         Predictor(ConstantModel(), precision="bf16")
@@ -178,6 +185,8 @@ def test_evaluate_synthetic_states_masks_and_writes_json(tmp_path, checkpoint, c
     epes = [image["all"]["epe"] for image in result["per_image"]]
     assert result["results"]["all"]["mean"]["epe"] == pytest.approx(np.mean(epes))
     assert result["results"]["noc"]["pooled"]["pixels"] < result["results"]["all"]["pooled"]["pixels"]
+    assert main(["evaluate", "--dataset", "synthetic", "--json", str(out)]) == 2
+    assert f"{out} exists; pass --overwrite" in capsys.readouterr().err
 
 
 def test_evaluate_limit_must_be_positive(capsys):
@@ -199,14 +208,21 @@ def test_command_module_goes_through_the_error_boundary():
     assert run.stderr.strip().splitlines() == ["error: --limit must be at least 1, got 0"]
 
 
-def test_predict_without_depth_outputs_needs_no_calibration_file(tmp_path, checkpoint):
+def test_predict_without_depth_outputs_needs_no_calibration_file_and_keeps_earlier_outputs(tmp_path, checkpoint,
+                                                                                            capsys):
     scenes(tmp_path / "data", ["Piano"], calib=False)
     out = tmp_path / "out"
-    code = main(["predict", "-l", str(tmp_path / "data" / "Piano" / "im0.png"), "-r", str(tmp_path / "data" / "Piano" / "im1.png"),
-                 "-o", str(out), "--checkpoint", checkpoint, "--stride", "4", "--device", "cpu", "--calib", "auto",
-                 "--save", "png", "npy"])
-    assert code == 0
+    args = ["predict", "-l", str(tmp_path / "data" / "Piano" / "im0.png"), "-r", str(tmp_path / "data" / "Piano" / "im1.png"),
+            "-o", str(out), "--checkpoint", checkpoint, "--stride", "4", "--device", "cpu", "--calib", "auto",
+            "--save", "png", "npy"]
+    assert main(args) == 0
     assert sorted(p.name for p in out.iterdir()) == ["Piano.npy", "Piano_disp.png"]
+    (out / "Piano.npy").write_bytes(b"an earlier result")
+    assert main(args) == 2
+    assert "2 output files exist in" in capsys.readouterr().err
+    assert (out / "Piano.npy").read_bytes() == b"an earlier result"
+    assert main([*args, "--overwrite"]) == 0
+    assert np.load(out / "Piano.npy").shape == (24, 40)
 
 
 def test_predict_refuses_a_calibration_of_another_resolution(tmp_path, checkpoint, capsys):
@@ -275,7 +291,7 @@ def test_demo_errors_are_one_line(tmp_path, capsys):
 def test_demo_outputs(tmp_path, checkpoint, capsys):
     pytest.importorskip("skimage")
     pytest.importorskip("matplotlib")
-    from aauformer.demo import run_demo
+    from aauformer.demo import check_output_dir, run_demo
 
     summary = run_demo(str(tmp_path), checkpoint, stride=4, device="cpu", backend="torch")
     printed = capsys.readouterr().out
@@ -290,6 +306,10 @@ def test_demo_outputs(tmp_path, checkpoint, capsys):
     disp = np.load(tmp_path / "motorcycle_left.npy")
     ok = disp > 0
     np.testing.assert_allclose(depth[ok], 0.193001 * 994.978 / (disp[ok] + 31.086), rtol=1e-5)
+    check_output_dir(tmp_path, "motorcycle_left")  # a rerun may replace every file the demo wrote
+    (tmp_path / "notes.txt").write_text("mine")
+    with pytest.raises(ValueError, match=r"holds files the demo does not write \(notes.txt\)"):
+        check_output_dir(tmp_path, "motorcycle_left")
 
 
 def test_module_entry_point(tmp_path, checkpoint):

@@ -101,6 +101,12 @@ def test_bad_inputs(base):
         base(x, x, stride=5)
     with pytest.raises(ValueError, match=r"\[N, 3, H, W\]"):
         base(torch.zeros(1, 1, 32, 32), torch.zeros(1, 1, 32, 32))
+    with pytest.raises(TypeError, match="left is torch.float64 but the model's weights are torch.float32"):
+        base(x.double(), x.double())
+    with pytest.raises(TypeError, match="right is torch.float16"):
+        base(x, x.half())
+    with pytest.raises(ValueError, match="right is on meta but the model is on cpu"):
+        base(x, x.to("meta"))
     with pytest.raises(ValueError, match="model name"):
         a.build_model("huge")
 
@@ -131,6 +137,9 @@ def test_predict_rejects_pixels_outside_0_255():
     for bad in (image > 0, image.astype(np.complex64), torch.from_numpy(image > 0).permute(2, 0, 1)):
         with pytest.raises(TypeError, match="pixels; expected uint8 or float values in"):
             to_batch(bad, "right")
+    for unit in (image / 255.0, torch.from_numpy(image / 255.0).permute(2, 0, 1).float()):
+        with pytest.warns(UserWarning, match=r"values up to 0.784.*multiply \[0, 1\] images by 255"):
+            to_batch(unit, "left")
 
 
 def test_predict_never_returns_negative_disparity(rng):

@@ -24,9 +24,10 @@ def test_bf16_training_and_resume_on_cuda(tmp_path):
     for p in (tmp_path / "checkpoints").glob("step_0000004*"):
         p.unlink()
     tr.train(dataclasses.replace(cfg, resume=str(tmp_path)))
-    resumed = [r["total"] for r in read_csv_log(tmp_path / "log.csv")]
-    # bf16 and GPU reductions need not be bitwise deterministic; the resumed steps must still agree closely.
-    np.testing.assert_allclose(resumed, first["losses"], rtol=1e-2)
+    rows = read_csv_log(tmp_path / "log.csv")
+    assert [r["step"] for r in rows] == [1, 2, 3, 4]  # steps 1-2 kept from the first run, 3-4 rerun
+    # bf16 and GPU reductions need not be bitwise deterministic; the rerun steps must still agree closely.
+    np.testing.assert_allclose([r["total"] for r in rows[2:]], first["losses"][2:], rtol=1e-2)
 
 
 @pytest.mark.parametrize("precision", ["fp32", "bf16"])

@@ -113,6 +113,9 @@ def test_command_line_errors_are_one_line(tmp_path, capsys):
     assert f"error: no checkpoint to resume in {tmp_path / 'checkpoints'}" in capsys.readouterr().err
     assert cli_main(["train", "--device", "gpu", "--out", str(tmp_path)]) == 2
     assert "error: unknown device 'gpu'" in capsys.readouterr().err
+    assert cli_main(["train", "--crop", "16x8", "--out", str(tmp_path / "run")]) == 2  # before the run folder
+    assert "error: crop must be at least 16x16, got 16x8" in capsys.readouterr().err
+    assert not (tmp_path / "run").exists()
 
 
 def test_event_files_open_in_tensorboard(tmp_path):

@@ -36,7 +36,7 @@ def test_row_attention_matches_naive(rng, case):
 def test_row_logits_matches_naive(rng, case):
     r, heads, wq, wk, d, p, kv_len, mask = case
     q, k, _, pq, pk = inputs(rng, r, heads, wq, wk, d, p)
-    out = ak.row_logits(q, k, pq, pk, scale=0.7, kv_len=kv_len, mask=mask)
+    out = ak.row_logits(q, k, pq, pk, scale=0.7, kv_len=kv_len, mask=mask, backend="torch")
     logits, keep = naive_logits(q, k, pq, pk, 0.7, kv_len, mask)
     ref = logits.sum(1).masked_fill(~keep, float("-inf"))
     torch.testing.assert_close(out, ref, rtol=1e-10, atol=1e-10)
@@ -70,7 +70,7 @@ def test_gradcheck(rng, kv_len, mask):
     q, k, _, pq, pk = tensors
 
     def logits(*a):
-        out = ak.row_logits(*a, kv_len=kv_len, mask=mask)
+        out = ak.row_logits(*a, kv_len=kv_len, mask=mask, backend="torch")
         return out.masked_fill(torch.isinf(out), 0.0)
 
     assert torch.autograd.gradcheck(logits, (q, k, pq, pk))

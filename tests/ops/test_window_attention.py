@@ -62,13 +62,13 @@ def test_gradcheck(rng, shift):
     )
 
 
-@pytest.mark.parametrize("dtype", [torch.float16, torch.bfloat16, torch.float32])
-def test_low_precision_inputs_keep_dtype(rng, dtype):
+@pytest.mark.parametrize("dtype, tol", [(torch.float16, 2e-2), (torch.bfloat16, 2e-2), (torch.float32, 1e-5)])
+def test_low_precision_inputs_keep_dtype(rng, dtype, tol):
     q, k, v, table = inputs(rng, 1, 6, 6, 2, 4, 3, dtype=torch.float64)
     out = ak.window_attention(*(t.to(dtype) for t in (q, k, v)), table.float(), window=3, shift=1)
     assert out.dtype == dtype
     ref = ak.window_attention(q, k, v, table, window=3, shift=1)
-    torch.testing.assert_close(out.double(), ref, rtol=2e-2, atol=2e-2)
+    torch.testing.assert_close(out.double(), ref, rtol=tol, atol=tol)
 
 
 def test_bad_arguments():
