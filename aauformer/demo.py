@@ -94,9 +94,10 @@ def run_demo(output_dir: str = "demo_output", checkpoint: str | None = None, str
              f"{max_disp:.0f} px" + ("" if trained else "; AAUformer weights untrained"))
 
     served = ak.dispatch.backend_for(torch_device, model.cfg.backend)
+    written = sorted({p.name for p in out.iterdir()} | {"results.json"})
     summary = {"trained": trained, "checkpoint": checkpoint, "stride": stride, "device": str(torch_device),
                "backend": served, "precision": precision, "sgbm": DEMO_SGBM.describe(), "results": rows,
-               "gt_pixels": int(np.isfinite(gt).sum()), "outputs": sorted(p.name for p in out.iterdir())}
+               "gt_pixels": int(np.isfinite(gt).sum()), "outputs": written}
     (out / "results.json").write_text(json.dumps(summary, indent=2))
     _report(summary, model, out)
     return summary

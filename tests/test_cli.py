@@ -301,6 +301,7 @@ def test_demo_outputs(tmp_path, checkpoint, capsys):
                  "motorcycle_left_depth.npy", "sgbm_disp.png"):
         assert (tmp_path / name).is_file(), name
     assert io.read_image(tmp_path / "comparison.png").shape[2] == 3
+    assert summary["outputs"] == sorted(p.name for p in tmp_path.iterdir())  # results.json included
     assert summary["results"]["sgbm_row_filled"]["epe"] == pytest.approx(1.54, abs=0.1)
     depth = np.load(tmp_path / "motorcycle_left_depth.npy")
     disp = np.load(tmp_path / "motorcycle_left.npy")
