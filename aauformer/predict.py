@@ -184,6 +184,9 @@ def run(args: argparse.Namespace) -> int:
     out_dir = Path(args.output_dir)
     if out_dir.exists() and not out_dir.is_dir():
         raise ValueError(f"output folder {out_dir} is an existing file")
+    if any(Path(arg).is_dir() and Path(arg).resolve() == out_dir.resolve() for arg in (*args.left, *args.right)):
+        raise ValueError(f"output folder {out_dir} is an input folder: a later run over it would read the "
+                         "outputs as images; choose another --output_dir")
     existing = existing_outputs(pairs, out_dir, outputs)
     if existing and not args.overwrite:
         raise ValueError(f"{len(existing)} output files exist in {out_dir} (first: {existing[0].name}); "

@@ -113,6 +113,12 @@ def test_predict_never_overwrites_inputs(tmp_path, checkpoint, capsys):
     code = main(["predict", "-l", str(left), "-r", str(right), "-o", str(left), "--checkpoint", checkpoint,
                  "--device", "cpu"])
     assert code == 2 and f"output folder {left} is an existing file" in capsys.readouterr().err
+    write_png(tmp_path / "left" / "c.png", p["left"])
+    write_png(tmp_path / "right" / "c.png", p["right"])
+    code = main(["predict", "-l", str(tmp_path / "left"), "-r", str(tmp_path / "right"), "-o", str(tmp_path / "left"),
+                 "--checkpoint", checkpoint, "--device", "cpu"])
+    assert code == 2 and "is an input folder" in capsys.readouterr().err
+    assert [p.name for p in (tmp_path / "left").iterdir()] == ["c.png"]
 
 
 def test_predict_argument_errors(tmp_path, checkpoint, capsys):
