@@ -25,7 +25,7 @@ from .data.motorcycle import MOTORCYCLE_CALIBRATION, motorcycle_files, motorcycl
 from .inference import BACKENDS, PRECISIONS, Predictor, load_model, resolve_device
 from .io import read_image, write_image
 from .metrics import disparity_errors
-from .predict import OUTPUTS, CalibrationSource, output_stems, predict_pairs
+from .predict import OUTPUTS, CalibrationSource, check_output_folder, output_stems, predict_pairs
 from .sgbm import SGBMParams, fill_row_holes, sgbm_disparity
 from .viz import colorize_disparity, comparison_figure, error_image
 
@@ -38,8 +38,7 @@ OWN_FILES = ("sgbm_disp.png", "sgbm.npy", "comparison.png", "results.json")
 
 def check_output_dir(out: Path, stem: str) -> None:
     """Refuse a folder that holds anything but an earlier demo's outputs, which a rerun replaces."""
-    if out.exists() and not out.is_dir():
-        raise ValueError(f"output folder {out} is an existing file")
+    check_output_folder(out)
     ours = {f"{stem}{suffix}" for suffix in OUTPUTS.values()} | set(OWN_FILES)
     foreign = sorted(p.name for p in out.iterdir() if p.name not in ours) if out.exists() else []
     if foreign:

@@ -23,11 +23,12 @@ def _check_pixels(name: str, dtype, kind: str, maximum) -> None:
     most likely in [0, 1]."""
     if kind not in "uif":
         raise TypeError(f"{name} has {dtype} pixels; expected uint8 or float values in [0, 255]")
-    if kind in "ui" and maximum() > 255:
-        raise ValueError(f"{name} has values up to {maximum()}, not 0..255: convert 16-bit images to 8 bits "
+    largest = maximum()
+    if kind in "ui" and largest > 255:
+        raise ValueError(f"{name} has values up to {largest}, not 0..255: convert 16-bit images to 8 bits "
                          "(aauformer.io.read_image does)")
-    if kind == "f" and 0 < maximum() <= 1:
-        warnings.warn(f"{name} is a float image with values up to {maximum():g}: pixels are expected in "
+    if kind == "f" and 0 < largest <= 1:
+        warnings.warn(f"{name} is a float image with values up to {largest:g}: pixels are expected in "
                       "[0, 255]; multiply [0, 1] images by 255", stacklevel=4)
 
 

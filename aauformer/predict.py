@@ -70,6 +70,11 @@ def existing_outputs(pairs: Sequence[tuple[Path, Path]], out_dir: Path, outputs:
     return [path for path in planned if path.exists() and path.resolve() not in inputs]
 
 
+def check_output_folder(out_dir: Path) -> None:
+    if out_dir.exists() and not out_dir.is_dir():
+        raise ValueError(f"output folder {out_dir} is an existing file")
+
+
 def pair_inputs(left: Sequence[str], right: Sequence[str]) -> list[tuple[Path, Path]]:
     lefts, rights = expand_paths(list(left)), expand_paths(list(right))
     if not lefts:
@@ -182,8 +187,7 @@ def run(args: argparse.Namespace) -> int:
         raise ValueError("depth and ply outputs need --calib or --focal/--baseline")
     pairs = pair_inputs(args.left, args.right)
     out_dir = Path(args.output_dir)
-    if out_dir.exists() and not out_dir.is_dir():
-        raise ValueError(f"output folder {out_dir} is an existing file")
+    check_output_folder(out_dir)
     if any(Path(arg).is_dir() and Path(arg).resolve() == out_dir.resolve() for arg in (*args.left, *args.right)):
         raise ValueError(f"output folder {out_dir} is an input folder: a later run over it would read the "
                          "outputs as images; choose another --output_dir")
