@@ -23,7 +23,7 @@ from .cli import command_main, parse_range, parse_size
 from .config import STRIDES
 from .data import DATASETS, SyntheticConfig, build_dataset
 from .data.motorcycle import MotorcycleDataset
-from .inference import BACKENDS, PRECISIONS, Predictor, load_model, resolve_device
+from .inference import BACKENDS, PRECISIONS, add_size_arguments, load_model, predictor_from_args, resolve_device
 from .metrics import MetricAccumulator
 from .sgbm import SGBMParams, fill_row_holes, sgbm_disparity
 
@@ -117,10 +117,11 @@ def evaluate(args: argparse.Namespace) -> dict:
     if args.method == "aauformer":
         device = resolve_device(args.device)
         model, trained = load_model(args.checkpoint, device, args.backend, args.model)
-        predictor = Predictor(model, args.stride, args.precision, args.scale, args.max_size)
+        predictor = predictor_from_args(model, args)
         info |= {"checkpoint": args.checkpoint, "trained": trained, "stride": args.stride,
                  "precision": args.precision, "device": str(device),
-                 "backend": backend_for(device, args.backend)}
+                 "backend": backend_for(device, args.backend), "scale": args.scale, "max_size": args.max_size,
+                 "tile": predictor.tile, "tile_overlap": predictor.tile_overlap}
 
         def predict(left, right):
             pred = predictor(left, right)
@@ -147,6 +148,8 @@ def format_table(result: dict) -> str:
     if result["method"] == "aauformer":
         lines[0] += (f", {'trained checkpoint ' + str(result['checkpoint']) if result['trained'] else 'UNTRAINED weights'}"
                      f", stride {result['stride']}, {result['precision']}, {result['device']}")
+        if result.get("tile"):
+            lines[0] += f", {result['tile']}-row bands overlapping by {result['tile_overlap']}"
     else:
         lines[0] += f", {result['sgbm_scoring']}"
     lines.append("masks (pixels scored):")
@@ -197,9 +200,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--device", default="auto")
     parser.add_argument("--backend", default="auto", choices=BACKENDS)
     parser.add_argument("--precision", default="fp32", choices=tuple(PRECISIONS))
-    size = parser.add_mutually_exclusive_group()
-    size.add_argument("--scale", type=float, default=None)
-    size.add_argument("--max_size", type=int, default=None)
+    add_size_arguments(parser)
     parser.add_argument("--sgbm_disparities", type=int, default=128, help="SGBM numDisparities (multiple of 16)")
     parser.add_argument("--sgbm_block", type=int, default=3, help="SGBM blockSize")
     parser.add_argument("--sgbm_sparse", dest="sgbm_fill", action="store_false",

@@ -1,7 +1,8 @@
-"""Shared by ``predict``, ``evaluate`` and ``demo``: device and model loading, precision, and
-resizing inputs with the disparity scaled back to the original width."""
+"""Shared by ``predict``, ``evaluate`` and ``demo``: device and model loading, precision,
+resizing inputs with the disparity scaled back to the original width, and tiling into row bands."""
 from __future__ import annotations
 
+import argparse
 import contextlib
 import warnings
 from typing import Optional
@@ -66,16 +67,72 @@ def resize_factor(height: int, width: int, scale: Optional[float] = None, max_si
     return 1.0
 
 
+def row_bands(height: int, tile: int, overlap: int, align: int = 1) -> list[tuple[int, int]]:
+    """``[start, stop)`` row ranges of ``tile`` rows (the last up to ``align - 1`` more) that cover
+    ``height`` rows: starts are multiples of ``align``, neighbours share at least ``overlap`` rows,
+    the last band ends at the bottom."""
+    if tile < MIN_SIZE or not 0 <= overlap < tile:
+        raise ValueError(f"tile must be at least {MIN_SIZE} rows and the overlap in [0, tile), got tile {tile}, "
+                         f"overlap {overlap}")
+    if tile >= height:
+        return [(0, height)]
+    step = (tile - overlap) // align * align
+    if step == 0:
+        raise ValueError(f"tile {tile} minus overlap {overlap} must be at least the stride {align}")
+    last = (height - tile) // align * align
+    return [(start, start + tile) for start in range(0, last, step)] + [(last, height)]
+
+
+def band_weights(bands: list[tuple[int, int]]) -> list[np.ndarray]:
+    """Per band, per row, its blending weight: 1 inside, ramping down linearly across the rows it
+    shares with the band above or below, so overlapping predictions fade into each other."""
+    weights = []
+    for i, (start, stop) in enumerate(bands):
+        above = bands[i - 1][1] - start if i > 0 else 0
+        below = stop - bands[i + 1][0] if i + 1 < len(bands) else 0
+        rows = np.arange(start, stop, dtype=np.float64)
+        weights.append(np.minimum.reduce([np.ones_like(rows), (rows - start + 1) / (above + 1),
+                                          (stop - rows) / (below + 1)]))
+    return weights
+
+
+def add_size_arguments(parser: argparse.ArgumentParser) -> None:
+    """The options of :class:`Predictor` that bound the size the model runs at."""
+    size = parser.add_mutually_exclusive_group()
+    size.add_argument("--scale", type=float, default=None, help="run at this scale; disparity rescaled to the input")
+    size.add_argument("--max_size", type=int, default=None, help="shrink so the longer side is at most this")
+    parser.add_argument("--tile", type=int, default=None, metavar="ROWS",
+                        help="run taller images in overlapping full-width bands of this many rows (less memory)")
+    parser.add_argument("--tile_overlap", type=int, default=None, metavar="ROWS",
+                        help="rows shared by neighbouring bands (default: a quarter of --tile)")
+
+
+def predictor_from_args(model: AAUformer, args: argparse.Namespace) -> "Predictor":
+    return Predictor(model, args.stride, args.precision, args.scale, args.max_size, args.tile, args.tile_overlap)
+
+
 class Predictor:
     """``predictor(left, right)`` for uint8 RGB arrays of one size -> full-resolution
     :class:`Prediction`. Inputs resized by ``scale``/``max_size`` are run at the smaller size;
     the disparity is resized back and multiplied by the width ratio, so it is always in pixels
-    of the original image."""
+    of the original image.
+
+    ``tile`` (rows, at the size the model runs at) splits taller images into full-width bands that
+    overlap by ``tile_overlap`` rows (default a quarter of ``tile``), run one at a time and
+    blended: epipolar lines stay whole, memory grows with the band instead of the image, and
+    only vertical context beyond a band is lost."""
 
     def __init__(self, model: AAUformer, stride: int = 3, precision: str = "fp32",
-                 scale: Optional[float] = None, max_size: Optional[int] = None):
+                 scale: Optional[float] = None, max_size: Optional[int] = None,
+                 tile: Optional[int] = None, tile_overlap: Optional[int] = None):
         self.model, self.stride, self.precision = model, stride, precision
         self.scale, self.max_size = scale, max_size
+        if tile is None and tile_overlap is not None:
+            raise ValueError("tile_overlap needs tile")
+        self.tile = tile
+        self.tile_overlap = tile // 4 if tile is not None and tile_overlap is None else tile_overlap
+        if tile is not None:
+            row_bands(tile + 1, tile, self.tile_overlap, stride)  # validates the tiling once
         self.device = next(model.parameters()).device
         autocast(self.device, precision)  # validates the name
         if self.device.type == "cpu" and precision != "fp32":
@@ -94,9 +151,25 @@ class Predictor:
             interpolation = cv2.INTER_AREA if size[0] < w else cv2.INTER_LINEAR
             left, right = (cv2.resize(x, size, interpolation=interpolation) for x in (left, right))
         with autocast(self.device, self.precision):
-            pred = self.model.predict(left, right, stride=self.stride)
+            pred = self._predict_bands(left, right)
         if size == (w, h):
             return pred
         disparity = cv2.resize(pred.disparity, (w, h), interpolation=cv2.INTER_LINEAR) * (w / size[0])
         occlusion = cv2.resize(pred.occlusion, (w, h), interpolation=cv2.INTER_LINEAR)
         return Prediction(disparity.astype(np.float32), occlusion.astype(np.float32))
+
+    def _predict_bands(self, left: np.ndarray, right: np.ndarray) -> Prediction:
+        height = left.shape[0]
+        if self.tile is None or self.tile >= height:
+            return self.model.predict(left, right, stride=self.stride)
+        bands = row_bands(height, self.tile, self.tile_overlap, self.stride)
+        disparity, occlusion = np.zeros(left.shape[:2]), np.zeros(left.shape[:2])
+        total = np.zeros((height, 1))
+        for (start, stop), weight in zip(bands, band_weights(bands)):
+            pred = self.model.predict(left[start:stop], right[start:stop], stride=self.stride,
+                                      image_rows=(start, height))
+            weight = weight[:, None]
+            disparity[start:stop] += weight * pred.disparity
+            occlusion[start:stop] += weight * pred.occlusion
+            total[start:stop] += weight
+        return Prediction((disparity / total).astype(np.float32), (occlusion / total).astype(np.float32))

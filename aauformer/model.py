@@ -96,17 +96,38 @@ class AAUformer(nn.Module):
         if stride not in STRIDES:
             raise ValueError(f"stride must be one of {STRIDES}, got {stride!r}")
 
-    def _ape(self, valid_h: int, valid_w: int, grid_h: int, grid_w: int) -> torch.Tensor:
-        """APE resized to the valid low-res region, replicated over the padding, channels-last."""
-        ape = F.interpolate(self.ape, size=(valid_h, valid_w), mode="bilinear", align_corners=False)
+    @staticmethod
+    def _check_image_rows(image_rows: Optional[tuple[int, int]], h: int, s: int) -> tuple[int, int]:
+        if image_rows is None:
+            return 0, h
+        top, height = image_rows
+        if top % s or top < 0 or top + h > height:
+            raise ValueError(f"image_rows=(top, height) must place the {h} input rows inside the image with top a "
+                             f"multiple of the stride {s}, got {image_rows}")
+        return top, height
+
+    def _ape(self, valid_h: int, valid_w: int, grid_h: int, grid_w: int, top: int = 0,
+             full_h: Optional[int] = None) -> torch.Tensor:
+        """APE resized to the valid low-res region, replicated over the padding, channels-last.
+        For a band of rows ``top..`` of a taller grid of ``full_h`` rows: that band of the
+        taller grid's APE."""
+        full_h = valid_h if full_h is None else full_h
+        ape = F.interpolate(self.ape, size=(full_h, valid_w), mode="bilinear", align_corners=False)
+        ape = ape[:, :, top:top + valid_h]
         ape = F.pad(ape, (0, grid_w - valid_w, 0, grid_h - valid_h), mode="replicate")
         return ape.permute(0, 2, 3, 1)
 
-    def forward(self, left: torch.Tensor, right: torch.Tensor, stride: Optional[int] = None) -> dict:
-        """left, right: [N, 3, H, W] ImageNet-normalised. Returns the outputs dict of SPEC §2."""
+    def forward(self, left: torch.Tensor, right: torch.Tensor, stride: Optional[int] = None,
+                image_rows: Optional[tuple[int, int]] = None) -> dict:
+        """left, right: [N, 3, H, W] ImageNet-normalised. Returns the outputs dict of SPEC §2.
+
+        ``image_rows=(top, height)``: the inputs are rows ``top..top+H`` of images ``height``
+        rows tall (a band of a tiled run; ``top`` a multiple of the stride), and take the
+        position embedding those rows have in the whole image."""
         s = self.cfg.stride if stride is None else stride
         self._check_inputs(left, right, s)
         n, _, h, w = left.shape
+        top, height = self._check_image_rows(image_rows, h, s)
         unit = s * 2 ** (LEVELS - 1)  # pad so every level has whole pixels
         pad_h, pad_w = math.ceil(h / unit) * unit, math.ceil(w / unit) * unit
         valid_h, valid_w = math.ceil(h / s), math.ceil(w / s)
@@ -115,7 +136,7 @@ class AAUformer(nn.Module):
         x = F.pad(x, (0, pad_w - w, 0, pad_h - h), mode="replicate")
         x = self.patch_embed(x, s)  # [2N, pad_h/s, pad_w/s, C]
         if self.ape is not None:
-            x = x + self._ape(valid_h, valid_w, x.shape[1], x.shape[2])
+            x = x + self._ape(valid_h, valid_w, x.shape[1], x.shape[2], top // s, math.ceil(height / s))
 
         def cross_args(level):
             return s * 2**level, math.ceil(valid_w / 2**level)
@@ -145,10 +166,12 @@ class AAUformer(nn.Module):
             return self.head(scores, left, s)
 
     @torch.no_grad()
-    def predict(self, left, right, stride: Optional[int] = None) -> Prediction:
+    def predict(self, left, right, stride: Optional[int] = None,
+                image_rows: Optional[tuple[int, int]] = None) -> Prediction:
         """Disparity and occlusion for images in [0, 255] (numpy HWC, PIL, or tensors CHW/NCHW).
 
-        A single pair gives [H, W] arrays; a batch gives [N, H, W]. Disparity is clamped at 0:
+        A single pair gives [H, W] arrays; a batch gives [N, H, W]; ``image_rows`` as in
+        :meth:`forward`. Disparity is clamped at 0:
         the context adjustment can push it slightly negative, which no left-view match can be
         (``forward``'s ``disp`` stays unclamped so that the loss sees and corrects it).
         """
@@ -158,7 +181,7 @@ class AAUformer(nn.Module):
         was_training = self.training
         self.eval()
         try:
-            out = self(normalize(left_t.to(device)), normalize(right_t.to(device)), stride)
+            out = self(normalize(left_t.to(device)), normalize(right_t.to(device)), stride, image_rows)
         finally:
             self.train(was_training)
         disp, occ = out["disp"].float().clamp_min(0).cpu().numpy(), out["occ"].float().cpu().numpy()

@@ -24,7 +24,8 @@ import numpy as np
 from .cli import command_main
 from .config import STRIDES
 from .data.datasets import expand_paths
-from .inference import BACKENDS, PRECISIONS, Predictor, load_model, resolve_device
+from .inference import (BACKENDS, PRECISIONS, Predictor, add_size_arguments, load_model, predictor_from_args,
+                        resolve_device)
 from .io import (Calibration, depth_to_points, disparity_to_depth, read_calibration, read_stereo_pair,
                  write_disparity_png, write_image, write_pfm, write_ply)
 from .viz import COLORMAPS, colorize_disparity, occlusion_image
@@ -162,9 +163,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--device", default="auto", help="auto, cpu, cuda, cuda:N")
     parser.add_argument("--backend", default="auto", choices=BACKENDS)
     parser.add_argument("--precision", default="fp32", choices=tuple(PRECISIONS))
-    size = parser.add_mutually_exclusive_group()
-    size.add_argument("--scale", type=float, default=None, help="run at this scale; disparity rescaled to the input")
-    size.add_argument("--max_size", type=int, default=None, help="shrink so the longer side is at most this")
+    add_size_arguments(parser)
     parser.add_argument("--save", nargs="+", choices=tuple(OUTPUTS), default=None,
                         help=f"outputs (default: {' '.join(DEFAULT_OUTPUTS)}, plus depth ply with a calibration)")
     parser.add_argument("--colormap", default="turbo", choices=COLORMAPS)
@@ -198,7 +197,7 @@ def run(args: argparse.Namespace) -> int:
     out_dir.mkdir(parents=True, exist_ok=True)
     device = resolve_device(args.device)
     model, trained = load_model(args.checkpoint, device, args.backend, args.model)
-    predictor = Predictor(model, args.stride, args.precision, args.scale, args.max_size)
+    predictor = predictor_from_args(model, args)
     if not trained:
         print("warning: no --checkpoint given; the weights are UNTRAINED (random), so the outputs are not "
               "stereo estimates", file=sys.stderr)

@@ -14,7 +14,8 @@ import aau_kernels as ak
 import aauformer
 from aauformer import evaluate, io
 from aauformer.cli import main
-from aauformer.inference import Predictor
+from aauformer.data import SyntheticConfig
+from aauformer.inference import Predictor, band_weights, row_bands
 from aauformer.model import Prediction
 from aauformer.predict import output_stems
 from tests.stereo_files import pair, write_pfm, write_png
@@ -171,6 +172,96 @@ def test_predictor_refuses_pairs_of_two_sizes_even_when_resizing():
             Predictor(ConstantModel(), **options)(left, right)
 
 
+@pytest.mark.parametrize("height, tile, overlap, align", [(100, 32, 8, 1), (97, 33, 9, 3), (540, 128, 32, 2),
+                                                      (65, 64, 0, 4), (50, 64, 16, 3), (64, 64, 16, 1)])
+def test_row_bands_cover_the_image_with_aligned_overlapping_bands(height, tile, overlap, align):
+    bands = row_bands(height, tile, overlap, align)
+    assert bands[0][0] == 0 and bands[-1][1] == height
+    if tile >= height:
+        assert bands == [(0, height)]
+    for start, stop in bands:
+        assert start % align == 0 and (tile <= stop - start < tile + align or tile >= height)
+    for (start, stop), (next_start, _) in zip(bands, bands[1:]):
+        assert start < next_start and stop - next_start >= overlap
+    weights = band_weights(bands)
+    total = np.zeros(height)
+    for (start, stop), weight in zip(bands, weights):
+        assert weight.shape == (stop - start,) and (weight > 0).all() and (weight <= 1).all()
+        total[start:stop] += weight
+    shared = np.zeros(height, bool)
+    for (_, stop), (next_start, _) in zip(bands, bands[1:]):
+        shared[next_start:stop] = True
+    assert (total[~shared] == 1).all() and (total > 0).all()
+
+
+@pytest.mark.parametrize("tile, overlap, align, message", [(8, 2, 1, "at least 16 rows"), (32, 32, 1, "overlap in"),
+                                                           (32, -1, 1, "overlap in"), (32, 30, 3, "at least the stride 3")])
+def test_row_bands_refuse_tilings_that_cannot_work(tile, overlap, align, message):
+    with pytest.raises(ValueError, match=message):
+        row_bands(100, tile, overlap, align)
+    with pytest.raises(ValueError, match=message):
+        Predictor(ConstantModel(), stride=align, tile=tile, tile_overlap=overlap)
+
+
+class BandModel(ConstantModel):
+    """Predicts, for its k-th call, disparity k and occlusion k / 10 everywhere; records the
+    rows it was told it sees, and the rows of the left image it was given."""
+
+    def predict(self, left, right, stride, image_rows=None):
+        self.seen.append((image_rows, int(left[0, 0, 0]), left.shape[0]))
+        k = float(len(self.seen) - 1)
+        return Prediction(np.full(left.shape[:2], k, np.float32), np.full(left.shape[:2], k / 10, np.float32))
+
+
+def test_tiled_prediction_runs_each_band_and_fades_between_them():
+    model = BandModel()
+    left = np.repeat(np.arange(90, dtype=np.uint8)[:, None, None], 20, axis=1).repeat(3, axis=2)  # pixel = its row
+    pred = Predictor(model, stride=2, tile=32, tile_overlap=8)(left, left)
+    bands = row_bands(90, 32, 8, 2)
+    assert len(bands) > 2
+    assert model.seen == [((start, 90), start, stop - start) for start, stop in bands]
+    for k, (start, stop) in enumerate(bands):
+        below = bands[k + 1][0] if k + 1 < len(bands) else stop
+        above = bands[k - 1][1] if k > 0 else start
+        np.testing.assert_array_equal(pred.disparity[above:below], k)  # rows of this band alone
+        if k + 1 < len(bands):  # rows shared with the next band move from k to k + 1, row by row
+            fade = pred.disparity[below:stop, 0]
+            assert (fade > k).all() and (fade < k + 1).all() and (np.diff(fade) > 0).all()
+    np.testing.assert_allclose(pred.occlusion, pred.disparity / 10, rtol=1e-6)
+
+
+class PixelModel(ConstantModel):
+    """Each output pixel depends on its own input pixel only: tiling must not change anything."""
+
+    def predict(self, left, right, stride, image_rows=None):
+        disparity = left[..., 0].astype(np.float32) * 0.5 + right[..., 1]
+        return Prediction(disparity, disparity / 1000)
+
+
+@pytest.mark.parametrize("options", [{}, {"scale": 0.5}, {"max_size": 64}])
+def test_tiling_a_pixelwise_model_changes_nothing(rng, options):
+    left, right = (np.asarray(torch.randint(0, 256, (101, 77, 3), generator=rng), np.uint8) for _ in range(2))
+    whole = Predictor(PixelModel(), **options)(left, right)
+    for tile, overlap in ((16, 4), (24, None), (40, 0), (200, None)):
+        tiled = Predictor(PixelModel(), **options, tile=tile, tile_overlap=overlap)(left, right)
+        np.testing.assert_allclose(tiled.disparity, whole.disparity, rtol=1e-6)
+        np.testing.assert_allclose(tiled.occlusion, whole.occlusion, rtol=1e-6)
+
+
+def test_tiled_aauformer_prediction(checkpoint):
+    model = aauformer.load_checkpoint(checkpoint).eval()
+    p = pair(3, SyntheticConfig(height=60, width=40, min_disparity=1.0, max_disparity=6.0, layers=1))
+    left, right = p["left"], p["right"]
+    whole = Predictor(model, stride=3)(left, right)
+    one_band = Predictor(model, stride=3, tile=60)(left, right)
+    np.testing.assert_array_equal(one_band.disparity, whole.disparity)
+    tiled = Predictor(model, stride=3, tile=24, tile_overlap=6)(left, right)
+    assert tiled.disparity.shape == (60, left.shape[1])
+    assert np.isfinite(tiled.disparity).all() and (tiled.disparity >= 0).all()
+    assert ((tiled.occlusion >= 0) & (tiled.occlusion <= 1)).all()
+    assert not np.allclose(tiled.disparity, whole.disparity)
+
+
 def test_half_precision_on_the_cpu_warns():
     with pytest.warns(UserWarning, match="far slower than fp32"):
         Predictor(ConstantModel(), precision="bf16")
@@ -193,6 +284,17 @@ def test_evaluate_synthetic_states_masks_and_writes_json(tmp_path, checkpoint, c
     assert result["results"]["noc"]["pooled"]["pixels"] < result["results"]["all"]["pooled"]["pixels"]
     assert main(["evaluate", "--dataset", "synthetic", "--json", str(out)]) == 2
     assert f"{out} exists; pass --overwrite" in capsys.readouterr().err
+
+
+def test_evaluate_records_the_tiling(tmp_path, checkpoint, capsys):
+    out = tmp_path / "eval.json"
+    assert main(["evaluate", "--dataset", "synthetic", "--synthetic_size", "40x48", "--synthetic_length", "1",
+                 "--checkpoint", checkpoint, "--stride", "4", "--device", "cpu", "--tile", "24", "--json", str(out)]) == 0
+    assert "24-row bands overlapping by 6" in capsys.readouterr().out
+    result = json.loads(out.read_text())
+    assert (result["tile"], result["tile_overlap"], result["scale"]) == (24, 6, None)
+    assert main(["evaluate", "--dataset", "synthetic", "--tile_overlap", "4"]) == 2
+    assert "tile_overlap needs tile" in capsys.readouterr().err
 
 
 def test_evaluate_limit_must_be_positive(capsys):
@@ -243,15 +345,14 @@ def test_predict_refuses_a_calibration_of_another_resolution(tmp_path, checkpoin
 
 def test_evaluate_time_leaves_out_the_warm_up(monkeypatch, checkpoint):
     class SlowFirstCall(ConstantModel):
-        def __init__(self, *args, **kwargs):
-            super().__init__()
+        tile = tile_overlap = None
 
         def __call__(self, left, right):
             if not self.seen:
                 time.sleep(1.0)  # e.g. Triton compiling its kernels
             return self.predict(left, right, None)
 
-    monkeypatch.setattr(evaluate, "Predictor", SlowFirstCall)
+    monkeypatch.setattr(evaluate, "predictor_from_args", lambda model, args: SlowFirstCall())
     result = evaluate.evaluate(evaluate_args("--dataset", "synthetic", "--synthetic_size", "32x64",
                                              "--synthetic_length", "2", "--checkpoint", checkpoint, "--device", "cpu"))
     assert result["seconds_per_image"] < 0.5

@@ -126,6 +126,26 @@ def test_predict_accepts_numpy_gray_and_tensors(base, rng):
     np.testing.assert_allclose(pred.disparity, out["disp"][0].clamp_min(0).numpy(), rtol=1e-5, atol=1e-4)
 
 
+def test_a_band_takes_the_position_embedding_of_its_rows_in_the_whole_image(base, rng):
+    """``image_rows`` gives a band the APE rows it has in the full image: the same slice of the
+    full image's embedding, the padding below replicating the band's last row."""
+    full_h, valid_w, top, band_h = 37, 29, 11, 9
+    full = base._ape(full_h, valid_w, full_h, valid_w)
+    band = base._ape(band_h, valid_w, 16, 32, top, full_h)
+    assert band.shape == (1, 16, 32, base.cfg.embed_dim)
+    assert torch.equal(band[:, :band_h, :valid_w], full[:, top:top + band_h])
+    assert torch.equal(band[:, band_h:, :valid_w], full[:, top + band_h - 1:top + band_h].expand(-1, 16 - band_h, -1, -1))
+
+    left, right = (torch.randn(1, 3, 27, 40, generator=rng) for _ in range(2))
+    with torch.no_grad():
+        whole = base(left, right, stride=3)["disp"]
+        assert torch.equal(base(left, right, stride=3, image_rows=(0, 27))["disp"], whole)
+        assert not torch.allclose(base(left, right, stride=3, image_rows=(12, 90))["disp"], whole)
+    for bad in ((4, 90), (-3, 90), (6, 30)):  # not a multiple of 3; above the image; below its bottom
+        with pytest.raises(ValueError, match="image_rows=.*multiple of the stride 3"):
+            base(left, right, stride=3, image_rows=bad)
+
+
 def test_predict_rejects_pixels_outside_0_255():
     image = np.full((20, 24, 3), 200, np.uint8)
     for ok in (image, image.astype(np.int64), image / 1.0, image.tolist(), torch.from_numpy(image).permute(2, 0, 1)):
