@@ -16,9 +16,9 @@ row_attention implementations:
   process because a failure there can be an illegal memory access that kills the context);
 - ``sdpa``: ``F.scaled_dot_product_attention`` without position terms: a lower bound, NOT
   the same function;
-- ``ours_t32``: ours with 32-wide tiles instead of the 64 it picks for bf16, d = 16 (only at
-  --competitor-shapes): whether the query-side backward's spills at 64 (bench/NOTES.md) cost
-  more than the narrower tiles do.
+- ``ours_t64``: ours with 64-wide tiles (8 warps) instead of its 32 (only at
+  --competitor-shapes): the wider tiles reuse K/V twice as much but spill in the query-side
+  backward (bench/NOTES.md); 32 won on the H200, this keeps the answer checkable per card.
 row_logits (mask "lower", level 0 only, as the model calls it): ``ours`` and ``eager``.
 
 "fwd" is the forward with inputs that require grad (what training runs); "fwdbwd" adds the
@@ -49,8 +49,8 @@ from bench.common import error_text, try_measure, write_results
 
 D = 16
 HEIGHT, WIDTH = 540, 960
-IMPLS = ("ours", "eager", "compile", "flex", "sdpa", "ours_t32")
-COMPETITOR_ONLY = ("compile", "flex", "ours_t32")  # run at --competitor-shapes only
+IMPLS = ("ours", "eager", "compile", "flex", "sdpa", "ours_t64")
+COMPETITOR_ONLY = ("compile", "flex", "ours_t64")  # run at --competitor-shapes only
 COLUMNS = ["op", "shape", "impl", "pass", "ms", "peak_mb", "tflops", "x_ours", "rel_err", "first_s", "error"]
 
 
@@ -89,7 +89,7 @@ def flex_row_attention(q, k, v, pq, pk):
 
 def attention_fns(impl: str):
     """(callable on (q, k, v, pq, pk), the subset of inputs it uses)."""
-    if impl in ("ours", "ours_t32"):
+    if impl in ("ours", "ours_t64"):
         return lambda *t: ak.row_attention(*t, backend="triton"), slice(0, 5)
     if impl == "eager":
         return lambda q, k, v, pq, pk: reference.row_attention(
@@ -170,7 +170,7 @@ def forced_tile_width(width: int):
 
 def run_one(spec: dict) -> dict:
     """Measure one (op, stride, level, impl, pass) in this process."""
-    with forced_tile_width(32) if spec["impl"] == "ours_t32" else contextlib.nullcontext():
+    with forced_tile_width(64) if spec["impl"] == "ours_t64" else contextlib.nullcontext():
         return _measure_spec(spec)
 
 
@@ -303,10 +303,10 @@ def targets(rows: list[dict]) -> list[str]:
             ratio = ours["ms"] / sdpa["ms"]
             lines.append(f"target s2 L0 fwd+bwd within 2x of plain SDPA ({sdpa['ms']:.3f} ms): ours/sdpa = "
                          f"{ratio:.2f} -> {'met' if ratio <= 2 else 'NOT met'}")
-        narrow = find(2, "ours_t32", "fwdbwd")
-        if narrow:
-            better = "32" if narrow["ms"] < ours["ms"] else "64"
-            lines.append(f"tile width at s2 L0 fwd+bwd: 64-wide {ours['ms']:.3f} ms, 32-wide {narrow['ms']:.3f} ms "
+        wide = find(2, "ours_t64", "fwdbwd")
+        if wide:
+            better = "64" if wide["ms"] < ours["ms"] else "32"
+            lines.append(f"tile width at s2 L0 fwd+bwd: 32-wide {ours['ms']:.3f} ms, 64-wide {wide['ms']:.3f} ms "
                          f"-> {better}-wide is faster")
     s1 = find(1, "ours", "fwdbwd")
     if s1:

@@ -44,7 +44,7 @@ SHAPES = {
     "s3l0": (2, 184, 320, 3), "s3l1": (2, 92, 160, 6), "s3l2": (2, 46, 80, 12), "s3l3": (2, 23, 40, 24),
 }
 DTYPES = {"bf16": torch.bfloat16, "fp16": torch.float16}
-COMPETITORS = ("eager", "compiled", "sdpa", "flex", "triton")
+COMPETITORS = ("triton", "sdpa", "eager", "flex", "compiled")  # timed in this order: long compiles last
 MODES = ("fwd", "fwd+bwd")
 
 
@@ -167,8 +167,9 @@ def relative_error(actual, expected) -> float:
     return max(((a.float() - e).abs().max() / e.abs().max()).item() for a, e in zip(actual, expected))
 
 
-def measure_group(fns, args, shape_name, dtype_name, gen, hbm) -> list[dict]:
-    """Every competitor and mode at one (shape, dtype)."""
+def measure_group(fns, args, shape_name, dtype_name, gen, hbm, save) -> list[dict]:
+    """Every competitor and mode at one (shape, dtype); ``save(rows)`` after each, so that a run
+    stopped by its time limit keeps what it measured."""
     q, k, v, table, grad = make_inputs(SHAPES[shape_name], DTYPES[dtype_name], args.layout, gen)
     kwargs = dict(window=WINDOW, shift=args.shift, scale=HEAD_DIM**-0.5)
     # Float32 reference outputs for the self-check of every competitor.
@@ -209,6 +210,7 @@ def measure_group(fns, args, shape_name, dtype_name, gen, hbm) -> list[dict]:
                 by_name[name] = row
             rows.append(row)
             print(_line(row), flush=True)
+            save(rows)
         others = [r["ms"] for n, r in by_name.items() if n != "triton"]
         if "triton" in by_name and others:
             by_name["triton"]["speedup"] = min(others) / by_name["triton"]["ms"]
@@ -227,9 +229,10 @@ def run(args) -> list[dict]:
                 print(f"skipping {dtype_name} {shape_name}: time budget of {args.budget_s} s spent")
                 rows.append(dict(dtype=dtype_name, shape=shape_name, error="skipped (--budget-s)"))
                 continue
-            rows += measure_group(fns, args, shape_name, dtype_name, gen, hbm)
+            done = list(rows)
+            rows += measure_group(fns, args, shape_name, dtype_name, gen, hbm, lambda group: common.write_results(
+                "window_attention", done + group, COLUMNS, args.out, "partial: run in progress"))
             torch.cuda.empty_cache()
-            common.write_results("window_attention", rows, COLUMNS, args.out, "partial: run in progress")
     return rows
 
 

@@ -509,25 +509,23 @@ INTERPRETER_BLOCK = 16  # tile width under TRITON_INTERPRET=1 (any power of two 
 def tile_width(dtype: torch.dtype, d: int) -> int:
     """Queries/keys per tile on the GPU (see _Config; bench/row_attention.py swaps it to time
     other widths)."""
-    if dtype == torch.float32:
-        return 16
-    return 64 if d == 16 else 32
+    return 16 if dtype == torch.float32 else 32
 
 
 class _Config:
     """Launch parameters: BLOCK queries/keys per tile, dtype fed to tl.dot, its precision.
 
-    Chosen by ptxas spills (sm_90, Triton 3.6; bench/NOTES.md): 64-wide tiles with 8 warps for
-    head dim 16 in half precision (the model's case), 32-wide tiles with 4 warps for other half
-    precision head dims; float32 spills kilobytes at 32-wide tiles, so 16-wide ones (8 warps at
-    d = 64). The interpreter runs INTERPRETER_BLOCK-wide tiles (tests widen them).
+    Half precision: 32-wide tiles with 4 warps (measured on an H200 at the model's bf16, d = 16
+    shape: 1.4× faster forward+backward than 64-wide with 8 warps; bench/NOTES.md). float32
+    spills kilobytes at 32-wide tiles (ptxas, sm_90), so 16-wide ones (8 warps at d = 64). The
+    interpreter runs INTERPRETER_BLOCK-wide tiles (tests widen them).
     """
 
     def __init__(self, q: torch.Tensor):
         interpret = interpreting()
         d = q.shape[-1]
         self.block = INTERPRETER_BLOCK if interpret else tile_width(q.dtype, d)
-        self.num_warps = 8 if self.block == 64 or (q.dtype == torch.float32 and d > 32) else 4
+        self.num_warps = 8 if self.block == 64 or (q.dtype == torch.float32 and d > 32) else 4  # 64: only as bench ours_t64
         self.num_stages = 2
         # The interpreter's bf16 tl.dot is broken: it gets float32 tiles. float32 inputs use
         # 3×TF32 on tensor cores (about float32 accuracy).

@@ -241,7 +241,7 @@ def test_unsupported_reasons(rng, monkeypatch):
 
 
 # --------------------------------------------------------------------------------------------
-# GPU suite: 64-wide tiles, half precision, the model's sizes
+# GPU suite: the tile widths the GPU runs, half precision, the model's sizes
 # --------------------------------------------------------------------------------------------
 
 GPU_CASES = [  # r, heads, wq, wk, d, P, kv_len, mask, dtype (each combination compiles its kernels)
