@@ -161,7 +161,7 @@ def relative_error(op: str, impl: str, fn, tensors) -> float:
 def forced_tile_width(width: int):
     """Our kernels launch with ``width``-wide tiles inside this block (forward and backward)."""
     chosen = row_triton.tile_width
-    row_triton.tile_width = lambda dtype, d: width
+    row_triton.tile_width = lambda dtype: width
     try:
         yield
     finally:

@@ -506,7 +506,7 @@ def _like_rows(x: torch.Tensor, dtype=None) -> torch.Tensor:
 INTERPRETER_BLOCK = 16  # tile width under TRITON_INTERPRET=1 (any power of two >= 16)
 
 
-def tile_width(dtype: torch.dtype, d: int) -> int:
+def tile_width(dtype: torch.dtype) -> int:
     """Queries/keys per tile on the GPU (see _Config; bench/row_attention.py swaps it to time
     other widths)."""
     return 16 if dtype == torch.float32 else 32
@@ -524,7 +524,7 @@ class _Config:
     def __init__(self, q: torch.Tensor):
         interpret = interpreting()
         d = q.shape[-1]
-        self.block = INTERPRETER_BLOCK if interpret else tile_width(q.dtype, d)
+        self.block = INTERPRETER_BLOCK if interpret else tile_width(q.dtype)
         self.num_warps = 8 if self.block == 64 or (q.dtype == torch.float32 and d > 32) else 4  # 64: only as bench ours_t64
         self.num_stages = 2
         # The interpreter's bf16 tl.dot is broken: it gets float32 tiles. float32 inputs use
