@@ -67,18 +67,24 @@ def resize_factor(height: int, width: int, scale: Optional[float] = None, max_si
     return 1.0
 
 
+def tiling_step(tile: int, overlap: int, align: int = 1) -> int:
+    """Rows from one band's start to the next's; refuses tilings that cannot work."""
+    if tile < MIN_SIZE or not 0 <= overlap < tile:
+        raise ValueError(f"tile must be at least {MIN_SIZE} rows and the overlap in [0, tile), got tile {tile}, "
+                         f"overlap {overlap}")
+    step = (tile - overlap) // align * align
+    if step == 0:
+        raise ValueError(f"tile {tile} minus overlap {overlap} must be at least the stride {align}")
+    return step
+
+
 def row_bands(height: int, tile: int, overlap: int, align: int = 1) -> list[tuple[int, int]]:
     """``[start, stop)`` row ranges of ``tile`` rows (the last up to ``align - 1`` more) that cover
     ``height`` rows: starts are multiples of ``align``, neighbours share at least ``overlap`` rows,
     the last band ends at the bottom."""
-    if tile < MIN_SIZE or not 0 <= overlap < tile:
-        raise ValueError(f"tile must be at least {MIN_SIZE} rows and the overlap in [0, tile), got tile {tile}, "
-                         f"overlap {overlap}")
+    step = tiling_step(tile, overlap, align)
     if tile >= height:
         return [(0, height)]
-    step = (tile - overlap) // align * align
-    if step == 0:
-        raise ValueError(f"tile {tile} minus overlap {overlap} must be at least the stride {align}")
     last = (height - tile) // align * align
     return [(start, start + tile) for start in range(0, last, step)] + [(last, height)]
 
@@ -132,7 +138,7 @@ class Predictor:
         self.tile = tile
         self.tile_overlap = tile // 4 if tile is not None and tile_overlap is None else tile_overlap
         if tile is not None:
-            row_bands(tile + 1, tile, self.tile_overlap, stride)  # validates the tiling once
+            tiling_step(tile, self.tile_overlap, stride)  # refuses a bad tiling before any image
         self.device = next(model.parameters()).device
         autocast(self.device, precision)  # validates the name
         if self.device.type == "cpu" and precision != "fp32":
