@@ -158,19 +158,19 @@ def relative_error(op: str, impl: str, fn, tensors) -> float:
 
 
 @contextlib.contextmanager
-def forced_tile_width(width: int):
-    """Our kernels launch with ``width``-wide tiles inside this block (forward and backward)."""
-    chosen = row_triton.tile_width
-    row_triton.tile_width = lambda dtype: width
+def forced_launch(block: int, num_warps: int, num_stages: int = 2):
+    """Our kernels launch with this tile width, warps and stages inside this block."""
+    chosen = row_triton.launch_config
+    row_triton.launch_config = lambda dtype, head_dim: (block, num_warps, num_stages)
     try:
         yield
     finally:
-        row_triton.tile_width = chosen
+        row_triton.launch_config = chosen
 
 
 def run_one(spec: dict) -> dict:
     """Measure one (op, stride, level, impl, pass) in this process."""
-    with forced_tile_width(64) if spec["impl"] == "ours_t64" else contextlib.nullcontext():
+    with forced_launch(64, 8) if spec["impl"] == "ours_t64" else contextlib.nullcontext():
         return _measure_spec(spec)
 
 

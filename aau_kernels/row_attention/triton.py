@@ -504,29 +504,31 @@ def _like_rows(x: torch.Tensor, dtype=None) -> torch.Tensor:
 
 
 INTERPRETER_BLOCK = 16  # tile width under TRITON_INTERPRET=1 (any power of two >= 16)
+QUERY_PROGRAMS_PER_SM = 8  # query-side backward programs the row chunks aim at
 
 
-def tile_width(dtype: torch.dtype) -> int:
-    """Queries/keys per tile on the GPU (see _Config; bench/row_attention.py swaps it to time
-    other widths)."""
-    return 16 if dtype == torch.float32 else 32
-
-
-class _Config:
-    """Launch parameters: BLOCK queries/keys per tile, dtype fed to tl.dot, its precision.
+def launch_config(dtype: torch.dtype, head_dim: int) -> tuple[int, int, int]:
+    """(queries/keys per tile, warps, pipelining stages) of every kernel on the GPU.
 
     Half precision: 32-wide tiles with 4 warps (measured on an H200 at the model's bf16, d = 16
     shape: 1.4× faster forward+backward than 64-wide with 8 warps; bench/NOTES.md). float32
-    spills kilobytes at 32-wide tiles (ptxas, sm_90), so 16-wide ones (8 warps at d = 64). The
-    interpreter runs INTERPRETER_BLOCK-wide tiles (tests widen them).
+    spills kilobytes at 32-wide tiles (ptxas, sm_90), so 16-wide ones (8 warps at d = 64).
+    bench/row_attention.py and bench/tune.py swap this function to time other choices.
     """
+    if dtype == torch.float32:
+        return 16, 8 if head_dim > 32 else 4, 2
+    return 32, 4, 2
+
+
+class _Config:
+    """Launch parameters (launch_config), dtype fed to tl.dot and its precision. The
+    interpreter runs INTERPRETER_BLOCK-wide tiles (tests widen them)."""
 
     def __init__(self, q: torch.Tensor):
         interpret = interpreting()
-        d = q.shape[-1]
-        self.block = INTERPRETER_BLOCK if interpret else tile_width(q.dtype)
-        self.num_warps = 8 if self.block == 64 or (q.dtype == torch.float32 and d > 32) else 4  # 64: only as bench ours_t64
-        self.num_stages = 2
+        self.block, self.num_warps, self.num_stages = launch_config(q.dtype, q.shape[-1])
+        if interpret:
+            self.block = INTERPRETER_BLOCK
         # The interpreter's bf16 tl.dot is broken: it gets float32 tiles. float32 inputs use
         # 3×TF32 on tensor cores (about float32 accuracy).
         self.dot_dtype = tl.float32 if interpret or q.dtype == torch.float32 else _TL_DTYPES[q.dtype]
@@ -545,7 +547,7 @@ def _rows_per_program(rows: int, programs_per_row: int, device: torch.device) ->
     few as that allows (each program writes one band partial per tile pair)."""
     if interpreting():
         return min(rows, 2)
-    target = 8 * torch.cuda.get_device_properties(device).multi_processor_count
+    target = QUERY_PROGRAMS_PER_SM * torch.cuda.get_device_properties(device).multi_processor_count
     chunks = max(1, min(rows, target // max(1, programs_per_row)))
     return triton.cdiv(rows, chunks)
 

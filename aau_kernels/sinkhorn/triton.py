@@ -47,9 +47,11 @@ from ..triton_common import interpreting, on_device_of
 
 LOG2E = tl.constexpr(1.4426950408889634)
 LN2 = tl.constexpr(0.6931471805599453)
-# Elements of one full-width strip of the row kernels (16 per thread at 8 warps), and the tile
-# of the score-gradient kernel (narrow, so that tiles of −inf scores are skipped).
+# Elements of one full-width strip of the row kernels and per thread (so 8 warps for 4096), and
+# the tile of the score-gradient kernel (narrow, so that tiles of −inf scores are skipped).
+# bench/tune.py sweeps them.
 STRIP_ELEMS = 4096
+ELEMS_PER_THREAD = 16
 SCORE_TILE = (32, 128)
 MAX_COLUMNS = 8192  # m + 1 beyond this would need a column-tiled row pass
 # Kernels are built for the interpreter when TRITON_INTERPRET=1 is set at import time.
@@ -305,8 +307,8 @@ def _empty(shape, dtype, device) -> torch.Tensor:
 
 
 def _num_warps(elements: int) -> int:
-    """16 elements per thread, 1 to 16 warps."""
-    return max(1, min(16, elements // 512))
+    """ELEMS_PER_THREAD elements per thread, 1 to 16 warps."""
+    return max(1, min(16, elements // (32 * ELEMS_PER_THREAD)))
 
 
 def _blocks(n: int, m: int) -> tuple[int, int, int]:

@@ -33,6 +33,7 @@ half-precision tiles are cast to float32 before ``tl.dot`` (the interpreter's bf
 """
 from __future__ import annotations
 
+from dataclasses import dataclass
 from typing import Optional
 
 import torch
@@ -49,13 +50,25 @@ INTERPRET = interpreting()
 MAX_WINDOW = 8  # M² ≤ 64 tokens: one register tile
 MAX_HEAD_DIM = 64
 REGIONS = tl.constexpr(16)  # one-hot width for Swin's 9 region labels (tl.dot needs K ≥ 16)
-# Programs per SM. Each program loops over windows of one head with the bias tile in
-# registers. Compiled for sm_90 (64-slot tile, d = 16, bf16) the forward takes ~166
-# registers a thread at 4 warps (3 programs resident per SM), the backward ~254 at 8 warps
-# (1 resident): several waves each, so the partial last wave costs little, and few enough
-# backward programs that their partial table gradients (BLOCK² floats each) stay ≈ 17 MB.
-FORWARD_PROGRAMS_PER_SM = 16
-BACKWARD_PROGRAMS_PER_SM = 8
+
+
+@dataclass(frozen=True)
+class Launch:
+    """Launch parameters of one kernel: programs per SM (each loops over windows of one head),
+    warps per program and software-pipelining stages (bench/tune.py sweeps them)."""
+
+    programs_per_sm: int
+    num_warps: int
+    num_stages: int
+
+
+# Compiled for sm_90 (64-slot tile, d = 16, bf16) the forward takes ~166 registers a thread at
+# 4 warps (3 programs resident per SM), the backward ~254 at 8 warps (1 resident): several
+# waves each, so the partial last wave costs little, and few enough backward programs that
+# their partial table gradients (BLOCK² floats each) stay ≈ 17 MB. The backward of tiles below
+# 64 slots runs 4 warps.
+FORWARD = Launch(programs_per_sm=16, num_warps=4, num_stages=2)
+BACKWARD = Launch(programs_per_sm=8, num_warps=8, num_stages=2)
 # The interpreter runs programs one after another, so two groups per head cost nothing and
 # still exercise the loop over windows and the cross-program reduction.
 INTERPRETER_GROUPS = 2
@@ -315,12 +328,13 @@ def _plan(g: _Geometry, device: torch.device, programs_per_sm: int) -> tuple[int
 def _forward(q, k, v, table, window: int, shift: int, scale: float) -> torch.Tensor:
     g = _Geometry(q, window, shift)
     out = _empty(q.shape, q.dtype, q.device)
-    per_program, groups = _plan(g, q.device, FORWARD_PROGRAMS_PER_SM)
+    per_program, groups = _plan(g, q.device, FORWARD.programs_per_sm)
     _window_attention_fwd_kernel[(groups * g.heads,)](
         q, k, v, table, out,
         *q.stride(), *k.stride(), *v.stride(), *out.stride(), *table.stride(),
         g.h, g.w, g.heads, g.n_windows, g.n_win_h, g.n_win_w, groups, g.shift, scale * LOG2E,
-        **g.constexprs(window), WINDOWS_PER_PROGRAM=per_program, num_warps=4, num_stages=2,
+        **g.constexprs(window), WINDOWS_PER_PROGRAM=per_program,
+        num_warps=FORWARD.num_warps, num_stages=FORWARD.num_stages,
     )
     return out
 
@@ -329,14 +343,14 @@ def _backward(grad_out, q, k, v, table, window: int, shift: int, scale: float):
     grad_out = grad_out.to(q.dtype)  # tl.dot needs dO in the dtype of P and V
     g = _Geometry(q, window, shift)
     dq, dk, dv = (_empty(q.shape, q.dtype, q.device) for _ in range(3))
-    per_program, groups = _plan(g, q.device, BACKWARD_PROGRAMS_PER_SM)
+    per_program, groups = _plan(g, q.device, BACKWARD.programs_per_sm)
     tiles = _empty((groups, g.heads, g.block, g.block), torch.float32, q.device)
     _window_attention_bwd_kernel[(groups * g.heads,)](
         q, k, v, table, grad_out, dq, dk, dv, tiles,
         *q.stride(), *k.stride(), *v.stride(), *grad_out.stride(), *dq.stride(), *table.stride(),
         g.h, g.w, g.heads, g.n_windows, g.n_win_h, g.n_win_w, groups, g.shift, scale * LOG2E, scale,
         **g.constexprs(window), WINDOWS_PER_PROGRAM=per_program,
-        num_warps=8 if g.block == 64 else 4, num_stages=2,
+        num_warps=BACKWARD.num_warps if g.block == 64 else 4, num_stages=BACKWARD.num_stages,
     )
     dtable = _empty(table.shape, table.dtype, table.device)
     span = 2 * window - 1

@@ -1,0 +1,230 @@
+"""Launch-parameter search for our three kernels at the model's stride-2 level-0 shapes (GPU).
+
+Each kernel's host code reads its launch parameters from one module-level setting; this
+script swaps the setting and times the op, one parameter at a time from the shipped choice
+(coordinate search: every value of a parameter with the best of the others so far, then the
+next parameter; ``--rounds`` passes). Settings searched:
+
+  window_fwd   window_attention.triton.FORWARD (programs per SM, warps, stages): forward, bf16
+  window_bwd   window_attention.triton.BACKWARD: forward + backward, bf16
+  row          row_attention.triton.launch_config (tile width, warps, stages) and
+               QUERY_PROGRAMS_PER_SM: forward + backward, bf16 (forward timed too)
+  sinkhorn     sinkhorn.triton.STRIP_ELEMS, ELEMS_PER_THREAD, SCORE_TILE: forward + backward
+               at 270×480², lower mask, 10 iterations (forward timed too)
+
+Every configuration's output (forward) and gradients are compared with those of the shipped
+one (``rel_diff``: max |difference| / max |shipped|); a configuration that fails to compile or
+run is a row with its error. Medians of ``triton.testing.do_bench``. Results: ``tune.json``
+and ``tune.md`` in ``--out``.
+
+    python -m bench.tune --out DIR [--kernels window_fwd,row] [--budget-s 60] [--rounds 1]
+"""
+from __future__ import annotations
+
+import argparse
+import contextlib
+import dataclasses
+import math
+import sys
+import time
+from pathlib import Path
+
+if __package__ in (None, ""):
+    sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
+
+import torch
+
+import aau_kernels as ak
+from aau_kernels.row_attention import triton as row_triton
+from aau_kernels.sinkhorn import triton as sinkhorn_triton
+from aau_kernels.window_attention import triton as window_triton
+from bench import common
+from bench import row_attention as row_bench
+from bench import sinkhorn as sinkhorn_bench
+from bench import window_attention as window_bench
+
+KERNELS = ("window_fwd", "window_bwd", "row", "sinkhorn")
+COLUMNS = ["kernel", "config", "shipped", "fwd ms", "fwd+bwd ms", "× shipped", "rel_diff", "first_s",
+           "fwd+bwd peak_mb", "error"]
+
+
+@contextlib.contextmanager
+def patched(module, **values):
+    """Set module attributes for the duration of the block."""
+    saved = {name: getattr(module, name) for name in values}
+    for name, value in values.items():
+        setattr(module, name, value)
+    try:
+        yield
+    finally:
+        for name, value in saved.items():
+            setattr(module, name, value)
+
+
+# ---- the ops at the model's shapes: (closures by pass, setting context for a config) --------
+
+def window_case(kernel: str):
+    b, h, w, heads = window_bench.SHAPES["s2l0"]
+    d, m = window_bench.HEAD_DIM, window_bench.WINDOW
+    gen = torch.Generator(device="cuda").manual_seed(0)
+    packed = torch.randn(b, h, w, 3, heads, d, device="cuda", dtype=torch.bfloat16, generator=gen)
+    q, k, v = (t.requires_grad_(True) for t in packed.unbind(3))
+    table = torch.randn((2 * m - 1) ** 2, heads, device="cuda", generator=gen).requires_grad_(True)
+    inputs = (q, k, v, table)
+    grad = torch.randn(b, h, w, heads, d, device="cuda", dtype=torch.bfloat16, generator=gen)
+
+    def fwd():
+        return ak.window_attention(q, k, v, table, window=m, shift=m // 2, scale=d**-0.5, backend="triton")
+
+    def fwdbwd():
+        return torch.autograd.grad(fwd(), inputs, grad)
+
+    name = "FORWARD" if kernel == "window_fwd" else "BACKWARD"
+    shipped = dataclasses.asdict(getattr(window_triton, name))
+    choices = {"programs_per_sm": [1, 2, 4, 8, 16, 32, 64, 4096], "num_warps": [1, 2, 4, 8],
+               "num_stages": [1, 2, 3, 4]}
+
+    def setting(config):
+        return patched(window_triton, **{name: window_triton.Launch(**config)})
+
+    passes = {"fwd": fwd} if kernel == "window_fwd" else {"fwd+bwd": fwdbwd}
+    return passes, shipped, choices, setting
+
+
+def row_case():
+    r, heads, w = row_bench.shape(2, 0)
+    q, k, v, pq, pk = row_bench.make_inputs(r, heads, w)
+    inputs = (q, k, v, pq, pk)
+    grad = torch.randn_like(q)
+
+    def fwd():
+        return ak.row_attention(q, k, v, pq, pk, backend="triton")
+
+    def fwdbwd():
+        return torch.autograd.grad(fwd(), inputs, grad)
+
+    block, warps, stages = row_triton.launch_config(torch.bfloat16, q.shape[-1])
+    shipped = {"block": block, "num_warps": warps, "num_stages": stages,
+               "query_programs_per_sm": row_triton.QUERY_PROGRAMS_PER_SM}
+    choices = {"block": [16, 32, 64], "num_warps": [1, 2, 4, 8], "num_stages": [1, 2, 3, 4],
+               "query_programs_per_sm": [2, 4, 8, 16, 32]}
+
+    def setting(config):
+        stack = contextlib.ExitStack()
+        launch = (config["block"], config["num_warps"], config["num_stages"])
+        stack.enter_context(patched(row_triton, launch_config=lambda dtype, head_dim: launch,
+                                    QUERY_PROGRAMS_PER_SM=config["query_programs_per_sm"]))
+        return stack
+
+    return {"fwd+bwd": fwdbwd, "fwd": fwd}, shipped, choices, setting
+
+
+def sinkhorn_case():
+    _, r, n, m = sinkhorn_bench.DENSE
+    scores, phi, grad = sinkhorn_bench.inputs(r, n, m, "lower")
+    closures = sinkhorn_bench.passes(lambda s, p: ak.sinkhorn(s, p, iters=10, backend="triton"), scores, phi, grad)
+    shipped = {"strip_elems": sinkhorn_triton.STRIP_ELEMS, "elems_per_thread": sinkhorn_triton.ELEMS_PER_THREAD,
+               "score_tile": list(sinkhorn_triton.SCORE_TILE)}
+    choices = {"strip_elems": [2048, 4096, 8192, 16384], "elems_per_thread": [4, 8, 16, 32],
+               "score_tile": [[16, 128], [32, 128], [64, 64], [32, 256], [64, 128]]}
+
+    def setting(config):
+        return patched(sinkhorn_triton, STRIP_ELEMS=config["strip_elems"],
+                       ELEMS_PER_THREAD=config["elems_per_thread"], SCORE_TILE=tuple(config["score_tile"]))
+
+    return {"fwd+bwd": closures["fwd+bwd"], "fwd": closures["fwd"]}, shipped, choices, setting
+
+
+# ---- search ----------------------------------------------------------------------------------
+
+def flat(result):
+    """The tensors of an op's result, detached, as float32."""
+    tensors = result if isinstance(result, (tuple, list)) else (result,)
+    return [t.detach().float() for t in tensors if t is not None]
+
+
+def rel_diff(got, want) -> float:
+    return max(((g - w).abs().max() / w.abs().max().clamp_min(1e-30)).item() for g, w in zip(got, want))
+
+
+def evaluate(passes: dict, setting, config: dict, expected) -> dict:
+    """Time every pass under ``config``; the first pass is the objective."""
+    row = {"config": config}
+    try:
+        with setting(config):
+            first = next(iter(passes.values()))
+            started = time.perf_counter()
+            row["rel_diff"] = rel_diff(flat(first()), expected)
+            row["first_s"] = time.perf_counter() - started
+            for name, fn in passes.items():
+                measured = common.measure_cuda(fn, warmup_ms=10, rep_ms=50)
+                row[f"{name} ms"] = measured["ms"]
+                row[f"{name} peak_mb"] = measured["peak_mb"]
+    except Exception as err:  # noqa: BLE001 - a configuration that cannot run is a result
+        torch.cuda.synchronize()
+        torch.cuda.empty_cache()
+        row["error"] = common.error_text(err)
+    return row
+
+
+def objective(row: dict, name: str) -> float:
+    ms = row.get(f"{name} ms")
+    return ms if ms is not None and row.get("rel_diff", math.inf) < 0.05 else math.inf
+
+
+def search(kernel: str, rounds: int, budget_s: float, results: common.ResultFile) -> None:
+    if kernel.startswith("window"):
+        passes, shipped, choices, setting = window_case(kernel)
+    elif kernel == "row":
+        passes, shipped, choices, setting = row_case()
+    else:
+        passes, shipped, choices, setting = sinkhorn_case()
+    target = next(iter(passes))
+    expected = flat(passes[target]())
+    start = time.perf_counter()
+    seen = {}
+
+    def visit(config):
+        key = repr(sorted(config.items()))
+        if key not in seen:
+            row = evaluate(passes, setting, config, expected)
+            base = seen.get(repr(sorted(shipped.items())), row)
+            if row.get(f"{target} ms") and base.get(f"{target} ms"):
+                row["× shipped"] = base[f"{target} ms"] / row[f"{target} ms"]
+            row.update(kernel=kernel, shipped=config == shipped)
+            seen[key] = row
+            results.add(row)
+        return seen[key]
+
+    best = dict(shipped)
+    visit(best)
+    for _ in range(rounds):
+        for param, values in choices.items():
+            for value in values:
+                if time.perf_counter() - start > budget_s:
+                    return
+                candidate = {**best, param: value}
+                if objective(visit(candidate), target) < objective(visit(best), target):
+                    best = candidate
+
+
+def main(argv=None) -> None:
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("--out", type=Path, default=common.RESULTS)
+    parser.add_argument("--kernels", default=",".join(KERNELS), help=",".join(KERNELS))
+    parser.add_argument("--rounds", type=int, default=1)
+    parser.add_argument("--budget-s", type=float, default=90, help="per kernel; no new config after it")
+    args = parser.parse_args(argv)
+    kernels = args.kernels.split(",")
+    unknown = set(kernels) - set(KERNELS)
+    if unknown:
+        parser.error(f"unknown kernels {sorted(unknown)} (choose from {', '.join(KERNELS)})")
+    if not torch.cuda.is_available():
+        sys.exit("bench.tune needs a CUDA GPU")
+    results = common.ResultFile("tune", COLUMNS, args.out, notes=__doc__.split("\n\n")[1])
+    for kernel in kernels:
+        search(kernel, args.rounds, args.budget_s, results)
+
+
+if __name__ == "__main__":
+    main()
