@@ -5,7 +5,8 @@ script swaps the setting and times the op, one parameter at a time from the ship
 (coordinate search: every value of a parameter with the best of the others so far, then the
 next parameter; ``--rounds`` passes). Settings searched:
 
-  window_fwd   window_attention.triton.FORWARD (programs per SM, warps, stages): forward, bf16
+  window_fwd   window_attention.triton.FORWARD (programs per SM, warps, stages, register
+               cap): forward, bf16
   window_bwd   window_attention.triton.BACKWARD: forward + backward, bf16
   row          row_attention.triton.launch_config (tile width, warps, stages) and
                QUERY_PROGRAMS_PER_SM: forward + backward, bf16 (forward timed too)
@@ -81,8 +82,8 @@ def window_case(kernel: str):
 
     name = "FORWARD" if kernel == "window_fwd" else "BACKWARD"
     shipped = dataclasses.asdict(getattr(window_triton, name))
-    choices = {"programs_per_sm": [1, 2, 4, 8, 16, 32, 64, 4096], "num_warps": [1, 2, 4, 8],
-               "num_stages": [1, 2, 3, 4]}
+    choices = {"maxnreg": [None, 128, 96], "programs_per_sm": [1, 2, 4, 8, 16, 32, 64, 4096],
+               "num_warps": [1, 2, 4, 8], "num_stages": [1, 2, 3, 4]}
 
     def setting(config):
         return patched(window_triton, **{name: window_triton.Launch(**config)})

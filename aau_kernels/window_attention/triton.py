@@ -5,8 +5,9 @@ strides, so q, k, v may be views of one packed qkv projection. Padding, the cycl
 the window partition, the region mask and the relative-position bias are index arithmetic
 inside the kernels: no padded, rolled, partitioned, bias or mask tensor is built.
 
-Programs: each program serves one head and loops over a strided set of windows (window
-group, group + n_groups, ...), a launch of about 16 (forward) / 8 (backward) programs per SM.
+Programs: each program serves one head and loops over a run of consecutive windows, stepping
+from one to the next with carries (no integer division in the loop), a launch of about 16
+(forward) / 8 (backward) programs per SM.
 Program ids put the head fastest, so the heads of a window, which share the 128-byte lines of
 the packed layout, run side by side. The bias tile of the head is gathered from the table once
 per program and stays in registers: as 4096 scattered loads it is more L1 traffic than a
@@ -25,8 +26,9 @@ M²×M² pairs onto the (2M−1)² table rows finish it in a fixed order.
 
 Masking: a key is excluded when it lies outside H×W or (shifted) carries another region label;
 padded queries (outside H×W, cropped) get no key at all and output nothing, which is harmless
-because their outputs are never stored and their dO rows are zero. Tiles whose tokens are all
-valid and share one label (most windows) skip the per-logit mask.
+because their outputs are never stored and their dO rows are zero. Windows that lie inside the
+image after the shift (most of them: all their tokens are valid with one label, known from the
+window position alone) skip the per-logit mask.
 
 On CPU the kernels run under ``TRITON_INTERPRET=1`` (how the tests run without a GPU); there
 half-precision tiles are cast to float32 before ``tl.dot`` (the interpreter's bf16 dot is broken).
@@ -55,11 +57,14 @@ REGIONS = tl.constexpr(16)  # one-hot width for Swin's 9 region labels (tl.dot n
 @dataclass(frozen=True)
 class Launch:
     """Launch parameters of one kernel: programs per SM (each loops over windows of one head),
-    warps per program and software-pipelining stages (bench/tune.py sweeps them)."""
+    warps per program, software-pipelining stages and a register cap per thread (None: the
+    compiler's choice; fewer registers let more programs share an SM). bench/tune.py sweeps
+    them."""
 
     programs_per_sm: int
     num_warps: int
     num_stages: int
+    maxnreg: Optional[int] = None
 
 
 # Compiled for sm_90 (64-slot tile, d = 16, bf16) the forward takes ~166 registers a thread at
@@ -75,17 +80,39 @@ INTERPRETER_GROUPS = 2
 
 
 @triton.jit
-def _window_tokens(window_id, n_windows, n_win_h, n_win_w, H, W, shift, WINDOW: tl.constexpr, BLOCK: tl.constexpr):
+def _first_window(group, n_win_h, n_win_w, WINDOWS_PER_PROGRAM: tl.constexpr):
+    """(window id, batch, window row, window column) of a program's first window: a program
+    serves windows group · WINDOWS_PER_PROGRAM onwards, one after another."""
+    window_id = group * WINDOWS_PER_PROGRAM
+    wins_per_image = n_win_h * n_win_w
+    rest = window_id % wins_per_image
+    return window_id, window_id // wins_per_image, rest // n_win_w, rest % n_win_w
+
+
+@triton.jit
+def _next_window(window_id, batch, win_y, win_x, n_win_h, n_win_w):
+    """The window after (batch, win_y, win_x) in raster order: carries instead of divisions."""
+    win_x += 1
+    row_end = win_x == n_win_w
+    win_x = tl.where(row_end, 0, win_x)
+    win_y += row_end.to(tl.int32)
+    image_end = win_y == n_win_h
+    win_y = tl.where(image_end, 0, win_y)
+    return window_id + 1, batch + image_end.to(tl.int32), win_y, win_x
+
+
+@triton.jit
+def _window_tokens(window_id, batch, win_y, win_x, n_windows, n_win_h, n_win_w, H, W, shift,
+                   WINDOW: tl.constexpr, BLOCK: tl.constexpr):
     """Image coordinates of the BLOCK tile slots of one window of the rolled, padded grid.
 
-    Returns (batch index, row, column, valid, region label): slot t < M² is token
+    Returns (row, column, valid, region label, interior): slot t < M² is token
     (t // M, t % M) of the window; slots ≥ M², tokens outside H×W and windows ≥ n_windows
     are not valid. Rolling by −shift is the index map rolled[r] = padded[(r + shift) mod Hp].
+    ``interior`` (a scalar) says that every token is valid with one label, so the window
+    needs no per-logit mask: the window lies inside H×W after the shift, which also keeps it
+    off the last window row and column, the only ones that hold other regions.
     """
-    wins_per_image = n_win_h * n_win_w
-    batch = window_id // wins_per_image
-    win_y = (window_id % wins_per_image) // n_win_w
-    win_x = window_id % n_win_w
     hp = n_win_h * WINDOW
     wp = n_win_w * WINDOW
 
@@ -99,12 +126,15 @@ def _window_tokens(window_id, n_windows, n_win_h, n_win_w, H, W, shift, WINDOW: 
     ox = tl.where(ox >= wp, ox - wp, ox)
     # Windows past the end (a program's last round) have no valid token. (A scalar mask
     # folded into the row limit: `vector & scalar` of booleans is broken in the 3.9 interpreter.)
-    valid = in_window & (oy < tl.where(window_id < n_windows, H, 0)) & (ox < W)
+    live = window_id < n_windows
+    valid = in_window & (oy < tl.where(live, H, 0)) & (ox < W)
     # Swin's regions: [0, n−M), [n−M, n−σ), [n−σ, n) per axis, labelled on the rolled grid.
     part_y = (ry >= hp - WINDOW).to(tl.int32) + (ry >= hp - shift).to(tl.int32)
     part_x = (rx >= wp - WINDOW).to(tl.int32) + (rx >= wp - shift).to(tl.int32)
     label = tl.where(shift > 0, part_y * 3 + part_x, 0)
-    return batch, oy, ox, valid, label
+    overhang = tl.maximum((win_y + 1) * WINDOW + shift - H, (win_x + 1) * WINDOW + shift - W)
+    interior = tl.where(live, overhang, 1) <= 0
+    return oy, ox, valid, label, interior
 
 
 @triton.jit
@@ -151,8 +181,7 @@ def _bias_log2(table, head, s_tr, s_tn, WINDOW: tl.constexpr, BLOCK: tl.constexp
 
 
 @triton.jit
-def _probabilities(q, k, bias_log2, valid, label, qk_scale,
-                   WINDOW: tl.constexpr, BLOCK: tl.constexpr, PRECISION: tl.constexpr):
+def _probabilities(q, k, bias_log2, valid, label, interior, qk_scale, PRECISION: tl.constexpr):
     """Unnormalised softmax numerators P̃ [BLOCK, BLOCK] (float32) and 1 / rowsum(P̃).
 
     Rows without any allowed key (padded queries) are all zero.
@@ -160,9 +189,8 @@ def _probabilities(q, k, bias_log2, valid, label, qk_scale,
     s = tl.dot(q, tl.trans(k), input_precision=PRECISION) * qk_scale + bias_log2
     # Slots ≥ M² are already excluded by the bias (−inf). The per-logit mask is needed only
     # where a window token lies outside H×W or the window spans two regions.
-    code = tl.where(valid, label, -1)  # region label of valid tokens, −1 for the others
-    in_window = tl.arange(0, BLOCK) < WINDOW * WINDOW
-    if tl.min(tl.where(in_window, code, 9), 0) != tl.max(code, 0):
+    if not interior:
+        code = tl.where(valid, label, -1)  # region label of valid tokens, −1 for the others
         # allowed[a, b] = onehot(a) · onehot(b): 1 iff both are valid with one label. As a
         # 0/1 product it is built from per-token vectors in the load layout, which keeps the
         # index math of the logit layout out of the registers.
@@ -178,7 +206,7 @@ def _probabilities(q, k, bias_log2, valid, label, qk_scale,
 
 
 # Sizes vary per call; specialising on them (divisibility by 16) would only multiply variants.
-SIZE_ARGS = ("H", "W", "heads", "n_windows", "n_win_h", "n_win_w", "n_groups", "shift")
+SIZE_ARGS = ("H", "W", "heads", "n_windows", "n_win_h", "n_win_w", "shift")
 
 
 @triton.jit(do_not_specialize=SIZE_ARGS)
@@ -189,11 +217,11 @@ def _window_attention_fwd_kernel(
     sv_b, sv_h, sv_w, sv_n, sv_d,
     so_b, so_h, so_w, so_n, so_d,
     st_r, st_n,
-    H, W, heads, n_windows, n_win_h, n_win_w, n_groups, shift, qk_scale,
+    H, W, heads, n_windows, n_win_h, n_win_w, shift, qk_scale,
     WINDOW: tl.constexpr, BLOCK: tl.constexpr, HEAD_DIM: tl.constexpr, HEAD_BLOCK: tl.constexpr,
     INTERPRET: tl.constexpr, PRECISION: tl.constexpr, WINDOWS_PER_PROGRAM: tl.constexpr,
 ):
-    """One head, windows group + i · n_groups (i < WINDOWS_PER_PROGRAM):
+    """One head, windows group · WINDOWS_PER_PROGRAM + i (i < WINDOWS_PER_PROGRAM):
     O = softmax(scale · Q Kᵀ + bias, masked) V for each window's tokens.
 
     Windows ≥ n_windows (the last round) are masked out. The trip count is a constexpr: the
@@ -204,16 +232,18 @@ def _window_attention_fwd_kernel(
     group = pid // heads
     bias_log2 = _bias_log2(TABLE, head, st_r, st_n, WINDOW, BLOCK)
 
+    window_id, batch, win_y, win_x = _first_window(group, n_win_h, n_win_w, WINDOWS_PER_PROGRAM)
     for i in range(WINDOWS_PER_PROGRAM):
-        window_id = group + i * n_groups
-        batch, oy, ox, valid, label = _window_tokens(window_id, n_windows, n_win_h, n_win_w, H, W, shift, WINDOW, BLOCK)
+        oy, ox, valid, label, interior = _window_tokens(window_id, batch, win_y, win_x, n_windows, n_win_h, n_win_w,
+                                                        H, W, shift, WINDOW, BLOCK)
         q = _load_rows(Q, _row_offsets(batch, oy, ox, head, sq_b, sq_h, sq_w, sq_n), sq_d, valid, HEAD_DIM, HEAD_BLOCK, INTERPRET)
         k = _load_rows(K, _row_offsets(batch, oy, ox, head, sk_b, sk_h, sk_w, sk_n), sk_d, valid, HEAD_DIM, HEAD_BLOCK, INTERPRET)
         v = _load_rows(V, _row_offsets(batch, oy, ox, head, sv_b, sv_h, sv_w, sv_n), sv_d, valid, HEAD_DIM, HEAD_BLOCK, INTERPRET)
 
-        p, inv_sum = _probabilities(q, k, bias_log2, valid, label, qk_scale, WINDOW, BLOCK, PRECISION)
+        p, inv_sum = _probabilities(q, k, bias_log2, valid, label, interior, qk_scale, PRECISION)
         out = tl.dot(p.to(v.dtype), v, input_precision=PRECISION) * inv_sum[:, None]
         _store_rows(OUT, _row_offsets(batch, oy, ox, head, so_b, so_h, so_w, so_n), so_d, valid, out, HEAD_DIM, HEAD_BLOCK)
+        window_id, batch, win_y, win_x = _next_window(window_id, batch, win_y, win_x, n_win_h, n_win_w)
 
 
 @triton.jit(do_not_specialize=SIZE_ARGS)
@@ -225,11 +255,11 @@ def _window_attention_bwd_kernel(
     sdo_b, sdo_h, sdo_w, sdo_n, sdo_d,
     sg_b, sg_h, sg_w, sg_n, sg_d,
     st_r, st_n,
-    H, W, heads, n_windows, n_win_h, n_win_w, n_groups, shift, qk_scale, scale,
+    H, W, heads, n_windows, n_win_h, n_win_w, shift, qk_scale, scale,
     WINDOW: tl.constexpr, BLOCK: tl.constexpr, HEAD_DIM: tl.constexpr, HEAD_BLOCK: tl.constexpr,
     INTERPRET: tl.constexpr, PRECISION: tl.constexpr, WINDOWS_PER_PROGRAM: tl.constexpr,
 ):
-    """One head, windows group + i · n_groups (i < WINDOWS_PER_PROGRAM): dq, dk, dv, and the
+    """One head, windows group · WINDOWS_PER_PROGRAM + i (i < WINDOWS_PER_PROGRAM): dq, dk, dv, and the
     sum of the windows' dS tiles. dq, dk, dv share the strides sg_* (fresh, same layout)."""
     pid = tl.program_id(0)
     head = pid % heads
@@ -237,15 +267,16 @@ def _window_attention_bwd_kernel(
     bias_log2 = _bias_log2(TABLE, head, st_r, st_n, WINDOW, BLOCK)
     ds_sum = tl.zeros([BLOCK, BLOCK], dtype=tl.float32)
 
+    window_id, batch, win_y, win_x = _first_window(group, n_win_h, n_win_w, WINDOWS_PER_PROGRAM)
     for i in range(WINDOWS_PER_PROGRAM):
-        window_id = group + i * n_groups
-        batch, oy, ox, valid, label = _window_tokens(window_id, n_windows, n_win_h, n_win_w, H, W, shift, WINDOW, BLOCK)
+        oy, ox, valid, label, interior = _window_tokens(window_id, batch, win_y, win_x, n_windows, n_win_h, n_win_w,
+                                                        H, W, shift, WINDOW, BLOCK)
         q = _load_rows(Q, _row_offsets(batch, oy, ox, head, sq_b, sq_h, sq_w, sq_n), sq_d, valid, HEAD_DIM, HEAD_BLOCK, INTERPRET)
         k = _load_rows(K, _row_offsets(batch, oy, ox, head, sk_b, sk_h, sk_w, sk_n), sk_d, valid, HEAD_DIM, HEAD_BLOCK, INTERPRET)
         v = _load_rows(V, _row_offsets(batch, oy, ox, head, sv_b, sv_h, sv_w, sv_n), sv_d, valid, HEAD_DIM, HEAD_BLOCK, INTERPRET)
         do = _load_rows(DO, _row_offsets(batch, oy, ox, head, sdo_b, sdo_h, sdo_w, sdo_n), sdo_d, valid, HEAD_DIM, HEAD_BLOCK, INTERPRET)
 
-        p, inv_sum = _probabilities(q, k, bias_log2, valid, label, qk_scale, WINDOW, BLOCK, PRECISION)
+        p, inv_sum = _probabilities(q, k, bias_log2, valid, label, interior, qk_scale, PRECISION)
         p = p * inv_sum[:, None]
         dv = tl.dot(tl.trans(p.to(do.dtype)), do, input_precision=PRECISION)
         dp = tl.dot(do, tl.trans(v), input_precision=PRECISION)
@@ -258,6 +289,7 @@ def _window_attention_bwd_kernel(
         _store_rows(DQ, rows, sg_d, valid, dq, HEAD_DIM, HEAD_BLOCK)
         _store_rows(DK, rows, sg_d, valid, dk, HEAD_DIM, HEAD_BLOCK)
         _store_rows(DV, rows, sg_d, valid, dv, HEAD_DIM, HEAD_BLOCK)
+        window_id, batch, win_y, win_x = _next_window(window_id, batch, win_y, win_x, n_win_h, n_win_w)
 
     t = tl.arange(0, BLOCK)
     tl.store(DTILE + pid.to(tl.int64) * BLOCK * BLOCK + t[:, None] * BLOCK + t[None, :], ds_sum)
@@ -332,9 +364,9 @@ def _forward(q, k, v, table, window: int, shift: int, scale: float) -> torch.Ten
     _window_attention_fwd_kernel[(groups * g.heads,)](
         q, k, v, table, out,
         *q.stride(), *k.stride(), *v.stride(), *out.stride(), *table.stride(),
-        g.h, g.w, g.heads, g.n_windows, g.n_win_h, g.n_win_w, groups, g.shift, scale * LOG2E,
+        g.h, g.w, g.heads, g.n_windows, g.n_win_h, g.n_win_w, g.shift, scale * LOG2E,
         **g.constexprs(window), WINDOWS_PER_PROGRAM=per_program,
-        num_warps=FORWARD.num_warps, num_stages=FORWARD.num_stages,
+        num_warps=FORWARD.num_warps, num_stages=FORWARD.num_stages, maxnreg=FORWARD.maxnreg,
     )
     return out
 
@@ -348,9 +380,10 @@ def _backward(grad_out, q, k, v, table, window: int, shift: int, scale: float):
     _window_attention_bwd_kernel[(groups * g.heads,)](
         q, k, v, table, grad_out, dq, dk, dv, tiles,
         *q.stride(), *k.stride(), *v.stride(), *grad_out.stride(), *dq.stride(), *table.stride(),
-        g.h, g.w, g.heads, g.n_windows, g.n_win_h, g.n_win_w, groups, g.shift, scale * LOG2E, scale,
+        g.h, g.w, g.heads, g.n_windows, g.n_win_h, g.n_win_w, g.shift, scale * LOG2E, scale,
         **g.constexprs(window), WINDOWS_PER_PROGRAM=per_program,
         num_warps=BACKWARD.num_warps if g.block == 64 else 4, num_stages=BACKWARD.num_stages,
+        maxnreg=BACKWARD.maxnreg,
     )
     dtable = _empty(table.shape, table.dtype, table.device)
     span = 2 * window - 1
