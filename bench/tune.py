@@ -10,7 +10,7 @@ next parameter; ``--rounds`` passes). Settings searched:
   window_bwd   window_attention.triton.BACKWARD: forward + backward, bf16
   row          row_attention.triton.launch_config (tile width, warps, stages) and
                QUERY_PROGRAMS_PER_SM: forward + backward, bf16 (forward timed too)
-  sinkhorn     sinkhorn.triton.STRIP_ELEMS, ELEMS_PER_THREAD, SCORE_TILE: forward + backward
+  sinkhorn     sinkhorn.triton.STRIP_STAGES, STRIP_ELEMS, ELEMS_PER_THREAD, SCORE_TILE: forward + backward
                at 270×480², lower mask, 10 iterations (forward timed too)
 
 Every configuration's output (forward) and gradients are compared with those of the shipped
@@ -125,13 +125,13 @@ def sinkhorn_case():
     scores, phi, grad = sinkhorn_bench.inputs(r, n, m, "lower")
     closures = sinkhorn_bench.passes(lambda s, p: ak.sinkhorn(s, p, iters=10, backend="triton"), scores, phi, grad)
     shipped = {"strip_elems": sinkhorn_triton.STRIP_ELEMS, "elems_per_thread": sinkhorn_triton.ELEMS_PER_THREAD,
-               "score_tile": list(sinkhorn_triton.SCORE_TILE)}
-    choices = {"strip_elems": [2048, 4096, 8192, 16384], "elems_per_thread": [4, 8, 16, 32],
+               "strip_stages": sinkhorn_triton.STRIP_STAGES, "score_tile": list(sinkhorn_triton.SCORE_TILE)}
+    choices = {"strip_stages": [1, 2, 3], "strip_elems": [2048, 4096, 8192, 16384], "elems_per_thread": [4, 8, 16, 32],
                "score_tile": [[16, 128], [32, 128], [64, 64], [32, 256], [64, 128]]}
 
     def setting(config):
-        return patched(sinkhorn_triton, STRIP_ELEMS=config["strip_elems"],
-                       ELEMS_PER_THREAD=config["elems_per_thread"], SCORE_TILE=tuple(config["score_tile"]))
+        return patched(sinkhorn_triton, STRIP_ELEMS=config["strip_elems"], ELEMS_PER_THREAD=config["elems_per_thread"],
+                       STRIP_STAGES=config["strip_stages"], SCORE_TILE=tuple(config["score_tile"]))
 
     return {"fwd+bwd": closures["fwd+bwd"], "fwd": closures["fwd"]}, shipped, choices, setting
 

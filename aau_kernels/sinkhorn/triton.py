@@ -52,6 +52,10 @@ LN2 = tl.constexpr(0.6931471805599453)
 # bench/tune.py sweeps them.
 STRIP_ELEMS = 4096
 ELEMS_PER_THREAD = 16
+# Software-pipelining stages of the strip loops (1: none). 2 or 3 stage the next strips'
+# scores in shared memory with cp.async while the current one is reduced, at the cost of
+# registers: sm_90 (Triton 3.9) 124 -> 212 / 230 a thread, i.e. one program per SM instead of two.
+STRIP_STAGES = 1
 SCORE_TILE = (32, 128)
 MAX_COLUMNS = 8192  # m + 1 beyond this would need a column-tiled row pass
 # Kernels are built for the interpreter when TRITON_INTERPRET=1 is set at import time.
@@ -109,7 +113,7 @@ def _sinkhorn_fwd_kernel(
     s_ptr, phi_ptr, out_ptr, u_ptr, v_ptr, live_ptr,
     n, m, iters, log_n, log_m, log_nm,
     stride_sr, stride_si, stride_sj,
-    BLOCK_I: tl.constexpr, BLOCK_J: tl.constexpr,
+    BLOCK_I: tl.constexpr, BLOCK_J: tl.constexpr, STAGES: tl.constexpr,
 ):
     r = tl.program_id(0).to(tl.int64)
     s_row = s_ptr + r * stride_sr
@@ -131,7 +135,7 @@ def _sinkhorn_fwd_kernel(
     tl.store(v_row + cols, v, mask=col_ok)
     col_max = tl.zeros([BLOCK_J], tl.float32) + phi
     col_sum = tl.zeros([BLOCK_J], tl.float32)
-    for s in range(0, num_strips):
+    for s in tl.range(0, num_strips, num_stages=STAGES):
         rows = s * BLOCK_I + strip
         z = _load_z(s_row, stride_si, stride_sj, rows, cols, n, m, 0, m, phi)
         live = (z != float("-inf")) & (rows[:, None] < n) & (cols[None, :] < m)
@@ -158,7 +162,7 @@ def _sinkhorn_fwd_kernel(
         tl.debug_barrier()  # u_{t−1} and the live ranges were stored by other threads
         col_acc = tl.zeros([BLOCK_I, BLOCK_J], tl.float32)
         v2 = v * LOG2E
-        for s in range(0, num_strips):
+        for s in tl.range(0, num_strips, num_stages=STAGES):
             rows = s * BLOCK_I + strip
             row_ok = rows <= n
             lo, hi = _live_columns(live_row, rows, n, m)
@@ -185,7 +189,7 @@ def _sinkhorn_bwd_replay_kernel(
     s_ptr, phi_ptr, g_ptr, u_ptr, v_ptr, live_ptr, du_ptr, dv_ptr,
     n, m, iters, log_n, log_m, log_nm,
     stride_sr, stride_si, stride_sj, stride_gr, stride_gi, stride_gj,
-    BLOCK_I: tl.constexpr, BLOCK_J: tl.constexpr,
+    BLOCK_I: tl.constexpr, BLOCK_J: tl.constexpr, STAGES: tl.constexpr,
 ):
     """du_t, dv_t for t = T..1 (stored at index t − 1), walking the iterations backwards."""
     r = tl.program_id(0).to(tl.int64)
@@ -206,7 +210,7 @@ def _sinkhorn_bwd_replay_kernel(
     # t = T: log T = Z + u_T + v_T + c gives du_T = Σ_j G and dv_T = Σ_i G − Σ_i du_T P^u_T.
     v = tl.load(v_row + iters * (m + 1) + cols, mask=col_ok, other=0.0)
     dv_acc = tl.zeros([BLOCK_I, BLOCK_J], tl.float32)  # column sums reduce once per pass
-    for s in range(0, num_strips):
+    for s in tl.range(0, num_strips, num_stages=STAGES):
         rows = s * BLOCK_I + strip
         row_ok = rows <= n
         lo, hi = _live_columns(live_row, rows, n, m)
@@ -231,7 +235,7 @@ def _sinkhorn_bwd_replay_kernel(
         v_prev = tl.load(v_row + (t - 1) * (m + 1) + cols, mask=col_ok, other=0.0)
         col_mass = tl.where(col_ok, tl.exp2((v_prev - v + log_nu) * LOG2E), 0.0)
         dv_acc = tl.zeros([BLOCK_I, BLOCK_J], tl.float32)
-        for s in range(0, num_strips):
+        for s in tl.range(0, num_strips, num_stages=STAGES):
             rows = s * BLOCK_I + strip
             row_ok = rows <= n
             lo, hi = _live_columns(live_row, rows, n, m)
@@ -337,7 +341,7 @@ def sinkhorn_fwd(scores: torch.Tensor, phi: torch.Tensor,
         block_i, block_j, num_warps = _blocks(n, m)
         _sinkhorn_fwd_kernel[(r,)](
             scores, phi, log_plan, u, v, live, n, m, iters, *_logs(n, m), *scores.stride(),
-            BLOCK_I=block_i, BLOCK_J=block_j, num_warps=num_warps,
+            BLOCK_I=block_i, BLOCK_J=block_j, STAGES=STRIP_STAGES, num_warps=num_warps,
         )
         return log_plan, u, v, live
 
@@ -364,7 +368,7 @@ def sinkhorn_bwd(grad: torch.Tensor, scores: torch.Tensor, phi: torch.Tensor, u:
         if iters > 0:
             _sinkhorn_bwd_replay_kernel[(r,)](
                 scores, phi, grad, u, v, live, du, dv, *args,
-                BLOCK_I=block_i, BLOCK_J=block_j, num_warps=num_warps,
+                BLOCK_I=block_i, BLOCK_J=block_j, STAGES=STRIP_STAGES, num_warps=num_warps,
             )
         tile_i = min(SCORE_TILE[0], triton.next_power_of_2(n + 1))
         tile_j = min(SCORE_TILE[1], triton.next_power_of_2(m + 1))
