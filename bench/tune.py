@@ -173,6 +173,32 @@ def objective(row: dict, name: str) -> float:
     return ms if ms is not None and row.get("rel_diff", math.inf) < 0.05 else math.inf
 
 
+def coordinate_search(shipped: dict, choices: dict, cost, rounds: int, out_of_time) -> dict:
+    """The best configuration found from ``shipped``, one parameter at a time: every value of
+    a parameter with the best of the others so far, ``rounds`` passes over the parameters,
+    no new configuration once ``out_of_time()``. ``cost(config)`` is called once per
+    configuration (lower is better; ties keep the earlier best)."""
+    costs = {}
+
+    def cached(config):
+        key = repr(sorted(config.items()))
+        if key not in costs:
+            costs[key] = cost(config)
+        return costs[key]
+
+    best = dict(shipped)
+    cached(best)
+    for _ in range(rounds):
+        for param, values in choices.items():
+            for value in values:
+                if out_of_time():
+                    return best
+                candidate = {**best, param: value}
+                if cached(candidate) < cached(best):
+                    best = candidate
+    return best
+
+
 def search(kernel: str, rounds: int, budget_s: float, results: common.ResultFile) -> None:
     if kernel.startswith("window"):
         passes, shipped, choices, setting = window_case(kernel)
@@ -183,30 +209,19 @@ def search(kernel: str, rounds: int, budget_s: float, results: common.ResultFile
     target = next(iter(passes))
     expected = flat(passes[target]())
     start = time.perf_counter()
-    seen = {}
+    shipped_ms = []
 
-    def visit(config):
-        key = repr(sorted(config.items()))
-        if key not in seen:
-            row = evaluate(passes, setting, config, expected)
-            base = seen.get(repr(sorted(shipped.items())), row)
-            if row.get(f"{target} ms") and base.get(f"{target} ms"):
-                row["× shipped"] = base[f"{target} ms"] / row[f"{target} ms"]
-            row.update(kernel=kernel, shipped=config == shipped)
-            seen[key] = row
-            results.add(row)
-        return seen[key]
+    def cost(config):
+        row = evaluate(passes, setting, config, expected)
+        row.update(kernel=kernel, shipped=config == shipped)
+        if row["shipped"] and f"{target} ms" in row:
+            shipped_ms.append(row[f"{target} ms"])
+        if shipped_ms and row.get(f"{target} ms"):
+            row["× shipped"] = shipped_ms[0] / row[f"{target} ms"]
+        results.add(row)
+        return objective(row, target)
 
-    best = dict(shipped)
-    visit(best)
-    for _ in range(rounds):
-        for param, values in choices.items():
-            for value in values:
-                if time.perf_counter() - start > budget_s:
-                    return
-                candidate = {**best, param: value}
-                if objective(visit(candidate), target) < objective(visit(best), target):
-                    best = candidate
+    coordinate_search(shipped, choices, cost, rounds, lambda: time.perf_counter() - start > budget_s)
 
 
 def main(argv=None) -> None:

@@ -1,0 +1,59 @@
+"""bench/tune.py's coordinate search (the GPU timing itself runs only on a GPU)."""
+import math
+
+from bench.tune import coordinate_search
+
+CHOICES = {"a": [0, 1, 2, 3, 4], "b": [0, 1, 2, 3, 4]}
+
+
+def counting(cost):
+    calls = []
+
+    def wrapped(config):
+        calls.append(dict(config))
+        return cost(config)
+
+    return wrapped, calls
+
+
+def test_finds_the_optimum_of_a_separable_cost_and_evaluates_each_config_once():
+    cost, calls = counting(lambda c: (c["a"] - 3) ** 2 + (c["b"] - 1) ** 2)
+    best = coordinate_search({"a": 0, "b": 4}, CHOICES, cost, rounds=2, out_of_time=lambda: False)
+    assert best == {"a": 3, "b": 1}
+    keys = [tuple(sorted(c.items())) for c in calls]
+    assert len(keys) == len(set(keys))
+    assert calls[0] == {"a": 0, "b": 4}  # the shipped configuration first
+
+
+def test_a_second_round_follows_an_interaction_between_parameters():
+    # a = 1 opens b = 3, which in turn makes a = 4 the best: only a second pass over a sees it.
+    table = {(0, 0): 9, (1, 0): 5, (1, 3): 3, (4, 3): 1}
+
+    def cost(c):
+        return table.get((c["a"], c["b"]), 10)
+
+    one = coordinate_search({"a": 0, "b": 0}, CHOICES, cost, rounds=1, out_of_time=lambda: False)
+    two = coordinate_search({"a": 0, "b": 0}, CHOICES, cost, rounds=2, out_of_time=lambda: False)
+    assert one == {"a": 1, "b": 3}
+    assert two == {"a": 4, "b": 3}
+
+
+def test_failed_configurations_never_win_and_ties_keep_the_shipped_one():
+    def cost(c):
+        return math.inf if c["a"] == 2 else (1.0 if c["b"] == 3 else 2.0)
+
+    best = coordinate_search({"a": 0, "b": 0}, CHOICES, cost, rounds=1, out_of_time=lambda: False)
+    assert best == {"a": 0, "b": 3}
+
+
+def test_stops_starting_configurations_when_out_of_time():
+    cost, calls = counting(lambda c: -c["a"] - c["b"])
+    best = coordinate_search({"a": 0, "b": 0}, CHOICES, cost, rounds=1, out_of_time=lambda: len(calls) >= 3)
+    assert len(calls) == 3
+    assert best == {"a": 2, "b": 0}
+
+
+def test_zero_rounds_evaluates_only_the_shipped_configuration():
+    cost, calls = counting(lambda c: c["a"])
+    assert coordinate_search({"a": 1, "b": 1}, CHOICES, cost, rounds=0, out_of_time=lambda: False) == {"a": 1, "b": 1}
+    assert calls == [{"a": 1, "b": 1}]
