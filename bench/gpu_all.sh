@@ -1,30 +1,33 @@
 #!/usr/bin/env bash
 # Every GPU number of the project in one go: build the C++ extension against the local torch,
-# the GPU-marked tests, the three kernel benchmarks and the whole-model benchmark. Logs and JSON
-# results land in OUT (default bench/results); `python bench/report.py --results OUT` then
-# writes BENCHMARKS.md and its plots.
+# the GPU-marked tests, the launch-parameter search, the three kernel benchmarks and the
+# whole-model benchmark. Logs and JSON results land in OUT (default bench/results);
+# `python bench/report.py --results OUT` then writes BENCHMARKS.md and its plots.
 #
 #   bash bench/gpu_all.sh [OUT]                 # everything (about 25 min on an H100)
 #   STAGES="tests kernels" bash bench/gpu_all.sh OUT
+#   STAGES="build tests tune" TUNE_ARGS="--budget-s 40" bash bench/gpu_all.sh OUT
 #   WINDOW_ARGS="--budget-s 60" MODEL_ARGS="--strides 2 3 --no-train" bash bench/gpu_all.sh OUT
 #   ARCHIVE=/tmp/out/results.tgz bash bench/gpu_all.sh OUT   # OUT packed after every step
 #
-# STAGES picks any of build, tests, kernels, model. The build (CPU only) runs beside the GPU
-# test suites, which are compile-bound and also run side by side; the benchmarks run one at a
-# time after them, so that nothing else competes for the GPU. Each step has its own time limit
-# (seconds, from the environment: BUILD_S, TEST_S, KERNEL_S, MODEL_S) so that one slow step
-# cannot starve the rest, and each writes its log before the next starts; with pytest-timeout
-# installed, no single test runs longer than PER_TEST_S. WINDOW_ARGS, ROW_ARGS, SINKHORN_ARGS
-# and MODEL_ARGS pass extra options to the benchmarks (a subset for a short lease). ARCHIVE (a
-# path outside OUT), when set, is rewritten atomically with all of OUT after every step, so a
-# run cut off at any point still hands back what it finished.
+# STAGES picks any of build, tests, tune, kernels, model (tune: bench/tune.py's launch-parameter
+# search, before the benchmarks, so that a short lease learns first what to ship). The build
+# (CPU only) runs beside the GPU test suites, which are compile-bound and also run side by
+# side; the benchmarks run one at a time after them, so that nothing else competes for the GPU.
+# Each step has its own time limit (seconds, from the environment: BUILD_S, TEST_S, TUNE_S,
+# KERNEL_S, MODEL_S) so that one slow step cannot starve the rest, and each writes its log
+# before the next starts; with pytest-timeout installed, no single test runs longer than
+# PER_TEST_S. TUNE_ARGS, WINDOW_ARGS, ROW_ARGS, SINKHORN_ARGS and MODEL_ARGS pass extra options
+# to the benchmarks (a subset for a short lease). ARCHIVE (a path outside OUT), when set, is
+# rewritten atomically with all of OUT after every step, so a run cut off at any point still
+# hands back what it finished.
 set -u
 cd "$(dirname "$0")/.."
 OUT=$(mkdir -p "${1:-bench/results}" && cd "${1:-bench/results}" && pwd)
 case "$(realpath -m "${ARCHIVE:-/}")/" in
   "$OUT"/*) echo "ARCHIVE must lie outside OUT ($OUT), got $ARCHIVE" >&2; exit 2 ;;
 esac
-STAGES=${STAGES:-build tests kernels model}
+STAGES=${STAGES:-build tests tune kernels model}
 PY=${PYTHON:-python3}
 export PYTHONUNBUFFERED=1
 
@@ -48,8 +51,8 @@ has_stage() { case " $STAGES " in *" $1 "*) return 0 ;; *) return 1 ;; esac; }
 
 for stage in $STAGES; do
   case $stage in
-    build|tests|kernels|model) ;;
-    *) echo "unknown stage: $stage (build, tests, kernels, model)" >&2; exit 2 ;;
+    build|tests|tune|kernels|model) ;;
+    *) echo "unknown stage: $stage (build, tests, tune, kernels, model)" >&2; exit 2 ;;
   esac
 done
 
@@ -73,6 +76,9 @@ if has_stage tests; then
 fi
 wait "$cpu_side"
 
+if has_stage tune; then
+  step tune "${TUNE_S:-400}" $PY -m bench.tune --out "$OUT" ${TUNE_ARGS:-}
+fi
 if has_stage kernels; then
   step bench_window "${KERNEL_S:-600}" $PY -m bench.window_attention --out "$OUT" ${WINDOW_ARGS:-}
   step bench_row "${KERNEL_S:-600}" $PY -m bench.row_attention --out "$OUT" ${ROW_ARGS:-}
