@@ -10,8 +10,8 @@ next parameter; ``--rounds`` passes). Settings searched:
   window_bwd   window_attention.triton.BACKWARD: forward + backward, bf16
   row          row_attention.triton.launch_config (tile width, warps, stages) and
                QUERY_PROGRAMS_PER_SM: forward + backward, bf16 (forward timed too)
-  sinkhorn     sinkhorn.triton.STRIP_STAGES, STRIP_ELEMS, ELEMS_PER_THREAD, SCORE_TILE: forward + backward
-               at 270×480², lower mask, 10 iterations (forward timed too)
+  sinkhorn     sinkhorn.triton.STRIP_STAGES, STRIP_ELEMS, ELEMS_PER_THREAD, SCORE_TILE:
+               forward + backward at 270×480², lower mask, 10 iterations (forward timed too)
 
 Every configuration's output (forward) and gradients are compared with those of the shipped
 one (``rel_diff``: max |difference| / max |shipped|); a configuration that fails to compile or
@@ -111,11 +111,9 @@ def row_case():
                "query_programs_per_sm": [2, 4, 8, 16, 32]}
 
     def setting(config):
-        stack = contextlib.ExitStack()
         launch = (config["block"], config["num_warps"], config["num_stages"])
-        stack.enter_context(patched(row_triton, launch_config=lambda dtype, head_dim: launch,
-                                    QUERY_PROGRAMS_PER_SM=config["query_programs_per_sm"]))
-        return stack
+        return patched(row_triton, launch_config=lambda dtype, head_dim: launch,
+                       QUERY_PROGRAMS_PER_SM=config["query_programs_per_sm"])
 
     return {"fwd+bwd": fwdbwd, "fwd": fwd}, shipped, choices, setting
 
