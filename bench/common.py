@@ -6,6 +6,7 @@ included, inputs excluded).
 """
 from __future__ import annotations
 
+import contextlib
 import datetime
 import json
 import platform
@@ -35,6 +36,19 @@ def environment() -> dict:
         env.update(card=props.name, sms=props.multi_processor_count, memory_gb=round(props.total_memory / 2**30, 1),
                    cuda=torch.version.cuda)
     return env
+
+
+@contextlib.contextmanager
+def patched(module, **values):
+    """Module attributes (an op's launch settings) set to ``values`` for the duration of the block."""
+    saved = {name: getattr(module, name) for name in values}
+    for name, value in values.items():
+        setattr(module, name, value)
+    try:
+        yield
+    finally:
+        for name, value in saved.items():
+            setattr(module, name, value)
 
 
 def measure_cuda(fn: Callable[[], object], warmup_ms: int = 50, rep_ms: int = 200) -> dict:

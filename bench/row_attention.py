@@ -45,7 +45,7 @@ import torch.nn.functional as F
 
 import aau_kernels as ak
 from aau_kernels.row_attention import reference, triton as row_triton
-from bench.common import error_text, try_measure, write_results
+from bench.common import error_text, patched, try_measure, write_results
 
 D = 16
 HEIGHT, WIDTH = 540, 960
@@ -157,15 +157,9 @@ def relative_error(op: str, impl: str, fn, tensors) -> float:
     return ((out - ref).abs().max() / ref.abs().max()).item()
 
 
-@contextlib.contextmanager
 def forced_launch(block: int, num_warps: int, num_stages: int = 2):
     """Our kernels launch with this tile width, warps and stages inside this block."""
-    chosen = row_triton.launch_config
-    row_triton.launch_config = lambda dtype, head_dim: (block, num_warps, num_stages)
-    try:
-        yield
-    finally:
-        row_triton.launch_config = chosen
+    return patched(row_triton, launch_config=lambda dtype, head_dim: (block, num_warps, num_stages))
 
 
 def run_one(spec: dict) -> dict:

@@ -23,7 +23,6 @@ and ``tune.md`` in ``--out``.
 from __future__ import annotations
 
 import argparse
-import contextlib
 import dataclasses
 import math
 import sys
@@ -47,19 +46,6 @@ from bench import window_attention as window_bench
 KERNELS = ("window_fwd", "window_bwd", "row", "sinkhorn")
 COLUMNS = ["kernel", "config", "shipped", "fwd ms", "fwd+bwd ms", "× shipped", "rel_diff", "first_s",
            "fwd+bwd peak_mb", "error"]
-
-
-@contextlib.contextmanager
-def patched(module, **values):
-    """Set module attributes for the duration of the block."""
-    saved = {name: getattr(module, name) for name in values}
-    for name, value in values.items():
-        setattr(module, name, value)
-    try:
-        yield
-    finally:
-        for name, value in saved.items():
-            setattr(module, name, value)
 
 
 # ---- the ops at the model's shapes: (closures by pass, setting context for a config) --------
@@ -86,7 +72,7 @@ def window_case(kernel: str):
                "num_warps": [1, 2, 4, 8], "num_stages": [1, 2, 3, 4]}
 
     def setting(config):
-        return patched(window_triton, **{name: window_triton.Launch(**config)})
+        return common.patched(window_triton, **{name: window_triton.Launch(**config)})
 
     passes = {"fwd": fwd} if kernel == "window_fwd" else {"fwd+bwd": fwdbwd}
     return passes, shipped, choices, setting
@@ -112,7 +98,7 @@ def row_case():
 
     def setting(config):
         launch = (config["block"], config["num_warps"], config["num_stages"])
-        return patched(row_triton, launch_config=lambda dtype, head_dim: launch,
+        return common.patched(row_triton, launch_config=lambda dtype, head_dim: launch,
                        QUERY_PROGRAMS_PER_SM=config["query_programs_per_sm"])
 
     return {"fwd+bwd": fwdbwd, "fwd": fwd}, shipped, choices, setting
@@ -128,7 +114,7 @@ def sinkhorn_case():
                "score_tile": [[16, 128], [32, 128], [64, 64], [32, 256], [64, 128]]}
 
     def setting(config):
-        return patched(sinkhorn_triton, STRIP_ELEMS=config["strip_elems"], ELEMS_PER_THREAD=config["elems_per_thread"],
+        return common.patched(sinkhorn_triton, STRIP_ELEMS=config["strip_elems"], ELEMS_PER_THREAD=config["elems_per_thread"],
                        STRIP_STAGES=config["strip_stages"], SCORE_TILE=tuple(config["score_tile"]))
 
     return {"fwd+bwd": closures["fwd+bwd"], "fwd": closures["fwd"]}, shipped, choices, setting

@@ -67,11 +67,11 @@ class Launch:
     maxnreg: Optional[int] = None
 
 
-# Compiled for sm_90 (64-slot tile, d = 16, bf16) the forward takes ~166 registers a thread at
-# 4 warps (3 programs resident per SM), the backward ~254 at 8 warps (1 resident): several
-# waves each, so the partial last wave costs little, and few enough backward programs that
-# their partial table gradients (BLOCK² floats each) stay ≈ 17 MB. The backward of tiles below
-# 64 slots runs 4 warps.
+# Compiled for sm_90 (64-slot tile, d = 16, bf16; Triton 3.6) the forward takes 158 registers a
+# thread at 4 warps (3 programs resident per SM), the backward 220 at 8 warps (1 resident):
+# several waves each, so the partial last wave costs little, and few enough backward programs
+# that their partial table gradients (BLOCK² floats each) stay ≈ 17 MB. The backward of tiles
+# below 64 slots runs 4 warps.
 FORWARD = Launch(programs_per_sm=16, num_warps=4, num_stages=2)
 BACKWARD = Launch(programs_per_sm=8, num_warps=8, num_stages=2)
 # The interpreter runs programs one after another, so two groups per head cost nothing and
