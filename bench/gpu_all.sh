@@ -15,7 +15,8 @@
 # (CPU only) runs beside the GPU test suites, which are compile-bound and also run side by
 # side; the benchmarks run one at a time after them, so that nothing else competes for the GPU.
 # Each step has its own time limit (seconds, from the environment: BUILD_S, TEST_S, TUNE_S,
-# KERNEL_S, MODEL_S) so that one slow step cannot starve the rest, and each writes its log
+# KERNEL_S, MODEL_S; WINDOW_S, ROW_S, SINKHORN_S override KERNEL_S for one benchmark) so that
+# one slow step cannot starve the rest, and each writes its log
 # before the next starts; with pytest-timeout installed, no single test runs longer than
 # PER_TEST_S. TUNE_ARGS, WINDOW_ARGS, ROW_ARGS, SINKHORN_ARGS and MODEL_ARGS pass extra options
 # to the benchmarks (a subset for a short lease). ARCHIVE (a path outside OUT), when set, is
@@ -80,9 +81,9 @@ if has_stage tune; then
   step tune "${TUNE_S:-400}" $PY -m bench.tune --out "$OUT" ${TUNE_ARGS:-}
 fi
 if has_stage kernels; then
-  step bench_window "${KERNEL_S:-600}" $PY -m bench.window_attention --out "$OUT" ${WINDOW_ARGS:-}
-  step bench_row "${KERNEL_S:-600}" $PY -m bench.row_attention --out "$OUT" ${ROW_ARGS:-}
-  step bench_sinkhorn "${KERNEL_S:-600}" $PY -m bench.sinkhorn --out "$OUT" ${SINKHORN_ARGS:-}
+  step bench_window "${WINDOW_S:-${KERNEL_S:-600}}" $PY -m bench.window_attention --out "$OUT" ${WINDOW_ARGS:-}
+  step bench_row "${ROW_S:-${KERNEL_S:-600}}" $PY -m bench.row_attention --out "$OUT" ${ROW_ARGS:-}
+  step bench_sinkhorn "${SINKHORN_S:-${KERNEL_S:-600}}" $PY -m bench.sinkhorn --out "$OUT" ${SINKHORN_ARGS:-}
 fi
 if has_stage model; then
   step bench_model "${MODEL_S:-1500}" $PY bench/model.py --out "$OUT" ${MODEL_ARGS:-}
