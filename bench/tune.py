@@ -8,8 +8,9 @@ next parameter; ``--rounds`` passes). Settings searched:
   window_fwd   window_attention.triton.FORWARD (programs per SM, warps, stages, register
                cap): forward, bf16
   window_bwd   window_attention.triton.BACKWARD: forward + backward, bf16
-  row          row_attention.triton.launch_config (tile width, warps, stages) and
-               QUERY_PROGRAMS_PER_SM: forward + backward, bf16 (forward timed too)
+  row          row_attention.triton.launch_config (tile width, warps, stages),
+               BACKWARD_PROGRAMS_PER_SM and DIAGONAL_GROUPS: forward + backward, bf16
+               (forward timed too)
   sinkhorn     sinkhorn.triton.STRIP_STAGES, STRIP_ELEMS, ELEMS_PER_THREAD, SCORE_TILE:
                forward + backward at 270×480², lower mask, 10 iterations (forward timed too)
 
@@ -92,14 +93,16 @@ def row_case():
 
     block, warps, stages = row_triton.launch_config(torch.bfloat16, q.shape[-1])
     shipped = {"block": block, "num_warps": warps, "num_stages": stages,
-               "query_programs_per_sm": row_triton.QUERY_PROGRAMS_PER_SM}
+               "backward_programs_per_sm": row_triton.BACKWARD_PROGRAMS_PER_SM,
+               "diagonal_groups": row_triton.DIAGONAL_GROUPS}
     choices = {"block": [16, 32, 64], "num_warps": [1, 2, 4, 8], "num_stages": [1, 2, 3, 4],
-               "query_programs_per_sm": [2, 4, 8, 16, 32]}
+               "backward_programs_per_sm": [2, 4, 8, 16], "diagonal_groups": [1, 2, 3, 4]}
 
     def setting(config):
         launch = (config["block"], config["num_warps"], config["num_stages"])
         return common.patched(row_triton, launch_config=lambda dtype, head_dim: launch,
-                       QUERY_PROGRAMS_PER_SM=config["query_programs_per_sm"])
+                              BACKWARD_PROGRAMS_PER_SM=config["backward_programs_per_sm"],
+                              DIAGONAL_GROUPS=config["diagonal_groups"])
 
     return {"fwd+bwd": fwdbwd, "fwd": fwd}, shipped, choices, setting
 

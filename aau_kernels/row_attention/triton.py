@@ -13,14 +13,15 @@ Forward: flash attention (online softmax, float32 statistics, exp2 with scale·l
 into one multiply) over the key tiles a query tile can see; tiles excluded by ``kv_len`` or
 the lower/upper masks are skipped. The log-sum-exp (log2 units) is saved for the backward.
 
-Backward, two kernels that recompute P from the saved log-sum-exp:
-- key side, one program per (row, head, key tile): dk, dv in registers over the query tiles;
-- query side, one program per (row chunk, head, query tile): dq and *both* table gradients.
-  The loop runs over key tiles outside and the rows of the chunk inside, so the band of
-  table-gradient rows of one tile pair stays in registers while it is summed over rows and
-  is written once per (row chunk, tile pair) into a bounded buffer; dq is accumulated in a
-  float32 scratch owned by the program. A deterministic torch reduction turns the per-tile-
-  pair bands into ``dpk``/``dpq``: no atomics, two runs give identical bits.
+Backward: one kernel recomputes P from the saved log-sum-exp once per tile pair and gives
+every gradient. A program owns a (row chunk, head) — or, when rows alone cannot fill the GPU,
+one of its diagonal groups — and visits the tile pairs diagonal by diagonal (key tile − query
+tile = δ fixed): all pairs of a diagonal read the same band rows, so the band partials of both
+table gradients are summed in registers over the diagonal and the chunk's rows and written once
+per (chunk, head, δ); dq, dk and dv are accumulated in float32 scratch that the program owns
+(the pairs of one diagonal touch distinct tiles), and a last kernel sums a row's groups, scales
+and casts. A deterministic torch reduction turns the per-diagonal bands into ``dpk``/``dpq``:
+no atomics, two runs give identical bits.
 The gradient of a band term needs dS re-indexed by offset (``tl.gather`` of dS with the band
 index), then a GEMM with the band rows.
 
@@ -59,18 +60,6 @@ def _key_tiles(i0, wq, kv_len, MASK: tl.constexpr, BLOCK: tl.constexpr):
         hi = tl.minimum(hi, (tl.minimum(i0 + BLOCK, wq) - 1) // BLOCK + 1)
     if MASK == 2:  # upper: keys j >= i
         lo = i0 // BLOCK
-    return lo, hi
-
-
-@triton.jit
-def _query_tiles(j0, wq, kv_len, MASK: tl.constexpr, BLOCK: tl.constexpr):
-    """Query tiles [lo, hi) with at least one query that may attend a key of the tile at j0."""
-    lo = 0
-    hi = tl.where(j0 < kv_len, tl.cdiv(wq, BLOCK), 0)
-    if MASK == 1:
-        lo = j0 // BLOCK
-    if MASK == 2:
-        hi = tl.minimum(hi, (j0 + BLOCK - 1) // BLOCK + 1)
     return lo, hi
 
 
@@ -296,144 +285,137 @@ def _tile_ds(
 
 
 @triton.jit
-def _bwd_key_kernel(
-    q_ptr, k_ptr, v_ptr, pq_ptr, pk_ptr, do_ptr, lse_ptr, delta_ptr, dl_ptr, dk_ptr, dv_ptr,
-    sq_r, sq_h, sq_w, sq_d, sk_r, sk_h, sk_w, sk_d, sv_r, sv_h, sv_w, sv_d,
-    spq_h, spq_t, spq_d, spk_h, spk_t, spk_d, sdo_r, sdo_h, sdo_w, sdo_d, sdl_r, sdl_i, sdl_j,
-    sdk_r, sdk_h, sdk_w, sdk_d, sdv_r, sdv_h, sdv_w, sdv_d,
-    heads, wq, wk, kv_len, table_rows, qk_scale, scale,
-    LOGITS: tl.constexpr, MASK: tl.constexpr, BLOCK: tl.constexpr, D: tl.constexpr, DT: tl.constexpr,
-    PREC: tl.constexpr,
-):
-    """dk_j = scale·Σ_i dS_ij (q_i + pq[i−j]) and dv_j = Σ_i P_ij dO_i for one key tile."""
-    n_kt = tl.cdiv(wk, BLOCK)
-    pid = tl.program_id(0)
-    n = pid % n_kt
-    h = (pid // n_kt) % heads
-    r = (pid // (n_kt * heads)).to(tl.int64)
-    p = (table_rows + 1) // 2
-    j0 = n * BLOCK
-    j = j0 + tl.arange(0, BLOCK)
-    d = tl.arange(0, D)
-
-    k = _load_rows(k_ptr + r * sk_r + h * sk_h, j, wk, sk_w, sk_d, D, DT)
-    q_row = q_ptr + r * sq_r + h * sq_h
-    v_row = v_ptr + r * sv_r + h * sv_h
-    do_row = do_ptr + r * sdo_r + h * sdo_h
-    lse_row = lse_ptr + (r * heads + h) * wq
-    delta_row = delta_ptr + (r * heads + h) * wq
-    dl_row = dl_ptr + r * sdl_r
-    pq_head = pq_ptr + h * spq_h
-    pk_head = pk_ptr + h * spk_h
-
-    dk = tl.zeros([BLOCK, D], tl.float32)
-    dv = tl.zeros([BLOCK, D], tl.float32)
-    lo, hi = _query_tiles(j0, wq, kv_len, MASK, BLOCK)
-    for m in range(lo, hi):
-        i0 = m * BLOCK
-        i = i0 + tl.arange(0, BLOCK)
-        q = _load_rows(q_row, i, wq, sq_w, sq_d, D, DT)
-        pk_lo, pk_hi = _band(pk_head, j0 - i0 - BLOCK + p, table_rows, spk_t, spk_d, BLOCK, D, DT)
-        pq_lo, pq_hi = _band(pq_head, i0 - j0 - BLOCK + p, table_rows, spq_t, spq_d, BLOCK, D, DT)
-        ds, probs, do = _tile_ds(q, k, v_row, do_row, lse_row, delta_row, dl_row, pk_lo, pk_hi, pq_lo, pq_hi, i0, j0,
-                                 sv_w, sv_d, sdo_w, sdo_d, sdl_i, sdl_j, wq, wk, kv_len, qk_scale,
-                                 LOGITS, MASK, BLOCK, D, DT, PREC)
-        if not LOGITS:
-            dv = tl.dot(tl.trans(probs.to(DT)), do, dv, input_precision=PREC)
-        ds_q_lo, ds_q_hi = _unskew_cols(ds, BLOCK)  # by offset i − j: the pq band
-        dk = tl.dot(tl.trans(ds.to(DT)), q, dk, input_precision=PREC)
-        dk = tl.dot(tl.trans(ds_q_lo.to(DT)), pq_lo, dk, input_precision=PREC)
-        dk = tl.dot(tl.trans(ds_q_hi.to(DT)), pq_hi, dk, input_precision=PREC)
-
-    ok = (j < wk)[:, None]
-    dk_ptrs = dk_ptr + r * sdk_r + h * sdk_h + j[:, None] * sdk_w + d[None, :] * sdk_d
-    tl.store(dk_ptrs, (dk * scale).to(dk_ptr.dtype.element_ty), mask=ok)
-    if not LOGITS:
-        dv_ptrs = dv_ptr + r * sdv_r + h * sdv_h + j[:, None] * sdv_w + d[None, :] * sdv_d
-        tl.store(dv_ptrs, dv.to(dv_ptr.dtype.element_ty), mask=ok)
-
-
-@triton.jit
-def _bwd_query_kernel(
+def _bwd_kernel(
     q_ptr, k_ptr, v_ptr, pq_ptr, pk_ptr, do_ptr, lse_ptr, delta_ptr, dl_ptr,
-    dq_acc_ptr, dq_ptr, dpq_part_ptr, dpk_part_ptr,
+    dq_acc_ptr, dk_acc_ptr, dv_acc_ptr, dpq_part_ptr, dpk_part_ptr,
     sq_r, sq_h, sq_w, sq_d, sk_r, sk_h, sk_w, sk_d, sv_r, sv_h, sv_w, sv_d,
     spq_h, spq_t, spq_d, spk_h, spk_t, spk_d, sdo_r, sdo_h, sdo_w, sdo_d, sdl_r, sdl_i, sdl_j,
-    sdq_r, sdq_h, sdq_w, sdq_d,
-    rows, heads, wq, wk, kv_len, table_rows, qk_scale, scale, rows_per_program,
+    rows, heads, wq, wk, kv_len, table_rows, qk_scale, rows_per_program, groups,
     LOGITS: tl.constexpr, MASK: tl.constexpr, BLOCK: tl.constexpr, D: tl.constexpr, DT: tl.constexpr,
     PREC: tl.constexpr,
 ):
-    """For one (row chunk, head, query tile): dq_i = scale·Σ_j dS_ij (k_j + pk[j−i]) and, per
-    key tile, the band partials Σ_rows Σ_{j−i=o} dS_ij q_i and Σ_rows Σ_{i−j=o} dS_ij k_j."""
+    """Gradients of one (row chunk, head, diagonal group): the tile pairs of every
+    ``groups``-th diagonal n − m = δ, visited diagonal by diagonal.
+
+    Along a diagonal every pair reads the same band rows, so the band partials of both tables
+    are summed in registers over the diagonal's pairs and the chunk's rows and written once per
+    (chunk, head, δ). dq, dk, dv (unscaled) are accumulated in float32 scratch owned by the
+    program: one slice per group, each pair of one diagonal touching its own tiles.
+    """
     n_qt = tl.cdiv(wq, BLOCK)
     n_kt = tl.cdiv(wk, BLOCK)
+    n_kv = tl.cdiv(kv_len, BLOCK)
     pid = tl.program_id(0)
-    m = pid % n_qt
-    h = (pid // n_qt) % heads
-    chunk = pid // (n_qt * heads)
+    g = pid % groups
+    h = (pid // groups) % heads
+    chunk = pid // (groups * heads)
     r_lo = chunk * rows_per_program
     r_hi = tl.minimum(rows, r_lo + rows_per_program)
     p = (table_rows + 1) // 2
-    i0 = m * BLOCK
-    i = i0 + tl.arange(0, BLOCK)
-    d = tl.arange(0, D)
     t = tl.arange(0, BLOCK)
+    d = tl.arange(0, D)
+    tile = t[:, None] * D + d[None, :]
     pq_head = pq_ptr + h * spq_h
     pk_head = pk_ptr + h * spk_h
-    # float32 dq scratch [rows, heads, wq, D] (contiguous); this program owns its (rows, m) part.
-    dq_acc_tile = dq_acc_ptr + h * wq * D + i[:, None] * D + d[None, :]
-    i_ok = (i < wq)[:, None]
+    n_diag = n_qt + n_kt - 1
+    # float32 scratch [groups, rows, heads, W, D] (contiguous): this program owns its rows' part
+    # of head h in slice g.
+    head_part = (g * rows * heads + h).to(tl.int64) * wq * D
+    key_part = (g * rows * heads + h).to(tl.int64) * wk * D
 
-    lo, hi = _key_tiles(i0, wq, kv_len, MASK, BLOCK)
-    for n in range(lo, hi):
-        j0 = n * BLOCK
-        j = j0 + tl.arange(0, BLOCK)
-        pk_lo, pk_hi = _band(pk_head, j0 - i0 - BLOCK + p, table_rows, spk_t, spk_d, BLOCK, D, DT)
-        pq_lo, pq_hi = _band(pq_head, i0 - j0 - BLOCK + p, table_rows, spq_t, spq_d, BLOCK, D, DT)
+    for u in range(g, n_diag, groups):
+        delta_t = u - (n_qt - 1)  # key tile − query tile
+        m_lo = tl.maximum(0, -delta_t)
+        m_hi = tl.minimum(n_qt, n_kv - delta_t)
+        if MASK == 1:  # lower: key tiles up to the query tile
+            m_hi = tl.where(delta_t <= 0, m_hi, m_lo)
+        if MASK == 2:  # upper: key tiles from the query tile on
+            m_hi = tl.where(delta_t >= 0, m_hi, m_lo)
+        off = delta_t * BLOCK  # j0 − i0 on this diagonal
+        pk_lo, pk_hi = _band(pk_head, off - BLOCK + p, table_rows, spk_t, spk_d, BLOCK, D, DT)
+        pq_lo, pq_hi = _band(pq_head, -off - BLOCK + p, table_rows, spq_t, spq_d, BLOCK, D, DT)
         dpk_lo = tl.zeros([BLOCK, D], tl.float32)
         dpk_hi = tl.zeros([BLOCK, D], tl.float32)
         dpq_lo = tl.zeros([BLOCK, D], tl.float32)
         dpq_hi = tl.zeros([BLOCK, D], tl.float32)
-        # The dq scratch written in the previous key tile by other threads is read below.
+        # Scratch tiles written on the previous diagonal by other threads are read below.
         tl.debug_barrier()
         for r in range(r_lo, r_hi):
             r64 = tl.cast(r, tl.int64)
-            q = _load_rows(q_ptr + r64 * sq_r + h * sq_h, i, wq, sq_w, sq_d, D, DT)
-            k = _load_rows(k_ptr + r64 * sk_r + h * sk_h, j, wk, sk_w, sk_d, D, DT)
-            ds, _, _ = _tile_ds(
-                q, k, v_ptr + r64 * sv_r + h * sv_h, do_ptr + r64 * sdo_r + h * sdo_h,
-                lse_ptr + (r64 * heads + h) * wq, delta_ptr + (r64 * heads + h) * wq, dl_ptr + r64 * sdl_r,
-                pk_lo, pk_hi, pq_lo, pq_hi, i0, j0, sv_w, sv_d, sdo_w, sdo_d, sdl_i, sdl_j, wq, wk, kv_len, qk_scale,
-                LOGITS, MASK, BLOCK, D, DT, PREC)
-            ds_k_lo, ds_k_hi = _unskew_rows(ds, BLOCK)  # by offset j − i: the pk band
-            ds_q_lo, ds_q_hi = _unskew_cols(ds, BLOCK)  # by offset i − j: the pq band
-            ds_k_lo, ds_k_hi, ds_q_lo, ds_q_hi = ds_k_lo.to(DT), ds_k_hi.to(DT), ds_q_lo.to(DT), ds_q_hi.to(DT)
-            dq = tl.dot(ds.to(DT), k, input_precision=PREC)
-            dq = tl.dot(ds_k_lo, pk_lo, dq, input_precision=PREC)
-            dq = tl.dot(ds_k_hi, pk_hi, dq, input_precision=PREC)
-            dq_ptrs = dq_acc_tile + r64 * heads * wq * D
-            dq += tl.where(n > lo, tl.load(dq_ptrs, mask=i_ok, other=0.0), 0.0)
-            tl.store(dq_ptrs, dq, mask=i_ok)
-            dpk_lo = tl.dot(tl.trans(ds_k_lo), q, dpk_lo, input_precision=PREC)
-            dpk_hi = tl.dot(tl.trans(ds_k_hi), q, dpk_hi, input_precision=PREC)
-            dpq_lo = tl.dot(ds_q_lo, k, dpq_lo, input_precision=PREC)
-            dpq_hi = tl.dot(ds_q_hi, k, dpq_hi, input_precision=PREC)
-        # Band partials of this (row chunk, head, query tile, key tile): [2B, D] each.
-        part = (((chunk * heads + h) * n_qt + m) * n_kt + n).to(tl.int64) * (2 * BLOCK * D)
-        offs = t[:, None] * D + d[None, :]
-        tl.store(dpk_part_ptr + part + offs, dpk_lo)
-        tl.store(dpk_part_ptr + part + BLOCK * D + offs, dpk_hi)
-        tl.store(dpq_part_ptr + part + offs, dpq_lo)
-        tl.store(dpq_part_ptr + part + BLOCK * D + offs, dpq_hi)
+            q_row = q_ptr + r64 * sq_r + h * sq_h
+            k_row = k_ptr + r64 * sk_r + h * sk_h
+            dq_row = dq_acc_ptr + r64 * heads * wq * D + head_part
+            dk_row = dk_acc_ptr + r64 * heads * wk * D + key_part
+            dv_row = dv_acc_ptr + r64 * heads * wk * D + key_part
+            for m in range(m_lo, m_hi):
+                i0 = m * BLOCK
+                j0 = i0 + off
+                i = i0 + t
+                j = j0 + t
+                q = _load_rows(q_row, i, wq, sq_w, sq_d, D, DT)
+                k = _load_rows(k_row, j, wk, sk_w, sk_d, D, DT)
+                ds, probs, do = _tile_ds(
+                    q, k, v_ptr + r64 * sv_r + h * sv_h, do_ptr + r64 * sdo_r + h * sdo_h,
+                    lse_ptr + (r64 * heads + h) * wq, delta_ptr + (r64 * heads + h) * wq, dl_ptr + r64 * sdl_r,
+                    pk_lo, pk_hi, pq_lo, pq_hi, i0, j0, sv_w, sv_d, sdo_w, sdo_d, sdl_i, sdl_j, wq, wk, kv_len,
+                    qk_scale, LOGITS, MASK, BLOCK, D, DT, PREC)
+                ds_k_lo, ds_k_hi = _unskew_rows(ds, BLOCK)  # by offset j − i: the pk band
+                ds_q_lo, ds_q_hi = _unskew_cols(ds, BLOCK)  # by offset i − j: the pq band
+                ds_k_lo, ds_k_hi, ds_q_lo, ds_q_hi = ds_k_lo.to(DT), ds_k_hi.to(DT), ds_q_lo.to(DT), ds_q_hi.to(DT)
+                ds_t = ds.to(DT)
+                i_ok = (i < wq)[:, None]
+                j_ok = (j < wk)[:, None]
+                dq_ptrs = dq_row + i0 * D + tile
+                dq = tl.load(dq_ptrs, mask=i_ok, other=0.0)
+                dq = tl.dot(ds_t, k, dq, input_precision=PREC)
+                dq = tl.dot(ds_k_lo, pk_lo, dq, input_precision=PREC)
+                dq = tl.dot(ds_k_hi, pk_hi, dq, input_precision=PREC)
+                tl.store(dq_ptrs, dq, mask=i_ok)
+                dk_ptrs = dk_row + j0 * D + tile
+                dk = tl.load(dk_ptrs, mask=j_ok, other=0.0)
+                dk = tl.dot(tl.trans(ds_t), q, dk, input_precision=PREC)
+                dk = tl.dot(tl.trans(ds_q_lo), pq_lo, dk, input_precision=PREC)
+                dk = tl.dot(tl.trans(ds_q_hi), pq_hi, dk, input_precision=PREC)
+                tl.store(dk_ptrs, dk, mask=j_ok)
+                if not LOGITS:
+                    dv_ptrs = dv_row + j0 * D + tile
+                    dv = tl.load(dv_ptrs, mask=j_ok, other=0.0)
+                    dv = tl.dot(tl.trans(probs.to(DT)), do, dv, input_precision=PREC)
+                    tl.store(dv_ptrs, dv, mask=j_ok)
+                dpk_lo = tl.dot(tl.trans(ds_k_lo), q, dpk_lo, input_precision=PREC)
+                dpk_hi = tl.dot(tl.trans(ds_k_hi), q, dpk_hi, input_precision=PREC)
+                dpq_lo = tl.dot(ds_q_lo, k, dpq_lo, input_precision=PREC)
+                dpq_hi = tl.dot(ds_q_hi, k, dpq_hi, input_precision=PREC)
+        # Band partials of this (row chunk, head, diagonal): [2B, D] each; the pq band is
+        # stored by its own offset i0 − j0, i.e. diagonal n_diag − 1 − u.
+        base = (chunk * heads + h).to(tl.int64) * n_diag
+        dpk_part = dpk_part_ptr + (base + u) * (2 * BLOCK * D)
+        dpq_part = dpq_part_ptr + (base + n_diag - 1 - u) * (2 * BLOCK * D)
+        tl.store(dpk_part + tile, dpk_lo)
+        tl.store(dpk_part + BLOCK * D + tile, dpk_hi)
+        tl.store(dpq_part + tile, dpq_lo)
+        tl.store(dpq_part + BLOCK * D + tile, dpq_hi)
 
-    # Scale and cast the finished dq rows; a tile without any key gets 0.
-    tl.debug_barrier()
-    for r in range(r_lo, r_hi):
-        r64 = tl.cast(r, tl.int64)
-        dq = tl.where(hi > lo, tl.load(dq_acc_tile + r64 * heads * wq * D, mask=i_ok, other=0.0), 0.0)
-        dq_ptrs = dq_ptr + r64 * sdq_r + h * sdq_h + i[:, None] * sdq_w + d[None, :] * sdq_d
-        tl.store(dq_ptrs, (dq * scale).to(dq_ptr.dtype.element_ty), mask=i_ok)
+
+@triton.jit
+def _bwd_finish_kernel(
+    acc_ptr, out_ptr, groups, n_tokens, heads, w, so_r, so_h, so_w, so_d, scale,
+    TOKENS: tl.constexpr, D: tl.constexpr,
+):
+    """out = scale · Σ_g acc[g] for TOKENS (row, head, position) triples, cast to out's dtype:
+    acc is the float32 [groups, rows, heads, w, D] scratch, out any [rows, heads, w, D] view."""
+    t = tl.program_id(0) * TOKENS + tl.arange(0, TOKENS)
+    d = tl.arange(0, D)
+    ok = (t < n_tokens)[:, None]
+    offs = t.to(tl.int64)[:, None] * D + d[None, :]
+    total = tl.zeros([TOKENS, D], tl.float32)
+    for g in range(0, groups):
+        total += tl.load(acc_ptr + tl.cast(g, tl.int64) * n_tokens * D + offs, mask=ok, other=0.0)
+    r = (t // (heads * w)).to(tl.int64)
+    h = (t // w) % heads
+    i = t % w
+    out_ptrs = out_ptr + (r * so_r + h * so_h + i * so_w)[:, None] + d[None, :] * so_d
+    tl.store(out_ptrs, (total * scale).to(out_ptr.dtype.element_ty), mask=ok)
 
 
 # ----------------------------------------------------------------------------------------------
@@ -504,7 +486,10 @@ def _like_rows(x: torch.Tensor, dtype=None) -> torch.Tensor:
 
 
 INTERPRETER_BLOCK = 16  # tile width under TRITON_INTERPRET=1 (any power of two >= 16)
-QUERY_PROGRAMS_PER_SM = 8  # query-side backward programs the row chunks aim at
+# Backward programs the row chunks and diagonal groups aim at per SM, and the most diagonal
+# groups per (row chunk, head) (timed on an H200: bench/results/row_backward_ab.json).
+BACKWARD_PROGRAMS_PER_SM = 8
+DIAGONAL_GROUPS = 2
 
 
 def launch_config(dtype: torch.dtype, head_dim: int) -> tuple[int, int, int]:
@@ -542,54 +527,48 @@ class _Config:
 _TL_DTYPES = {torch.float16: tl.float16, torch.bfloat16: tl.bfloat16, torch.float32: tl.float32}
 
 
-def _rows_per_program(rows: int, programs_per_row: int, device: torch.device) -> int:
-    """Rows a query-side backward program loops over: enough programs to fill the GPU, as
-    few as that allows (each program writes one band partial per tile pair)."""
+def _backward_split(rows: int, heads: int, n_diag: int, device: torch.device) -> tuple[int, int]:
+    """(rows per backward program, diagonal groups per (row chunk, head)). Row chunks as small
+    as filling the GPU allows (each writes one band partial per diagonal); when every row is its
+    own program and that is still too few, the diagonals are split into groups, each with its
+    own float32 dq/dk/dv scratch (so only then: at stride 1 the scratch is the largest buffer)."""
     if interpreting():
-        return min(rows, 2)
-    target = QUERY_PROGRAMS_PER_SM * torch.cuda.get_device_properties(device).multi_processor_count
-    chunks = max(1, min(rows, target // max(1, programs_per_row)))
-    return triton.cdiv(rows, chunks)
+        return min(rows, 2), min(DIAGONAL_GROUPS, n_diag)
+    target = BACKWARD_PROGRAMS_PER_SM * torch.cuda.get_device_properties(device).multi_processor_count
+    chunks = max(1, min(rows, target // heads))
+    rows_per_program = triton.cdiv(rows, chunks)
+    groups = 1
+    if rows_per_program == 1:
+        groups = min(DIAGONAL_GROUPS, n_diag, triton.cdiv(target, rows * heads))
+    return rows_per_program, groups
 
 
-def _visited_pairs(wq: int, wk: int, kv_len: int, mask: Optional[str], block: int, device) -> torch.Tensor:
-    """[n_qt, n_kt] bool: tile pairs the query-side kernel visits (same rule as _key_tiles)."""
-    m = torch.arange(triton.cdiv(wq, block), device=device)[:, None]
-    n = torch.arange(triton.cdiv(wk, block), device=device)[None, :]
-    visited = n < triton.cdiv(kv_len, block)
-    if mask == "lower":
-        visited = visited & (n <= (torch.clamp(m * block + block, max=wq) - 1) // block)
-    elif mask == "upper":
-        visited = visited & (n >= m)
-    return visited
+FINISH_TOKENS = 64
 
 
-def _table_grad(parts: torch.Tensor, visited: torch.Tensor, table: torch.Tensor, block: int,
+def _finish(scratch: torch.Tensor, grad: torch.Tensor, scale: float, num_warps: int) -> None:
+    """grad (a [R, heads, W, d] view) = scale · the scratch summed over its diagonal groups."""
+    groups, r, heads, w, d = scratch.shape
+    n_tokens = r * heads * w
+    _bwd_finish_kernel[(triton.cdiv(n_tokens, FINISH_TOKENS),)](
+        scratch, grad, groups, n_tokens, heads, w, *grad.stride(), scale, TOKENS=FINISH_TOKENS, D=d,
+        num_warps=num_warps)
+
+
+def _table_grad(parts: torch.Tensor, table: torch.Tensor, tiles_before: int, block: int,
                 scale: float) -> torch.Tensor:
-    """Sum the band partials [chunks, heads, A, B, 2·block, d] of tile pairs (a, b) into the
-    table gradient, deterministically. The band of pair (a, b) holds the offsets
-    (b − a)·block + t − (block − 1), t < 2·block, i.e. its two halves are the offset blocks
-    b − a and b − a + 1 of length block."""
+    """Sum the band partials [chunks, heads, n_diag, 2·block, d] into the table gradient,
+    deterministically. Diagonal u's band starts at table row p + (u − tiles_before)·block
+    (p − 1 = the zero offset; tiles_before = the query tiles for pk, the key tiles for pq):
+    its halves are the offset blocks u and u + 1 of a run starting at p − tiles_before·block."""
     heads, rows, d = table.shape
     p = (rows + 1) // 2
-    x = parts.sum(0)  # over row chunks
-    x = torch.where(visited[None, :, :, None, None], x, 0.0)
-    n_a, n_b = x.shape[1], x.shape[2]
-    n_diag = n_a + n_b - 1
-    # Sum over pairs with equal b − a: pad b by n_a − 1 on both sides, then read diagonals with a
-    # strided view (element [a, u] = padded[a, u + a] = x[a, u + a − (n_a − 1)]).
-    padded = torch.nn.functional.pad(x.flatten(3), (0, 0, n_a - 1, n_a - 1)).contiguous()
-    feat = padded.shape[-1]
-    length = padded.shape[2]
-    diag = padded.as_strided((heads, n_a, n_diag, feat),
-                             (n_a * length * feat, (length + 1) * feat, feat, 1)).sum(1)
-    halves = diag.view(heads, n_diag, 2, block, d)
-    blocks = x.new_zeros(heads, n_diag + 1, block, d)
-    blocks[:, :-1] += halves[:, :, 0]
-    blocks[:, 1:] += halves[:, :, 1]
-    # blocks row 0 is the offset −n_a·block + 1, i.e. table row p − n_a·block.
+    x = parts.sum(0).view(heads, parts.shape[2], 2, block, d)
+    blocks = x.new_zeros(heads, x.shape[1] + 1, block, d)
+    blocks[:, :-1] += x[:, :, 0]
+    blocks[:, 1:] += x[:, :, 1]
     flat = blocks.flatten(1, 2)
-    first = p - n_a * block
+    first = p - tiles_before * block
     grad = torch.zeros(heads, rows, d, dtype=torch.float32, device=table.device)
     lo, hi = max(first, 0), min(first + flat.shape[1], rows)
     grad[:, lo:hi] = flat[:, lo - first : hi - first]
@@ -633,24 +612,25 @@ def _backward(q, k, v, pq, pk, do, out, lse, dl, scale: float, kv_len: int, mask
         dl = q
         sdl = (0, 0, 0)
     pq_c, pk_c = _tables_like(q, pq, pk)
-    common = (q, k, v, pq_c, pk_c, do, lse, delta, dl)
-    common_strides = (*_strides(q, k, v, pq_c, pk_c, do), *sdl)
-
-    _bwd_key_kernel[(r * heads * n_kt,)](
-        *common, dk, dk if dv is None else dv, *common_strides, *dk.stride(), *(dk if dv is None else dv).stride(),
-        heads, wq, wk, kv_len, table_rows, qk_scale, scale, LOGITS=logits, **const)
-
-    rows_per_program = _rows_per_program(r, heads * n_qt, q.device)
+    n_diag = n_qt + n_kt - 1
+    rows_per_program, groups = _backward_split(r, heads, n_diag, q.device)
     chunks = triton.cdiv(r, rows_per_program)
-    dq_acc = _alloc((r, heads, wq, d), torch.float32, q.device)
-    parts = [_alloc((chunks, heads, n_qt, n_kt, 2 * block, d), torch.float32, q.device) for _ in range(2)]
-    _bwd_query_kernel[(chunks * heads * n_qt,)](
-        *common, dq_acc, dq, parts[0], parts[1], *common_strides, *dq.stride(),
-        r, heads, wq, wk, kv_len, table_rows, qk_scale, scale, rows_per_program, LOGITS=logits, **const)
+    # float32 dq, dk (and dv) scratch; row_logits' kernel is passed dk's for the unused dv.
+    acc = [torch.zeros((groups, r, heads, w, d), dtype=torch.float32, device=q.device)
+           for w in ((wq, wk) if logits else (wq, wk, wk))]
+    if logits:
+        acc.append(acc[1])
+    parts = [_alloc((chunks, heads, n_diag, 2 * block, d), torch.float32, q.device) for _ in range(2)]
+    _bwd_kernel[(chunks * heads * groups,)](
+        q, k, v, pq_c, pk_c, do, lse, delta, dl, *acc, parts[0], parts[1],
+        *_strides(q, k, v, pq_c, pk_c, do), *sdl,
+        r, heads, wq, wk, kv_len, table_rows, qk_scale, rows_per_program, groups, LOGITS=logits, **const)
+    for grad, scratch, grad_scale in ((dq, acc[0], scale), (dk, acc[1], scale), (dv, acc[2], 1.0)):
+        if grad is not None:
+            _finish(scratch, grad, grad_scale, cfg.num_warps)
 
-    visited = _visited_pairs(wq, wk, kv_len, mask, block, q.device)
-    dpk = _table_grad(parts[1], visited, pk, block, scale)
-    dpq = _table_grad(parts[0].transpose(2, 3), visited.T, pq, block, scale)
+    dpk = _table_grad(parts[1], pk, n_qt, block, scale)
+    dpq = _table_grad(parts[0], pq, n_kt, block, scale)
     return dq, dk, dv, dpq, dpk
 
 

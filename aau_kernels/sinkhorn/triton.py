@@ -48,7 +48,8 @@ from ..triton_common import interpreting, on_device_of
 LOG2E = tl.constexpr(1.4426950408889634)
 LN2 = tl.constexpr(0.6931471805599453)
 # Elements of one full-width strip of the row kernels and per thread (so 8 warps for 4096), and
-# the tile of the score-gradient kernel (narrow, so that tiles of −inf scores are skipped).
+# the tile of the score-gradient kernel (narrow, so that tiles of −inf scores are skipped; 16
+# rows: 1.09× faster forward+backward than 32 in bench/tune.py's sweep on an H200, 2026-12-20).
 # bench/tune.py sweeps them.
 STRIP_ELEMS = 4096
 ELEMS_PER_THREAD = 16
@@ -56,7 +57,7 @@ ELEMS_PER_THREAD = 16
 # scores in shared memory with cp.async while the current one is reduced, at the cost of
 # registers: sm_90 (Triton 3.9) 124 -> 212 / 230 a thread, i.e. one program per SM instead of two.
 STRIP_STAGES = 1
-SCORE_TILE = (32, 128)
+SCORE_TILE = (16, 128)
 MAX_COLUMNS = 8192  # m + 1 beyond this would need a column-tiled row pass
 # Kernels are built for the interpreter when TRITON_INTERPRET=1 is set at import time.
 INTERPRETING = interpreting()

@@ -67,12 +67,13 @@ class Launch:
     maxnreg: Optional[int] = None
 
 
-# Compiled for sm_90 (64-slot tile, d = 16, bf16; Triton 3.6) the forward takes 158 registers a
-# thread at 4 warps (3 programs resident per SM), the backward 220 at 8 warps (1 resident):
-# several waves each, so the partial last wave costs little, and few enough backward programs
-# that their partial table gradients (BLOCK² floats each) stay ≈ 17 MB. The backward of tiles
-# below 64 slots runs 4 warps.
-FORWARD = Launch(programs_per_sm=16, num_warps=4, num_stages=2)
+# The forward's choice is bench/tune.py's on an H200 (2026-12-20, s2 L0 bf16 with gradients on:
+# 1.84× the earlier 4 warps / 2 stages / no cap): 8 warps capped at 128 registers a thread
+# keep two programs (16 warps) resident per SM. The backward (220 registers at 8 warps on
+# sm_90, Triton 3.6: one resident) runs several waves, so the partial last wave costs little,
+# with few enough programs that their partial table gradients (BLOCK² floats each) stay
+# ≈ 17 MB; the tune sweep found nothing 5 % better. Its tiles below 64 slots run 4 warps.
+FORWARD = Launch(programs_per_sm=16, num_warps=8, num_stages=1, maxnreg=128)
 BACKWARD = Launch(programs_per_sm=8, num_warps=8, num_stages=2)
 # The interpreter runs programs one after another, so two groups per head cost nothing and
 # still exercise the loop over windows and the cross-program reduction.

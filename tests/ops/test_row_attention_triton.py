@@ -134,6 +134,30 @@ def test_wide_tiles(rng, monkeypatch, block):
                     TOL[torch.float32])
 
 
+@pytest.mark.parametrize("groups", [1, 3])
+def test_diagonal_groups(rng, monkeypatch, groups):
+    """The backward's diagonals over one or three programs per (row chunk, head), each group's
+    float32 scratch summed, scaled and cast by the finish kernel (the interpreter uses two)."""
+    monkeypatch.setattr(row_triton, "DIAGONAL_GROUPS", groups)
+    case = (3, 2, 37, 45, 16, 45, 40, None)  # 3 query × 3 key tiles: 5 diagonals
+    check_attention(rng, case, torch.float32, DEVICE, TOL[torch.float32])
+    check_logits(rng, case, torch.float32, DEVICE, TOL[torch.float32])
+
+
+def test_backward_split_fills_the_gpu(monkeypatch):
+    """Row chunks of one row before diagonal groups; groups only while rows alone are too few
+    programs (132 SMs, the model's stride 1, 2, 3 level-0 shapes)."""
+    from types import SimpleNamespace
+
+    monkeypatch.setattr(row_triton, "interpreting", lambda: False)
+    monkeypatch.setattr(torch.cuda, "get_device_properties", lambda device: SimpleNamespace(multi_processor_count=132))
+    split = row_triton._backward_split
+    assert split(272, 3, 29, "cuda") == (1, 2)  # stride 2: 816 (row, head) pairs < 1056 programs
+    assert split(184, 3, 19, "cuda") == (1, 2)  # stride 3
+    assert split(544, 3, 59, "cuda") == (2, 1)  # stride 1: enough rows, no group scratch
+    assert split(4, 1, 1, "cuda") == (1, 1)  # one diagonal
+
+
 @pytest.mark.parametrize("scale", [-0.4, 0.0])
 def test_non_positive_scale(rng, scale):
     case = (2, 2, 37, 30, 16, 40, 25, "lower")
