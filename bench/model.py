@@ -174,12 +174,12 @@ def main():
 
     notes = f"parameters {info['parameters']}; GFLOPs per stride {info['gflops']}; paper Table 7 (RTX 3090) {PAPER_TABLE7}"
     measure_inference(args, left, right, ResultFile(
-        "model_inference", ["stride", "backend", "compiled", "precision", "ms", "peak_mb", "error"], out, notes))
+        "model_inference", ["stride", "backend", "compiled", "precision", "ms", "host_ms", "peak_mb", "error"], out, notes))
     if args.resolutions:
-        measure_resolutions(args, ResultFile("model_resolution", ["resolution", "stride", "backend", "ms", "peak_mb", "error"], out))
+        measure_resolutions(args, ResultFile("model_resolution", ["resolution", "stride", "backend", "ms", "host_ms", "peak_mb", "error"], out))
     if args.train:
         measure_training(args, ResultFile(
-            "model_training", ["stride", "crop", "backend", "precision", "ms", "peak_mb", "fits_24gb", "error"], out))
+            "model_training", ["stride", "crop", "backend", "precision", "ms", "host_ms", "peak_mb", "fits_24gb", "error"], out))
     if args.profile:
         write_results("model_profile_s2", profile_rows(left, right), ["kernel", "calls", "ms", "share_%"], out)
 

@@ -51,7 +51,7 @@ D = 16
 HEIGHT, WIDTH = 540, 960
 IMPLS = ("ours", "eager", "compile", "flex", "sdpa", "ours_t64")
 COMPETITOR_ONLY = ("compile", "flex", "ours_t64")  # run at --competitor-shapes only
-COLUMNS = ["op", "shape", "impl", "pass", "ms", "peak_mb", "tflops", "x_ours", "rel_err", "first_s", "error"]
+COLUMNS = ["op", "shape", "impl", "pass", "ms", "host_ms", "peak_mb", "tflops", "x_ours", "rel_err", "first_s", "error"]
 
 
 def shape(stride: int, level: int) -> tuple[int, int, int]:

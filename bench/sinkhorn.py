@@ -37,7 +37,7 @@ from bench.common import markdown_table, try_measure, write_results
 
 SHAPES = [("s3", 180, 320, 320), ("s2", 270, 480, 480), ("s1", 540, 960, 960)]
 DENSE = ("s2", 270, 480, 480)
-COLUMNS = ["case", "R×n×m", "mask", "pass", "impl", "ms", "peak_mb", "peak/S", "GB/s", "%copy",
+COLUMNS = ["case", "R×n×m", "mask", "pass", "impl", "ms", "host_ms", "peak_mb", "peak/S", "GB/s", "%copy",
            "×eager", "×compile", "max dT", "1st call s", "error"]
 
 

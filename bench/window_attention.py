@@ -244,7 +244,7 @@ def _line(row: dict) -> str:
             f"({row['pct_hbm']:4.1f} % of copy) rel err {row['rel_err']:.1e} first call {row['first_s']:.1f} s")
 
 
-COLUMNS = ["dtype", "shape", "mode", "competitor", "ms", "peak_mb", "gbs", "pct_hbm", "speedup", "rel_err", "first_s",
+COLUMNS = ["dtype", "shape", "mode", "competitor", "ms", "host_ms", "peak_mb", "gbs", "pct_hbm", "speedup", "rel_err", "first_s",
            "error"]
 
 
