@@ -127,6 +127,8 @@ def main(argv=None):
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--results", default=str(ROOT / "bench" / "results"))
     parser.add_argument("--output", default=str(ROOT / "BENCHMARKS.md"))
+    parser.add_argument("--note", default="", help="a paragraph under the title: what the run left out, "
+                        "what changed after it")
     args = parser.parse_args(argv)
     results, output = Path(args.results).resolve(), Path(args.output).resolve()
     inference = load(results, "model_inference")
@@ -145,6 +147,8 @@ def main(argv=None):
              f"Card: **{env.get('card', '?')}**, torch {env.get('torch')}, triton {env.get('triton')}, "
              f"CUDA {env.get('cuda')}, measured {env.get('date')}. Medians of `triton.testing.do_bench`; "
              "peak memory is the allocator's peak during one call beyond what was allocated before it.", ""]
+    if args.note:
+        lines += [args.note, ""]
     if info.get("parameters"):
         lines += [f"Model: AAUformer base, {info['parameters'] / 1e6:.2f} M parameters.", ""]
     lines += ["## Targets", "", markdown_table(target_rows(rows, training_rows), ["target", "measured", "goal", "met"]), "",

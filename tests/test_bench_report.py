@@ -36,8 +36,9 @@ def test_report_judges_targets_and_links_plots(tmp_path):
     (tmp_path / "cpu.md").write_text("# cpu\n\nenv line\n\n| op | ms |\n|---|---|\n| sinkhorn | 1 |\n")
     output = tmp_path / "docs" / "BENCHMARKS.md"
     output.parent.mkdir()
-    report.main(["--results", str(tmp_path), "--output", str(output)])
+    report.main(["--results", str(tmp_path), "--output", str(output), "--note", "Partial run."])
     text = output.read_text()
+    assert "\n\nPartial run.\n\n" in text
     verdicts = target_verdicts(text)
     assert verdicts["s2 bf16 speed-up vs reference eager"] == ("10.00×", "yes")
     assert verdicts["s2 bf16 speed-up vs reference + compile"] == ("2.00×", "NO")
