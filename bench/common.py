@@ -56,9 +56,10 @@ def measure_cuda(fn: Callable[[], object], warmup_ms: int = 50, rep_ms: int = 20
     """Median ms (``do_bench``), peak extra MB and host ms of one call of ``fn``.
 
     ``host_ms`` is the host's time to issue one call (``host_calls`` back to back, no
-    synchronisation): when it comes near ``ms``, the do_bench median measures the launch path
-    rather than the GPU (its events bracket the host whenever issuing a call takes longer than
-    the L2-flush kernel before it). A call that synchronises inside shows ``host_ms`` ≈ ``ms``.
+    synchronisation; 0 skips it): when it comes near ``ms``, the do_bench median measures the
+    launch path rather than the GPU (its events bracket the host whenever issuing a call takes
+    longer than the L2-flush kernel before it). A call that synchronises inside shows
+    ``host_ms`` ≈ ``ms``.
     """
     import triton.testing
 
@@ -71,12 +72,14 @@ def measure_cuda(fn: Callable[[], object], warmup_ms: int = 50, rep_ms: int = 20
     torch.cuda.synchronize()
     peak_mb = (torch.cuda.max_memory_allocated() - base) / 2**20
     ms = triton.testing.do_bench(fn, warmup=warmup_ms, rep=rep_ms, return_mode="median")
-    start = time.perf_counter()
-    for _ in range(host_calls):
-        fn()
-    host_ms = (time.perf_counter() - start) * 1e3 / host_calls
-    torch.cuda.synchronize()
-    return {"ms": ms, "peak_mb": peak_mb, "host_ms": host_ms}
+    result = {"ms": ms, "peak_mb": peak_mb}
+    if host_calls:
+        start = time.perf_counter()
+        for _ in range(host_calls):
+            fn()
+        result["host_ms"] = (time.perf_counter() - start) * 1e3 / host_calls
+        torch.cuda.synchronize()
+    return result
 
 
 def error_text(err: Exception) -> str:

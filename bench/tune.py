@@ -145,7 +145,7 @@ def evaluate(passes: dict, setting, config: dict, expected) -> dict:
             row["rel_diff"] = rel_diff(flat(first()), expected)
             row["first_s"] = time.perf_counter() - started
             for name, fn in passes.items():
-                measured = common.measure_cuda(fn, warmup_ms=10, rep_ms=50)
+                measured = common.measure_cuda(fn, warmup_ms=10, rep_ms=50, host_calls=0)  # within the budget
                 row[f"{name} ms"] = measured["ms"]
                 row[f"{name} peak_mb"] = measured["peak_mb"]
     except Exception as err:  # noqa: BLE001 - a configuration that cannot run is a result
