@@ -4,7 +4,8 @@ Inference latency (median of do_bench) and peak extra memory per stride, backend
 mode and precision; parameters and FLOPs (torch.utils.flop_counter on the reference path);
 one training step (forward, loss, backward, AdamW) at stride 3 on a 384×768 crop and the
 largest crop that fits a 24 GB budget at strides 2 and 1; a profile of the fused model at
-stride 2 (share of GPU time per op).
+stride 2 (share of GPU time per op); the fused model captured in a CUDA graph and replayed
+(what an application that reuses one input size can do: it removes the host's launch path).
 
     python bench/model.py --out DIR                    # everything
     python bench/model.py --strides 2 3 --no-train     # a subset
@@ -23,7 +24,7 @@ import torch
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
 import aauformer  # noqa: E402
-from bench.common import ResultFile, environment, try_measure, write_results  # noqa: E402
+from bench.common import ResultFile, environment, error_text, try_measure, write_results  # noqa: E402
 
 HEIGHT, WIDTH = 540, 960
 BUDGET_GB = 24
@@ -48,18 +49,41 @@ def count_flops(model, left, right, stride):
     return counter.get_total_flops()
 
 
+def graphed(fn):
+    """``fn`` captured once in a CUDA graph and replayed (same input tensors, same shapes), and
+    the MB the capture keeps in its private pool (the replay allocates nothing: its peak)."""
+    stream = torch.cuda.Stream()
+    stream.wait_stream(torch.cuda.current_stream())
+    with torch.cuda.stream(stream):
+        for _ in range(2):  # compile and cache everything before the capture
+            fn()
+    torch.cuda.current_stream().wait_stream(stream)
+    torch.cuda.synchronize()
+    base = torch.cuda.memory_allocated()
+    torch.cuda.reset_peak_memory_stats()
+    graph = torch.cuda.CUDAGraph()
+    with torch.cuda.graph(graph):
+        out = fn()
+    pool_mb = (torch.cuda.max_memory_allocated() - base) / 2**20
+
+    def replay():
+        graph.replay()
+        return out
+
+    return replay, pool_mb
+
+
 def measure_inference(args, left, right, results: ResultFile):
+    modes = ["eager"] + ["compile"] * args.compile + ["graph"] * args.graph
     for backend in args.backends:
         model = build(backend).eval()
-        for compiled in (False, True):
-            if compiled and not args.compile:
-                continue
-            runner = torch.compile(model) if compiled else model
+        for mode in modes:
+            runner = torch.compile(model) if mode == "compile" else model
             for stride in args.strides:
-                if compiled and stride not in args.compile_strides:
+                if mode == "compile" and stride not in args.compile_strides:
                     continue
                 for precision in args.precisions:
-                    if compiled:
+                    if mode == "compile":
                         torch._dynamo.reset()  # a fresh graph per shape and dtype (recompile limit)
 
                     def fn():
@@ -67,8 +91,18 @@ def measure_inference(args, left, right, results: ResultFile):
                             return runner(left, right, stride)["disp"]
 
                     start = time.perf_counter()
-                    result = try_measure(fn)
-                    results.add(dict(stride=stride, backend=backend, compiled=compiled, precision=precision,
+                    if mode == "graph":
+                        try:
+                            replay, pool_mb = graphed(fn)
+                            result = try_measure(replay)
+                            result["peak_mb"] = pool_mb
+                            del replay  # frees the graph and its pool before the next capture
+                        except Exception as err:  # capture failures are results too
+                            result = {"error": error_text(err)}
+                    else:
+                        result = try_measure(fn)
+                    results.add(dict(stride=stride, backend=backend, compiled=mode == "compile",
+                                     graphed=mode == "graph", precision=precision,
                                      **result, wall_s=round(time.perf_counter() - start, 1)))
                     gc.collect()
                     torch.cuda.empty_cache()
@@ -147,7 +181,8 @@ def profile_rows(left, right, stride=2):
     total = sum(e.self_device_time_total for e in events)
     rows = [{"kernel": e.key[:90], "calls": e.count, "ms": e.self_device_time_total / 1000,
              "share_%": 100 * e.self_device_time_total / total} for e in events]
-    return sorted(rows, key=lambda r: -r["ms"])[:25]
+    top = sorted(rows, key=lambda r: -r["ms"])[:25]
+    return [{"kernel": "(all kernels)", "calls": sum(e.count for e in events), "ms": total / 1000, "share_%": 100.0}] + top
 
 
 def main():
@@ -158,6 +193,8 @@ def main():
     parser.add_argument("--precisions", nargs="+", default=["fp32", "bf16"])
     parser.add_argument("--compile-strides", type=int, nargs="+", default=[2, 3])
     parser.add_argument("--no-compile", dest="compile", action="store_false")
+    parser.add_argument("--no-graph", dest="graph", action="store_false",
+                        help="skip the CUDA-graph rows (inference captured once, replayed)")
     parser.add_argument("--no-train", dest="train", action="store_false")
     parser.add_argument("--no-profile", dest="profile", action="store_false")
     parser.add_argument("--no-resolutions", dest="resolutions", action="store_false")
@@ -174,7 +211,7 @@ def main():
 
     notes = f"parameters {info['parameters']}; GFLOPs per stride {info['gflops']}; paper Table 7 (RTX 3090) {PAPER_TABLE7}"
     measure_inference(args, left, right, ResultFile(
-        "model_inference", ["stride", "backend", "compiled", "precision", "ms", "host_ms", "peak_mb", "error"], out, notes))
+        "model_inference", ["stride", "backend", "compiled", "graphed", "precision", "ms", "host_ms", "peak_mb", "error"], out, notes))
     if args.resolutions:
         measure_resolutions(args, ResultFile("model_resolution", ["resolution", "stride", "backend", "ms", "host_ms", "peak_mb", "error"], out))
     if args.train:
