@@ -27,7 +27,7 @@ def load(results: Path, name: str):
 
 
 def variant(row) -> str:
-    return f"{row['backend']}{' + compile' if row['compiled'] else ''}"
+    return f"{row['backend']}{' + compile' if row['compiled'] else ''}{' + CUDA graph' if row.get('graphed') else ''}"
 
 
 def plot_vs_stride(rows, key, ylabel, path):
@@ -72,9 +72,11 @@ def plot_vs_resolution(rows, path):
     plt.close(fig)
 
 
-def find(rows, **match):
-    """The first row whose fields equal ``match`` and that has a timing."""
-    return next((r for r in rows if all(r.get(k) == v for k, v in match.items()) and "ms" in r), None)
+def find(rows, graphed=False, **match):
+    """The first row whose fields equal ``match`` and that has a timing (rows written before
+    the CUDA-graph rows existed count as not graphed)."""
+    return next((r for r in rows if all(r.get(k) == v for k, v in match.items())
+                 and bool(r.get("graphed")) == graphed and "ms" in r), None)
 
 
 def ratio_row(target, measured, goal, met):
@@ -88,9 +90,12 @@ def target_rows(inference, training) -> list[dict]:
     ours = find(inference, stride=2, backend="triton", compiled=False, precision="bf16")
     eager = find(inference, stride=2, backend="torch", compiled=False, precision="bf16")
     compiled = find(inference, stride=2, backend="torch", compiled=True, precision="bf16")
-    for name, base, goal in (("s2 bf16 speed-up vs reference eager", eager, 8),
-                             ("s2 bf16 speed-up vs reference + compile", compiled, 3)):
-        value = base["ms"] / ours["ms"] if ours and base else None
+    graphed = find(inference, stride=2, backend="triton", compiled=False, precision="bf16", graphed=True)
+    for name, fused, base, goal in (("s2 bf16 speed-up vs reference eager", ours, eager, 8),
+                                    ("s2 bf16 speed-up vs reference eager, fused in a CUDA graph", graphed, eager, 8),
+                                    ("s2 bf16 speed-up vs reference + compile", ours, compiled, 3),
+                                    ("s2 bf16 speed-up vs reference + compile, fused in a CUDA graph", graphed, compiled, 3)):
+        value = base["ms"] / fused["ms"] if fused and base else None
         rows.append(ratio_row(name, f"{value:.2f}×" if value else "", f"≥ {goal}×", None if value is None else value >= goal))
     value = eager["peak_mb"] / ours["peak_mb"] if ours and eager else None
     rows.append(ratio_row("s2 bf16 peak memory, reference eager / fused", f"{value:.2f}×" if value else "", "≥ 4×",

@@ -10,8 +10,8 @@ def write(path, name, rows):
     (path / f"{name}.json").write_text(json.dumps({"environment": ENV, "rows": rows}))
 
 
-def inference_row(stride, backend, compiled, precision, ms, peak_mb):
-    return dict(stride=stride, backend=backend, compiled=compiled, precision=precision, ms=ms, peak_mb=peak_mb)
+def inference_row(stride, backend, compiled, precision, ms, peak_mb, **extra):
+    return dict(stride=stride, backend=backend, compiled=compiled, precision=precision, ms=ms, peak_mb=peak_mb, **extra)
 
 
 def target_verdicts(text):
@@ -22,6 +22,7 @@ def target_verdicts(text):
 
 def test_report_judges_targets_and_links_plots(tmp_path):
     write(tmp_path, "model_inference", [
+        inference_row(2, "triton", False, "bf16", 5.0, 950.0, graphed=True),  # listed first: must not pass for eager
         inference_row(2, "torch", False, "bf16", 100.0, 4000.0),
         inference_row(2, "torch", True, "bf16", 20.0, 3000.0),
         inference_row(2, "triton", False, "bf16", 10.0, 900.0),
@@ -41,12 +42,15 @@ def test_report_judges_targets_and_links_plots(tmp_path):
     assert "\n\nPartial run.\n\n" in text
     verdicts = target_verdicts(text)
     assert verdicts["s2 bf16 speed-up vs reference eager"] == ("10.00×", "yes")
+    assert verdicts["s2 bf16 speed-up vs reference eager, fused in a CUDA graph"] == ("20.00×", "yes")
     assert verdicts["s2 bf16 speed-up vs reference + compile"] == ("2.00×", "NO")
+    assert verdicts["s2 bf16 speed-up vs reference + compile, fused in a CUDA graph"] == ("4.00×", "yes")
     assert verdicts["s2 bf16 peak memory, reference eager / fused"] == ("4.44×", "yes")
     assert verdicts["s1 bf16 peak memory, fused"] == ("8.79 GB", "NO")
     assert verdicts["s1 fp32 peak memory, fused"] == ("", "not measured")
     assert verdicts["training step s3 speed-up vs reference eager"] == ("5.00×", "yes")
     assert verdicts["training step s3 peak memory, reference / fused"] == ("6.00×", "yes")
+    assert "triton + CUDA graph" in text
     assert "Test Card" in text and "10.83 M parameters" in text and "OutOfMemoryError" in text
     assert "## CPU: the cpp backend against the reference" in text and "| sinkhorn | 1 |" in text
     assert "(../model_latency.png)" in text and (tmp_path / "model_latency.png").stat().st_size > 0
