@@ -1,6 +1,7 @@
 """AAUformer stereo matching on fused kernels (see ``aau_kernels``)."""
 from .checkpoint import load_checkpoint, save_checkpoint
 from .config import AAUformerConfig
+from .graphs import CudaGraphForward
 from .loss import AAUformerLoss, LossWeights, occlusion_from_disparity
 from .model import AAUformer, Prediction, build_model
 
@@ -8,6 +9,7 @@ __all__ = [
     "AAUformer",
     "AAUformerConfig",
     "AAUformerLoss",
+    "CudaGraphForward",
     "LossWeights",
     "Prediction",
     "build_model",

@@ -12,6 +12,7 @@ import numpy as np
 import torch
 
 from .checkpoint import load_checkpoint
+from .graphs import CudaGraphForward
 from .model import MIN_SIZE, AAUformer, Prediction, build_model
 
 PRECISIONS = {"fp32": None, "bf16": torch.bfloat16, "fp16": torch.float16}
@@ -111,10 +112,14 @@ def add_size_arguments(parser: argparse.ArgumentParser) -> None:
                         help="run taller images in overlapping full-width bands of this many rows (less memory)")
     parser.add_argument("--tile_overlap", type=int, default=None, metavar="ROWS",
                         help="rows shared by neighbouring bands (default: a quarter of --tile)")
+    parser.add_argument("--cuda_graph", action="store_true",
+                        help="replay the model from a CUDA graph captured per image size (faster on a GPU; "
+                             "each size kept costs about one forward's memory)")
 
 
 def predictor_from_args(model: AAUformer, args: argparse.Namespace) -> "Predictor":
-    return Predictor(model, args.stride, args.precision, args.scale, args.max_size, args.tile, args.tile_overlap)
+    return Predictor(model, args.stride, args.precision, args.scale, args.max_size, args.tile, args.tile_overlap,
+                     args.cuda_graph)
 
 
 class Predictor:
@@ -126,11 +131,14 @@ class Predictor:
     ``tile`` (rows, at the size the model runs at) splits taller images into full-width bands that
     overlap by ``tile_overlap`` rows (default a quarter of ``tile``), run one at a time and
     blended: epipolar lines stay whole, memory grows with the band instead of the image, and
-    only vertical context beyond a band is lost."""
+    only vertical context beyond a band is lost.
+
+    ``cuda_graph`` replays the model from CUDA graphs (:class:`CudaGraphForward`; a CUDA model
+    only): the same outputs, without the host's per-kernel launch cost."""
 
     def __init__(self, model: AAUformer, stride: int = 3, precision: str = "fp32",
                  scale: Optional[float] = None, max_size: Optional[int] = None,
-                 tile: Optional[int] = None, tile_overlap: Optional[int] = None):
+                 tile: Optional[int] = None, tile_overlap: Optional[int] = None, cuda_graph: bool = False):
         self.model, self.stride, self.precision = model, stride, precision
         self.scale, self.max_size = scale, max_size
         if tile is None and tile_overlap is not None:
@@ -145,6 +153,10 @@ class Predictor:
             warnings.warn(f"--precision {precision} on the CPU runs far slower than fp32 (autocast falls back "
                           "to unfused half-precision kernels there); fp32 is the CPU choice", stacklevel=2)
         resize_factor(1, 1, scale, max_size)  # and the sizes, once rather than per pair
+        if cuda_graph and tile is not None:
+            raise ValueError("cuda_graph and tile do not combine: every band (its rows place it in the image) "
+                             "would keep a graph and its memory, the memory tiling is there to save")
+        self.graphed = {"forward": CudaGraphForward(model, outputs=("disp", "occ"))} if cuda_graph else {}
 
     def __call__(self, left: np.ndarray, right: np.ndarray) -> Prediction:
         if left.shape[:2] != right.shape[:2]:
@@ -167,7 +179,7 @@ class Predictor:
     def _predict_bands(self, left: np.ndarray, right: np.ndarray) -> Prediction:
         height = left.shape[0]
         if self.tile is None or self.tile >= height:
-            return self.model.predict(left, right, stride=self.stride)
+            return self.model.predict(left, right, stride=self.stride, **self.graphed)
         bands = row_bands(height, self.tile, self.tile_overlap, self.stride)
         disparity, occlusion = np.zeros(left.shape[:2]), np.zeros(left.shape[:2])
         total = np.zeros((height, 1))

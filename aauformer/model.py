@@ -3,7 +3,7 @@ from __future__ import annotations
 
 import math
 from dataclasses import dataclass
-from typing import Optional
+from typing import Callable, Optional
 
 import numpy as np
 import torch
@@ -167,11 +167,12 @@ class AAUformer(nn.Module):
 
     @torch.no_grad()
     def predict(self, left, right, stride: Optional[int] = None,
-                image_rows: Optional[tuple[int, int]] = None) -> Prediction:
+                image_rows: Optional[tuple[int, int]] = None, forward: Optional[Callable] = None) -> Prediction:
         """Disparity and occlusion for images in [0, 255] (numpy HWC, PIL, or tensors CHW/NCHW).
 
         A single pair gives [H, W] arrays; a batch gives [N, H, W]; ``image_rows`` as in
-        :meth:`forward`. Disparity is clamped at 0:
+        :meth:`forward`; ``forward`` runs in place of the model's own (e.g. a
+        :class:`~aauformer.graphs.CudaGraphForward` of it). Disparity is clamped at 0:
         the context adjustment can push it slightly negative, which no left-view match can be
         (``forward``'s ``disp`` stays unclamped so that the loss sees and corrects it).
         """
@@ -181,7 +182,7 @@ class AAUformer(nn.Module):
         was_training = self.training
         self.eval()
         try:
-            out = self(normalize(left_t.to(device)), normalize(right_t.to(device)), stride, image_rows)
+            out = (forward or self)(normalize(left_t.to(device)), normalize(right_t.to(device)), stride, image_rows)
         finally:
             self.train(was_training)
         disp, occ = out["disp"].float().clamp_min(0).cpu().numpy(), out["occ"].float().cpu().numpy()

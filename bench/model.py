@@ -49,28 +49,22 @@ def count_flops(model, left, right, stride):
     return counter.get_total_flops()
 
 
-def graphed(fn):
-    """``fn`` captured once in a CUDA graph and replayed (same input tensors, same shapes), and
-    the MB the capture keeps in its private pool (the replay allocates nothing: its peak)."""
-    stream = torch.cuda.Stream()
-    stream.wait_stream(torch.cuda.current_stream())
-    with torch.cuda.stream(stream):
-        for _ in range(2):  # compile and cache everything before the capture
-            fn()
-    torch.cuda.current_stream().wait_stream(stream)
+def graphed(model, left, right, stride, precision):
+    """The model's forward replayed by :class:`aauformer.CudaGraphForward` (disparity only), and
+    the peak MB of its first call (eager warm-ups, then the capture, whose pool the graph keeps;
+    replays allocate only the returned copy)."""
+    runner = aauformer.CudaGraphForward(model, max_graphs=1, outputs=("disp",))
+
+    def replay():
+        with torch.autocast("cuda", torch.bfloat16, enabled=precision == "bf16"):
+            return runner(left, right, stride)["disp"]
+
     torch.cuda.synchronize()
     base = torch.cuda.memory_allocated()
     torch.cuda.reset_peak_memory_stats()
-    graph = torch.cuda.CUDAGraph()
-    with torch.cuda.graph(graph):
-        out = fn()
-    pool_mb = (torch.cuda.max_memory_allocated() - base) / 2**20
-
-    def replay():
-        graph.replay()
-        return out
-
-    return replay, pool_mb
+    replay()
+    torch.cuda.synchronize()
+    return replay, (torch.cuda.max_memory_allocated() - base) / 2**20
 
 
 def measure_inference(args, left, right, results: ResultFile):
@@ -93,7 +87,7 @@ def measure_inference(args, left, right, results: ResultFile):
                     start = time.perf_counter()
                     if mode == "graph":
                         try:
-                            replay, pool_mb = graphed(fn)
+                            replay, pool_mb = graphed(model, left, right, stride, precision)
                             result = try_measure(replay)
                             result["peak_mb"] = pool_mb
                             del replay  # frees the graph and its pool before the next capture

@@ -138,6 +138,8 @@ def test_predict_argument_errors(tmp_path, checkpoint, capsys):
         assert err.startswith(f"error: {option[2:]} must be positive, got 0") and "pairs failed" not in err
     assert main([*args, "--device", "gpu"]) == 2
     assert "unknown device 'gpu'; use auto, cpu, cuda or cuda:N" in capsys.readouterr().err
+    assert main([*args, "--cuda_graph"]) == 2
+    assert "CUDA graphs need a model on a CUDA device, this one is on cpu" in capsys.readouterr().err
 
 
 class ConstantModel(torch.nn.Module):
@@ -432,3 +434,10 @@ def test_module_entry_point(tmp_path, checkpoint):
                          capture_output=True, text=True, cwd=ROOT, timeout=300)
     assert run.returncode == 0, run.stderr
     assert sorted(p.name for p in (tmp_path / "o").iterdir()) == ["frame0.npy", "frame1.npy"]
+
+
+def test_cuda_graph_needs_a_cuda_model_and_no_tiling():
+    with pytest.raises(ValueError, match="need a model on a CUDA device"):
+        Predictor(ConstantModel(), cuda_graph=True)
+    with pytest.raises(ValueError, match="do not combine"):
+        Predictor(ConstantModel(), cuda_graph=True, tile=64)

@@ -38,3 +38,43 @@ def test_predict_on_cuda(precision):
     pred = Predictor(model, stride=3, precision=precision, scale=2.0)(p["left"], p["right"])
     assert pred.disparity.shape == p["left"].shape[:2] and np.isfinite(pred.disparity).all()
     assert ((pred.occlusion >= 0) & (pred.occlusion <= 1)).all()
+
+
+@pytest.mark.parametrize("precision", ["fp32", "bf16"])
+def test_cuda_graph_replay_matches_eager(precision):
+    torch.manual_seed(0)
+    model = aauformer.build_model("base", **TINY_MODEL).cuda().eval()
+    runner = aauformer.CudaGraphForward(model, max_graphs=2)
+    dtype = {"fp32": None, "bf16": torch.bfloat16}[precision]
+    # Same kernels either way; the margin only covers a library picking another algorithm in the graph.
+    tol = {"fp32": 1e-4, "bf16": 2e-2}[precision]
+
+    def run(fn, left, right, stride):
+        with torch.no_grad(), torch.autocast("cuda", dtype or torch.float32, enabled=dtype is not None):
+            return fn(left, right, stride)
+
+    sizes = [(2, 48, 80, 3), (1, 64, 96, 2), (2, 48, 80, 3)]  # the third reuses the first capture
+    for n, h, w, stride in sizes:
+        left, right = (torch.randn(n, 3, h, w, device="cuda") for _ in range(2))
+        expected = run(model, left, right, stride)
+        replayed = run(runner, left, right, stride)
+        again = run(runner, left.flip(-1), right.flip(-1), stride)  # new inputs through the same graph
+        for key in ("disp", "occ", "log_plan"):
+            torch.testing.assert_close(replayed[key], expected[key], rtol=tol, atol=tol)
+        torch.testing.assert_close(again["disp"], run(model, left.flip(-1), right.flip(-1), stride)["disp"],
+                                   rtol=tol, atol=tol)
+        assert replayed["disp"].data_ptr() != again["disp"].data_ptr()  # results are copies, not the graph's buffers
+    assert runner.captures == 2
+
+
+def test_predictor_with_cuda_graph_matches_without():
+    torch.manual_seed(0)
+    model = aauformer.build_model("base", **TINY_MODEL).cuda().eval()
+    p = pair(1)
+    plain = Predictor(model, stride=3, precision="bf16")(p["left"], p["right"])
+    graphed = Predictor(model, stride=3, precision="bf16", cuda_graph=True)
+    for _ in range(2):
+        pred = graphed(p["left"], p["right"])
+        np.testing.assert_allclose(pred.disparity, plain.disparity, rtol=2e-2, atol=2e-2)
+        np.testing.assert_allclose(pred.occlusion, plain.occlusion, rtol=2e-2, atol=2e-2)
+    assert graphed.graphed["forward"].captures == 1

@@ -1,0 +1,83 @@
+"""Inference replayed from CUDA graphs: one capture per input size, stride and precision.
+
+At 960×540 the fused model's eager forward is bound by the host (issuing its ~800 kernels takes
+longer than the GPU needs to run them); a graph captured once is replayed with one launch.
+"""
+from __future__ import annotations
+
+import contextlib
+from collections import OrderedDict
+from typing import Optional
+
+import torch
+import torch.nn as nn
+
+
+class CudaGraphForward:
+    """``runner(left, right, stride, image_rows)`` = ``model(...)`` under ``torch.no_grad()``,
+    replayed from a CUDA graph captured at the first call with that key (input shape and dtype,
+    stride, ``image_rows``, the ambient CUDA autocast dtype). Returns fresh tensors (copies of the
+    graph's outputs), so results of earlier calls stay valid; ``outputs`` names the entries of the
+    model's output dict to return (default: all; the transport plan is the large one).
+
+    Each captured graph keeps its own memory (about one forward's activations); at most
+    ``max_graphs`` are kept, the least recently used dropped first. The model's weights must not be
+    replaced while graphs are held (in-place updates are seen; new parameter tensors are not):
+    call :meth:`clear` after loading other weights.
+    """
+
+    def __init__(self, model: nn.Module, max_graphs: int = 2, warmup: int = 2, outputs: Optional[tuple] = None):
+        device = next(model.parameters()).device
+        if device.type != "cuda":
+            raise ValueError(f"CUDA graphs need a model on a CUDA device, this one is on {device}")
+        if max_graphs < 1:
+            raise ValueError(f"max_graphs must be at least 1, got {max_graphs}")
+        self.model, self.device, self.max_graphs, self.warmup = model, device, max_graphs, warmup
+        self.outputs = outputs
+        self._graphs: OrderedDict[tuple, tuple] = OrderedDict()
+        self.captures = 0
+
+    def clear(self) -> None:
+        self._graphs.clear()
+
+    def __call__(self, left: torch.Tensor, right: torch.Tensor, stride: Optional[int] = None,
+                 image_rows: Optional[tuple[int, int]] = None) -> dict:
+        if left.device != self.device or right.device != self.device:
+            raise ValueError(f"inputs are on {left.device} and {right.device}, the model on {self.device}")
+        if left.shape != right.shape or left.dtype != right.dtype:
+            raise ValueError(f"left is {tuple(left.shape)} {left.dtype} but right is {tuple(right.shape)} {right.dtype}")
+        amp = torch.get_autocast_dtype("cuda") if torch.is_autocast_enabled("cuda") else None
+        key = (tuple(left.shape), left.dtype, stride, image_rows, amp)
+        if key not in self._graphs:
+            while len(self._graphs) >= self.max_graphs:
+                self._graphs.popitem(last=False)
+            self._graphs[key] = self._capture(left, right, stride, image_rows, amp)
+        self._graphs.move_to_end(key)
+        graph, static_left, static_right, outputs = self._graphs[key]
+        static_left.copy_(left)
+        static_right.copy_(right)
+        graph.replay()
+        return {k: v.clone() if isinstance(v, torch.Tensor) else v for k, v in outputs.items()
+                if self.outputs is None or k in self.outputs}
+
+    def _capture(self, left, right, stride, image_rows, amp):
+        static_left, static_right = left.clone(), right.clone()
+
+        # Autocast's weight-cast cache would free, on leaving the context, casts the graph reads.
+        precision = contextlib.nullcontext() if amp is None else torch.autocast("cuda", amp, cache_enabled=False)
+
+        def forward():
+            with torch.no_grad(), precision:
+                return self.model(static_left, static_right, stride, image_rows)
+
+        side = torch.cuda.Stream(self.device)
+        side.wait_stream(torch.cuda.current_stream(self.device))
+        with torch.cuda.stream(side):
+            for _ in range(self.warmup):  # kernels compiled, library workspaces allocated
+                forward()
+        torch.cuda.current_stream(self.device).wait_stream(side)
+        graph = torch.cuda.CUDAGraph()
+        with torch.cuda.graph(graph):
+            outputs = forward()
+        self.captures += 1
+        return graph, static_left, static_right, outputs
