@@ -9,6 +9,8 @@ import torch.nn.functional as F
 
 import aau_kernels as ak
 
+from .norm import LayerNorm
+
 
 def sinusoidal_table(
     offsets: torch.Tensor, channels: int, temperature: float, dtype: torch.dtype = torch.float32
@@ -44,7 +46,7 @@ class CrossAttention(nn.Module):
     def __init__(self, dim: int, heads: int, rpe: bool = True, temperature: float = 10000.0, backend=None):
         super().__init__()
         self.dim, self.heads, self.rpe, self.temperature, self.backend = dim, heads, rpe, temperature, backend
-        self.norm = nn.LayerNorm(dim)
+        self.norm = LayerNorm(dim, backend, to_autocast=True)
         self.qkv = nn.Linear(dim, 3 * dim)
         self.proj = nn.Linear(dim, dim)
 
@@ -71,7 +73,8 @@ class CrossAttention(nn.Module):
         the matching scores ``row_logits(Q_L, K_R)`` [N·H, W, W] (mask "lower")."""
         n, w = x.shape[0] // 2, x.shape[2]
         left, right = x[:n], x[n:]
-        ln_left, ln_right = self.norm(left), self.norm(right)
+        normed = self.norm(x)
+        ln_left, ln_right = normed[:n], normed[n:]
         q_l, k_l, v_l = _rows(self.qkv(ln_left), 3, self.heads)
         (q_r,) = _rows(self._project(ln_right, slice(0, 1)), 1, self.heads)
         pq, pk = self.position_tables(w, pixels_per_step, q_l)

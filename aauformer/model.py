@@ -59,13 +59,13 @@ class AAUformer(nn.Module):
         super().__init__()
         self.cfg = cfg = cfg or AAUformerConfig()
         dims = [cfg.embed_dim * 2**level for level in range(LEVELS)]
-        self.patch_embed = PatchEmbed(3, cfg.embed_dim, cfg.stride)
+        self.patch_embed = PatchEmbed(3, cfg.embed_dim, cfg.stride, cfg.backend)
         self.ape = nn.Parameter(torch.zeros(1, cfg.embed_dim, *cfg.ape_grid)) if cfg.ape else None
         self.encoder = nn.ModuleList(Stage(cfg, level) for level in range(LEVELS - 1))
-        self.merges = nn.ModuleList(PatchMerging(dims[level]) for level in range(LEVELS - 1))
+        self.merges = nn.ModuleList(PatchMerging(dims[level], cfg.backend) for level in range(LEVELS - 1))
         self.bottleneck = nn.ModuleList(Stage(cfg, LEVELS - 1) for _ in range(2))
         self.decoder_levels = tuple(range(LEVELS - 2, -1, -1))  # 2, 1, 0
-        self.expands = nn.ModuleList(PatchExpand(dims[level + 1]) for level in self.decoder_levels)
+        self.expands = nn.ModuleList(PatchExpand(dims[level + 1], cfg.backend) for level in self.decoder_levels)
         self.decoder = nn.ModuleList(Stage(cfg, level) for level in self.decoder_levels)
         # The deepest levels get skips first: skips=1 -> level 2, skips=3 -> levels 2, 1, 0.
         self.skip_levels = self.decoder_levels[: cfg.skips]

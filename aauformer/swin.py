@@ -14,6 +14,7 @@ import torch.nn.functional as F
 import aau_kernels as ak
 
 from .config import STRIDES
+from .norm import LayerNorm
 
 
 def _resize_matrix(source: int, target: int) -> torch.Tensor:
@@ -31,13 +32,13 @@ class PatchEmbed(nn.Module):
     so that a patch and its resized version give the same embedding where that is possible.
     """
 
-    def __init__(self, in_channels: int, dim: int, kernel: int):
+    def __init__(self, in_channels: int, dim: int, kernel: int, backend: Optional[str] = None):
         super().__init__()
         self.kernel = kernel
         self.weight = nn.Parameter(torch.empty(dim, in_channels, kernel * kernel))
         self.bias = nn.Parameter(torch.zeros(dim))
         nn.init.kaiming_uniform_(self.weight.view(dim, -1), a=5**0.5)
-        self.norm = nn.LayerNorm(dim)
+        self.norm = LayerNorm(dim, backend)
         for s in STRIDES:
             pinv = torch.linalg.pinv(_resize_matrix(kernel, s))  # [kernel², s²]
             self.register_buffer(f"resize_{s}", pinv.float(), persistent=False)
@@ -79,9 +80,9 @@ class SwinBlock(nn.Module):
     def __init__(self, dim: int, heads: int, window: int, shift: int, mlp_ratio: float, backend=None):
         super().__init__()
         self.shift = shift
-        self.norm1 = nn.LayerNorm(dim)
+        self.norm1 = LayerNorm(dim, backend, to_autocast=True)
         self.attn = WindowAttention(dim, heads, window, backend)
-        self.norm2 = nn.LayerNorm(dim)
+        self.norm2 = LayerNorm(dim, backend, to_autocast=True)
         self.mlp = Mlp(dim, int(round(dim * mlp_ratio)))
 
     def forward(self, x: torch.Tensor) -> torch.Tensor:
@@ -123,9 +124,9 @@ class RSTB(nn.Module):
 class PatchMerging(nn.Module):
     """2×2 neighbourhood -> LayerNorm(4C) -> Linear(4C → 2C): half resolution, twice the channels."""
 
-    def __init__(self, dim: int):
+    def __init__(self, dim: int, backend: Optional[str] = None):
         super().__init__()
-        self.norm = nn.LayerNorm(4 * dim)
+        self.norm = LayerNorm(4 * dim, backend, to_autocast=True)
         self.reduction = nn.Linear(4 * dim, 2 * dim, bias=False)
 
     def forward(self, x: torch.Tensor) -> torch.Tensor:
@@ -136,10 +137,10 @@ class PatchMerging(nn.Module):
 class PatchExpand(nn.Module):
     """Linear(C → 2C) -> 2×2 pixel split -> LayerNorm(C/2): twice the resolution, half the channels."""
 
-    def __init__(self, dim: int):
+    def __init__(self, dim: int, backend: Optional[str] = None):
         super().__init__()
         self.expand = nn.Linear(dim, 2 * dim, bias=False)
-        self.norm = nn.LayerNorm(dim // 2)
+        self.norm = LayerNorm(dim // 2, backend)
 
     def forward(self, x: torch.Tensor) -> torch.Tensor:
         b, h, w, c = x.shape

@@ -37,6 +37,7 @@ from triton.backends.nvidia.compiler import get_ptxas  # noqa: E402
 from triton.compiler import ASTSource, make_backend  # noqa: E402
 from triton.runtime import jit  # noqa: E402
 
+from aau_kernels.layer_norm import triton as layer_norm  # noqa: E402
 from aau_kernels.row_attention import triton as row  # noqa: E402
 from aau_kernels.sinkhorn import triton as sinkhorn  # noqa: E402
 from aau_kernels.window_attention import triton as window  # noqa: E402
@@ -152,6 +153,19 @@ def sinkhorn_cases() -> list[tuple[str, Callable]]:
     return cases
 
 
+def layer_norm_cases(dtypes) -> list[tuple[str, Callable]]:
+    """The model's layer norms at stride 2, level 0 rows: 48·2^l channels, 4C in PatchMerging, C/2 in PatchExpand."""
+    cases = []
+    for c in (24, 48, 96, 192, 384, 768):
+        for dtype in dtypes:
+            x, w, b = torch.empty(2 * 272 * 480, c, dtype=dtype), torch.empty(c), torch.empty(c)
+            mean, rstd = torch.empty(x.shape[0]), torch.empty(x.shape[0])
+            label = f"layer_norm c{c} {_short(dtype)}"
+            cases.append((label, lambda x=x, w=w, b=b: layer_norm._forward(x, w, b, 1e-5, torch.float32)))
+            cases.append((label + " bwd", lambda x=x, w=w, m=mean, r=rstd: layer_norm._backward(x, x, w, m, r)))
+    return cases
+
+
 def _short(dtype: torch.dtype) -> str:
     return {torch.bfloat16: "bf16", torch.float16: "fp16", torch.float32: "fp32"}[dtype]
 
@@ -161,7 +175,8 @@ def cases(which: str) -> list[tuple[str, Callable]]:
         dtypes, head_dims = (torch.bfloat16, torch.float32), (16,)
     else:
         dtypes, head_dims = (torch.bfloat16, torch.float16, torch.float32), (16, 32, 64)
-    return window_cases(dtypes, head_dims) + row_cases(dtypes, head_dims) + sinkhorn_cases()
+    return (window_cases(dtypes, head_dims) + row_cases(dtypes, head_dims) + sinkhorn_cases()
+            + layer_norm_cases(dtypes))
 
 
 def compile_all(which: str) -> list[dict]:

@@ -1,0 +1,49 @@
+"""Layer normalisation over the last dimension with float32 statistics.
+
+Not one of SPEC §1's three ops: at the model's channel counts (48–768) torch's CUDA kernel
+spends one thread block per row, and the model's 55 layer norms took a quarter of its GPU time
+(bench/results/model_profile_s2.md). The triton backend normalises a tile of rows per program.
+"""
+from __future__ import annotations
+
+from typing import Optional
+
+import torch
+
+from .. import checks, dispatch
+from . import reference
+
+OP = "layer_norm"
+dispatch.register(OP, "torch", reference.layer_norm)
+dispatch.load_backends(__name__)
+
+
+def layer_norm(x: torch.Tensor, weight: torch.Tensor, bias: torch.Tensor, *, eps: float = 1e-5,
+               out_dtype: Optional[torch.dtype] = None, backend: Optional[str] = None) -> torch.Tensor:
+    """``(x − mean) / sqrt(var + eps) · weight + bias`` over the last dimension of ``x``
+    (``[..., C]``; ``weight``, ``bias``: ``[C]``), statistics in float32 (float64 for float64 x).
+
+    The result has ``out_dtype``, by default the promotion of x's and weight's dtypes — what
+    ``torch.nn.functional.layer_norm`` gives under ``torch.autocast`` (float32 for half x and
+    float32 weights); a layer that feeds a Linear under autocast can ask for the autocast dtype.
+    """
+    if not isinstance(x, torch.Tensor) or x.dim() < 1:
+        raise TypeError(f"x must be a torch.Tensor with at least one dimension, got {type(x).__name__}")
+    checks.tensor("x", x, x.dim(), "[..., C]")
+    c = x.shape[-1]
+    checks.tensor("weight", weight, 1, f"[{c}]")
+    checks.tensor("bias", bias, 1, f"[{c}]")
+    if weight.shape[0] != c or bias.shape[0] != c:
+        raise ValueError(f"weight and bias must have shape [{c}] (x's last dimension), got "
+                         f"{tuple(weight.shape)} and {tuple(bias.shape)}")
+    checks.same_device_dtype({"weight": weight, "bias": bias})
+    if weight.device != x.device:
+        raise ValueError(f"weight is on {weight.device} but x is on {x.device}")
+    if isinstance(eps, bool) or not isinstance(eps, (int, float)) or not eps > 0:
+        raise ValueError(f"eps must be a positive float, got {eps!r}")
+    if out_dtype is None:
+        out_dtype = torch.promote_types(x.dtype, weight.dtype)
+    elif out_dtype not in checks.FLOAT_DTYPES:
+        raise TypeError(f"out_dtype must be one of {checks.FLOAT_DTYPES}, got {out_dtype}")
+    args, kwargs = (x, weight, bias), dict(eps=float(eps), out_dtype=out_dtype)
+    return dispatch.resolve(OP, backend, x.device, args, kwargs)(*args, **kwargs)

@@ -1,0 +1,9 @@
+"""layer_norm on the CPU: the ``cpp`` backend is ATen's own layer norm, already one fused C++
+loop over rows, present whenever the extension is (so that ``auto`` on a CPU machine with the
+extension serves every op from one backend without a fallback warning)."""
+import aau_kernels._C  # noqa: F401  (the cpp backend exists only with the extension built)
+
+from .. import dispatch
+from . import reference
+
+dispatch.register("layer_norm", "cpp", reference.layer_norm)

@@ -1,0 +1,179 @@
+"""Triton backend of ``layer_norm``: a tile of whole rows per program, float32 statistics.
+
+Forward (``_layer_norm_fwd_kernel``): each program normalises ``BLOCK_M`` rows of ``C ≤
+BLOCK_C`` channels held in registers, and saves each row's mean and 1/std for the backward.
+Backward (``_layer_norm_bwd_kernel``): with x̂ = (x − mean)·rstd and g = dy·weight,
+``dx = rstd · (g − mean_c(g) − x̂ · mean_c(g·x̂))``; a fixed number of programs walk the row
+tiles, each summing ``dy·x̂`` and ``dy`` over its rows in registers (the weight and bias
+gradients), written once per program and summed by ``torch.sum`` (deterministic, no atomics).
+"""
+from __future__ import annotations
+
+from typing import Optional
+
+import torch
+import triton
+import triton.language as tl
+
+from .. import dispatch
+from ..triton_common import interpreting, on_device_of
+
+INTERPRETING = interpreting()
+# Elements of one tile (rows × padded channels): 4096 is 16 float32 values a thread at 8 warps;
+# a row wider than that is a tile of its own, up to 32 values a thread.
+TILE_ELEMS = 4096
+NUM_WARPS = 8
+MAX_CHANNELS = 8192
+# Backward programs per SM: enough to cover memory latency, few weight-gradient partials.
+BACKWARD_PROGRAMS_PER_SM = 4
+INTERPRETER_PROGRAMS = 2
+
+
+@triton.jit
+def _layer_norm_fwd_kernel(X, W, B, Y, MEAN, RSTD, M, C, eps,
+                           BLOCK_M: tl.constexpr, BLOCK_C: tl.constexpr):
+    rows = tl.program_id(0) * BLOCK_M + tl.arange(0, BLOCK_M)
+    cols = tl.arange(0, BLOCK_C)
+    row_ok, col_ok = rows < M, cols < C
+    mask = row_ok[:, None] & col_ok[None, :]
+    offsets = rows.to(tl.int64)[:, None] * C + cols[None, :]
+    x = tl.load(X + offsets, mask=mask, other=0.0).to(tl.float32)
+    mean = tl.sum(x, 1) / C
+    centred = tl.where(mask, x - mean[:, None], 0.0)
+    rstd = 1.0 / tl.sqrt(tl.sum(centred * centred, 1) / C + eps)
+    w = tl.load(W + cols, mask=col_ok, other=0.0).to(tl.float32)
+    b = tl.load(B + cols, mask=col_ok, other=0.0).to(tl.float32)
+    y = centred * rstd[:, None] * w[None, :] + b[None, :]
+    tl.store(Y + offsets, y.to(Y.dtype.element_ty), mask=mask)
+    tl.store(MEAN + rows, mean, mask=row_ok)
+    tl.store(RSTD + rows, rstd, mask=row_ok)
+
+
+@triton.jit
+def _layer_norm_bwd_kernel(X, W, DY, MEAN, RSTD, DX, DW_PARTS, DB_PARTS, M, C, n_tiles,
+                           BLOCK_M: tl.constexpr, BLOCK_C: tl.constexpr):
+    pid = tl.program_id(0)
+    cols = tl.arange(0, BLOCK_C)
+    col_ok = cols < C
+    w = tl.load(W + cols, mask=col_ok, other=0.0).to(tl.float32)
+    dw = tl.zeros([BLOCK_C], tl.float32)
+    db = tl.zeros([BLOCK_C], tl.float32)
+    for tile in range(pid, n_tiles, tl.num_programs(0)):
+        rows = tile * BLOCK_M + tl.arange(0, BLOCK_M)
+        row_ok = rows < M
+        mask = row_ok[:, None] & col_ok[None, :]
+        offsets = rows.to(tl.int64)[:, None] * C + cols[None, :]
+        x = tl.load(X + offsets, mask=mask, other=0.0).to(tl.float32)
+        dy = tl.load(DY + offsets, mask=mask, other=0.0).to(tl.float32)
+        mean = tl.load(MEAN + rows, mask=row_ok, other=0.0)
+        rstd = tl.load(RSTD + rows, mask=row_ok, other=0.0)
+        x_hat = tl.where(mask, (x - mean[:, None]) * rstd[:, None], 0.0)
+        g = dy * w[None, :]
+        mean_g = tl.sum(g, 1) / C
+        mean_gx = tl.sum(g * x_hat, 1) / C
+        dx = (g - mean_g[:, None] - x_hat * mean_gx[:, None]) * rstd[:, None]
+        tl.store(DX + offsets, dx.to(DX.dtype.element_ty), mask=mask)
+        dw += tl.sum(dy * x_hat, 0)
+        db += tl.sum(dy, 0)
+    tl.store(DW_PARTS + pid * C + cols, dw, mask=col_ok)
+    tl.store(DB_PARTS + pid * C + cols, db, mask=col_ok)
+
+
+def _empty(shape, dtype, device) -> torch.Tensor:
+    """Every buffer the kernels write (tests replace this to poison them with NaN)."""
+    return torch.empty(shape, dtype=dtype, device=device)
+
+
+def _tile(c: int) -> tuple[int, int]:
+    """(rows a tile, padded channels)."""
+    block_c = triton.next_power_of_2(c)
+    return max(1, TILE_ELEMS // block_c), block_c
+
+
+def _forward(x, weight, bias, eps: float, out_dtype: torch.dtype):
+    c = x.shape[-1]
+    rows = x.reshape(-1, c).contiguous()
+    m = rows.shape[0]
+    y = _empty((m, c), out_dtype, x.device)
+    mean, rstd = (_empty((m,), torch.float32, x.device) for _ in range(2))
+    block_m, block_c = _tile(c)
+    _layer_norm_fwd_kernel[(triton.cdiv(m, block_m),)](
+        rows, weight, bias, y, mean, rstd, m, c, eps, BLOCK_M=block_m, BLOCK_C=block_c, num_warps=NUM_WARPS)
+    return y.view(x.shape), mean, rstd
+
+
+def _backward(grad_y, x, weight, mean, rstd):
+    c = x.shape[-1]
+    rows = x.reshape(-1, c).contiguous()
+    dy = grad_y.reshape(-1, c).contiguous()
+    m = rows.shape[0]
+    block_m, block_c = _tile(c)
+    n_tiles = triton.cdiv(m, block_m)
+    if INTERPRETING:
+        programs = min(n_tiles, INTERPRETER_PROGRAMS)
+    else:
+        programs = min(n_tiles, BACKWARD_PROGRAMS_PER_SM * torch.cuda.get_device_properties(x.device).multi_processor_count)
+    dx = _empty((m, c), x.dtype, x.device)
+    dw_parts, db_parts = (_empty((programs, c), torch.float32, x.device) for _ in range(2))
+    _layer_norm_bwd_kernel[(programs,)](
+        rows, weight, dy, mean, rstd, dx, dw_parts, db_parts, m, c, n_tiles,
+        BLOCK_M=block_m, BLOCK_C=block_c, num_warps=NUM_WARPS)
+    return dx.view(x.shape), dw_parts.sum(0).to(weight.dtype), db_parts.sum(0).to(weight.dtype)
+
+
+@torch.library.custom_op("aau_kernels::layer_norm_triton", mutates_args=())
+def layer_norm_op(x: torch.Tensor, weight: torch.Tensor, bias: torch.Tensor, eps: float,
+                  out_dtype: torch.dtype) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+    with on_device_of(x):
+        return _forward(x, weight, bias, eps, out_dtype)
+
+
+@layer_norm_op.register_fake
+def _(x, weight, bias, eps, out_dtype):
+    m = x.numel() // x.shape[-1]
+    return x.new_empty(x.shape, dtype=out_dtype), x.new_empty((m,), dtype=torch.float32), \
+        x.new_empty((m,), dtype=torch.float32)
+
+
+@torch.library.custom_op("aau_kernels::layer_norm_triton_bwd", mutates_args=())
+def layer_norm_bwd_op(grad_y: torch.Tensor, x: torch.Tensor, weight: torch.Tensor, mean: torch.Tensor,
+                      rstd: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+    with on_device_of(x):
+        return _backward(grad_y, x, weight, mean, rstd)
+
+
+@layer_norm_bwd_op.register_fake
+def _(grad_y, x, weight, mean, rstd):
+    return x.new_empty(x.shape), weight.new_empty(weight.shape), weight.new_empty(weight.shape)
+
+
+def _setup_context(ctx, inputs, output):
+    x, weight, _, _, _ = inputs
+    _, mean, rstd = output
+    ctx.save_for_backward(x, weight, mean, rstd)
+
+
+def _autograd_backward(ctx, grad_y, _grad_mean, _grad_rstd):
+    x, weight, mean, rstd = ctx.saved_tensors
+    dx, dweight, dbias = layer_norm_bwd_op(grad_y, x, weight, mean, rstd)
+    return dx, dweight, dbias, None, None
+
+
+layer_norm_op.register_autograd(_autograd_backward, setup_context=_setup_context)
+
+
+def layer_norm(x, weight, bias, *, eps: float, out_dtype: torch.dtype) -> torch.Tensor:
+    return layer_norm_op(x, weight, bias, eps, out_dtype)[0]
+
+
+def unsupported(x, weight, bias, *, eps: float, out_dtype: torch.dtype) -> Optional[str]:
+    if x.device.type != "cuda" and not INTERPRETING:
+        return f"{x.device.type} tensors need TRITON_INTERPRET=1"
+    if x.dtype == torch.float64 or weight.dtype == torch.float64 or out_dtype == torch.float64:
+        return "float64 (float32, float16, bfloat16 only)"
+    if x.shape[-1] > MAX_CHANNELS:
+        return f"{x.shape[-1]} channels > {MAX_CHANNELS}"
+    return None
+
+
+dispatch.register("layer_norm", "triton", layer_norm, unsupported)
