@@ -52,14 +52,17 @@ def patched(module, **values):
             setattr(module, name, value)
 
 
-def measure_cuda(fn: Callable[[], object], warmup_ms: int = 50, rep_ms: int = 200, host_calls: int = 10) -> dict:
+def measure_cuda(fn: Callable[[], object], warmup_ms: int = 50, rep_ms: int = 200, host_calls: int = 10,
+                 graph: bool = False) -> dict:
     """Median ms (``do_bench``), peak extra MB and host ms of one call of ``fn``.
 
     ``host_ms`` is the host's time to issue one call (``host_calls`` back to back, no
     synchronisation; 0 skips it): when it comes near ``ms``, the do_bench median measures the
     launch path rather than the GPU (its events bracket the host whenever issuing a call takes
     longer than the L2-flush kernel before it). A call that synchronises inside shows
-    ``host_ms`` ≈ ``ms``.
+    ``host_ms`` ≈ ``ms``. ``graph``: also ``graph_ms``, the median of calls replayed from a CUDA
+    graph (``do_bench_cudagraph``: the GPU's time alone, without the host's launch path or an L2
+    flush), or ``graph_error`` where ``fn`` cannot be captured.
     """
     import triton.testing
 
@@ -79,6 +82,12 @@ def measure_cuda(fn: Callable[[], object], warmup_ms: int = 50, rep_ms: int = 20
             fn()
         result["host_ms"] = (time.perf_counter() - start) * 1e3 / host_calls
         torch.cuda.synchronize()
+    if graph:
+        try:
+            result["graph_ms"] = triton.testing.do_bench_cudagraph(fn, rep=rep_ms, return_mode="median")
+        except Exception as err:  # host synchronisation or CPU tensors inside fn
+            torch.cuda.synchronize()
+            result["graph_error"] = error_text(err)
     return result
 
 

@@ -51,7 +51,7 @@ D = 16
 HEIGHT, WIDTH = 540, 960
 IMPLS = ("ours", "eager", "compile", "flex", "sdpa", "ours_t64")
 COMPETITOR_ONLY = ("compile", "flex", "ours_t64")  # run at --competitor-shapes only
-COLUMNS = ["op", "shape", "impl", "pass", "ms", "host_ms", "peak_mb", "tflops", "x_ours", "rel_err", "first_s", "error"]
+COLUMNS = ["op", "shape", "impl", "pass", "ms", "host_ms", "graph_ms", "peak_mb", "tflops", "x_ours", "rel_err", "first_s", "error"]
 
 
 def shape(stride: int, level: int) -> tuple[int, int, int]:
@@ -113,7 +113,7 @@ def logits_fns(impl: str):
 def measure(fn, inputs, passes: str) -> dict:
     """fwd: the forward on grad-requiring inputs; fwdbwd: forward + gradients of all inputs."""
     if passes == "fwd":
-        return try_measure(lambda: fn(*inputs))
+        return try_measure(lambda: fn(*inputs), graph=True)
     grad = []  # made on the first call, inside try_measure: a failing forward is a result too
 
     def step():
@@ -122,7 +122,7 @@ def measure(fn, inputs, passes: str) -> dict:
             grad.append(torch.randn_like(out))
         return torch.autograd.grad(out, inputs, grad[0])
 
-    return try_measure(step)
+    return try_measure(step, graph=True)
 
 
 def flops(op: str, impl: str, passes: str, r: int, heads: int, w: int) -> float:

@@ -200,7 +200,7 @@ def measure_group(fns, args, shape_name, dtype_name, gen, hbm, save) -> list[dic
                 row["first_s"] = time.perf_counter() - start
                 row["rel_err"] = relative_error(outputs, expected[mode])
                 del outputs
-                row.update(common.try_measure(call, warmup_ms=args.warmup_ms, rep_ms=args.rep_ms))
+                row.update(common.try_measure(call, warmup_ms=args.warmup_ms, rep_ms=args.rep_ms, graph=True))
             except Exception as err:  # noqa: BLE001 - a failing competitor is a result
                 torch.cuda.empty_cache()
                 row["error"] = common.error_text(err)
@@ -244,7 +244,7 @@ def _line(row: dict) -> str:
             f"({row['pct_hbm']:4.1f} % of copy) rel err {row['rel_err']:.1e} first call {row['first_s']:.1f} s")
 
 
-COLUMNS = ["dtype", "shape", "mode", "competitor", "ms", "host_ms", "peak_mb", "gbs", "pct_hbm", "speedup", "rel_err", "first_s",
+COLUMNS = ["dtype", "shape", "mode", "competitor", "ms", "host_ms", "graph_ms", "peak_mb", "gbs", "pct_hbm", "speedup", "rel_err", "first_s",
            "error"]
 
 
