@@ -37,7 +37,7 @@ from bench.common import markdown_table, try_measure, write_results
 
 SHAPES = [("s3", 180, 320, 320), ("s2", 270, 480, 480), ("s1", 540, 960, 960)]
 DENSE = ("s2", 270, 480, 480)
-COLUMNS = ["case", "R×n×m", "mask", "pass", "impl", "ms", "host_ms", "graph_ms", "peak_mb", "peak/S", "GB/s", "%copy",
+COLUMNS = ["case", "R×n×m", "mask", "pass", "impl", "ms", "host_ms", "peak_mb", "peak/S", "GB/s", "%copy",
            "×eager", "×compile", "max dT", "1st call s", "error"]
 
 
@@ -102,7 +102,7 @@ def bench_case(case, r, n, m, mask, iters, copy_gbps, with_compile):
             print(f"{case} {impl}: {type(exc).__name__}: {exc}".splitlines()[0][:300], flush=True)
         first_call_s = time.perf_counter() - start
         for name, closure in passes(fn, scores, phi, grad).items():
-            result = try_measure(closure, graph=True)
+            result = try_measure(closure)
             row = {"case": case, "R×n×m": f"{r}×{n}×{m}", "mask": mask, "pass": name, "impl": impl,
                    "iters": iters, "score_mb": s_bytes / 2**20, "floor_bytes": floor[name], "max dT": err,
                    "1st call s": first_call_s}
