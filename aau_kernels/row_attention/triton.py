@@ -495,14 +495,17 @@ DIAGONAL_GROUPS = 2
 def launch_config(dtype: torch.dtype, head_dim: int) -> tuple[int, int, int]:
     """(queries/keys per tile, warps, pipelining stages) of every kernel on the GPU.
 
-    Half precision: 32-wide tiles with 4 warps (measured on an H200 at the model's bf16, d = 16
-    shape: 1.4× faster forward+backward than 64-wide with 8 warps; bench/NOTES.md). float32
-    spills kilobytes at 32-wide tiles (ptxas, sm_90), so 16-wide ones (8 warps at d = 64).
-    bench/row_attention.py and bench/tune.py swap this function to time other choices.
+    Half precision: 32-wide tiles (measured on an H200 at the model's bf16, d = 16 shape: 1.4×
+    faster forward+backward than 64-wide with 8 warps; bench/NOTES.md); at d = 16 one warp and 4
+    stages (bench/tune.py on an H200, 2026-12-20: forward 0.43 against 0.72 ms, forward+backward
+    2.39 against 3.58 ms with 4 warps / 2 stages), 4 warps / 2 stages at the wider heads, which
+    were not timed. float32 spills kilobytes at 32-wide tiles (ptxas, sm_90), so 16-wide ones
+    (8 warps at d = 64). bench/row_attention.py and bench/tune.py swap this function to time
+    other choices.
     """
     if dtype == torch.float32:
         return 16, 8 if head_dim > 32 else 4, 2
-    return 32, 4, 2
+    return (32, 1, 4) if head_dim <= 16 else (32, 4, 2)
 
 
 class _Config:
