@@ -40,10 +40,11 @@ def test_predict_on_cuda(precision):
     assert ((pred.occlusion >= 0) & (pred.occlusion <= 1)).all()
 
 
+@pytest.mark.parametrize("backend", ["triton", "torch"])  # torch: the reference path must be capturable too
 @pytest.mark.parametrize("precision", ["fp32", "bf16"])
-def test_cuda_graph_replay_matches_eager(precision):
+def test_cuda_graph_replay_matches_eager(precision, backend):
     torch.manual_seed(0)
-    model = aauformer.build_model("base", **TINY_MODEL).cuda().eval()
+    model = aauformer.build_model("base", backend=backend, **TINY_MODEL).cuda().eval()
     runner = aauformer.CudaGraphForward(model, max_graphs=2)
     dtype = {"fp32": None, "bf16": torch.bfloat16}[precision]
     # Same kernels either way; the margin only covers a library picking another algorithm in the graph.

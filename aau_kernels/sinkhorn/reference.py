@@ -23,8 +23,10 @@ def log_marginals(n: int, m: int, dtype, device) -> tuple[torch.Tensor, torch.Te
     """log μ (n+1) and log ν (m+1): 1/(n+m) per real entry, m/(n+m) and n/(n+m) for the dustbins."""
     log_mu = torch.full((n + 1,), -math.log(n + m), dtype=dtype, device=device)
     log_nu = torch.full((m + 1,), -math.log(n + m), dtype=dtype, device=device)
-    log_mu[n] = math.log(m) - math.log(n + m)
-    log_nu[m] = math.log(n) - math.log(n + m)
+    # Slices, not single elements: a Python number stored into one element of a CUDA tensor
+    # goes through a CPU tensor and a synchronising copy (which CUDA graphs cannot capture).
+    log_mu[n:] = math.log(m) - math.log(n + m)
+    log_nu[m:] = math.log(n) - math.log(n + m)
     return log_mu, log_nu
 
 
