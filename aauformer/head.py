@@ -10,21 +10,22 @@ import aau_kernels as ak
 MASS_EPS = 1e-6
 
 
-def raw_regression(plan: torch.Tensor, stride: int) -> tuple[torch.Tensor, torch.Tensor]:
-    """Disparity and occlusion per left pixel from a transport plan T [R, n+1, m+1].
+def raw_regression(log_plan: torch.Tensor, stride: int) -> tuple[torch.Tensor, torch.Tensor]:
+    """Disparity and occlusion per left pixel from a log transport plan log T [R, n+1, m+1].
 
     Takes the 3 columns around argmax_j T[i, j<m], renormalises their mass m_i (guarded by
     ``MASS_EPS``), and returns d = stride · Σ_J T_ij/m_i · max(i − j, 0) and occlusion 1 − m_i.
+    Only the taps are exponentiated: T itself (as large as the scores) is never formed.
     """
-    match = plan[:, :-1, :-1]
+    match = log_plan[:, :-1, :-1]
     r, n, m = match.shape
     best = match.argmax(dim=-1, keepdim=True)
-    cols = best + torch.arange(-1, 2, device=plan.device)  # [R, n, 3]
+    cols = best + torch.arange(-1, 2, device=log_plan.device)  # [R, n, 3]
     inside = (cols >= 0) & (cols < m)
-    taps = match.gather(-1, cols.clamp(0, m - 1)) * inside
+    taps = match.gather(-1, cols.clamp(0, m - 1)).exp() * inside
     mass = taps.sum(dim=-1)
-    rows = torch.arange(n, device=plan.device)[:, None]
-    offset = (rows - cols).clamp(min=0).to(plan.dtype)
+    rows = torch.arange(n, device=log_plan.device)[:, None]
+    offset = (rows - cols).clamp(min=0).to(log_plan.dtype)
     disparity = (taps * offset).sum(dim=-1) / mass.clamp(min=MASS_EPS) * stride
     return disparity, (1.0 - mass).clamp(0.0, 1.0)
 
@@ -89,7 +90,7 @@ class RegressionHead(nn.Module):
         big_h, big_w = image.shape[-2:]
         dtype = self.phi.dtype  # fp32 under autocast too: the transport runs at parameter precision
         log_plan = ak.sinkhorn(scores.reshape(n * h, w, w).to(dtype), self.phi, iters=self.iters, backend=self.backend)
-        disp_low, occ_low = raw_regression(log_plan.exp(), stride)
+        disp_low, occ_low = raw_regression(log_plan, stride)
         disp_low, occ_low = disp_low.view(n, 1, h, w), occ_low.view(n, 1, h, w)
 
         def upsample(t):

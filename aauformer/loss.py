@@ -58,9 +58,9 @@ class LossWeights:
 
 
 def _masked_mean(values: torch.Tensor, mask: torch.Tensor) -> torch.Tensor:
-    if bool(mask.any()):
-        return values[mask].mean()
-    return values.sum() * 0.0
+    """Mean of ``values`` over ``mask`` (0, with zero gradients, for an empty mask), without
+    reading the mask on the host: boolean indexing would wait for the GPU on every term."""
+    return torch.where(mask, values, 0.0).sum() / mask.sum().clamp(min=1)
 
 
 class AAUformerLoss(nn.Module):

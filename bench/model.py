@@ -143,19 +143,29 @@ def training_step_fn(model, stride, h, w, precision):
 
 
 def measure_training(args, results: ResultFile):
+    """One step per stride and backend with cuDNN's default algorithm choice; at stride 3 also with
+    ``cudnn.benchmark`` (the crop is fixed, so cuDNN may time its algorithms once: its default
+    picks FFT tiling for the head's float32 weight gradients, thousands of small launches)."""
     crops = {3: [(384, 768)], 2: [(384, 768), (320, 640), (256, 512)], 1: [(256, 512), (192, 384), (128, 256)]}
     for backend in args.backends:
         model = build(backend).train()
         for stride, sizes in crops.items():
             for h, w in sizes:
                 result = try_measure(training_step_fn(model, stride, h, w, "bf16"), warmup_ms=25, rep_ms=100)
-                row = dict(stride=stride, crop=f"{h}x{w}", backend=backend, precision="bf16", **result)
+                row = dict(stride=stride, crop=f"{h}x{w}", backend=backend, precision="bf16", cudnn_benchmark=False,
+                           **result)
                 row["fits_24gb"] = "error" not in result and result["peak_mb"] / 1024 < BUDGET_GB
                 results.add(row)
                 if stride != 3 and row["fits_24gb"]:
                     break  # the largest crop of the list that fits the budget
                 gc.collect()
                 torch.cuda.empty_cache()
+        previous, torch.backends.cudnn.benchmark = torch.backends.cudnn.benchmark, True
+        try:
+            result = try_measure(training_step_fn(model, 3, 384, 768, "bf16"), warmup_ms=25, rep_ms=100)
+        finally:
+            torch.backends.cudnn.benchmark = previous
+        results.add(dict(stride=3, crop="384x768", backend=backend, precision="bf16", cudnn_benchmark=True, **result))
         del model
 
 
@@ -210,7 +220,7 @@ def main():
         measure_resolutions(args, ResultFile("model_resolution", ["resolution", "stride", "backend", "ms", "host_ms", "peak_mb", "error"], out))
     if args.train:
         measure_training(args, ResultFile(
-            "model_training", ["stride", "crop", "backend", "precision", "ms", "host_ms", "peak_mb", "fits_24gb", "error"], out))
+            "model_training", ["stride", "crop", "backend", "precision", "cudnn_benchmark", "ms", "host_ms", "peak_mb", "fits_24gb", "error"], out))
     if args.profile:
         write_results("model_profile_s2", profile_rows(left, right), ["kernel", "calls", "ms", "share_%"], out)
 

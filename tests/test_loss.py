@@ -111,3 +111,26 @@ def test_overfits_a_synthetic_pair():
         opt.step()
         history.append(loss.item())
     assert min(history[-5:]) <= 0.5 * history[0], history
+
+
+def test_no_valid_pixels_give_zero_terms_and_gradients():
+    out = fake_outputs()
+    disp = torch.full(out["disp"].shape, float("nan"))  # no ground truth anywhere
+    loss = a.AAUformerLoss()(out, disp)
+    for name in ("rr", "l1_raw", "l1", "occ_bce", "total"):
+        assert loss[name].item() == 0, name
+    loss["total"].backward()
+    for name in ("log_plan", "disp_low", "disp", "occ"):
+        assert torch.equal(out[name].grad, torch.zeros_like(out[name])), name
+
+
+def test_masked_terms_are_means_over_their_pixels():
+    out = fake_outputs(w=6)
+    disp = torch.full(out["disp"].shape, 2.0)
+    disp[..., :3] = float("nan")  # some pixels without ground truth
+    only_l1 = a.AAUformerLoss(a.LossWeights(rr=0, l1_raw=0, l1=1, occ_bce=0))
+    out["disp"] = out["disp"].detach() + torch.arange(out["disp"].shape[-1]) * 0.05  # |error| < 1: 0.5·e²
+    loss = only_l1(out, disp)["l1"].item()
+    valid = torch.isfinite(disp) & ~a.occlusion_from_disparity(disp)
+    errors = (out["disp"] - 2.0)[valid].double()
+    assert loss == pytest.approx((0.5 * errors**2).mean().item(), rel=1e-6)

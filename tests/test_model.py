@@ -180,3 +180,26 @@ def test_predict_never_returns_negative_disparity(rng):
 def test_unknown_config_field_is_a_clear_error():
     with pytest.raises(ValueError, match="unknown model config field.*embed_dims"):
         a.build_model("base", embed_dims=16)
+
+
+def test_raw_regression_matches_a_per_pixel_loop(rng):
+    """Three taps around the argmax (cut at the edges), renormalised; log-plan in, float64 loop out."""
+    from aauformer.head import raw_regression
+
+    r, n, m, stride = 3, 7, 6, 2
+    log_plan = torch.randn(r, n + 1, m + 1, generator=rng, dtype=torch.float64)
+    log_plan[0, 1, :m] = -50.0
+    log_plan[0, 1, 0] = 5.0  # argmax at the first column
+    log_plan[1, 2, m - 1] = 9.0  # and at the last one
+    disparity, occlusion = raw_regression(log_plan.requires_grad_(True), stride)
+    plan = log_plan.detach().exp()
+    for k in range(r):
+        for i in range(n):
+            best = int(plan[k, i, :m].argmax())
+            taps = [(j, plan[k, i, j].item()) for j in (best - 1, best, best + 1) if 0 <= j < m]
+            mass = sum(t for _, t in taps)
+            expected = stride * sum(t / max(mass, 1e-6) * max(i - j, 0) for j, t in taps)
+            assert disparity[k, i].item() == pytest.approx(expected, rel=1e-12, abs=1e-12)
+            assert occlusion[k, i].item() == pytest.approx(min(max(1 - mass, 0.0), 1.0), abs=1e-12)
+    disparity.sum().backward()
+    assert torch.isfinite(log_plan.grad).all() and log_plan.grad[:, -1].abs().sum() == 0  # dustbin row unused
