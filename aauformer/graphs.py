@@ -77,7 +77,8 @@ class CudaGraphForward:
                 forward()
         torch.cuda.current_stream(self.device).wait_stream(side)
         graph = torch.cuda.CUDAGraph()
-        with torch.cuda.graph(graph):
+        # thread_local: CUDA calls of other threads (a data loader's pinning thread) do not break the capture.
+        with torch.cuda.graph(graph, capture_error_mode="thread_local"):
             outputs = forward()
         self.captures += 1
         return graph, static_left, static_right, outputs
