@@ -12,26 +12,30 @@ from typing import Optional
 import torch
 import torch.nn as nn
 
+import aau_kernels as ak
+
 
 class CudaGraphForward:
     """``runner(left, right, stride, image_rows)`` = ``model(...)`` under ``torch.no_grad()``,
     replayed from a CUDA graph captured at the first call with that key (input shape and dtype,
-    stride, ``image_rows``, the ambient CUDA autocast dtype). Returns fresh tensors (copies of the
-    graph's outputs), so results of earlier calls stay valid; ``outputs`` names the entries of the
-    model's output dict to return (default: all; the transport plan is the large one).
+    stride, ``image_rows``, the ambient CUDA autocast dtype, the process default backend). Returns
+    fresh tensors (copies of the graph's outputs), so results of earlier calls stay valid;
+    ``outputs`` names the entries of the model's output dict to return (default: all; the
+    transport plan is the large one).
 
     Each captured graph keeps its own memory (about one forward's activations); at most
-    ``max_graphs`` are kept, the least recently used dropped first. The model's weights must not be
-    replaced while graphs are held (in-place updates are seen; new parameter tensors are not):
-    call :meth:`clear` after loading other weights.
+    ``max_graphs`` are kept, the least recently used dropped first — images of ever new sizes
+    are recaptured every time (three forwards' work each) and run faster eagerly. The model's
+    weights must not be replaced while graphs are held (in-place updates are seen; new parameter
+    tensors are not): call :meth:`clear` after loading other weights.
     """
 
     def __init__(self, model: nn.Module, max_graphs: int = 2, warmup: int = 2, outputs: Optional[tuple] = None):
         device = next(model.parameters()).device
         if device.type != "cuda":
             raise ValueError(f"CUDA graphs need a model on a CUDA device, this one is on {device}")
-        if max_graphs < 1:
-            raise ValueError(f"max_graphs must be at least 1, got {max_graphs}")
+        if max_graphs < 1 or warmup < 1:
+            raise ValueError(f"max_graphs and warmup must be at least 1, got {max_graphs} and {warmup}")
         self.model, self.device, self.max_graphs, self.warmup = model, device, max_graphs, warmup
         self.outputs = outputs
         self._graphs: OrderedDict[tuple, tuple] = OrderedDict()
@@ -47,16 +51,18 @@ class CudaGraphForward:
         if left.shape != right.shape or left.dtype != right.dtype:
             raise ValueError(f"left is {tuple(left.shape)} {left.dtype} but right is {tuple(right.shape)} {right.dtype}")
         amp = torch.get_autocast_dtype("cuda") if torch.is_autocast_enabled("cuda") else None
-        key = (tuple(left.shape), left.dtype, stride, image_rows, amp)
-        if key not in self._graphs:
-            while len(self._graphs) >= self.max_graphs:
-                self._graphs.popitem(last=False)
-            self._graphs[key] = self._capture(left, right, stride, image_rows, amp)
-        self._graphs.move_to_end(key)
-        graph, static_left, static_right, outputs = self._graphs[key]
-        static_left.copy_(left)
-        static_right.copy_(right)
-        graph.replay()
+        key = (tuple(left.shape), left.dtype, stride, image_rows, amp, ak.get_backend())
+        with torch.cuda.device(self.device):
+            if key not in self._graphs:
+                captured = self._capture(left, right, stride, image_rows, amp)
+                while len(self._graphs) >= self.max_graphs:
+                    self._graphs.popitem(last=False)
+                self._graphs[key] = captured
+            self._graphs.move_to_end(key)
+            graph, static_left, static_right, outputs = self._graphs[key]
+            static_left.copy_(left)
+            static_right.copy_(right)
+            graph.replay()
         return {k: v.clone() if isinstance(v, torch.Tensor) else v for k, v in outputs.items()
                 if self.outputs is None or k in self.outputs}
 

@@ -113,8 +113,8 @@ def add_size_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--tile_overlap", type=int, default=None, metavar="ROWS",
                         help="rows shared by neighbouring bands (default: a quarter of --tile)")
     parser.add_argument("--cuda_graph", action="store_true",
-                        help="replay the model from a CUDA graph captured per image size (faster on a GPU; "
-                             "each size kept costs about one forward's memory)")
+                        help="replay the model from a CUDA graph captured per image size (faster on a GPU for "
+                             "images of one size; each size kept costs about one forward's memory)")
 
 
 def predictor_from_args(model: AAUformer, args: argparse.Namespace) -> "Predictor":

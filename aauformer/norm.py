@@ -14,7 +14,8 @@ class LayerNorm(nn.LayerNorm):
 
     ``to_autocast``: under autocast the output comes in the autocast dtype — for a layer whose
     next op is a Linear, which would cast it to that dtype anyway (the same numbers, one
-    conversion kernel fewer). Otherwise the output dtype is what autocast's layer norm gives.
+    conversion kernel fewer). Otherwise the output dtype is what CUDA autocast's layer norm gives
+    (float32 for half inputs; under CPU autocast too, where torch's would keep the input dtype).
     """
 
     def __init__(self, dim: int, backend: Optional[str] = None, to_autocast: bool = False):

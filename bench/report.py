@@ -72,11 +72,12 @@ def plot_vs_resolution(rows, path):
     plt.close(fig)
 
 
-def find(rows, graphed=False, **match):
+def find(rows, graphed=False, cudnn_benchmark=False, **match):
     """The first row whose fields equal ``match`` and that has a timing (rows written before
-    the CUDA-graph rows existed count as not graphed)."""
+    the CUDA-graph and cudnn.benchmark rows existed count as neither)."""
     return next((r for r in rows if all(r.get(k) == v for k, v in match.items())
-                 and bool(r.get("graphed")) == graphed and "ms" in r), None)
+                 and bool(r.get("graphed")) == graphed and bool(r.get("cudnn_benchmark")) == cudnn_benchmark
+                 and "ms" in r), None)
 
 
 def ratio_row(target, measured, goal, met):
@@ -178,7 +179,8 @@ def main(argv=None):
                   "", f"![resolution]({link(results / 'model_resolution.png')})", ""]
     if training_rows:
         lines += ["## One training step (forward, loss, backward, AdamW), bf16 autocast", "",
-                  markdown_table(training_rows, ["stride", "crop", "backend", "ms", "peak_mb", "fits_24gb", "error"]), ""]
+                  markdown_table(training_rows, ["stride", "crop", "backend", "cudnn_benchmark", "ms", "peak_mb",
+                                                 "fits_24gb", "error"]), ""]
     profile = load(results, "model_profile_s2")
     if profile:
         lines += ["## Where the time goes: fused model, stride 2, bf16 inference", "",

@@ -154,15 +154,20 @@ def sinkhorn_cases() -> list[tuple[str, Callable]]:
 
 
 def layer_norm_cases(dtypes) -> list[tuple[str, Callable]]:
-    """The model's layer norms at stride 2, level 0 rows: 48·2^l channels, 4C in PatchMerging, C/2 in PatchExpand."""
+    """The model's layer norms (channels 48·2^l, 4C in PatchMerging, C/2 in PatchExpand: 48–768)
+    over stride-2 level-0 rows, at every input dtype and, for float32 inputs, also with the
+    half-precision output the norms before a Linear write under autocast."""
     cases = []
-    for c in (24, 48, 96, 192, 384, 768):
+    for c in (48, 96, 192, 384, 768):
         for dtype in dtypes:
             x, w, b = torch.empty(2 * 272 * 480, c, dtype=dtype), torch.empty(c), torch.empty(c)
             mean, rstd = torch.empty(x.shape[0]), torch.empty(x.shape[0])
-            label = f"layer_norm c{c} {_short(dtype)}"
-            cases.append((label, lambda x=x, w=w, b=b: layer_norm._forward(x, w, b, 1e-5, torch.float32)))
-            cases.append((label + " bwd", lambda x=x, w=w, m=mean, r=rstd: layer_norm._backward(x, x, w, m, r)))
+            outs = [torch.float32] + [d for d in dtypes if d != torch.float32] * (dtype == torch.float32)
+            for out in outs:
+                label = f"layer_norm c{c} {_short(dtype)}->{_short(out)}"
+                cases.append((label, lambda x=x, w=w, b=b, o=out: layer_norm._forward(x, w, b, 1e-5, o)))
+                grad = torch.empty(x.shape, dtype=out)
+                cases.append((label + " bwd", lambda g=grad, x=x, w=w, m=mean, r=rstd: layer_norm._backward(g, x, w, m, r)))
     return cases
 
 

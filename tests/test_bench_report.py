@@ -30,6 +30,7 @@ def test_report_judges_targets_and_links_plots(tmp_path):
         {"stride": 1, "backend": "torch", "compiled": False, "precision": "bf16", "error": "OutOfMemoryError: x"},
     ])
     write(tmp_path, "model_training", [
+        dict(stride=3, crop="384x768", backend="triton", cudnn_benchmark=True, ms=1.0, peak_mb=1.0),  # not the default
         dict(stride=3, crop="384x768", backend="torch", ms=50.0, peak_mb=6000.0),
         dict(stride=3, crop="384x768", backend="triton", ms=10.0, peak_mb=1000.0),
     ])

@@ -79,3 +79,16 @@ def test_predictor_with_cuda_graph_matches_without():
         np.testing.assert_allclose(pred.disparity, plain.disparity, rtol=2e-2, atol=2e-2)
         np.testing.assert_allclose(pred.occlusion, plain.occlusion, rtol=2e-2, atol=2e-2)
     assert graphed.graphed["forward"].captures == 1
+
+
+def test_cuda_graph_cache_evicts_the_least_recent_size():
+    torch.manual_seed(0)
+    model = aauformer.build_model("base", **TINY_MODEL).cuda().eval()
+    runner = aauformer.CudaGraphForward(model, max_graphs=1, outputs=("disp",))
+    pairs = {size: [torch.randn(1, 3, *size, device="cuda") for _ in range(2)] for size in ((48, 80), (64, 96))}
+    with torch.no_grad():
+        for size in ((48, 80), (64, 96), (48, 80)):  # the third call recaptures the evicted size
+            out = runner(*pairs[size], 3)
+            assert set(out) == {"disp"}
+            torch.testing.assert_close(out["disp"], model(*pairs[size], 3)["disp"], rtol=1e-4, atol=1e-4)
+    assert runner.captures == 3

@@ -24,8 +24,9 @@ def layer_norm(x: torch.Tensor, weight: torch.Tensor, bias: torch.Tensor, *, eps
     (``[..., C]``; ``weight``, ``bias``: ``[C]``), statistics in float32 (float64 for float64 x).
 
     The result has ``out_dtype``, by default the promotion of x's and weight's dtypes — what
-    ``torch.nn.functional.layer_norm`` gives under ``torch.autocast`` (float32 for half x and
-    float32 weights); a layer that feeds a Linear under autocast can ask for the autocast dtype.
+    ``torch.nn.functional.layer_norm`` gives under CUDA autocast (float32 for half x and float32
+    weights; CPU autocast would keep x's dtype, this op does not); a layer that feeds a Linear
+    under autocast can ask for the autocast dtype.
     """
     if not isinstance(x, torch.Tensor) or x.dim() < 1:
         raise TypeError(f"x must be a torch.Tensor with at least one dimension, got {type(x).__name__}")

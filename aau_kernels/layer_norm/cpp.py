@@ -6,4 +6,9 @@ import aau_kernels._C  # noqa: F401  (the cpp backend exists only with the exten
 from .. import dispatch
 from . import reference
 
-dispatch.register("layer_norm", "cpp", reference.layer_norm)
+
+def unsupported(x, weight, bias, *, eps, out_dtype):
+    return None if x.device.type == "cpu" else f"the cpp backend runs on CPU tensors, got {x.device.type}"
+
+
+dispatch.register("layer_norm", "cpp", reference.layer_norm, unsupported)

@@ -93,6 +93,7 @@ def _tile(c: int) -> tuple[int, int]:
 def _forward(x, weight, bias, eps: float, out_dtype: torch.dtype):
     c = x.shape[-1]
     rows = x.reshape(-1, c).contiguous()
+    weight, bias = weight.contiguous(), bias.contiguous()  # the kernels read them at unit stride
     m = rows.shape[0]
     y = _empty((m, c), out_dtype, x.device)
     mean, rstd = (_empty((m,), torch.float32, x.device) for _ in range(2))
@@ -105,6 +106,7 @@ def _forward(x, weight, bias, eps: float, out_dtype: torch.dtype):
 def _backward(grad_y, x, weight, mean, rstd):
     c = x.shape[-1]
     rows = x.reshape(-1, c).contiguous()
+    weight = weight.contiguous()
     dy = grad_y.reshape(-1, c).contiguous()
     m = rows.shape[0]
     block_m, block_c = _tile(c)

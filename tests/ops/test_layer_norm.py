@@ -96,17 +96,36 @@ def test_non_contiguous_input(device, rng, poisoned):
     torch.testing.assert_close(out.double(), formula(x, weight, bias, 1e-5), rtol=1e-5, atol=1e-5)
 
 
+@pytest.mark.parametrize("device", DEVICES)
+def test_strided_weight_and_bias(device, rng, poisoned):
+    x, weight, bias = inputs(rng, (5, 24), torch.float32, device)
+    wide_w, wide_b = torch.stack([weight, -weight], 1), torch.stack([bias, -bias], 1)  # [C, 2]: column 0 has stride 2
+    grad = torch.randn(x.shape, generator=rng).to(device)
+    ours = grads_of(lambda x_, w_, b_: ak.layer_norm(x_, w_[:, 0], b_[:, 0], backend="triton"), x, wide_w, wide_b, grad)
+    ref = grads_of(lambda *a: formula(*a, 1e-5), x.double(), weight.double(), bias.double(), grad.double())
+    torch.testing.assert_close(ours[0].double(), ref[0], rtol=1e-5, atol=1e-4)
+    torch.testing.assert_close(ours[1].double(), ref[1], rtol=1e-5, atol=1e-4)
+    torch.testing.assert_close(ours[2][:, 0].double(), ref[2], rtol=1e-5, atol=1e-4)
+    torch.testing.assert_close(ours[3][:, 0].double(), ref[3], rtol=1e-5, atol=1e-4)
+
+
 def test_module_keeps_nn_layer_norm_state_and_autocast_dtype(rng):
     from aauformer.norm import LayerNorm
 
     plain = torch.nn.LayerNorm(32)
-    ours = LayerNorm(32, to_autocast=True)
-    assert set(ours.state_dict()) == set(plain.state_dict())
+    with torch.no_grad():
+        plain.weight.copy_(torch.randn(32, generator=rng))
+        plain.bias.copy_(torch.randn(32, generator=rng))
+    ours, feeds_linear = LayerNorm(32), LayerNorm(32, to_autocast=True)
+    for module in (ours, feeds_linear):
+        assert set(module.state_dict()) == set(plain.state_dict())
+        module.load_state_dict(plain.state_dict())
     x = torch.randn(4, 32, generator=rng)
+    torch.testing.assert_close(ours(x), plain(x))
     with torch.autocast("cpu", torch.bfloat16):
-        assert ours(x).dtype == torch.bfloat16
-        assert LayerNorm(32)(x).dtype == torch.float32 == plain(x).dtype
-    torch.testing.assert_close(LayerNorm(32)(x), plain(x))
+        assert feeds_linear(x).dtype == torch.bfloat16
+        assert ours(x.bfloat16()).dtype == torch.float32  # CUDA autocast's rule, on every device
+    torch.testing.assert_close(feeds_linear(x).float(), plain(x), rtol=1e-2, atol=1e-2)
 
 
 def test_argument_errors():
