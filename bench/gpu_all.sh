@@ -69,7 +69,8 @@ if has_stage tests; then
   $PY -c "import pytest_timeout" 2> /dev/null && per_test=(--timeout "${PER_TEST_S:-150}")
   suite_pids=()
   for suite in tests/ops/test_window_attention_triton.py tests/ops/test_sinkhorn_triton.py \
-               tests/ops/test_row_attention_triton.py tests/test_backends.py tests/test_tools_gpu.py; do
+               tests/ops/test_row_attention_triton.py tests/ops/test_layer_norm.py tests/test_backends.py \
+               tests/test_tools_gpu.py; do
     step "$(basename "$suite" .py)" "${TEST_S:-600}" \
       $PY -m pytest "$suite" -q -m gpu -p no:cacheprovider -rfE "${per_test[@]}" &
     suite_pids+=($!)
