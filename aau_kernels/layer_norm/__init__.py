@@ -28,9 +28,9 @@ def layer_norm(x: torch.Tensor, weight: torch.Tensor, bias: torch.Tensor, *, eps
     weights; CPU autocast would keep x's dtype, this op does not); a layer that feeds a Linear
     under autocast can ask for the autocast dtype.
     """
-    if not isinstance(x, torch.Tensor) or x.dim() < 1:
-        raise TypeError(f"x must be a torch.Tensor with at least one dimension, got {type(x).__name__}")
-    checks.tensor("x", x, x.dim(), "[..., C]")
+    checks.tensor("x", x, x.dim() if isinstance(x, torch.Tensor) else 1, "[..., C]")
+    if x.dim() == 0:
+        raise ValueError("x must have a channel dimension ([..., C]), got a 0-dimensional tensor")
     c = x.shape[-1]
     checks.tensor("weight", weight, 1, f"[{c}]")
     checks.tensor("bias", bias, 1, f"[{c}]")

@@ -138,5 +138,9 @@ def test_argument_errors():
         ak.layer_norm(x, w, torch.zeros(8), eps=0.0)
     with pytest.raises(TypeError, match="floating dtype"):
         ak.layer_norm(torch.ones(3, 8, dtype=torch.int32), w, torch.zeros(8))
+    with pytest.raises(ValueError, match="x must have a channel dimension"):
+        ak.layer_norm(torch.tensor(1.0), w[:1], torch.zeros(1))
+    with pytest.raises(TypeError, match="x must be a torch.Tensor"):
+        ak.layer_norm([1.0, 2.0], w[:2], torch.zeros(2))
     with pytest.raises(TypeError, match="out_dtype must be one of"):
         ak.layer_norm(x, w, torch.zeros(8), out_dtype=torch.int8)
