@@ -7,7 +7,7 @@ registered in :mod:`aau_kernels.dispatch`.
 from .dispatch import available_backends, get_backend, set_backend, use_backend
 from .layer_norm import layer_norm
 from .row_attention import row_attention, row_logits
-from .sinkhorn import sinkhorn
+from .sinkhorn import sinkhorn, sinkhorn_
 from .window_attention import window_attention
 
 __all__ = [
@@ -15,6 +15,7 @@ __all__ = [
     "row_attention",
     "row_logits",
     "sinkhorn",
+    "sinkhorn_",
     "layer_norm",
     "available_backends",
     "set_backend",

@@ -22,7 +22,8 @@ def sinusoidal_table(
 
 
 def _rows(x: torch.Tensor, parts: int, heads: int) -> list[torch.Tensor]:
-    """[N, H, W, parts·C] -> ``parts`` views [N·H, heads, W, d] (no copy)."""
+    """[N, H, W, parts·C] -> ``parts`` tensors [N·H, heads, W, d]: views, unless N > 1 and the
+    rows of x are a slice (then N and H do not merge without a copy)."""
     n, h, w, c = x.shape
     x = x.view(n, h, w, parts, heads, c // (parts * heads)).flatten(0, 1)
     return [t.transpose(1, 2) for t in x.unbind(dim=2)]
@@ -68,23 +69,34 @@ class CrossAttention(nn.Module):
         pq_pk = self._project(table, slice(0, 2)).view(2 * width - 1, 2, self.heads, d)
         return pq_pk[:, 0].transpose(0, 1), pq_pk[:, 1].transpose(0, 1)
 
-    def forward(self, x: torch.Tensor, pixels_per_step: int, kv_len: Optional[int], return_scores: bool = False):
-        """x: [2N, H, W, C], left images first. Returns the updated x, or with ``return_scores``
-        the matching scores ``row_logits(Q_L, K_R)`` [N·H, W, W] (mask "lower")."""
+    def _attend_right(self, x: torch.Tensor, pixels_per_step: int, kv_len: Optional[int]):
+        """The right half's update r̂ (right queries on left keys), with the left half's qkv
+        projection and the position tables, which the left pass reuses."""
         n, w = x.shape[0] // 2, x.shape[2]
-        left, right = x[:n], x[n:]
         normed = self.norm(x)
-        ln_left, ln_right = normed[:n], normed[n:]
-        q_l, k_l, v_l = _rows(self.qkv(ln_left), 3, self.heads)
-        (q_r,) = _rows(self._project(ln_right, slice(0, 1)), 1, self.heads)
-        pq, pk = self.position_tables(w, pixels_per_step, q_l)
-
+        left_qkv = self.qkv(normed[:n])
+        _, k_l, v_l = _rows(left_qkv, 3, self.heads)
+        (q_r,) = _rows(self._project(normed[n:], slice(0, 1)), 1, self.heads)
+        pq, pk = self.position_tables(w, pixels_per_step, k_l)
         r_hat = ak.row_attention(q_r, k_l, v_l, pq.flip(1), pk.flip(1), kv_len=kv_len, backend=self.backend)
-        r_hat = self.proj(_unrows(r_hat, n))
-        k_r, v_r = _rows(self._project(r_hat, slice(1, 3)), 2, self.heads)
-        if return_scores:
-            return ak.row_logits(q_l, k_r, pq, pk, kv_len=kv_len, mask="lower", backend=self.backend)
+        return left_qkv, self.proj(_unrows(r_hat, n)), pq, pk
 
+    def forward(self, x: torch.Tensor, pixels_per_step: int, kv_len: Optional[int]) -> torch.Tensor:
+        """x: [2N, H, W, C], left images first; keys j >= kv_len are padding. Returns the updated x."""
+        n = x.shape[0] // 2
+        left_qkv, r_hat, pq, pk = self._attend_right(x, pixels_per_step, kv_len)
+        (q_l,) = _rows(left_qkv[..., : self.dim], 1, self.heads)
+        k_r, v_r = _rows(self._project(r_hat, slice(1, 3)), 2, self.heads)
         l_hat = ak.row_attention(q_l, k_r, v_r, pq, pk, kv_len=kv_len, backend=self.backend)
         l_hat = self.proj(_unrows(l_hat, n))
-        return torch.cat([left + l_hat, right + r_hat], dim=0)
+        return torch.cat([x[:n] + l_hat, x[n:] + r_hat], dim=0)
+
+    def matching_scores(self, x: torch.Tensor, pixels_per_step: int, rows: int, cols: int,
+                        out: Optional[torch.Tensor] = None) -> torch.Tensor:
+        """``row_logits(Q_L, K_R)`` (mask "lower") of the valid region, the first ``rows`` rows
+        and ``cols`` columns of x (the rest is padding): [N·rows, cols, cols] float32, or
+        written into ``out`` (no gradient then)."""
+        left_qkv, r_hat, pq, pk = self._attend_right(x, pixels_per_step, cols)
+        (q_l,) = _rows(left_qkv[:, :rows, :cols, : self.dim], 1, self.heads)
+        (k_r,) = _rows(self._project(r_hat[:, :rows, :cols], slice(1, 2)), 1, self.heads)
+        return ak.row_logits(q_l, k_r, pq, pk, mask="lower", out=out, backend=self.backend)

@@ -84,13 +84,22 @@ class RegressionHead(nn.Module):
         self.phi = nn.Parameter(torch.zeros(()))
         self.cal = ContextAdjustmentLayer(cal_blocks, cal_features, cal_expansion)
 
-    def forward(self, scores: torch.Tensor, image: torch.Tensor, stride: int) -> dict:
-        """scores: [N, h, w, w] matching scores of the valid low-res grid; image: [N, 3, H, W]."""
-        n, h, w, _ = scores.shape
+    def transport(self, scores: torch.Tensor) -> torch.Tensor:
+        """Log transport plan [R, w+1, w+1] of matching scores [R, w, w], at the parameters'
+        precision (float32 under autocast too)."""
+        return ak.sinkhorn(scores.to(self.phi.dtype), self.phi, iters=self.iters, backend=self.backend)
+
+    def transport_(self, plan: torch.Tensor) -> torch.Tensor:
+        """:meth:`transport` without autograd, in place: ``plan`` [R, w+1, w+1] holds the scores
+        in ``plan[:, :w, :w]`` and is overwritten with the log plan."""
+        return ak.sinkhorn_(plan, self.phi, iters=self.iters, backend=self.backend)
+
+    def forward(self, log_plan: torch.Tensor, image: torch.Tensor, stride: int) -> dict:
+        """log_plan: [N, h, w+1, w+1] of the valid low-res grid; image: [N, 3, H, W]."""
+        n, h, w = log_plan.shape[0], log_plan.shape[1], log_plan.shape[2] - 1
         big_h, big_w = image.shape[-2:]
-        dtype = self.phi.dtype  # fp32 under autocast too: the transport runs at parameter precision
-        log_plan = ak.sinkhorn(scores.reshape(n * h, w, w).to(dtype), self.phi, iters=self.iters, backend=self.backend)
-        disp_low, occ_low = raw_regression(log_plan, stride)
+        dtype = self.phi.dtype
+        disp_low, occ_low = raw_regression(log_plan.flatten(0, 1), stride)
         disp_low, occ_low = disp_low.view(n, 1, h, w), occ_low.view(n, 1, h, w)
 
         def upsample(t):
@@ -103,6 +112,6 @@ class RegressionHead(nn.Module):
             "occ": occ[:, 0],
             "disp_low": disp_low[:, 0],
             "occ_low": occ_low[:, 0],
-            "log_plan": log_plan.view(n, h, w + 1, w + 1),
+            "log_plan": log_plan,
             "stride": stride,
         }

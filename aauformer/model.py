@@ -159,11 +159,15 @@ class AAUformer(nn.Module):
             x = stage.rstb(x)
             if level > 0:
                 x = stage.cross(x, *cross_args(level))
-        scores = self.decoder[-1].cross(x, *cross_args(0), return_scores=True)  # Cross 7: [N·H0, W0, W0]
-
-        scores = scores.view(n, x.shape[1], x.shape[2], x.shape[2])[:, :valid_h, :valid_w, :valid_w]
+        cross = self.decoder[-1].cross  # Cross 7 gives the matching scores of the valid grid
+        if torch.is_grad_enabled():
+            scores, plan = cross.matching_scores(x, s, valid_h, valid_w), None  # [N·h, w, w]
+        else:  # the log plan will overwrite the scores: one [N·h, w+1, w+1] buffer, not two
+            plan = x.new_empty(n * valid_h, valid_w + 1, valid_w + 1, dtype=torch.promote_types(x.dtype, torch.float32))
+            cross.matching_scores(x, s, valid_h, valid_w, out=plan[:, :-1, :-1])
         with torch.autocast(device_type=left.device.type, enabled=False):
-            return self.head(scores, left, s)
+            log_plan = self.head.transport(scores) if plan is None else self.head.transport_(plan)
+            return self.head(log_plan.view(n, valid_h, valid_w + 1, valid_w + 1), left, s)
 
     @torch.no_grad()
     def predict(self, left, right, stride: Optional[int] = None,

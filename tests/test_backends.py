@@ -51,6 +51,22 @@ def test_fused_backend_matches_float64_reference(rng, backend, stride):
         torch.testing.assert_close(grads[name].double(), grads_ref[name], rtol=2e-3, atol=1e-4, msg=name)
 
 
+@pytest.mark.skipif(not FUSED, reason="no fused backend available")
+@pytest.mark.parametrize("backend", FUSED)
+def test_inference_without_autograd_matches_float64_reference(rng, backend):
+    """Under no_grad the fused backends write the scores into the plan buffer and run Sinkhorn
+    in place (the reference copies): same outputs as the float64 reference."""
+    torch.manual_seed(0)
+    fused = a.build_model("base", backend=backend, **TINY).eval()
+    reference = a.build_model("base", backend="torch", **TINY).double().eval()
+    reference.load_state_dict(fused.state_dict())
+    left, right = (torch.randn(2, 3, 26, 45, generator=rng) for _ in range(2))
+    with torch.no_grad():
+        out, out_ref = fused(left, right, stride=3), reference(left.double(), right.double(), stride=3)
+    torch.testing.assert_close(out["log_plan"].double(), out_ref["log_plan"], rtol=1e-3, atol=1e-3)
+    torch.testing.assert_close(out["disp"].double(), out_ref["disp"], rtol=1e-3, atol=1e-3)
+
+
 def test_backend_field_does_not_change_the_weights():
     keys = {b: set(a.build_model("base", backend=b, **TINY).state_dict()) for b in ("torch", "cpp", "triton")}
     assert keys["torch"] == keys["cpp"] == keys["triton"]

@@ -42,6 +42,21 @@ def test_batch_items_are_independent(base, rng):
     torch.testing.assert_close(pair["disp"][:1], single["disp"], rtol=1e-4, atol=1e-4)
 
 
+@pytest.mark.parametrize("stride", [2, 3])
+def test_inference_path_matches_the_autograd_path(base, rng, stride):
+    """Without autograd the log plan overwrites the scores (row_logits into a buffer, sinkhorn_
+    in place); with it they are two tensors. Same outputs, with padding rows and columns at
+    every level and a batch of two (the valid rows are then a slice that needs a copy)."""
+    left, right = (torch.randn(2, 3, 35, 58, generator=rng) for _ in range(2))
+    with torch.no_grad():
+        in_place = base(left, right, stride=stride)
+    with torch.enable_grad():
+        autograd = base(left, right, stride=stride)
+    assert autograd["log_plan"].requires_grad
+    for key in ("disp", "occ", "disp_low", "occ_low", "log_plan"):
+        torch.testing.assert_close(in_place[key], autograd[key].detach(), rtol=1e-5, atol=1e-5, msg=key)
+
+
 def test_every_parameter_gets_a_finite_gradient(rng):
     torch.manual_seed(1)
     model = a.build_model("base")

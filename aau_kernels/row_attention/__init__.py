@@ -11,6 +11,7 @@ from . import reference
 MASKS = (None, "lower", "upper")
 dispatch.register("row_attention", "torch", reference.row_attention)
 dispatch.register("row_logits", "torch", reference.row_logits)
+dispatch.register("row_logits_out", "torch", reference.row_logits_out)
 dispatch.load_backends(__name__)
 
 
@@ -83,12 +84,35 @@ def row_logits(
     scale: Optional[float] = None,
     kv_len: Optional[int] = None,
     mask: Optional[str] = None,
+    out: Optional[torch.Tensor] = None,
     backend: Optional[str] = None,
 ) -> torch.Tensor:
     """The three logit terms of :func:`row_attention` summed over heads, excluded keys as −inf.
 
-    Returns float32 ``[R, Wq, Wk]`` (float64 for float64 inputs): the matching scores.
+    Returns float32 ``[R, Wq, Wk]`` (float64 for float64 inputs): the matching scores. With
+    ``out`` (that shape and dtype, any strides, e.g. ``plan[:, :n, :m]`` of the buffer that
+    :func:`~aau_kernels.sinkhorn_` then transforms in place), they are written there and ``out``
+    is returned; no gradient is recorded then.
     """
     scale, kv_len = _validate(q, k, None, pq, pk, scale, kv_len, mask)
-    args, kwargs = (q, k, pq, pk), dict(scale=scale, kv_len=kv_len, mask=mask)
-    return dispatch.resolve("row_logits", backend, q.device, args, kwargs)(*args, **kwargs)
+    kwargs = dict(scale=scale, kv_len=kv_len, mask=mask)
+    if out is None:
+        return dispatch.resolve("row_logits", backend, q.device, (q, k, pq, pk), kwargs)(q, k, pq, pk, **kwargs)
+    _validate_out(out, q, k, pq, pk)
+    args = (q, k, pq, pk, out)
+    return dispatch.resolve("row_logits_out", backend, q.device, args, kwargs)(*args, **kwargs)
+
+
+def _validate_out(out, q, k, pq, pk) -> None:
+    if not isinstance(out, torch.Tensor):
+        raise TypeError(f"out must be a torch.Tensor, got {type(out).__name__}")
+    shape = (q.shape[0], q.shape[2], k.shape[2])
+    if tuple(out.shape) != shape:
+        raise ValueError(f"out must have shape [R, Wq, Wk] = {list(shape)}, got {tuple(out.shape)}")
+    dtype = checks.compute_dtype(q.dtype)
+    if out.dtype != dtype:
+        raise TypeError(f"out must have dtype {dtype} (row_logits' result for {q.dtype} inputs), got {out.dtype}")
+    if out.device != q.device:
+        raise ValueError(f"out is on {out.device} but q is on {q.device}")
+    if torch.is_grad_enabled() and any(t.requires_grad for t in (q, k, pq, pk, out)):
+        raise RuntimeError("row_logits with out= records no gradient: call it under torch.no_grad(), or without out")

@@ -59,3 +59,8 @@ def row_logits(q, k, pq, pk, *, scale: float, kv_len: Optional[int], mask: Optio
     a = logits(q, k, pq, pk, scale).sum(dim=1)
     keep = key_mask(q.shape[2], k.shape[2], kv_len, mask, q.device)
     return a.masked_fill(~keep, float("-inf"))
+
+
+def row_logits_out(q, k, pq, pk, out, *, scale: float, kv_len: Optional[int], mask: Optional[str]) -> torch.Tensor:
+    """``row_logits`` written into ``out`` (computed out of place, copied)."""
+    return out.copy_(row_logits(q, k, pq, pk, scale=scale, kv_len=kv_len, mask=mask))

@@ -651,11 +651,12 @@ def _attention_forward(q, k, v, pq, pk, scale: float, kv_len: int, mask: Optiona
     return out, lse
 
 
-def _logits_forward(q, k, pq, pk, scale: float, kv_len: int, mask: Optional[str]):
+def _logits_forward(q, k, pq, pk, scale: float, kv_len: int, mask: Optional[str], out=None):
     r, heads, wq, d = q.shape
     wk = k.shape[2]
     cfg = _Config(q)
-    out = _alloc((r, wq, wk), torch.float32, q.device)
+    if out is None:
+        out = _alloc((r, wq, wk), torch.float32, q.device)
     grid = (r * triton.cdiv(wq, cfg.block) * triton.cdiv(wk, cfg.block),)
     pq, pk = _tables_like(q, pq, pk)
     with on_device_of(q):
@@ -725,6 +726,19 @@ def _(q, k, pq, pk, scale, kv_len, mask):
     return q.new_empty(q.shape[0], q.shape[2], k.shape[2], dtype=torch.float32)
 
 
+@torch.library.custom_op("aau_kernels::row_logits_triton_out", mutates_args=("out",))
+def _row_logits_out_op(q: Tensor, k: Tensor, pq: Tensor, pk: Tensor, out: Tensor, scale: float, kv_len: int,
+                       mask: Optional[str]) -> None:
+    """row_logits written into ``out`` [R, Wq, Wk] float32 (any strides), e.g. a view of the
+    buffer Sinkhorn then overwrites in place."""
+    _logits_forward(q, k, pq, pk, scale, kv_len, mask, out)
+
+
+@_row_logits_out_op.register_fake
+def _(q, k, pq, pk, out, scale, kv_len, mask):
+    return None
+
+
 @torch.library.custom_op("aau_kernels::row_logits_triton_bwd", mutates_args=())
 def _row_logits_bwd_op(dl: Tensor, q: Tensor, k: Tensor, pq: Tensor, pk: Tensor, scale: float, kv_len: int,
                        mask: Optional[str]) -> tuple[Tensor, Tensor, Tensor, Tensor]:
@@ -772,6 +786,11 @@ def row_logits(q, k, pq, pk, *, scale: float, kv_len: Optional[int], mask: Optio
     return _row_logits_op(q, k, pq, pk, scale, k.shape[2] if kv_len is None else kv_len, mask)
 
 
+def row_logits_out(q, k, pq, pk, out, *, scale: float, kv_len: Optional[int], mask: Optional[str]) -> Tensor:
+    _row_logits_out_op(q, k, pq, pk, out, scale, k.shape[2] if kv_len is None else kv_len, mask)
+    return out
+
+
 def unsupported(q, *tensors, scale, kv_len, mask) -> Optional[str]:
     """Why this backend cannot serve the call, or None."""
     if q.device.type != "cuda" and not interpreting():
@@ -785,3 +804,4 @@ def unsupported(q, *tensors, scale, kv_len, mask) -> Optional[str]:
 
 dispatch.register("row_attention", "triton", row_attention, unsupported)
 dispatch.register("row_logits", "triton", row_logits, unsupported)
+dispatch.register("row_logits_out", "triton", row_logits_out, unsupported)

@@ -10,6 +10,7 @@ from . import reference
 
 OP = "sinkhorn"
 dispatch.register(OP, "torch", reference.sinkhorn)
+dispatch.register(OP + "_", "torch", reference.sinkhorn_)
 dispatch.load_backends(__name__)
 
 
@@ -20,6 +21,35 @@ def sinkhorn(scores: torch.Tensor, phi: torch.Tensor, *, iters: int = 10, backen
     ``scores`` may hold −inf; ``phi`` is a scalar tensor (learnable).
     """
     checks.tensor("scores", scores, 3, "[R, n, m]")
+    _check_phi(phi, scores)
+    iters = checks.positive_int("iters", iters, minimum=0)
+    args, kwargs = (scores, phi), dict(iters=iters)
+    return dispatch.resolve(OP, backend, scores.device, args, kwargs)(*args, **kwargs)
+
+
+def sinkhorn_(plan: torch.Tensor, phi: torch.Tensor, *, iters: int = 10, backend: Optional[str] = None) -> torch.Tensor:
+    """In-place :func:`sinkhorn`: ``plan`` ``[R, n+1, m+1]`` holds the scores in ``plan[:, :n, :m]``
+    (its last row and column are not read) and is overwritten with their log transport plan.
+
+    For inference: one buffer instead of scores plus plan (the fused backend writes into the
+    scores' memory; the others compute out of place and copy). Records no gradient.
+    ``plan`` is float32, or float64 (torch and cpp backends).
+    """
+    checks.tensor("plan", plan, 3, "[R, n+1, m+1]")
+    if plan.dtype not in (torch.float32, torch.float64):
+        raise TypeError(f"plan must be float32 or float64 (the dtype of sinkhorn's result), got {plan.dtype}")
+    if plan.shape[1] < 2 or plan.shape[2] < 2:
+        raise ValueError(f"plan must have shape [R, n+1, m+1] with n, m >= 1, got {tuple(plan.shape)}")
+    _check_phi(phi, plan)
+    if torch.is_grad_enabled() and (plan.requires_grad or phi.requires_grad):
+        raise RuntimeError("sinkhorn_ overwrites its input and records no gradient: call it under torch.no_grad(), "
+                           "or use sinkhorn")
+    iters = checks.positive_int("iters", iters, minimum=0)
+    args, kwargs = (plan, phi), dict(iters=iters)
+    return dispatch.resolve(OP + "_", backend, plan.device, args, kwargs)(*args, **kwargs)
+
+
+def _check_phi(phi, scores: torch.Tensor) -> None:
     if not isinstance(phi, torch.Tensor):
         raise TypeError(f"phi must be a scalar torch.Tensor, got {type(phi).__name__}")
     if phi.numel() != 1:
@@ -27,7 +57,4 @@ def sinkhorn(scores: torch.Tensor, phi: torch.Tensor, *, iters: int = 10, backen
     if phi.dtype not in checks.FLOAT_DTYPES:
         raise TypeError(f"phi must have a floating dtype in {checks.FLOAT_DTYPES}, got {phi.dtype}")
     if phi.device != scores.device:
-        raise ValueError(f"phi is on {phi.device} but scores is on {scores.device}")
-    iters = checks.positive_int("iters", iters, minimum=0)
-    args, kwargs = (scores, phi), dict(iters=iters)
-    return dispatch.resolve(OP, backend, scores.device, args, kwargs)(*args, **kwargs)
+        raise ValueError(f"phi is on {phi.device} but the scores are on {scores.device}")

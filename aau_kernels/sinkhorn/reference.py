@@ -41,3 +41,8 @@ def sinkhorn(scores: torch.Tensor, phi: torch.Tensor, *, iters: int) -> torch.Te
         v = log_nu - torch.logsumexp(z + u[:, :, None], dim=1)
         u = log_mu - torch.logsumexp(z + v[:, None, :], dim=2)
     return z + u[:, :, None] + v[:, None, :] + math.log(n1 + m1 - 2)
+
+
+def sinkhorn_(plan: torch.Tensor, phi: torch.Tensor, *, iters: int) -> torch.Tensor:
+    """In place on ``plan`` [R, n+1, m+1] whose [:, :n, :m] holds the scores (out of place, copied)."""
+    return plan.copy_(sinkhorn(plan[:, :-1, :-1], phi, iters=iters))

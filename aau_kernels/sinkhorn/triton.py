@@ -103,9 +103,9 @@ def _live_columns(live_row, rows, n, m):
 
 
 @triton.jit
-def _store_log_plan(out_row, z, u, v, rows, cols, n, m, log_nm):
+def _store_log_plan(out_row, stride_oi, stride_oj, z, u, v, rows, cols, n, m, log_nm):
     """log T = Z + u_i + v_j + log(n+m) on rows × cols (padding masked)."""
-    tl.store(out_row + rows[:, None] * (m + 1) + cols[None, :], z + u[:, None] + v[None, :] + log_nm,
+    tl.store(out_row + rows[:, None] * stride_oi + cols[None, :] * stride_oj, z + u[:, None] + v[None, :] + log_nm,
              mask=(rows <= n)[:, None] & (cols <= m)[None, :])
 
 
@@ -113,12 +113,12 @@ def _store_log_plan(out_row, z, u, v, rows, cols, n, m, log_nm):
 def _sinkhorn_fwd_kernel(
     s_ptr, phi_ptr, out_ptr, u_ptr, v_ptr, live_ptr,
     n, m, iters, log_n, log_m, log_nm,
-    stride_sr, stride_si, stride_sj,
+    stride_sr, stride_si, stride_sj, stride_or, stride_oi, stride_oj,
     BLOCK_I: tl.constexpr, BLOCK_J: tl.constexpr, STAGES: tl.constexpr,
 ):
     r = tl.program_id(0).to(tl.int64)
     s_row = s_ptr + r * stride_sr
-    out_row = out_ptr + r * (n + 1) * (m + 1)
+    out_row = out_ptr + r * stride_or
     u_row = u_ptr + r * (iters + 1) * (n + 1)  # u_t at u_row + t * (n + 1)
     v_row = v_ptr + r * (iters + 1) * (m + 1)
     live_row = live_ptr + r * n * 2  # [lo, hi) per score row, [m, 0) if dead
@@ -145,7 +145,7 @@ def _sinkhorn_fwd_kernel(
         u = tl.zeros([BLOCK_I], tl.float32)
         tl.store(u_row + rows, u, mask=rows <= n)
         if iters == 0:
-            _store_log_plan(out_row, z, u, v, rows, cols, n, m, log_nm)
+            _store_log_plan(out_row, stride_oi, stride_oj, z, u, v, rows, cols, n, m, log_nm)
         else:
             new_max = tl.maximum(col_max, tl.max(z, 0))
             col_sum = (col_sum * tl.exp2((col_max - new_max) * LOG2E)
@@ -178,7 +178,7 @@ def _sinkhorn_fwd_kernel(
             if t < iters:
                 col_acc += e * tl.where(row_ok, tl.exp2(step2), 0.0)[:, None]  # e · μ_i / row_mass
             else:
-                _store_log_plan(out_row, z, u, v, rows, cols, n, m, log_nm)
+                _store_log_plan(out_row, stride_oi, stride_oj, z, u, v, rows, cols, n, m, log_nm)
         if t < iters:
             col_mass = tl.where(col_ok, tl.sum(col_acc, 0), 1.0)
             v = tl.where(col_ok, v + log_nu - _log2(col_mass) * LN2, 0.0)
@@ -327,24 +327,45 @@ def _logs(n: int, m: int) -> tuple[float, float, float]:
     return math.log(n), math.log(m), math.log(n + m)
 
 
+def _forward_into(scores: torch.Tensor, phi: torch.Tensor, log_plan: torch.Tensor,
+                  iters: int) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+    """Writes log T of ``scores`` into ``log_plan`` (which may be the scores' own buffer, see
+    ``sinkhorn_inplace``); returns the potentials and live ranges the backward needs."""
+    r, n, m = scores.shape
+    device = scores.device
+    with on_device_of(scores):
+        u = _empty((r, iters + 1, n + 1), torch.float32, device)
+        v = _empty((r, iters + 1, m + 1), torch.float32, device)
+        live = _empty((r, n, 2), torch.int32, device)
+        block_i, block_j, num_warps = _blocks(n, m)
+        _sinkhorn_fwd_kernel[(r,)](
+            scores, phi, log_plan, u, v, live, n, m, iters, *_logs(n, m), *scores.stride(), *log_plan.stride(),
+            BLOCK_I=block_i, BLOCK_J=block_j, STAGES=STRIP_STAGES, num_warps=num_warps,
+        )
+    return u, v, live
+
+
 @torch.library.custom_op("aau_kernels::sinkhorn_triton_fwd", mutates_args=())
 def sinkhorn_fwd(scores: torch.Tensor, phi: torch.Tensor,
                  iters: int) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor, torch.Tensor]:
     """log T ``[R, n+1, m+1]``, potentials u ``[R, T+1, n+1]``, v ``[R, T+1, m+1]`` and the live
     column range ``[R, n, 2]`` (int32 [lo, hi)) of every score row."""
     r, n, m = scores.shape
-    device = scores.device
-    with on_device_of(scores):
-        log_plan = _empty((r, n + 1, m + 1), torch.float32, device)
-        u = _empty((r, iters + 1, n + 1), torch.float32, device)
-        v = _empty((r, iters + 1, m + 1), torch.float32, device)
-        live = _empty((r, n, 2), torch.int32, device)
-        block_i, block_j, num_warps = _blocks(n, m)
-        _sinkhorn_fwd_kernel[(r,)](
-            scores, phi, log_plan, u, v, live, n, m, iters, *_logs(n, m), *scores.stride(),
-            BLOCK_I=block_i, BLOCK_J=block_j, STAGES=STRIP_STAGES, num_warps=num_warps,
-        )
-        return log_plan, u, v, live
+    log_plan = _empty((r, n + 1, m + 1), torch.float32, scores.device)
+    return (log_plan, *_forward_into(scores, phi, log_plan, iters))
+
+
+@torch.library.custom_op("aau_kernels::sinkhorn_triton_inplace", mutates_args=("plan",))
+def sinkhorn_inplace(plan: torch.Tensor, phi: torch.Tensor, iters: int) -> None:
+    """``plan`` [R, n+1, m+1] float32 holds the scores in ``plan[:, :n, :m]``; overwritten with
+    log T. Safe in place: the forward's last pass reads each strip of scores once, then
+    writes that strip of log T, and no later read touches it."""
+    _forward_into(plan[:, :-1, :-1], phi, plan, iters)
+
+
+@sinkhorn_inplace.register_fake
+def _(plan, phi, iters):
+    return None
 
 
 @sinkhorn_fwd.register_fake
@@ -409,6 +430,11 @@ def sinkhorn(scores: torch.Tensor, phi: torch.Tensor, *, iters: int) -> torch.Te
     return sinkhorn_fwd(scores, phi, iters)[0]
 
 
+def sinkhorn_(plan: torch.Tensor, phi: torch.Tensor, *, iters: int) -> torch.Tensor:
+    sinkhorn_inplace(plan, phi, iters)
+    return plan
+
+
 def unsupported(scores: torch.Tensor, phi: torch.Tensor, *, iters: int) -> Optional[str]:
     if scores.device.type != "cuda" and not INTERPRETING:
         return f"scores on {scores.device.type} (needs a CUDA tensor, or TRITON_INTERPRET=1)"
@@ -422,4 +448,14 @@ def unsupported(scores: torch.Tensor, phi: torch.Tensor, *, iters: int) -> Optio
     return None
 
 
+def unsupported_in_place(plan: torch.Tensor, phi: torch.Tensor, *, iters: int) -> Optional[str]:
+    if plan.dtype != torch.float32:
+        return f"{plan.dtype} plan (the kernels write float32)"
+    n, m = plan.shape[1] - 1, plan.shape[2] - 1
+    if n * plan.stride(1) + m * plan.stride(2) >= 2**31:
+        return "plan strides too large for 32-bit offsets within a problem"
+    return unsupported(plan[:, :-1, :-1], phi, iters=iters)
+
+
 dispatch.register("sinkhorn", "triton", sinkhorn, unsupported)
+dispatch.register("sinkhorn_", "triton", sinkhorn_, unsupported_in_place)

@@ -100,3 +100,30 @@ def test_bad_arguments():
         ak.row_logits(q, torch.randn(2, 2, 5, 4), tab, tab)
     with pytest.raises(TypeError, match="dtype"):
         ak.row_logits(q, q.half(), tab, tab)
+
+
+@pytest.mark.parametrize("backend", ["torch", "cpp"])
+def test_row_logits_into_a_strided_out(rng, backend):
+    """out= writes exactly the [R, Wq, Wk] view (here the corner of a larger buffer, as the
+    model's Sinkhorn plan), leaving the rest untouched."""
+    if backend not in ak.available_backends():
+        pytest.skip("the C++ extension is not built")
+    q, k, _, pq, pk = inputs(rng, 2, 2, 6, 7, 3, 8)
+    buffer = torch.full((2, 7, 8), float("nan"), dtype=torch.float64)
+    with torch.no_grad():
+        out = ak.row_logits(q, k, pq, pk, kv_len=5, mask="lower", out=buffer[:, :6, :7], backend=backend)
+    assert out.data_ptr() == buffer.data_ptr()
+    expected = ak.row_logits(q, k, pq, pk, kv_len=5, mask="lower", backend="torch")
+    torch.testing.assert_close(buffer[:, :6, :7], expected)
+    assert torch.isnan(buffer[:, 6]).all() and torch.isnan(buffer[:, :, 7]).all()
+
+
+def test_row_logits_out_bad_arguments():
+    q = torch.randn(2, 3, 5, 4)
+    tab = torch.randn(3, 9, 4)
+    with pytest.raises(ValueError, match=r"out must have shape \[R, Wq, Wk\] = \[2, 5, 5\]"):
+        ak.row_logits(q, q, tab, tab, out=torch.empty(2, 5, 6))
+    with pytest.raises(TypeError, match="out must have dtype torch.float32"):
+        ak.row_logits(q.half(), q.half(), tab.half(), tab.half(), out=torch.empty(2, 5, 5, dtype=torch.half))
+    with pytest.raises(RuntimeError, match="records no gradient"):
+        ak.row_logits(q.requires_grad_(True), q, tab, tab, out=torch.empty(2, 5, 5))

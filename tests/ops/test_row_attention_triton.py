@@ -122,6 +122,21 @@ def test_row_logits(rng, case):
     check_logits(rng, case, torch.float32, DEVICE, TOL[torch.float32])
 
 
+@pytest.mark.parametrize("case", [CASES[1], CASES[2]])
+def test_row_logits_into_a_strided_out(rng, case):
+    """out= fills exactly its view of a NaN buffer (the model's Sinkhorn plan) with row_logits."""
+    r, heads, wq, wk, d, p, kv_len, mask = case
+    q, k, _, pq, pk = inputs(rng, r, heads, wq, wk, d, p, torch.float32, DEVICE)
+    buffer = torch.full((r, wq + 1, wk + 1), float("nan"), device=DEVICE)
+    with torch.no_grad():
+        ak.row_logits(q, k, pq, pk, kv_len=kv_len, mask=mask, out=buffer[:, :wq, :wk], backend="triton")
+    ref = ak.row_logits(*(t.double() for t in (q, k, pq, pk)), kv_len=kv_len, mask=mask, backend="torch")
+    excluded = torch.isinf(ref)
+    assert torch.equal(torch.isneginf(buffer[:, :wq, :wk]), excluded)
+    assert_close(buffer[:, :wq, :wk].masked_fill(excluded, 0), ref.masked_fill(excluded, 0), TOL[torch.float32], "out")
+    assert torch.isnan(buffer[:, wq]).all() and torch.isnan(buffer[:, :, wk]).all()
+
+
 @pytest.mark.parametrize("block", [32, 64])
 def test_wide_tiles(rng, monkeypatch, block):
     """The GPU's 32- and 64-wide tiles (band skews, tile skipping, table partials) in the
@@ -206,6 +221,8 @@ def test_custom_ops_pass_opcheck(rng):
     q, k, v, pq, pk = (t.requires_grad_(True) for t in inputs(rng, 1, 1, 5, 5, 16, 5, torch.float32, DEVICE))
     torch.library.opcheck(row_triton._row_attention_op, (q, k, v, pq, pk, 0.25, 4, "lower"))
     torch.library.opcheck(row_triton._row_logits_op, (q, k, pq, pk, 0.25, 5, None))
+    out = torch.empty(1, 7, 6, device=DEVICE)[:, 1:6, :5]  # [R, Wq, Wk], strided
+    torch.library.opcheck(row_triton._row_logits_out_op, (q, k, pq, pk, out, 0.25, 5, "lower"))
 
 
 def test_backward_fakes_match_strided_tables(rng):

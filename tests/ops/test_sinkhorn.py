@@ -68,3 +68,42 @@ def test_bad_arguments():
         ak.sinkhorn(s[0], torch.tensor(0.0))
     with pytest.raises(ValueError, match="iters must be >= 0"):
         ak.sinkhorn(s, torch.tensor(0.0), iters=-1)
+
+
+def plan_buffer(scores: torch.Tensor) -> torch.Tensor:
+    """[R, n+1, m+1] with the scores in [:, :n, :m] and NaN in the last row and column, which
+    sinkhorn_ must not read."""
+    r, n, m = scores.shape
+    plan = torch.full((r, n + 1, m + 1), float("nan"), dtype=scores.dtype, device=scores.device)
+    plan[:, :n, :m] = scores
+    return plan
+
+
+@pytest.mark.parametrize("backend", ["torch", "cpp"])
+@pytest.mark.parametrize("dtype", [torch.float32, torch.float64])
+def test_in_place_matches_naive(rng, backend, dtype):
+    if backend not in ak.available_backends():
+        pytest.skip("the C++ extension is not built")
+    scores = torch.randn(3, 6, 5, generator=rng, dtype=torch.float64) * 3
+    scores = scores.masked_fill(torch.ones(6, 5, dtype=torch.bool).triu(1), float("-inf"))
+    phi = torch.tensor(0.4, dtype=dtype)
+    plan = plan_buffer(scores.to(dtype))
+    with torch.no_grad():
+        out = ak.sinkhorn_(plan, phi, iters=7, backend=backend)
+    assert out is plan and plan.dtype == dtype
+    tol = 1e-10 if dtype == torch.float64 else 1e-5
+    torch.testing.assert_close(plan.double(), naive_sinkhorn(scores, phi.double(), 7), rtol=tol, atol=tol)
+
+
+def test_in_place_bad_arguments():
+    plan = torch.randn(2, 4, 5)
+    with pytest.raises(TypeError, match="plan must be float32 or float64"):
+        ak.sinkhorn_(plan.half(), torch.tensor(0.0))
+    with pytest.raises(ValueError, match=r"n, m >= 1"):
+        ak.sinkhorn_(plan[:, :1], torch.tensor(0.0))
+    with pytest.raises(ValueError, match=r"plan must have shape \[R, n\+1, m\+1\]"):
+        ak.sinkhorn_(plan[0], torch.tensor(0.0))
+    with pytest.raises(RuntimeError, match="records no gradient"):
+        ak.sinkhorn_(plan, torch.tensor(0.0, requires_grad=True))
+    with torch.no_grad():
+        ak.sinkhorn_(plan, torch.tensor(0.0, requires_grad=True), iters=1)  # fine without autograd

@@ -204,6 +204,43 @@ def test_registration_opcheck_and_compile(rng, device):
         torch.testing.assert_close(a, b)
 
 
+@pytest.mark.parametrize("device", DEVICES)
+@pytest.mark.parametrize("r,n,m,iters,mask,phi,tiles", [CASES[0], CASES[4], CASES[5], CASES[7]])
+def test_in_place_matches_reference(rng, poisoned, monkeypatch, device, r, n, m, iters, mask, phi, tiles):
+    """sinkhorn_ on a plan whose last row and column are NaN (not read), contiguous and as a
+    strided view of a larger buffer."""
+    for name, value in tiles.items():
+        monkeypatch.setattr(tri, name, value)
+    scores = masked_scores(rng, r, n, m, mask)
+    phi = torch.tensor(phi)
+    expected = naive_sinkhorn(scores, phi.double(), iters)
+    big = torch.full((r, n + 3, m + 4), float("nan"), device=device)
+    for plan in (torch.full((r, n + 1, m + 1), float("nan"), device=device), big[:, 1 : n + 2, 2 : m + 3]):
+        plan[:, :n, :m] = scores.float().to(device)
+        with torch.no_grad():
+            assert ak.sinkhorn_(plan, phi.to(device), iters=iters, backend="triton") is plan
+        torch.testing.assert_close(plan.cpu().double(), expected, rtol=1e-5, atol=1e-4)
+    assert torch.isnan(big[:, 0]).all() and torch.isnan(big[:, :, :2]).all() and torch.isnan(big[:, :, -1]).all()
+
+
+@pytest.mark.parametrize("device", DEVICES)
+def test_in_place_opcheck_and_compile(rng, device):
+    scores = masked_scores(rng, 2, 4, 5, "lower").float().to(device)
+    plan = torch.zeros(2, 5, 6, device=device)
+    plan[:, :4, :5] = scores
+    phi = torch.tensor(0.1, device=device)
+    torch.library.opcheck(tri.sinkhorn_inplace, (plan.clone(), phi, 2))
+
+    def transport(s, p):
+        buffer = s.new_zeros(s.shape[0], s.shape[1] + 1, s.shape[2] + 1)
+        buffer[:, :-1, :-1] = s * 1.5
+        return ak.sinkhorn_(buffer, p, iters=2, backend="triton").exp()
+
+    with torch.no_grad():
+        compiled = torch.compile(transport, backend="aot_eager", fullgraph=True)
+        torch.testing.assert_close(compiled(scores, phi), transport(scores, phi))
+
+
 def test_unsupported_calls_fall_back_with_one_warning(rng, monkeypatch):
     monkeypatch.setattr(dispatch, "_warned", set())
     monkeypatch.setattr(tri, "INTERPRETING", True)  # CPU tensors pass the device check
@@ -222,6 +259,12 @@ def test_unsupported_calls_fall_back_with_one_warning(rng, monkeypatch):
     monkeypatch.setattr(tri, "MAX_COLUMNS", 4)  # refused before any kernel runs
     with pytest.warns(RuntimeWarning, match="m \\+ 1 = 5 columns > 4"):
         ak.sinkhorn(scores.float(), phi, iters=3, backend="triton")
+    plan = torch.zeros(2, 4, 5, dtype=torch.float64)
+    plan[:, :3, :4] = scores
+    with pytest.warns(RuntimeWarning, match=r"sinkhorn_: backend 'triton' cannot serve this call \(torch.float64 plan"):
+        with torch.no_grad():
+            ak.sinkhorn_(plan, phi, iters=3, backend="triton")
+    torch.testing.assert_close(plan, reference.sinkhorn(scores, phi, iters=3))
 
 
 # Model shapes (960×540 at strides 3, 2, 1) with fewer rows, the lower-triangular mask.
