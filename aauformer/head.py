@@ -30,6 +30,13 @@ def raw_regression(log_plan: torch.Tensor, stride: int) -> tuple[torch.Tensor, t
     return disparity, (1.0 - mass).clamp(0.0, 1.0)
 
 
+def _channels_last(t: torch.Tensor) -> torch.Tensor:
+    """A channels-last copy of ``t`` [N, C, H, W], one channel included (there
+    ``.contiguous(memory_format=...)`` keeps NCHW strides, and ``torch.cat`` then falls back to
+    NCHW for the whole concatenation)."""
+    return torch.empty_like(t, memory_format=torch.channels_last).copy_(t)
+
+
 class ResBlock(nn.Module):
     """WDSR-style residual block that sees the normalised disparity at its input."""
 
@@ -40,7 +47,7 @@ class ResBlock(nn.Module):
         self.act = nn.ReLU(inplace=True)
 
     def forward(self, x: torch.Tensor, disparity: torch.Tensor) -> torch.Tensor:
-        return x + self.conv2(self.act(self.conv1(torch.cat([disparity, x], dim=1))))
+        return x + self.conv2(self.act(self.conv1(torch.cat([disparity.to(x.dtype), x], dim=1))))
 
 
 class ContextAdjustmentLayer(nn.Module):
@@ -65,16 +72,19 @@ class ContextAdjustmentLayer(nn.Module):
         )
 
     def forward(self, disparity, occlusion, image):
-        """disparity, occlusion: [N, 1, H, W]; image: normalised left [N, 3, H, W]."""
+        """disparity, occlusion: [N, 1, H, W]; image: normalised left [N, 3, H, W]. Outputs in
+        the disparity's dtype; the convolutions run channels-last (cuDNN's native layout: no
+        NCHW↔NHWC conversions around each) and in the ambient autocast dtype."""
         mean = disparity.mean(dim=(1, 2, 3), keepdim=True)
         std = disparity.std(dim=(1, 2, 3), keepdim=True, correction=0)
-        d = (disparity - mean) / (std + 1e-6)
+        d = _channels_last((disparity - mean) / (std + 1e-6))
+        image = _channels_last(image.to(d.dtype))
         x = self.disp_in(torch.cat([d, image], dim=1))
         for block in self.disp_blocks:
             x = block(x, d)
-        refined = (d + self.disp_out(x)) * std + mean
-        occ = torch.sigmoid(self.occ(torch.cat([(occlusion - 0.5) / 0.5, image], dim=1)))
-        return refined, occ
+        refined = (d + self.disp_out(x).to(d.dtype)) * std + mean
+        occ = torch.sigmoid(self.occ(torch.cat([_channels_last((occlusion - 0.5) / 0.5), image], dim=1)).to(d.dtype))
+        return refined.contiguous(), occ.contiguous()
 
 
 class RegressionHead(nn.Module):
@@ -95,11 +105,14 @@ class RegressionHead(nn.Module):
         return ak.sinkhorn_(plan, self.phi, iters=self.iters, backend=self.backend)
 
     def forward(self, log_plan: torch.Tensor, image: torch.Tensor, stride: int) -> dict:
-        """log_plan: [N, h, w+1, w+1] of the valid low-res grid; image: [N, 3, H, W]."""
+        """log_plan: [N, h, w+1, w+1] of the valid low-res grid; image: [N, 3, H, W]. The raw
+        regression runs at the plan's precision, the context adjustment under the caller's
+        autocast (its full-resolution convolutions are the head's main cost)."""
         n, h, w = log_plan.shape[0], log_plan.shape[1], log_plan.shape[2] - 1
         big_h, big_w = image.shape[-2:]
         dtype = self.phi.dtype
-        disp_low, occ_low = raw_regression(log_plan.flatten(0, 1), stride)
+        with torch.autocast(device_type=log_plan.device.type, enabled=False):
+            disp_low, occ_low = raw_regression(log_plan.flatten(0, 1), stride)
         disp_low, occ_low = disp_low.view(n, 1, h, w), occ_low.view(n, 1, h, w)
 
         def upsample(t):

@@ -165,9 +165,9 @@ class AAUformer(nn.Module):
         else:  # the log plan will overwrite the scores: one [N·h, w+1, w+1] buffer, not two
             plan = x.new_empty(n * valid_h, valid_w + 1, valid_w + 1, dtype=torch.promote_types(x.dtype, torch.float32))
             cross.matching_scores(x, s, valid_h, valid_w, out=plan[:, :-1, :-1])
-        with torch.autocast(device_type=left.device.type, enabled=False):
+        with torch.autocast(device_type=left.device.type, enabled=False):  # transport in float32
             log_plan = self.head.transport(scores) if plan is None else self.head.transport_(plan)
-            return self.head(log_plan.view(n, valid_h, valid_w + 1, valid_w + 1), left, s)
+        return self.head(log_plan.view(n, valid_h, valid_w + 1, valid_w + 1), left, s)
 
     @torch.no_grad()
     def predict(self, left, right, stride: Optional[int] = None,

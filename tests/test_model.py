@@ -57,6 +57,31 @@ def test_inference_path_matches_the_autograd_path(base, rng, stride):
         torch.testing.assert_close(in_place[key], autograd[key].detach(), rtol=1e-5, atol=1e-5, msg=key)
 
 
+def test_context_adjustment_runs_channels_last_under_autocast(rng):
+    """Every convolution of the CAL gets a channels-last input; under bf16 autocast the
+    outputs stay float32 and within bf16 rounding of the float32 run."""
+    from aauformer.head import ContextAdjustmentLayer
+
+    torch.manual_seed(0)
+    cal = ContextAdjustmentLayer(blocks=2)
+    layouts = []
+    for module in cal.modules():
+        if isinstance(module, torch.nn.Conv2d):
+            module.register_forward_pre_hook(
+                lambda mod, args: layouts.append(args[0].is_contiguous(memory_format=torch.channels_last)))
+    disparity = torch.rand(2, 1, 21, 30, generator=rng) * 20
+    occlusion = torch.rand(2, 1, 21, 30, generator=rng)
+    image = torch.randn(2, 3, 21, 30, generator=rng)
+    refined, occ = cal(disparity, occlusion, image)
+    assert len(layouts) == 2 + 2 * 2 + 5 and all(layouts)
+    assert refined.is_contiguous() and occ.is_contiguous()
+    with torch.autocast("cpu", dtype=torch.bfloat16):
+        refined_bf16, occ_bf16 = cal(disparity, occlusion, image)
+    assert refined_bf16.dtype == occ_bf16.dtype == torch.float32
+    torch.testing.assert_close(refined_bf16, refined, rtol=0, atol=0.05 * refined.std().item())
+    torch.testing.assert_close(occ_bf16, occ, rtol=0, atol=0.02)
+
+
 def test_every_parameter_gets_a_finite_gradient(rng):
     torch.manual_seed(1)
     model = a.build_model("base")
