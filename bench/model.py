@@ -68,16 +68,19 @@ def graphed(model, left, right, stride, precision):
 
 
 def measure_inference(args, left, right, results: ResultFile):
-    modes = ["eager"] + ["compile"] * args.compile + ["graph"] * args.graph
+    """Per backend: eager, compiled, in a CUDA graph, and compiled in a CUDA graph (the compiled
+    forward captured by the same runner: Inductor's fused kernels without the host's launches)."""
+    modes = ["eager"] + ["compile"] * args.compile + ["graph"] * args.graph + ["compile_graph"] * (args.compile and args.graph)
     for backend in args.backends:
         model = build(backend).eval()
         for mode in modes:
-            runner = torch.compile(model) if mode == "compile" else model
+            compiled = mode in ("compile", "compile_graph")
+            runner = torch.compile(model) if compiled else model
             for stride in args.strides:
-                if mode == "compile" and stride not in args.compile_strides:
+                if compiled and stride not in args.compile_strides:
                     continue
                 for precision in args.precisions:
-                    if mode == "compile":
+                    if compiled:
                         torch._dynamo.reset()  # a fresh graph per shape and dtype (recompile limit)
 
                     def fn():
@@ -85,9 +88,9 @@ def measure_inference(args, left, right, results: ResultFile):
                             return runner(left, right, stride)["disp"]
 
                     start = time.perf_counter()
-                    if mode == "graph":
+                    if mode in ("graph", "compile_graph"):
                         try:
-                            replay, pool_mb = graphed(model, left, right, stride, precision)
+                            replay, pool_mb = graphed(runner, left, right, stride, precision)
                             result = try_measure(replay)
                             result["peak_mb"] = pool_mb
                             del replay  # frees the graph and its pool before the next capture
@@ -95,8 +98,8 @@ def measure_inference(args, left, right, results: ResultFile):
                             result = {"error": error_text(err)}
                     else:
                         result = try_measure(fn)
-                    results.add(dict(stride=stride, backend=backend, compiled=mode == "compile",
-                                     graphed=mode == "graph", precision=precision,
+                    results.add(dict(stride=stride, backend=backend, compiled=compiled,
+                                     graphed=mode in ("graph", "compile_graph"), precision=precision,
                                      **result, wall_s=round(time.perf_counter() - start, 1)))
                     gc.collect()
                     torch.cuda.empty_cache()

@@ -26,6 +26,7 @@ def test_report_judges_targets_and_links_plots(tmp_path):
         inference_row(2, "torch", False, "bf16", 100.0, 4000.0),
         inference_row(2, "torch", True, "bf16", 20.0, 3000.0),
         inference_row(2, "triton", False, "bf16", 10.0, 900.0),
+        inference_row(2, "triton", True, "bf16", 4.0, 800.0, graphed=True),
         inference_row(1, "triton", False, "bf16", 40.0, 9000.0),
         {"stride": 1, "backend": "torch", "compiled": False, "precision": "bf16", "error": "OutOfMemoryError: x"},
     ])
@@ -46,12 +47,14 @@ def test_report_judges_targets_and_links_plots(tmp_path):
     assert verdicts["s2 bf16 speed-up vs reference eager, fused in a CUDA graph"] == ("20.00×", "yes")
     assert verdicts["s2 bf16 speed-up vs reference + compile"] == ("2.00×", "NO")
     assert verdicts["s2 bf16 speed-up vs reference + compile, fused in a CUDA graph"] == ("4.00×", "yes")
+    assert verdicts["s2 bf16 speed-up vs reference eager, fused + compile in a CUDA graph"] == ("25.00×", "yes")
+    assert verdicts["s2 bf16 speed-up vs reference + compile, fused + compile in a CUDA graph"] == ("5.00×", "yes")
     assert verdicts["s2 bf16 peak memory, reference eager / fused"] == ("4.44×", "yes")
     assert verdicts["s1 bf16 peak memory, fused"] == ("8.79 GB", "NO")
     assert verdicts["s1 fp32 peak memory, fused"] == ("", "not measured")
     assert verdicts["training step s3 speed-up vs reference eager"] == ("5.00×", "yes")
     assert verdicts["training step s3 peak memory, reference / fused"] == ("6.00×", "yes")
-    assert "triton + CUDA graph" in text
+    assert "triton + CUDA graph" in text and "triton + compile + CUDA graph" in text
     assert "Test Card" in text and "10.83 M parameters" in text and "OutOfMemoryError" in text
     assert "## CPU: the cpp backend against the reference" in text and "| sinkhorn | 1 |" in text
     assert "(../model_latency.png)" in text and (tmp_path / "model_latency.png").stat().st_size > 0
