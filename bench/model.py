@@ -2,8 +2,9 @@
 
 Inference latency (median of do_bench) and peak extra memory per stride, backend, compile
 mode and precision; parameters and FLOPs (torch.utils.flop_counter on the reference path);
-one training step (forward, loss, backward, AdamW) at stride 3 on a 384×768 crop and the
-largest crop that fits a 24 GB budget at strides 2 and 1; a profile of the fused model at
+one training step (forward, loss, backward, AdamW) at stride 3 on a 384×768 crop (also with
+cudnn.benchmark, and captured in a CUDA graph) and the largest crop that fits a 24 GB budget
+at strides 2 and 1; a profile of the fused model at
 stride 2 (share of GPU time per op); the fused model captured in a CUDA graph and replayed
 (what an application that reuses one input size can do: it removes the host's launch path).
 
@@ -127,11 +128,11 @@ def measure_resolutions(args, results: ResultFile):
         del model
 
 
-def training_step_fn(model, stride, h, w, precision):
+def training_step_fn(model, stride, h, w, precision, capturable=False):
     left, right = inputs(h, w, seed=1)
     disp = torch.rand(1, h, w, device="cuda") * 60 + 1
     criterion = aauformer.AAUformerLoss()
-    opt = torch.optim.AdamW(model.parameters(), lr=1e-4, weight_decay=1e-4)
+    opt = torch.optim.AdamW(model.parameters(), lr=1e-4, weight_decay=1e-4, capturable=capturable)
 
     def step():
         with torch.autocast("cuda", torch.bfloat16, enabled=precision == "bf16"):
@@ -143,6 +144,36 @@ def training_step_fn(model, stride, h, w, precision):
         return loss
 
     return step
+
+
+def graphed_training_step(model, stride, h, w, precision):
+    """The training step (forward, loss, backward, AdamW with ``capturable=True``) captured once
+    in a CUDA graph and replayed — what a trainer on fixed-size crops can do — and the peak MB
+    of the warm-ups and the capture (the graph keeps that pool; replays allocate nothing). The
+    gradients are set to None before the capture, so the captured backward writes them afresh."""
+    step = training_step_fn(model, stride, h, w, precision, capturable=True)
+    torch.cuda.synchronize()
+    base = torch.cuda.memory_allocated()
+    torch.cuda.reset_peak_memory_stats()
+    side = torch.cuda.Stream()
+    side.wait_stream(torch.cuda.current_stream())
+    with torch.cuda.stream(side):
+        for _ in range(3):
+            step()
+    torch.cuda.current_stream().wait_stream(side)
+    graph = torch.cuda.CUDAGraph()
+    for p in model.parameters():
+        p.grad = None
+    with torch.cuda.graph(graph):
+        loss = step()
+    torch.cuda.synchronize()
+    pool_mb = (torch.cuda.max_memory_allocated() - base) / 2**20
+
+    def replay():
+        graph.replay()
+        return loss
+
+    return replay, pool_mb
 
 
 def measure_training(args, results: ResultFile):
@@ -169,7 +200,16 @@ def measure_training(args, results: ResultFile):
         finally:
             torch.backends.cudnn.benchmark = previous
         results.add(dict(stride=3, crop="384x768", backend=backend, precision="bf16", cudnn_benchmark=True, **result))
+        try:
+            replay, pool_mb = graphed_training_step(model, 3, 384, 768, "bf16")
+            result = {**try_measure(replay, warmup_ms=25, rep_ms=100), "peak_mb": pool_mb}
+            del replay
+        except Exception as err:  # a capture failure is a result too
+            result = {"error": error_text(err)}
+        results.add(dict(stride=3, crop="384x768", backend=backend, precision="bf16", graphed=True, **result))
         del model
+        gc.collect()
+        torch.cuda.empty_cache()
 
 
 def profile_rows(left, right, stride=2):
@@ -223,7 +263,8 @@ def main():
         measure_resolutions(args, ResultFile("model_resolution", ["resolution", "stride", "backend", "ms", "host_ms", "peak_mb", "error"], out))
     if args.train:
         measure_training(args, ResultFile(
-            "model_training", ["stride", "crop", "backend", "precision", "cudnn_benchmark", "ms", "host_ms", "peak_mb", "fits_24gb", "error"], out))
+            "model_training", ["stride", "crop", "backend", "precision", "cudnn_benchmark", "graphed", "ms", "host_ms", "peak_mb",
+                               "fits_24gb", "error"], out))
     if args.profile:
         write_results("model_profile_s2", profile_rows(left, right), ["kernel", "calls", "ms", "share_%"], out)
 

@@ -116,6 +116,10 @@ def target_rows(inference, training) -> list[dict]:
     memory = eager["peak_mb"] / ours["peak_mb"] if both else None
     rows.append(ratio_row("training step s3 speed-up vs reference eager", f"{speed:.2f}×" if both else "", "≥ 4×",
                           None if speed is None else speed >= 4))
+    graphed = find(training, stride=3, backend="triton", graphed=True)
+    speed = eager["ms"] / graphed["ms"] if graphed and eager else None
+    rows.append(ratio_row("training step s3 speed-up vs reference eager, fused in a CUDA graph",
+                          f"{speed:.2f}×" if speed else "", "≥ 4×", None if speed is None else speed >= 4))
     rows.append(ratio_row("training step s3 peak memory, reference / fused", f"{memory:.2f}×" if both else "", "≥ 3×",
                           None if memory is None else memory >= 3))
     return rows
@@ -183,8 +187,8 @@ def main(argv=None):
                   "", f"![resolution]({link(results / 'model_resolution.png')})", ""]
     if training_rows:
         lines += ["## One training step (forward, loss, backward, AdamW), bf16 autocast", "",
-                  markdown_table(training_rows, ["stride", "crop", "backend", "cudnn_benchmark", "ms", "peak_mb",
-                                                 "fits_24gb", "error"]), ""]
+                  markdown_table(training_rows, ["stride", "crop", "backend", "cudnn_benchmark", "graphed", "ms",
+                                                 "peak_mb", "fits_24gb", "error"]), ""]
     profile = load(results, "model_profile_s2")
     if profile:
         lines += ["## Where the time goes: fused model, stride 2, bf16 inference", "",

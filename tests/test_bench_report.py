@@ -34,6 +34,7 @@ def test_report_judges_targets_and_links_plots(tmp_path):
         dict(stride=3, crop="384x768", backend="triton", cudnn_benchmark=True, ms=1.0, peak_mb=1.0),  # not the default
         dict(stride=3, crop="384x768", backend="torch", ms=50.0, peak_mb=6000.0),
         dict(stride=3, crop="384x768", backend="triton", ms=10.0, peak_mb=1000.0),
+        dict(stride=3, crop="384x768", backend="triton", graphed=True, ms=2.0, peak_mb=1100.0),
     ])
     (tmp_path / "model_info.json").write_text(json.dumps({"parameters": 10_830_000, "gflops": {"2": 123.0}}))
     (tmp_path / "cpu.md").write_text("# cpu\n\nenv line\n\n| op | ms |\n|---|---|\n| sinkhorn | 1 |\n")
@@ -54,6 +55,7 @@ def test_report_judges_targets_and_links_plots(tmp_path):
     assert verdicts["s1 fp32 peak memory, fused"] == ("", "not measured")
     assert verdicts["training step s3 speed-up vs reference eager"] == ("5.00×", "yes")
     assert verdicts["training step s3 peak memory, reference / fused"] == ("6.00×", "yes")
+    assert verdicts["training step s3 speed-up vs reference eager, fused in a CUDA graph"] == ("25.00×", "yes")
     assert "triton + CUDA graph" in text and "triton + compile + CUDA graph" in text
     assert "Test Card" in text and "10.83 M parameters" in text and "OutOfMemoryError" in text
     assert "## CPU: the cpp backend against the reference" in text and "| sinkhorn | 1 |" in text
