@@ -110,3 +110,21 @@ def test_other_import_errors_of_a_backend_propagate(tmp_path, monkeypatch):
     package = _fake_ops_package(tmp_path, "fake_op_bad", "from math import no_such_name\n")
     with pytest.raises(ImportError, match="no_such_name"):
         dispatch.load_backends(package)
+
+
+def test_direct_launch_only_eagerly_on_plain_tensors_without_autograd():
+    """The Triton backends skip their torch.library op only where nothing needs it."""
+    pytest.importorskip("triton")
+    from torch._subclasses.fake_tensor import FakeTensorMode
+
+    from aau_kernels.triton_common import direct_launch
+
+    x, weight = torch.randn(3), torch.nn.Parameter(torch.randn(3))
+    assert not direct_launch(x, weight)  # autograd records the weight's gradient
+    assert direct_launch(x, weight.detach())
+    with torch.no_grad():
+        assert direct_launch(x, weight)
+        with FakeTensorMode() as mode:
+            assert not direct_launch(mode.from_tensor(x))
+    compiled = torch.compile(lambda t: t + 1 if direct_launch(t) else t - 1, backend="eager", fullgraph=True)
+    torch.testing.assert_close(compiled(x), x - 1)

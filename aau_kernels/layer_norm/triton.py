@@ -16,7 +16,7 @@ import triton
 import triton.language as tl
 
 from .. import dispatch
-from ..triton_common import interpreting, on_device_of
+from ..triton_common import direct_launch, interpreting, on_device_of
 
 INTERPRETING = interpreting()
 # Elements of one tile (rows × padded channels): 4096 is 16 float32 values a thread at 8 warps;
@@ -165,6 +165,9 @@ layer_norm_op.register_autograd(_autograd_backward, setup_context=_setup_context
 
 
 def layer_norm(x, weight, bias, *, eps: float, out_dtype: torch.dtype) -> torch.Tensor:
+    if direct_launch(x, weight, bias):
+        with on_device_of(x):
+            return _forward(x, weight, bias, eps, out_dtype)[0]
     return layer_norm_op(x, weight, bias, eps, out_dtype)[0]
 
 

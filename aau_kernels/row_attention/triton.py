@@ -38,7 +38,7 @@ import triton
 import triton.language as tl
 
 from .. import dispatch
-from ..triton_common import interpreting, on_device_of
+from ..triton_common import direct_launch, interpreting, on_device_of
 
 LOG2E = 1.4426950408889634
 MASK_CODES = {None: 0, "lower": 1, "upper": 2}
@@ -779,15 +779,25 @@ def row_attention(q, k, v, pq, pk, *, scale: float, kv_len: Optional[int], mask:
         q, pq, scale = -q, -pq, -scale
     elif scale == 0:
         q, pq, scale = q * 0, pq * 0, 1.0
-    return _row_attention_op(q, k, v, pq, pk, scale, k.shape[2] if kv_len is None else kv_len, mask)[0]
+    kv_len = k.shape[2] if kv_len is None else kv_len
+    if direct_launch(q, k, v, pq, pk):
+        return _attention_forward(q, k, v, pq, pk, scale, kv_len, mask)[0]
+    return _row_attention_op(q, k, v, pq, pk, scale, kv_len, mask)[0]
 
 
 def row_logits(q, k, pq, pk, *, scale: float, kv_len: Optional[int], mask: Optional[str]) -> Tensor:
-    return _row_logits_op(q, k, pq, pk, scale, k.shape[2] if kv_len is None else kv_len, mask)
+    kv_len = k.shape[2] if kv_len is None else kv_len
+    if direct_launch(q, k, pq, pk):
+        return _logits_forward(q, k, pq, pk, scale, kv_len, mask)
+    return _row_logits_op(q, k, pq, pk, scale, kv_len, mask)
 
 
 def row_logits_out(q, k, pq, pk, out, *, scale: float, kv_len: Optional[int], mask: Optional[str]) -> Tensor:
-    _row_logits_out_op(q, k, pq, pk, out, scale, k.shape[2] if kv_len is None else kv_len, mask)
+    kv_len = k.shape[2] if kv_len is None else kv_len
+    if direct_launch(q, k, pq, pk, out):
+        _logits_forward(q, k, pq, pk, scale, kv_len, mask, out)
+    else:
+        _row_logits_out_op(q, k, pq, pk, out, scale, kv_len, mask)
     return out
 
 

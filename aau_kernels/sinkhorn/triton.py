@@ -43,7 +43,7 @@ import triton.language as tl
 from triton.language.extra import libdevice
 
 from .. import dispatch
-from ..triton_common import interpreting, on_device_of
+from ..triton_common import direct_launch, interpreting, on_device_of
 
 LOG2E = tl.constexpr(1.4426950408889634)
 LN2 = tl.constexpr(0.6931471805599453)
@@ -345,14 +345,18 @@ def _forward_into(scores: torch.Tensor, phi: torch.Tensor, log_plan: torch.Tenso
     return u, v, live
 
 
+def _forward(scores: torch.Tensor, phi: torch.Tensor, iters: int):
+    r, n, m = scores.shape
+    log_plan = _empty((r, n + 1, m + 1), torch.float32, scores.device)
+    return (log_plan, *_forward_into(scores, phi, log_plan, iters))
+
+
 @torch.library.custom_op("aau_kernels::sinkhorn_triton_fwd", mutates_args=())
 def sinkhorn_fwd(scores: torch.Tensor, phi: torch.Tensor,
                  iters: int) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor, torch.Tensor]:
     """log T ``[R, n+1, m+1]``, potentials u ``[R, T+1, n+1]``, v ``[R, T+1, m+1]`` and the live
     column range ``[R, n, 2]`` (int32 [lo, hi)) of every score row."""
-    r, n, m = scores.shape
-    log_plan = _empty((r, n + 1, m + 1), torch.float32, scores.device)
-    return (log_plan, *_forward_into(scores, phi, log_plan, iters))
+    return _forward(scores, phi, iters)
 
 
 @torch.library.custom_op("aau_kernels::sinkhorn_triton_inplace", mutates_args=("plan",))
@@ -427,11 +431,16 @@ torch.library.register_autograd("aau_kernels::sinkhorn_triton_fwd", _backward, s
 
 
 def sinkhorn(scores: torch.Tensor, phi: torch.Tensor, *, iters: int) -> torch.Tensor:
+    if direct_launch(scores, phi):
+        return _forward(scores, phi, iters)[0]
     return sinkhorn_fwd(scores, phi, iters)[0]
 
 
 def sinkhorn_(plan: torch.Tensor, phi: torch.Tensor, *, iters: int) -> torch.Tensor:
-    sinkhorn_inplace(plan, phi, iters)
+    if direct_launch(plan, phi):
+        _forward_into(plan[:, :-1, :-1], phi, plan, iters)
+    else:
+        sinkhorn_inplace(plan, phi, iters)
     return plan
 
 

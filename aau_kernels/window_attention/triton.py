@@ -43,7 +43,7 @@ import triton
 import triton.language as tl
 
 from .. import dispatch
-from ..triton_common import interpreting, on_device_of
+from ..triton_common import direct_launch, interpreting, on_device_of
 
 LOG2E = 1.4426950408889634
 LOG2E_CONSTEXPR = tl.constexpr(LOG2E)
@@ -362,13 +362,14 @@ def _forward(q, k, v, table, window: int, shift: int, scale: float) -> torch.Ten
     g = _Geometry(q, window, shift)
     out = _empty(q.shape, q.dtype, q.device)
     per_program, groups = _plan(g, q.device, FORWARD.programs_per_sm)
-    _window_attention_fwd_kernel[(groups * g.heads,)](
-        q, k, v, table, out,
-        *q.stride(), *k.stride(), *v.stride(), *out.stride(), *table.stride(),
-        g.h, g.w, g.heads, g.n_windows, g.n_win_h, g.n_win_w, g.shift, scale * LOG2E,
-        **g.constexprs(window), WINDOWS_PER_PROGRAM=per_program,
-        num_warps=FORWARD.num_warps, num_stages=FORWARD.num_stages, maxnreg=FORWARD.maxnreg,
-    )
+    with on_device_of(q):
+        _window_attention_fwd_kernel[(groups * g.heads,)](
+            q, k, v, table, out,
+            *q.stride(), *k.stride(), *v.stride(), *out.stride(), *table.stride(),
+            g.h, g.w, g.heads, g.n_windows, g.n_win_h, g.n_win_w, g.shift, scale * LOG2E,
+            **g.constexprs(window), WINDOWS_PER_PROGRAM=per_program,
+            num_warps=FORWARD.num_warps, num_stages=FORWARD.num_stages, maxnreg=FORWARD.maxnreg,
+        )
     return out
 
 
@@ -399,8 +400,7 @@ def _backward(grad_out, q, k, v, table, window: int, shift: int, scale: float):
 def window_attention_op(
     q: torch.Tensor, k: torch.Tensor, v: torch.Tensor, table: torch.Tensor, window: int, shift: int, scale: float
 ) -> torch.Tensor:
-    with on_device_of(q):
-        return _forward(q, k, v, table, window, shift, scale)
+    return _forward(q, k, v, table, window, shift, scale)
 
 
 @window_attention_op.register_fake
@@ -438,6 +438,8 @@ window_attention_op.register_autograd(_autograd_backward, setup_context=_setup_c
 
 
 def window_attention(q, k, v, table, *, window: int, shift: int, scale: float) -> torch.Tensor:
+    if direct_launch(q, k, v, table):
+        return _forward(q, k, v, table, window, shift, scale)
     return window_attention_op(q, k, v, table, window, shift, scale)
 
 
