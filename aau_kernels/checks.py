@@ -56,3 +56,17 @@ def scale(value: Optional[float], head_dim: int) -> float:
 def compute_dtype(dtype: torch.dtype) -> torch.dtype:
     """References compute in float32, or float64 for float64 inputs (SPEC §3)."""
     return torch.float64 if dtype == torch.float64 else torch.float32
+
+
+def writable(name: str, t: torch.Tensor, inputs: dict) -> None:
+    """``t``, which an op overwrites, has no two elements in one place and shares no memory with
+    the op's other tensors (kernels read those while writing ``t``). Eager calls only: traced
+    tensors have no memory to compare."""
+    if torch.compiler.is_compiling():
+        return
+    if torch._debug_has_internal_overlap(t) == 1:  # 1: overlaps for certain (2: cannot tell, e.g. slices)
+        raise ValueError(f"{name} must not have overlapping elements (e.g. an expanded view), got strides {t.stride()}")
+    storage = t.untyped_storage().data_ptr()
+    for other_name, other in inputs.items():
+        if other.untyped_storage().data_ptr() == storage:
+            raise ValueError(f"{name} shares memory with {other_name}; pass a separate buffer")

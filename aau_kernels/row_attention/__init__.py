@@ -114,5 +114,6 @@ def _validate_out(out, q, k, pq, pk) -> None:
         raise TypeError(f"out must have dtype {dtype} (row_logits' result for {q.dtype} inputs), got {out.dtype}")
     if out.device != q.device:
         raise ValueError(f"out is on {out.device} but q is on {q.device}")
+    checks.writable("out", out, {"q": q, "k": k, "pq": pq, "pk": pk})
     if torch.is_grad_enabled() and any(t.requires_grad for t in (q, k, pq, pk, out)):
         raise RuntimeError("row_logits with out= records no gradient: call it under torch.no_grad(), or without out")

@@ -796,6 +796,7 @@ def row_logits_out(q, k, pq, pk, out, *, scale: float, kv_len: Optional[int], ma
     kv_len = k.shape[2] if kv_len is None else kv_len
     if direct_launch(q, k, pq, pk, out):
         _logits_forward(q, k, pq, pk, scale, kv_len, mask, out)
+        torch.autograd.graph.increment_version(out)  # as the op would: autograd sees the overwrite
     else:
         _row_logits_out_op(q, k, pq, pk, out, scale, kv_len, mask)
     return out

@@ -41,6 +41,7 @@ def sinkhorn_(plan: torch.Tensor, phi: torch.Tensor, *, iters: int = 10, backend
     if plan.shape[1] < 2 or plan.shape[2] < 2:
         raise ValueError(f"plan must have shape [R, n+1, m+1] with n, m >= 1, got {tuple(plan.shape)}")
     _check_phi(phi, plan)
+    checks.writable("plan", plan, {"phi": phi})
     if torch.is_grad_enabled() and (plan.requires_grad or phi.requires_grad):
         raise RuntimeError("sinkhorn_ overwrites its input and records no gradient: call it under torch.no_grad(), "
                            "or use sinkhorn")

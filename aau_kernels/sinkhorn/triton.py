@@ -439,6 +439,7 @@ def sinkhorn(scores: torch.Tensor, phi: torch.Tensor, *, iters: int) -> torch.Te
 def sinkhorn_(plan: torch.Tensor, phi: torch.Tensor, *, iters: int) -> torch.Tensor:
     if direct_launch(plan, phi):
         _forward_into(plan[:, :-1, :-1], phi, plan, iters)
+        torch.autograd.graph.increment_version(plan)  # as the op would: autograd sees the overwrite
     else:
         sinkhorn_inplace(plan, phi, iters)
     return plan

@@ -127,3 +127,26 @@ def test_row_logits_out_bad_arguments():
         ak.row_logits(q.half(), q.half(), tab.half(), tab.half(), out=torch.empty(2, 5, 5, dtype=torch.half))
     with pytest.raises(RuntimeError, match="records no gradient"):
         ak.row_logits(q.requires_grad_(True), q, tab, tab, out=torch.empty(2, 5, 5))
+
+
+def test_row_logits_out_refuses_memory_shared_with_inputs(rng):
+    q, k, _, pq, pk = inputs(rng, 2, 1, 5, 5, 5, 5, dtype=torch.float32)
+    with torch.no_grad():
+        with pytest.raises(ValueError, match="out shares memory with q"):
+            ak.row_logits(q, k, pq, pk, out=q[:, 0])
+        with pytest.raises(ValueError, match="overlapping elements"):
+            ak.row_logits(q, k, pq, pk, out=torch.zeros(1, 5, 5).expand(2, 5, 5))
+
+
+@pytest.mark.parametrize("backend", ["torch", "cpp", "triton"])
+def test_row_logits_out_bumps_the_version_counter(rng, backend):
+    if backend not in ak.available_backends():
+        pytest.skip(f"the {backend} backend is not available")
+    q, k, _, pq, pk = inputs(rng, 2, 1, 5, 5, 16, 5, dtype=torch.float32)
+    x = torch.randn(3, requires_grad=True)
+    out = torch.randn(2, 5, 5)
+    y = (out * x.sum()).sum()  # saves out
+    with torch.no_grad():
+        ak.row_logits(q, k, pq, pk, out=out, backend=backend)
+    with pytest.raises(RuntimeError, match="modified by an inplace operation"):
+        y.backward()

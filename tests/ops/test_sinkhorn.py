@@ -107,3 +107,27 @@ def test_in_place_bad_arguments():
         ak.sinkhorn_(plan, torch.tensor(0.0, requires_grad=True))
     with torch.no_grad():
         ak.sinkhorn_(plan, torch.tensor(0.0, requires_grad=True), iters=1)  # fine without autograd
+
+
+def test_in_place_refuses_overlapping_or_shared_memory():
+    phi = torch.tensor(0.1)
+    with torch.no_grad():
+        with pytest.raises(ValueError, match="overlapping elements"):
+            ak.sinkhorn_(torch.zeros(1, 4, 5).expand(3, 4, 5), phi)
+        plan = torch.zeros(2, 4, 5)
+        with pytest.raises(ValueError, match="shares memory with phi"):
+            ak.sinkhorn_(plan, plan[0, 3, 4])
+
+
+@pytest.mark.parametrize("backend", ["torch", "cpp", "triton"])
+def test_in_place_bumps_the_version_counter(backend):
+    """A tensor saved for a backward and then overwritten in place must fail that backward."""
+    if backend not in ak.available_backends():
+        pytest.skip(f"the {backend} backend is not available")
+    x = torch.randn(3, requires_grad=True)
+    plan = torch.randn(2, 4, 5)
+    y = (plan * x.sum()).sum()  # saves plan
+    with torch.no_grad():
+        ak.sinkhorn_(plan, torch.tensor(0.1), iters=2, backend=backend)
+    with pytest.raises(RuntimeError, match="modified by an inplace operation"):
+        y.backward()
