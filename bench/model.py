@@ -184,6 +184,8 @@ def measure_training(args, results: ResultFile):
     for backend in args.backends:
         model = build(backend).train()
         for stride, sizes in crops.items():
+            if stride not in args.train_strides:
+                continue
             for h, w in sizes:
                 result = try_measure(training_step_fn(model, stride, h, w, "bf16"), warmup_ms=25, rep_ms=100)
                 row = dict(stride=stride, crop=f"{h}x{w}", backend=backend, precision="bf16", cudnn_benchmark=False,
@@ -194,19 +196,20 @@ def measure_training(args, results: ResultFile):
                     break  # the largest crop of the list that fits the budget
                 gc.collect()
                 torch.cuda.empty_cache()
-        previous, torch.backends.cudnn.benchmark = torch.backends.cudnn.benchmark, True
-        try:
-            result = try_measure(training_step_fn(model, 3, 384, 768, "bf16"), warmup_ms=25, rep_ms=100)
-        finally:
-            torch.backends.cudnn.benchmark = previous
-        results.add(dict(stride=3, crop="384x768", backend=backend, precision="bf16", cudnn_benchmark=True, **result))
-        try:
-            replay, pool_mb = graphed_training_step(model, 3, 384, 768, "bf16")
-            result = {**try_measure(replay, warmup_ms=25, rep_ms=100), "peak_mb": pool_mb}
-            del replay
-        except Exception as err:  # a capture failure is a result too
-            result = {"error": error_text(err)}
-        results.add(dict(stride=3, crop="384x768", backend=backend, precision="bf16", graphed=True, **result))
+        if 3 in args.train_strides:
+            previous, torch.backends.cudnn.benchmark = torch.backends.cudnn.benchmark, True
+            try:
+                result = try_measure(training_step_fn(model, 3, 384, 768, "bf16"), warmup_ms=25, rep_ms=100)
+            finally:
+                torch.backends.cudnn.benchmark = previous
+            results.add(dict(stride=3, crop="384x768", backend=backend, precision="bf16", cudnn_benchmark=True, **result))
+            try:
+                replay, pool_mb = graphed_training_step(model, 3, 384, 768, "bf16")
+                result = {**try_measure(replay, warmup_ms=25, rep_ms=100), "peak_mb": pool_mb}
+                del replay
+            except Exception as err:  # a capture failure is a result too
+                result = {"error": error_text(err)}
+            results.add(dict(stride=3, crop="384x768", backend=backend, precision="bf16", graphed=True, **result))
         del model
         gc.collect()
         torch.cuda.empty_cache()
@@ -243,6 +246,8 @@ def main():
     parser.add_argument("--no-graph", dest="graph", action="store_false",
                         help="skip the CUDA-graph rows (inference captured once, replayed)")
     parser.add_argument("--no-train", dest="train", action="store_false")
+    parser.add_argument("--train-strides", type=int, nargs="+", default=[3, 2, 1],
+                        help="strides of the training rows (3: the 384×768 crop, its cudnn.benchmark and CUDA-graph rows)")
     parser.add_argument("--no-profile", dest="profile", action="store_false")
     parser.add_argument("--no-resolutions", dest="resolutions", action="store_false")
     args = parser.parse_args()
