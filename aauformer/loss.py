@@ -99,7 +99,7 @@ class AAUformerLoss(nn.Module):
         def low(t):
             return t[:, rows][:, :, cols]
 
-        disp_low = torch.where(low(matched), low(disp), torch.zeros(()))
+        disp_low = torch.where(low(matched), low(disp), 0.0)  # a Python 0: no host-to-device copy
         target = torch.arange(w, device=disp.device) - disp_low / s
         matched_low = low(matched) & inside & (target >= 0)
         occ_low = low(occ) & inside
@@ -115,7 +115,7 @@ class AAUformerLoss(nn.Module):
         rr = _masked_mean(-log_t, matched_low) + _masked_mean(-log_plan[:, :, :w, w], occ_low)
 
         l1_raw = _masked_mean(F.smooth_l1_loss(outputs["disp_low"].float(), disp_low, reduction="none"), matched_low)
-        gt = torch.where(matched, disp, torch.zeros(()))
+        gt = torch.where(matched, disp, 0.0)
         l1 = _masked_mean(F.smooth_l1_loss(outputs["disp"].float(), gt, reduction="none"), matched)
         prob = outputs["occ"].float().clamp(PROB_EPS, 1 - PROB_EPS)
         bce = _masked_mean(F.binary_cross_entropy(prob, occ.float(), reduction="none"), occ | matched)

@@ -134,3 +134,28 @@ def test_masked_terms_are_means_over_their_pixels():
     valid = torch.isfinite(disp) & ~a.occlusion_from_disparity(disp)
     errors = (out["disp"] - 2.0)[valid].double()
     assert loss == pytest.approx((0.5 * errors**2).mean().item(), rel=1e-6)
+
+
+class _NoHostTensors(torch.utils._python_dispatch.TorchDispatchMode):
+    """Raises on any op that takes or makes a CPU tensor (inputs here live on the meta device)."""
+
+    def __torch_dispatch__(self, func, types, args=(), kwargs=None):
+        out = func(*args, **(kwargs or {}))
+        for t in torch.utils._pytree.tree_leaves((args, kwargs, out)):
+            if isinstance(t, torch.Tensor) and t.device.type == "cpu":
+                raise AssertionError(f"{func} touched a CPU tensor")
+        return out
+
+
+def test_loss_makes_no_host_tensors():
+    """A CPU tensor among device tensors is a host-to-device copy, which a CUDA graph of the
+    training step cannot capture (and which synchronises an eager step)."""
+    n, h, w, stride = 2, 12, 20, 2
+    meta = dict(device="meta")
+    outputs = {"disp": torch.rand(n, h, w, **meta), "occ": torch.rand(n, h, w, **meta),
+               "disp_low": torch.rand(n, h // stride, w // stride, **meta),
+               "log_plan": torch.randn(n, h // stride, w // stride + 1, w // stride + 1, **meta), "stride": stride}
+    disp = torch.rand(n, h, w, **meta)
+    with _NoHostTensors():
+        terms = a.AAUformerLoss()(outputs, disp)
+    assert terms["total"].device.type == "meta"
