@@ -163,7 +163,11 @@ class AAUformer(nn.Module):
         if torch.is_grad_enabled():
             scores, plan = cross.matching_scores(x, s, valid_h, valid_w), None  # [N·h, w, w]
         else:  # the log plan will overwrite the scores: one [N·h, w+1, w+1] buffer, not two
-            plan = x.new_empty(n * valid_h, valid_w + 1, valid_w + 1, dtype=torch.promote_types(x.dtype, torch.float32))
+            # Rows padded to 16 elements, so that the kernels' row starts stay 64-byte aligned
+            # (vector loads and stores; w+1 columns alone would misalign every row).
+            pitch = -(-(valid_w + 1) // 16) * 16
+            plan = x.new_empty(n * valid_h, valid_w + 1, pitch, dtype=torch.promote_types(x.dtype, torch.float32))
+            plan = plan[..., : valid_w + 1]
             cross.matching_scores(x, s, valid_h, valid_w, out=plan[:, :-1, :-1])
         with torch.autocast(device_type=left.device.type, enabled=False):  # transport in float32
             log_plan = self.head.transport(scores) if plan is None else self.head.transport_(plan)
