@@ -61,7 +61,7 @@ def measure_cuda(fn: Callable[[], object], warmup_ms: int = 50, rep_ms: int = 20
     launch path rather than the GPU (its events bracket the host whenever issuing a call takes
     longer than the L2-flush kernel before it). A call that synchronises inside shows
     ``host_ms`` ≈ ``ms``. ``graph``: also ``graph_ms``, the median of calls replayed from a CUDA
-    graph (``do_bench_cudagraph``: the GPU's time alone, without the host's launch path or an L2
+    graph (:func:`graph_replay_ms`: the GPU's time alone, without the host's launch path or an L2
     flush), or ``graph_error`` where ``fn`` cannot be captured.
     """
     import triton.testing
@@ -84,11 +84,41 @@ def measure_cuda(fn: Callable[[], object], warmup_ms: int = 50, rep_ms: int = 20
         torch.cuda.synchronize()
     if graph:
         try:
-            result["graph_ms"] = triton.testing.do_bench_cudagraph(fn, rep=rep_ms, return_mode="median")
+            result["graph_ms"] = graph_replay_ms(fn, rep_ms, ms)
         except Exception as err:  # host synchronisation or CPU tensors inside fn
             torch.cuda.synchronize()
             result["graph_error"] = error_text(err)
     return result
+
+
+def graph_replay_ms(fn: Callable[[], object], rep_ms: int, estimate_ms: float, min_graph_ms: float = 5.0) -> float:
+    """Median ms of ``fn`` replayed from a CUDA graph that holds enough calls back to back to
+    last about ``min_graph_ms`` (one replay's launch cost spread over them): the GPU's time
+    alone. Captured in ``thread_local`` error mode, so that the autograd engine's worker
+    thread, which runs the backward of a captured forward+backward, may make the CUDA calls
+    that a global-mode capture forbids to every other thread."""
+    calls = max(1, min(100, round(min_graph_ms / max(estimate_ms, 1e-3))))
+    side = torch.cuda.Stream()
+    side.wait_stream(torch.cuda.current_stream())
+    with torch.cuda.stream(side):
+        fn()
+    torch.cuda.current_stream().wait_stream(side)
+    graph = torch.cuda.CUDAGraph()
+    with torch.cuda.graph(graph, capture_error_mode="thread_local"):
+        for _ in range(calls):
+            fn()
+    graph.replay()
+    torch.cuda.synchronize()
+    replays = max(3, round(rep_ms / max(calls * estimate_ms, 1e-3)))
+    events = [(torch.cuda.Event(enable_timing=True), torch.cuda.Event(enable_timing=True)) for _ in range(replays)]
+    for start, end in events:
+        start.record()
+        graph.replay()
+        end.record()
+    torch.cuda.synchronize()
+    times = sorted(start.elapsed_time(end) / calls for start, end in events)
+    del graph
+    return times[len(times) // 2]
 
 
 def error_text(err: Exception) -> str:
