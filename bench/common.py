@@ -91,6 +91,23 @@ def measure_cuda(fn: Callable[[], object], warmup_ms: int = 50, rep_ms: int = 20
     return result
 
 
+def capture_graph(fn: Callable[[], object], calls: int = 1, warmup: int = 1):
+    """(graph, the last captured call's output): ``warmup`` eager calls on a side stream (kernels
+    compiled, workspaces allocated), then ``calls`` calls captured in ``thread_local`` error
+    mode (see :func:`graph_replay_ms`)."""
+    side = torch.cuda.Stream()
+    side.wait_stream(torch.cuda.current_stream())
+    with torch.cuda.stream(side):
+        for _ in range(warmup):
+            fn()
+    torch.cuda.current_stream().wait_stream(side)
+    graph = torch.cuda.CUDAGraph()
+    with torch.cuda.graph(graph, capture_error_mode="thread_local"):
+        for _ in range(calls):
+            output = fn()
+    return graph, output
+
+
 def graph_replay_ms(fn: Callable[[], object], rep_ms: int, estimate_ms: float, min_graph_ms: float = 5.0) -> float:
     """Median ms of ``fn`` replayed from a CUDA graph that holds enough calls back to back to
     last about ``min_graph_ms`` (one replay's launch cost spread over them): the GPU's time
@@ -98,15 +115,7 @@ def graph_replay_ms(fn: Callable[[], object], rep_ms: int, estimate_ms: float, m
     thread, which runs the backward of a captured forward+backward, may make the CUDA calls
     that a global-mode capture forbids to every other thread."""
     calls = max(1, min(100, round(min_graph_ms / max(estimate_ms, 1e-3))))
-    side = torch.cuda.Stream()
-    side.wait_stream(torch.cuda.current_stream())
-    with torch.cuda.stream(side):
-        fn()
-    torch.cuda.current_stream().wait_stream(side)
-    graph = torch.cuda.CUDAGraph()
-    with torch.cuda.graph(graph, capture_error_mode="thread_local"):
-        for _ in range(calls):
-            fn()
+    graph, _ = capture_graph(fn, calls=calls)
     graph.replay()
     torch.cuda.synchronize()
     replays = max(3, round(rep_ms / max(calls * estimate_ms, 1e-3)))

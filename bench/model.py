@@ -25,7 +25,7 @@ import torch
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
 import aauformer  # noqa: E402
-from bench.common import ResultFile, environment, error_text, try_measure, write_results  # noqa: E402
+from bench.common import ResultFile, capture_graph, environment, error_text, try_measure, write_results  # noqa: E402
 
 HEIGHT, WIDTH = 540, 960
 BUDGET_GB = 24
@@ -150,22 +150,13 @@ def graphed_training_step(model, stride, h, w, precision):
     """The training step (forward, loss, backward, AdamW with ``capturable=True``) captured once
     in a CUDA graph and replayed — what a trainer on fixed-size crops can do — and the peak MB
     of the warm-ups and the capture (the graph keeps that pool; replays allocate nothing). The
-    gradients are set to None before the capture, so the captured backward writes them afresh."""
+    step sets the gradients to None before its backward, so the captured backward writes them
+    afresh in the graph's pool."""
     step = training_step_fn(model, stride, h, w, precision, capturable=True)
     torch.cuda.synchronize()
     base = torch.cuda.memory_allocated()
     torch.cuda.reset_peak_memory_stats()
-    side = torch.cuda.Stream()
-    side.wait_stream(torch.cuda.current_stream())
-    with torch.cuda.stream(side):
-        for _ in range(3):
-            step()
-    torch.cuda.current_stream().wait_stream(side)
-    graph = torch.cuda.CUDAGraph()
-    for p in model.parameters():
-        p.grad = None
-    with torch.cuda.graph(graph):
-        loss = step()
+    graph, loss = capture_graph(step, warmup=3)
     torch.cuda.synchronize()
     pool_mb = (torch.cuda.max_memory_allocated() - base) / 2**20
 

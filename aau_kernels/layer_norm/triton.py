@@ -98,8 +98,9 @@ def _forward(x, weight, bias, eps: float, out_dtype: torch.dtype):
     y = _empty((m, c), out_dtype, x.device)
     mean, rstd = (_empty((m,), torch.float32, x.device) for _ in range(2))
     block_m, block_c = _tile(c)
-    _layer_norm_fwd_kernel[(triton.cdiv(m, block_m),)](
-        rows, weight, bias, y, mean, rstd, m, c, eps, BLOCK_M=block_m, BLOCK_C=block_c, num_warps=NUM_WARPS)
+    with on_device_of(x):
+        _layer_norm_fwd_kernel[(triton.cdiv(m, block_m),)](
+            rows, weight, bias, y, mean, rstd, m, c, eps, BLOCK_M=block_m, BLOCK_C=block_c, num_warps=NUM_WARPS)
     return y.view(x.shape), mean, rstd
 
 
@@ -126,8 +127,7 @@ def _backward(grad_y, x, weight, mean, rstd):
 @torch.library.custom_op("aau_kernels::layer_norm_triton", mutates_args=())
 def layer_norm_op(x: torch.Tensor, weight: torch.Tensor, bias: torch.Tensor, eps: float,
                   out_dtype: torch.dtype) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
-    with on_device_of(x):
-        return _forward(x, weight, bias, eps, out_dtype)
+    return _forward(x, weight, bias, eps, out_dtype)
 
 
 @layer_norm_op.register_fake
@@ -166,8 +166,7 @@ layer_norm_op.register_autograd(_autograd_backward, setup_context=_setup_context
 
 def layer_norm(x, weight, bias, *, eps: float, out_dtype: torch.dtype) -> torch.Tensor:
     if direct_launch(x, weight, bias):
-        with on_device_of(x):
-            return _forward(x, weight, bias, eps, out_dtype)[0]
+        return _forward(x, weight, bias, eps, out_dtype)[0]
     return layer_norm_op(x, weight, bias, eps, out_dtype)[0]
 
 

@@ -11,7 +11,7 @@ from . import reference
 MASKS = (None, "lower", "upper")
 dispatch.register("row_attention", "torch", reference.row_attention)
 dispatch.register("row_logits", "torch", reference.row_logits)
-dispatch.register("row_logits_out", "torch", reference.row_logits_out)
+dispatch.register("row_logits_out", "torch", reference.copying_out(reference.row_logits))
 dispatch.load_backends(__name__)
 
 

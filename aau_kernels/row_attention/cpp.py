@@ -16,6 +16,7 @@ import torch
 import aau_kernels._C  # noqa: F401  (registers torch.ops.aau_kernels_C)
 
 from .. import dispatch
+from . import reference
 
 _kernels = torch.ops.aau_kernels_C
 MASK_CODES = {None: 0, "lower": 1, "upper": 2}  # csrc/common.h: enum Mask
@@ -150,14 +151,10 @@ def row_logits(q, k, pq, pk, *, scale: float, kv_len: Optional[int], mask: Optio
     return _logits_forward(q, k, pq, pk, scale, kv_len, mask)
 
 
-def row_logits_out(q, k, pq, pk, out, *, scale: float, kv_len: Optional[int], mask: Optional[str]) -> torch.Tensor:
-    return out.copy_(row_logits(q, k, pq, pk, scale=scale, kv_len=kv_len, mask=mask))
-
-
 def unsupported(q, *args, **kwargs) -> Optional[str]:
     return None if q.device.type == "cpu" else f"the cpp backend runs on CPU tensors, got {q.device.type}"
 
 
 dispatch.register("row_attention", "cpp", row_attention, unsupported)
 dispatch.register("row_logits", "cpp", row_logits, unsupported)
-dispatch.register("row_logits_out", "cpp", row_logits_out, unsupported)
+dispatch.register("row_logits_out", "cpp", reference.copying_out(row_logits), unsupported)

@@ -61,6 +61,10 @@ def row_logits(q, k, pq, pk, *, scale: float, kv_len: Optional[int], mask: Optio
     return a.masked_fill(~keep, float("-inf"))
 
 
-def row_logits_out(q, k, pq, pk, out, *, scale: float, kv_len: Optional[int], mask: Optional[str]) -> torch.Tensor:
-    """``row_logits`` written into ``out`` (computed out of place, copied)."""
-    return out.copy_(row_logits(q, k, pq, pk, scale=scale, kv_len=kv_len, mask=mask))
+def copying_out(impl):
+    """``row_logits`` with ``out`` from an out-of-place ``impl``: computed, then copied into ``out``."""
+
+    def row_logits_out(q, k, pq, pk, out, *, scale: float, kv_len: Optional[int], mask: Optional[str]) -> torch.Tensor:
+        return out.copy_(impl(q, k, pq, pk, scale=scale, kv_len=kv_len, mask=mask))
+
+    return row_logits_out

@@ -10,7 +10,7 @@ from . import reference
 
 OP = "sinkhorn"
 dispatch.register(OP, "torch", reference.sinkhorn)
-dispatch.register(OP + "_", "torch", reference.sinkhorn_)
+dispatch.register(OP + "_", "torch", reference.copying(reference.sinkhorn))
 dispatch.load_backends(__name__)
 
 

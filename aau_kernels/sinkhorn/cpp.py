@@ -15,6 +15,7 @@ import torch
 import aau_kernels._C  # noqa: F401  (registers torch.ops.aau_kernels_C)
 
 from .. import dispatch
+from . import reference
 
 _kernels = torch.ops.aau_kernels_C
 
@@ -81,13 +82,9 @@ def sinkhorn(scores: torch.Tensor, phi: torch.Tensor, *, iters: int) -> torch.Te
     return _forward(scores, phi, iters)[0]
 
 
-def sinkhorn_(plan: torch.Tensor, phi: torch.Tensor, *, iters: int) -> torch.Tensor:
-    return plan.copy_(sinkhorn(plan[:, :-1, :-1], phi, iters=iters))
-
-
 def unsupported(scores: torch.Tensor, phi: torch.Tensor, *, iters: int) -> Optional[str]:
     return None if scores.device.type == "cpu" else f"the cpp backend runs on CPU tensors, got {scores.device.type}"
 
 
 dispatch.register("sinkhorn", "cpp", sinkhorn, unsupported)
-dispatch.register("sinkhorn_", "cpp", sinkhorn_, unsupported)
+dispatch.register("sinkhorn_", "cpp", reference.copying(sinkhorn), unsupported)

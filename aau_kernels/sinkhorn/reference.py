@@ -43,6 +43,11 @@ def sinkhorn(scores: torch.Tensor, phi: torch.Tensor, *, iters: int) -> torch.Te
     return z + u[:, :, None] + v[:, None, :] + math.log(n1 + m1 - 2)
 
 
-def sinkhorn_(plan: torch.Tensor, phi: torch.Tensor, *, iters: int) -> torch.Tensor:
-    """In place on ``plan`` [R, n+1, m+1] whose [:, :n, :m] holds the scores (out of place, copied)."""
-    return plan.copy_(sinkhorn(plan[:, :-1, :-1], phi, iters=iters))
+def copying(impl):
+    """``sinkhorn_`` from an out-of-place ``impl``: log T of ``plan[:, :n, :m]`` computed, then
+    copied over ``plan`` (same values as in place, no memory saved)."""
+
+    def sinkhorn_(plan: torch.Tensor, phi: torch.Tensor, *, iters: int) -> torch.Tensor:
+        return plan.copy_(impl(plan[:, :-1, :-1], phi, iters=iters))
+
+    return sinkhorn_
