@@ -1,8 +1,12 @@
 """Regression head (STTR's design, SPEC §2): optimal transport, raw regression, context adjustment."""
 from __future__ import annotations
 
+import functools
+from typing import Optional
+
 import torch
 import torch.nn as nn
+import torch.nn.functional as F
 from torch.nn.utils.parametrizations import weight_norm
 
 import aau_kernels as ak
@@ -30,11 +34,35 @@ def raw_regression(log_plan: torch.Tensor, stride: int) -> tuple[torch.Tensor, t
     return disparity, (1.0 - mass).clamp(0.0, 1.0)
 
 
-def _channels_last(t: torch.Tensor) -> torch.Tensor:
-    """A channels-last copy of ``t`` [N, C, H, W], one channel included (there
-    ``.contiguous(memory_format=...)`` keeps NCHW strides, and ``torch.cat`` then falls back to
-    NCHW for the whole concatenation)."""
-    return torch.empty_like(t, memory_format=torch.channels_last).copy_(t)
+def _round_up(n: int, multiple: int) -> int:
+    return -(-n // multiple) * multiple
+
+
+def _placed(conv: nn.Conv2d, out_channels: int, in_channels: int, out_at: int = 0, in_at: int = 0):
+    """``conv``'s weight and bias placed at output channels ``out_at…`` and input channels
+    ``in_at…`` of a zero kernel [out_channels, in_channels, k, k]: the same convolution on wider
+    tensors, reading none of their other channels and writing exact zeros to the others."""
+    weight, bias = conv.weight, conv.bias
+    o, i = weight.shape[:2]
+    if (o, i) != (out_channels, in_channels):  # (a zero-width F.pad breaks the ONNX export)
+        weight = F.pad(weight, (0, 0, 0, 0, in_at, in_channels - in_at - i, out_at, out_channels - out_at - o))
+    if bias is not None and o != out_channels:
+        bias = F.pad(bias, (out_at, out_channels - out_at - o))
+    return weight, bias
+
+
+def _conv(x: torch.Tensor, conv: nn.Conv2d, out_channels: int, out_at: int = 0, in_at: int = 0) -> torch.Tensor:
+    weight, bias = _placed(conv, out_channels, x.shape[1], out_at, in_at)
+    return F.conv2d(x, weight, bias, padding=conv.padding)
+
+
+def _aligned_cat(tensors: list[torch.Tensor], multiple: int) -> torch.Tensor:
+    """Channels-last concatenation [N, C, H, W], zero-padded to a multiple of ``multiple`` channels."""
+    dtype = functools.reduce(torch.promote_types, [t.dtype for t in tensors])
+    cat = torch.cat([t.to(dtype) for t in tensors], dim=1)
+    if cat.shape[1] % multiple:
+        cat = F.pad(cat, (0, 0, 0, 0, 0, _round_up(cat.shape[1], multiple) - cat.shape[1]))
+    return cat.contiguous(memory_format=torch.channels_last)
 
 
 class ResBlock(nn.Module):
@@ -46,8 +74,12 @@ class ResBlock(nn.Module):
         self.conv2 = weight_norm(nn.Conv2d(features * expansion, features, 3, padding=1))
         self.act = nn.ReLU(inplace=True)
 
-    def forward(self, x: torch.Tensor, disparity: torch.Tensor) -> torch.Tensor:
-        return x + self.conv2(self.act(self.conv1(torch.cat([disparity.to(x.dtype), x], dim=1))))
+    def forward(self, state: torch.Tensor) -> torch.Tensor:
+        """state [N, S, H, W]: the disparity, the features, zeros. conv1 reads the first two (its
+        input is cat(disparity, features)); conv2 writes the features' channels only, so the
+        residual sum carries the disparity and the zeros through unchanged."""
+        hidden = self.act(_conv(state, self.conv1, self.conv1.out_channels))
+        return state + _conv(hidden, self.conv2, state.shape[1], out_at=1)
 
 
 class ContextAdjustmentLayer(nn.Module):
@@ -58,6 +90,7 @@ class ContextAdjustmentLayer(nn.Module):
 
     def __init__(self, blocks: int = 8, features: int = 16, expansion: int = 4):
         super().__init__()
+        self.features = features
         self.disp_in = nn.Conv2d(4, features, 3, padding=1)
         self.disp_blocks = nn.ModuleList(ResBlock(features, expansion) for _ in range(blocks))
         self.disp_out = nn.Conv2d(features, 1, 3, padding=1)
@@ -71,19 +104,30 @@ class ContextAdjustmentLayer(nn.Module):
             nn.Conv2d(features, 1, 3, padding=1),
         )
 
-    def forward(self, disparity, occlusion, image):
+    def forward(self, disparity, occlusion, image, channel_multiple: Optional[int] = None):
         """disparity, occlusion: [N, 1, H, W]; image: normalised left [N, 3, H, W]. Outputs in
-        the disparity's dtype; the convolutions run channels-last (cuDNN's native layout: no
-        NCHW↔NHWC conversions around each) and in the ambient autocast dtype."""
+        the disparity's dtype; the convolutions run channels-last in the ambient autocast dtype.
+
+        Every convolution sees and writes a multiple of ``channel_multiple`` channels (default:
+        8 on CUDA, where cuDNN's tensor-core convolutions need 16-byte channel rows and
+        otherwise pad or fall back to direct kernels; 1 elsewhere): the 4-channel inputs and
+        1-channel outputs are zero-padded, and the residual blocks run on one state tensor
+        [disparity, features, zeros] instead of concatenating the disparity before each."""
+        multiple = channel_multiple or (8 if image.is_cuda else 1)
         mean = disparity.mean(dim=(1, 2, 3), keepdim=True)
         std = disparity.std(dim=(1, 2, 3), keepdim=True, correction=0)
-        d = _channels_last((disparity - mean) / (std + 1e-6))
-        image = _channels_last(image.to(d.dtype))
-        x = self.disp_in(torch.cat([d, image], dim=1))
+        d = (disparity - mean) / (std + 1e-6)
+        image = image.to(d.dtype)
+        x = _conv(_aligned_cat([d, image], multiple), self.disp_in, self.features)
+        state = _aligned_cat([d.to(x.dtype), x], multiple)
         for block in self.disp_blocks:
-            x = block(x, d)
-        refined = (d + self.disp_out(x).to(d.dtype)) * std + mean
-        occ = torch.sigmoid(self.occ(torch.cat([_channels_last((occlusion - 0.5) / 0.5), image], dim=1)).to(d.dtype))
+            state = block(state)
+        residual = _conv(state, self.disp_out, _round_up(1, multiple), in_at=1)[:, :1]
+        refined = (d + residual.to(d.dtype)) * std + mean
+        y = _aligned_cat([(occlusion - 0.5) / 0.5, image], multiple)
+        for layer in self.occ:
+            y = layer(y) if isinstance(layer, nn.ReLU) else _conv(y, layer, _round_up(layer.out_channels, multiple))
+        occ = torch.sigmoid(y[:, :1].to(d.dtype))
         return refined.contiguous(), occ.contiguous()
 
 

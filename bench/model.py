@@ -207,7 +207,8 @@ def measure_training(args, results: ResultFile):
 
 
 def profile_rows(left, right, stride=2):
-    """Share of CUDA time per op for the fused model (bf16 inference)."""
+    """Share of CUDA time of the fused model (bf16 inference): per kernel, and per launching op
+    and input shapes (which layer a kernel such as a strided copy belongs to)."""
     from torch.profiler import ProfilerActivity, profile
 
     model = build("triton").eval()
@@ -215,15 +216,23 @@ def profile_rows(left, right, stride=2):
         for _ in range(3):
             model(left, right, stride)
         torch.cuda.synchronize()
-        with profile(activities=[ProfilerActivity.CUDA]) as prof:
+        with profile(activities=[ProfilerActivity.CPU, ProfilerActivity.CUDA], record_shapes=True) as prof:
             model(left, right, stride)
             torch.cuda.synchronize()
-    events = [e for e in prof.key_averages() if e.device_type.name == "CUDA" and e.self_device_time_total > 0]
-    total = sum(e.self_device_time_total for e in events)
-    rows = [{"kernel": e.key[:90], "calls": e.count, "ms": e.self_device_time_total / 1000,
-             "share_%": 100 * e.self_device_time_total / total} for e in events]
-    top = sorted(rows, key=lambda r: -r["ms"])[:25]
-    return [{"kernel": "(all kernels)", "calls": sum(e.count for e in events), "ms": total / 1000, "share_%": 100.0}] + top
+    kernels = [e for e in prof.key_averages() if e.device_type.name == "CUDA" and e.self_device_time_total > 0]
+    total = sum(e.self_device_time_total for e in kernels)
+
+    def share(rows, key):
+        top = sorted(rows, key=lambda r: -r["ms"])[:30]
+        return [{key: "(all kernels)", "calls": sum(e.count for e in kernels), "ms": total / 1000, "share_%": 100.0}] + top
+
+    by_kernel = [{"kernel": e.key.removeprefix("void ").removeprefix("at::native::")[:150], "calls": e.count,
+                  "ms": e.self_device_time_total / 1000, "share_%": 100 * e.self_device_time_total / total} for e in kernels]
+    ops = [e for e in prof.key_averages(group_by_input_shape=True)
+           if e.device_type.name == "CPU" and e.self_device_time_total > 0]
+    by_op = [{"op": f"{e.key} {str(e.input_shapes)[:110]}", "calls": e.count, "ms": e.self_device_time_total / 1000,
+              "share_%": 100 * e.self_device_time_total / total} for e in ops]
+    return share(by_kernel, "kernel"), share(by_op, "op")
 
 
 def main():
@@ -255,14 +264,16 @@ def main():
     notes = f"parameters {info['parameters']}; GFLOPs per stride {info['gflops']}; paper Table 7 (RTX 3090) {PAPER_TABLE7}"
     measure_inference(args, left, right, ResultFile(
         "model_inference", ["stride", "backend", "compiled", "graphed", "precision", "ms", "host_ms", "peak_mb", "error"], out, notes))
+    if args.profile:
+        by_kernel, by_op = profile_rows(left, right)
+        write_results("model_profile_s2", by_kernel, ["kernel", "calls", "ms", "share_%"], out)
+        write_results("model_profile_ops_s2", by_op, ["op", "calls", "ms", "share_%"], out)
     if args.resolutions:
         measure_resolutions(args, ResultFile("model_resolution", ["resolution", "stride", "backend", "ms", "host_ms", "peak_mb", "error"], out))
     if args.train:
         measure_training(args, ResultFile(
             "model_training", ["stride", "crop", "backend", "precision", "cudnn_benchmark", "graphed", "ms", "host_ms", "peak_mb",
                                "fits_24gb", "error"], out))
-    if args.profile:
-        write_results("model_profile_s2", profile_rows(left, right), ["kernel", "calls", "ms", "share_%"], out)
 
 
 if __name__ == "__main__":

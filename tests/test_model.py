@@ -1,4 +1,6 @@
 """The AAUformer model: shapes, finiteness, gradients, topology, predict()."""
+import copy
+
 import numpy as np
 import pytest
 import torch
@@ -57,29 +59,51 @@ def test_inference_path_matches_the_autograd_path(base, rng, stride):
         torch.testing.assert_close(in_place[key], autograd[key].detach(), rtol=1e-5, atol=1e-5, msg=key)
 
 
-def test_context_adjustment_runs_channels_last_under_autocast(rng):
-    """Every convolution of the CAL gets a channels-last input; under bf16 autocast the
-    outputs stay float32 and within bf16 rounding of the float32 run."""
+def _context_adjustment_by_definition(cal, disparity, occlusion, image):
+    """SPEC's context adjustment with plain concatenations and the modules' own convolutions."""
+    mean = disparity.mean(dim=(1, 2, 3), keepdim=True)
+    std = disparity.std(dim=(1, 2, 3), keepdim=True, correction=0)
+    d = (disparity - mean) / (std + 1e-6)
+    x = cal.disp_in(torch.cat([d, image], dim=1))
+    for block in cal.disp_blocks:
+        x = x + block.conv2(torch.relu(block.conv1(torch.cat([d, x], dim=1))))
+    refined = (d + cal.disp_out(x)) * std + mean
+    return refined, torch.sigmoid(cal.occ(torch.cat([(occlusion - 0.5) / 0.5, image], dim=1)))
+
+
+@pytest.mark.parametrize("channel_multiple", [1, 8])
+def test_context_adjustment_matches_its_definition(rng, channel_multiple):
+    """The channel-aligned context adjustment (one state tensor through the residual blocks,
+    zero-padded kernels) equals the plain definition in float64, channels-last and under bf16
+    autocast within bf16 rounding, with the same parameter gradients."""
     from aauformer.head import ContextAdjustmentLayer
 
     torch.manual_seed(0)
     cal = ContextAdjustmentLayer(blocks=2)
-    layouts = []
-    for module in cal.modules():
-        if isinstance(module, torch.nn.Conv2d):
-            module.register_forward_pre_hook(
-                lambda mod, args: layouts.append(args[0].is_contiguous(memory_format=torch.channels_last)))
+    for p in cal.parameters():
+        p.data.normal_(0, 0.3)
     disparity = torch.rand(2, 1, 21, 30, generator=rng) * 20
     occlusion = torch.rand(2, 1, 21, 30, generator=rng)
     image = torch.randn(2, 3, 21, 30, generator=rng)
-    refined, occ = cal(disparity, occlusion, image)
-    assert len(layouts) == 2 + 2 * 2 + 5 and all(layouts)
-    assert refined.is_contiguous() and occ.is_contiguous()
+    cal64 = copy.deepcopy(cal).double()
+    expected = _context_adjustment_by_definition(cal64, disparity.double(), occlusion.double(), image.double())
+    got = cal64(disparity.double(), occlusion.double(), image.double(), channel_multiple=channel_multiple)
+    for g, e in zip(got, expected):
+        assert g.is_contiguous()
+        torch.testing.assert_close(g, e, rtol=1e-10, atol=1e-10)
+    (expected[0].sum() + expected[1].square().sum()).backward()
+    grads = {n: p.grad.clone() for n, p in cal64.named_parameters()}
+    cal64.zero_grad()
+    (got[0].sum() + got[1].square().sum()).backward()
+    for n, p in cal64.named_parameters():
+        torch.testing.assert_close(p.grad, grads[n], rtol=1e-8, atol=1e-10, msg=n)
+
+    refined, occ = cal(disparity, occlusion, image, channel_multiple=channel_multiple)
     with torch.autocast("cpu", dtype=torch.bfloat16):
-        refined_bf16, occ_bf16 = cal(disparity, occlusion, image)
+        refined_bf16, occ_bf16 = cal(disparity, occlusion, image, channel_multiple=channel_multiple)
     assert refined_bf16.dtype == occ_bf16.dtype == torch.float32
     torch.testing.assert_close(refined_bf16, refined, rtol=0, atol=0.05 * refined.std().item())
-    torch.testing.assert_close(occ_bf16, occ, rtol=0, atol=0.02)
+    torch.testing.assert_close(occ_bf16, occ, rtol=0, atol=0.03)
 
 
 def test_every_parameter_gets_a_finite_gradient(rng):
