@@ -18,7 +18,10 @@ class AAUformerConfig:
     Channels at level ℓ are ``embed_dim · 2^ℓ`` with ``num_heads[ℓ]`` heads (head dim 16 at
     the defaults). The three sizes differ in ``blocks_per_rstb`` (``base`` 2, ``middle`` 4,
     ``large`` 6) and in ``mlp_ratio`` (2, 3, 3.25), chosen so that the parameter counts land at
-    the paper's (``PAPER_PARAMETERS_M``).
+    the paper's (``PAPER_PARAMETERS_M``). ``recompute`` changes neither weights nor outputs:
+    under autograd the context adjustment's residual blocks and occlusion branch, and each MLP's
+    GELU, run again in the backward pass instead of keeping their activations (≈ 400 MB of a
+    384×768 training step in bf16, for one more convolution per residual block).
     """
 
     embed_dim: int = 48
@@ -38,6 +41,7 @@ class AAUformerConfig:
     cal_blocks: int = 8
     cal_features: int = 16
     cal_expansion: int = 4
+    recompute: bool = True
     backend: Optional[str] = None
 
     def __post_init__(self):

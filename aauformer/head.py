@@ -8,6 +8,7 @@ import torch
 import torch.nn as nn
 import torch.nn.functional as F
 from torch.nn.utils.parametrizations import weight_norm
+from torch.utils.checkpoint import checkpoint
 
 import aau_kernels as ak
 
@@ -86,11 +87,14 @@ class ContextAdjustmentLayer(nn.Module):
     """Refines the upsampled raw disparity with the left image; predicts occlusion probability.
 
     Disparity is normalised by the mean and std of each sample (not of the whole batch).
+    ``recompute``: under autograd, the residual blocks and the occlusion branch keep only their
+    inputs and run again in the backward pass (their full-resolution activations are most of a
+    training step's memory: 8 blocks × 64 channels).
     """
 
-    def __init__(self, blocks: int = 8, features: int = 16, expansion: int = 4):
+    def __init__(self, blocks: int = 8, features: int = 16, expansion: int = 4, recompute: bool = False):
         super().__init__()
-        self.features = features
+        self.features, self.recompute = features, recompute
         self.disp_in = nn.Conv2d(4, features, 3, padding=1)
         self.disp_blocks = nn.ModuleList(ResBlock(features, expansion) for _ in range(blocks))
         self.disp_out = nn.Conv2d(features, 1, 3, padding=1)
@@ -121,22 +125,31 @@ class ContextAdjustmentLayer(nn.Module):
         x = _conv(_aligned_cat([d, image], multiple), self.disp_in, self.features)
         state = _aligned_cat([d.to(x.dtype), x], multiple)
         for block in self.disp_blocks:
-            state = block(state)
+            state = self._run(block, state)
         residual = _conv(state, self.disp_out, _round_up(1, multiple), in_at=1)[:, :1]
         refined = (d + residual.to(d.dtype)) * std + mean
-        y = _aligned_cat([(occlusion - 0.5) / 0.5, image], multiple)
-        for layer in self.occ:
-            y = layer(y) if isinstance(layer, nn.ReLU) else _conv(y, layer, _round_up(layer.out_channels, multiple))
+        y = self._run(self._occlusion_logits, _aligned_cat([(occlusion - 0.5) / 0.5, image], multiple), multiple)
         occ = torch.sigmoid(y[:, :1].to(d.dtype))
         return refined.contiguous(), occ.contiguous()
 
+    def _occlusion_logits(self, y: torch.Tensor, multiple: int) -> torch.Tensor:
+        for layer in self.occ:
+            y = layer(y) if isinstance(layer, nn.ReLU) else _conv(y, layer, _round_up(layer.out_channels, multiple))
+        return y
+
+    def _run(self, fn, *args):
+        if self.recompute and torch.is_grad_enabled():
+            return checkpoint(fn, *args, use_reentrant=False, preserve_rng_state=False)
+        return fn(*args)
+
 
 class RegressionHead(nn.Module):
-    def __init__(self, iters: int, cal_blocks: int, cal_features: int, cal_expansion: int, backend=None):
+    def __init__(self, iters: int, cal_blocks: int, cal_features: int, cal_expansion: int, backend=None,
+                 recompute: bool = False):
         super().__init__()
         self.iters, self.backend = iters, backend
         self.phi = nn.Parameter(torch.zeros(()))
-        self.cal = ContextAdjustmentLayer(cal_blocks, cal_features, cal_expansion)
+        self.cal = ContextAdjustmentLayer(cal_blocks, cal_features, cal_expansion, recompute)
 
     def transport(self, scores: torch.Tensor) -> torch.Tensor:
         """Log transport plan [R, w+1, w+1] of matching scores [R, w, w], at the parameters'

@@ -25,7 +25,8 @@ class Stage(nn.Module):
     def __init__(self, cfg: AAUformerConfig, level: int):
         super().__init__()
         dim, heads = cfg.embed_dim * 2**level, cfg.num_heads[level]
-        self.rstb = RSTB(dim, heads, cfg.blocks_per_rstb, cfg.window, cfg.mlp_ratio, cfg.rstb_conv, cfg.backend)
+        self.rstb = RSTB(dim, heads, cfg.blocks_per_rstb, cfg.window, cfg.mlp_ratio, cfg.rstb_conv, cfg.backend,
+                         cfg.recompute)
         self.cross = CrossAttention(dim, heads, cfg.rpe, cfg.temperature, cfg.backend)
 
 
@@ -70,7 +71,8 @@ class AAUformer(nn.Module):
         # The deepest levels get skips first: skips=1 -> level 2, skips=3 -> levels 2, 1, 0.
         self.skip_levels = self.decoder_levels[: cfg.skips]
         self.skip_fuse = nn.ModuleDict({str(lv): nn.Linear(2 * dims[lv], dims[lv]) for lv in self.skip_levels})
-        self.head = RegressionHead(cfg.sinkhorn_iters, cfg.cal_blocks, cfg.cal_features, cfg.cal_expansion, cfg.backend)
+        self.head = RegressionHead(cfg.sinkhorn_iters, cfg.cal_blocks, cfg.cal_features, cfg.cal_expansion, cfg.backend,
+                                   cfg.recompute)
         self.apply(_init_weights)
         if self.ape is not None:
             nn.init.trunc_normal_(self.ape, std=0.02)

@@ -10,6 +10,7 @@ from typing import Optional
 import torch
 import torch.nn as nn
 import torch.nn.functional as F
+from torch.utils.checkpoint import checkpoint
 
 import aau_kernels as ak
 
@@ -70,20 +71,34 @@ class WindowAttention(nn.Module):
 
 
 class Mlp(nn.Sequential):
-    def __init__(self, dim: int, hidden: int):
+    """Linear → GELU → Linear. ``recompute``: under autograd the GELU's output (2·dim channels a
+    token at the defaults) is not kept for the second Linear's backward but recomputed."""
+
+    def __init__(self, dim: int, hidden: int, recompute: bool = False):
         super().__init__(nn.Linear(dim, hidden), nn.GELU(), nn.Linear(hidden, dim))
+        self.recompute = recompute
+
+    def forward(self, x: torch.Tensor) -> torch.Tensor:
+        hidden = self[0](x)
+        if self.recompute and torch.is_grad_enabled():
+            return checkpoint(self._tail, hidden, use_reentrant=False, preserve_rng_state=False)
+        return self._tail(hidden)
+
+    def _tail(self, hidden: torch.Tensor) -> torch.Tensor:
+        return self[2](self[1](hidden))
 
 
 class SwinBlock(nn.Module):
     """Pre-LN Swin block: x + WSA(LN(x)), then x + MLP(LN(x))."""
 
-    def __init__(self, dim: int, heads: int, window: int, shift: int, mlp_ratio: float, backend=None):
+    def __init__(self, dim: int, heads: int, window: int, shift: int, mlp_ratio: float, backend=None,
+                 recompute: bool = False):
         super().__init__()
         self.shift = shift
         self.norm1 = LayerNorm(dim, backend, to_autocast=True)
         self.attn = WindowAttention(dim, heads, window, backend)
         self.norm2 = LayerNorm(dim, backend, to_autocast=True)
-        self.mlp = Mlp(dim, int(round(dim * mlp_ratio)))
+        self.mlp = Mlp(dim, int(round(dim * mlp_ratio)), recompute)
 
     def forward(self, x: torch.Tensor) -> torch.Tensor:
         x = x + self.attn(self.norm1(x), self.shift)
@@ -106,10 +121,11 @@ def rstb_conv(dim: int, kind: str) -> nn.Module:
 class RSTB(nn.Module):
     """Residual Swin transformer block: Swin blocks alternating shift 0 and M//2, a conv, a residual."""
 
-    def __init__(self, dim, heads, depth, window, mlp_ratio, conv: str, backend=None):
+    def __init__(self, dim, heads, depth, window, mlp_ratio, conv: str, backend=None, recompute: bool = False):
         super().__init__()
         self.blocks = nn.ModuleList(
-            SwinBlock(dim, heads, window, 0 if i % 2 == 0 else window // 2, mlp_ratio, backend) for i in range(depth)
+            SwinBlock(dim, heads, window, 0 if i % 2 == 0 else window // 2, mlp_ratio, backend, recompute)
+            for i in range(depth)
         )
         self.conv = rstb_conv(dim, conv)
 

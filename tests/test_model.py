@@ -97,6 +97,12 @@ def test_context_adjustment_matches_its_definition(rng, channel_multiple):
     (got[0].sum() + got[1].square().sum()).backward()
     for n, p in cal64.named_parameters():
         torch.testing.assert_close(p.grad, grads[n], rtol=1e-8, atol=1e-10, msg=n)
+    cal64.zero_grad()
+    cal64.recompute = True  # the blocks and the occlusion branch run again in the backward
+    got = cal64(disparity.double(), occlusion.double(), image.double(), channel_multiple=channel_multiple)
+    (got[0].sum() + got[1].square().sum()).backward()
+    for n, p in cal64.named_parameters():
+        torch.testing.assert_close(p.grad, grads[n], rtol=1e-8, atol=1e-10, msg=n)
 
     refined, occ = cal(disparity, occlusion, image, channel_multiple=channel_multiple)
     with torch.autocast("cpu", dtype=torch.bfloat16):
@@ -116,6 +122,36 @@ def test_every_parameter_gets_a_finite_gradient(rng):
     for name, p in model.named_parameters():
         assert p.grad is not None, name
         assert torch.isfinite(p.grad).all(), name
+
+
+def _saved_bytes(fn) -> int:
+    """Bytes of the distinct storages autograd keeps for the backward of ``fn()``."""
+    storages = {}
+
+    def pack(t):
+        storages[t.untyped_storage().data_ptr()] = t.untyped_storage().nbytes()
+        return t
+
+    with torch.autograd.graph.saved_tensors_hooks(pack, lambda t: t):
+        out = fn()
+    return out, sum(storages.values())
+
+
+def test_recompute_keeps_gradients_and_frees_activations(rng):
+    """``recompute`` (the head's residual blocks and occlusion branch, the MLPs' GELU outputs)
+    gives the same gradients while autograd keeps far fewer bytes."""
+    left, right = (torch.randn(1, 3, 48, 80, generator=rng) for _ in range(2))
+    disp = torch.rand(1, 48, 80, generator=rng) * 8 + 1
+    grads, saved = {}, {}
+    for recompute in (False, True):
+        torch.manual_seed(3)
+        model = a.build_model("base", recompute=recompute)
+        out, saved[recompute] = _saved_bytes(lambda: model(left, right, stride=2))
+        a.AAUformerLoss()(out, disp)["total"].backward()
+        grads[recompute] = {n: p.grad for n, p in model.named_parameters()}
+    assert saved[True] < 0.9 * saved[False], saved
+    for name, g in grads[False].items():
+        torch.testing.assert_close(grads[True][name], g, rtol=1e-5, atol=1e-7, msg=name)
 
 
 def test_parameter_counts_and_sizes():
