@@ -1,4 +1,5 @@
 """Data set loaders on tiny trees in the real on-disk layouts, augmentations, synthetic data set."""
+import json
 from pathlib import Path
 
 import cv2
@@ -7,6 +8,7 @@ import pytest
 import torch
 
 from aauformer import data
+from aauformer.cli import main
 from aauformer.loss import occlusion_from_disparity
 from tests.stereo_files import TINY, kitti_png, pair, sintel_png, sparse, write_pfm, write_png
 
@@ -437,3 +439,139 @@ def test_view_swap_reads_the_right_view_files(tmp_path):
         data.build_dataset("things_subset", tmp_path, train=True, transform=data.ViewSwap())[0]
     swapping = data.build_dataset("things_subset", tmp_path, train=True, transform=data.ViewSwap())
     np.testing.assert_array_equal(data.StereoSubset(swapping, [0])[0]["disp"].numpy(), plain[0]["disp"].numpy())
+
+
+SCARED_LAYOUTS = {"sttr": ("left", "right", "disparity", "occlusion", ".tiff"),  # STTR's release (README, sample_data)
+                  "img": ("img_left", "img_right", "disp_left", "occ_left", ".pfm")}
+
+
+def write_float_tiff(path: Path, disp: np.ndarray) -> Path:
+    path.parent.mkdir(parents=True, exist_ok=True)
+    assert cv2.imwrite(str(path), np.asarray(disp, np.float32))
+    return path
+
+
+def write_scared(base: Path, names, layout: str = "sttr", seed: int = 70, ground_truth: bool = True) -> dict:
+    """SCARED pairs under ``base`` (a split folder); returns name -> (pair, disparity, mask)."""
+    left_dir, right_dir, disp_dir, occ_dir, ext = SCARED_LAYOUTS[layout]
+    written = {}
+    for n, name in enumerate(names):
+        p = pair(seed + n)
+        write_png(base / left_dir / f"{name}.png", p["left"])
+        write_png(base / right_dir / f"{name}.png", p["right"])
+        disp = (p["disp_left"] + np.float32(0.1234567) * (n + 1)).astype(np.float32)  # not representable in 1/256
+        disp[0, 5], disp[1, 6], disp[2, 7], disp[3, 8] = np.inf, np.nan, 0.0, -2.5  # no ground truth
+        mask = np.where(p["occ_left"], 128, 0).astype(np.uint8)
+        mask[10:14, 20:30] = 128   # a block the disparities would not call occluded: the mask is read
+        mask[0, 5] = 128           # occluded but without ground truth: not in valid, so not in occ
+        mask[20:22, 30:34] = 255   # STTR's test is == 128: other values are not occlusion
+        if ground_truth:
+            if ext == ".pfm":
+                write_pfm(base / disp_dir / f"{name}.pfm", disp)
+            else:
+                write_float_tiff(base / disp_dir / f"{name}.tiff", disp)
+            write_png(base / occ_dir / f"{name}.png", mask)
+        written[name] = (p, disp, mask)
+    return written
+
+
+@pytest.mark.parametrize("layout", list(SCARED_LAYOUTS))
+def test_scared_pairs_by_name_reads_disparity_exactly_and_128_as_occluded(tmp_path, layout):
+    # natural order, as STTR's natsorted: ..._data2 before ..._data10 (plain sorting puts 10 first)
+    names = [f"dataset_1_keyframe_2_frame_data{n}" for n in (10, 2, 1)]
+    written = write_scared(tmp_path / "train", names, layout)
+    test_split = write_scared(tmp_path / "test", ["dataset_8_keyframe_0_frame_data0"], layout, seed=80,
+                              ground_truth=False)
+    ds = data.build_dataset("scared", tmp_path, train=True)
+    assert isinstance(ds, data.Scared)
+    order = [names[2], names[1], names[0]]
+    assert [s["name"] for s in ds] == order
+    for sample, name in zip(ds, order):
+        p, disp, mask = written[name]
+        valid = np.isfinite(disp) & (disp > 0)
+        assert valid.sum() == disp.size - 4
+        np.testing.assert_array_equal(sample["valid"].numpy(), valid)
+        np.testing.assert_array_equal(sample["disp"].numpy()[valid], disp[valid])  # bit-exact float32
+        occ = valid & (mask == 128)
+        check_sample(sample, p["left"], p["right"], disp, valid, occ, name)
+        got_occ, got_valid = sample["occ"].numpy(), sample["valid"].numpy()
+        assert got_occ[10:14, 20:30].all() and not got_occ[20:22, 30:34].any() and not got_occ[0, 5]
+        # As for every data set, occluded pixels keep their ground truth ("all") and leave the
+        # non-occluded mask that EPE/bad-3 are scored on ("noc" = valid & ~occ).
+        assert got_valid[10:14, 20:30].all()
+        assert not (got_valid & ~got_occ)[10:14, 20:30].any()
+    # STTR scores SCARED's train/ (zero-shot), so that is the default evaluation split too
+    assert [s["name"] for s in data.build_dataset("scared", tmp_path, train=False)] == order
+    # a split without disparity/ and occlusion/: pairs without ground truth
+    test = data.build_dataset("scared", tmp_path, train=False, split="test")
+    assert len(test) == 1 and not test[0]["valid"].any() and not test[0]["occ"].any()
+    (p, _, _), = test_split.values()
+    np.testing.assert_array_equal(test[0]["left"].permute(1, 2, 0).numpy(), p["left"])
+    # the root may be the split folder itself
+    assert [s["name"] for s in data.build_dataset("scared", tmp_path / "train", train=True, split="test")] == order
+
+
+def test_scared_trees_that_do_not_pair_up_are_refused(tmp_path):
+    names = ["frame1", "frame2", "frame3"]
+    base = tmp_path / "train"
+    write_scared(base, names)
+    assert len(data.build_dataset("scared", tmp_path, train=True)) == 3
+
+    (base / "right" / "frame2.png").unlink()
+    with pytest.raises(ValueError, match=r"do not pair up: 1 of 3 left images have no file in right/ \(frame2\)"):
+        data.build_dataset("scared", tmp_path, train=True)
+    write_png(base / "right" / "frame2.png", pair(0)["right"])
+
+    write_float_tiff(base / "disparity" / "frame4.tiff", np.ones((24, 40), np.float32))
+    (base / "disparity" / "frame1.tiff").unlink()
+    with pytest.raises(ValueError, match=r"1 of 3 left images have no file in disparity/ \(frame1\); "
+                                         r"1 files of disparity/ have no left image \(frame4\)"):
+        data.build_dataset("scared", tmp_path, train=True)
+    (base / "disparity" / "frame4.tiff").rename(base / "disparity" / "frame1.tiff")
+
+    (base / "occlusion" / "frame3.png").rename(base / "occlusion" / "frame03.png")
+    with pytest.raises(ValueError, match=r"no file in occlusion/ \(frame3\); 1 files of occlusion/ have no left "
+                                         r"image \(frame03\)"):
+        data.build_dataset("scared", tmp_path, train=True)
+    (base / "occlusion" / "frame03.png").rename(base / "occlusion" / "frame3.png")
+
+    write_pfm(base / "disparity" / "frame2.pfm", np.ones((24, 40), np.float32))
+    with pytest.raises(ValueError, match=r"holds both frame2.pfm and frame2.tiff"):
+        data.build_dataset("scared", tmp_path, train=True)
+    (base / "disparity" / "frame2.pfm").unlink()
+
+    write_float_tiff(base / "disparity" / "frame2.tiff", np.ones((24, 39), np.float32))
+    with pytest.raises(ValueError, match=r"frame2.tiff is 39x24 but its images are 40x24"):
+        data.build_dataset("scared", tmp_path, train=True)[1]
+
+    (base / "img_left").mkdir()
+    with pytest.raises(ValueError, match=r"holds both left/ and img_left/"):
+        data.build_dataset("scared", tmp_path, train=True)
+    (base / "img_left").rmdir()
+
+    (base / "right").rename(base / "elsewhere")
+    with pytest.raises(ValueError, match=r"right does not exist: .*left holds 3 left images"):
+        data.build_dataset("scared", tmp_path, train=True)
+
+    with pytest.raises(ValueError, match=r"Scared: no samples found under .*test \(no left/ or img_left/ folder\)"):
+        data.build_dataset("scared", tmp_path, train=False, split="test")
+    (tmp_path / "empty" / "train" / "left").mkdir(parents=True)
+    with pytest.raises(ValueError, match=r"Scared: no samples found in .*empty.train.left"):
+        data.build_dataset("scared", tmp_path / "empty", train=True)
+    with pytest.raises(FileNotFoundError, match="does not exist"):
+        data.build_dataset("scared", tmp_path / "nope", train=True)
+
+
+def test_scared_through_evaluate_and_train(tmp_path, capsys):
+    write_scared(tmp_path / "train", ["a1", "a2"])
+    out = tmp_path / "scared.json"
+    assert main(["evaluate", "--dataset", "scared", "--data_root", str(tmp_path), "--method", "sgbm",
+                 "--sgbm_disparities", "16", "--json", str(out)]) == 0
+    assert capsys.readouterr().out.startswith("scared train (2 images)")
+    result = json.loads(out.read_text())
+    assert result["split"] == "train" and "occlusion/ == 128" in json.dumps(result)
+    run = tmp_path / "run"
+    assert main(["train", "--dataset", "scared", "--data_root", str(tmp_path), "--out", str(run), "--set",
+                 "embed_dim=16", "--set", "num_heads=1,2,4,8", "--set", "cal_blocks=2", "--stride", "4",
+                 "--batch_size", "1", "--workers", "0", "--no_progress", "--steps", "1", "--no_augment"]) == 0
+    assert (run / "checkpoints" / "step_0000001.safetensors").is_file()

@@ -4,7 +4,7 @@ and training augmentations. Every data set returns ``left``, ``right``, ``disp``
 from .augment import (ColorJitter, Compose, RandomCrop, RightImageJitter, ViewSwap, mark_out_of_frame,
                       sttr_augmentation)
 from .datasets import (DATASETS, ETH3D, FileStereoDataset, FlyingThings3D, FlyingThings3DSubset, FolderStereo,
-                       Kitti2012, Kitti2015, MiddEval3, Middlebury2014, PairFiles, SceneFlowFrames, Sintel,
+                       Kitti2012, Kitti2015, MiddEval3, Middlebury2014, PairFiles, Scared, SceneFlowFrames, Sintel,
                        StereoConcat, StereoDataset, StereoSubset, SyntheticStereo, build_dataset, expand_paths,
                        holdout_indices)
 from .synthetic import SyntheticConfig, synthetic_pair
@@ -12,7 +12,7 @@ from .synthetic import SyntheticConfig, synthetic_pair
 __all__ = [
     "DATASETS", "ETH3D", "ColorJitter", "Compose", "FileStereoDataset", "FlyingThings3D", "FlyingThings3DSubset",
     "FolderStereo", "Kitti2012", "Kitti2015", "MiddEval3", "Middlebury2014", "PairFiles", "RandomCrop",
-    "RightImageJitter", "SceneFlowFrames", "Sintel", "StereoConcat", "StereoDataset", "StereoSubset",
+    "RightImageJitter", "Scared", "SceneFlowFrames", "Sintel", "StereoConcat", "StereoDataset", "StereoSubset",
     "SyntheticConfig", "SyntheticStereo", "ViewSwap", "build_dataset", "expand_paths", "holdout_indices",
     "mark_out_of_frame", "sttr_augmentation", "synthetic_pair",
 ]

@@ -5,8 +5,8 @@ Every data set returns the same sample: ``left``/``right`` float32 [3, H, W] in 
 (0 where there is no ground truth), ``valid`` bool [H, W] (ground truth present), ``occ`` bool
 [H, W] (left pixels without a match in the right view) and ``name``. Occlusion comes from the
 data set where it ships one (FlyingThings3D subset, Middlebury/ETH3D ``mask0nocc``, KITTI
-occ-minus-noc), else it is derived from the left (and right, where present) disparity; in all
-cases pixels whose match falls left of the right image are occluded.
+occ-minus-noc, Sintel, SCARED), else it is derived from the left (and right, where present)
+disparity; in all cases pixels whose match falls left of the right image are occluded.
 
 An item is an index or ``(index, seed)``: the seed drives the ``transform``'s random numbers,
 so a training stream is reproducible whatever the number of loader workers.
@@ -15,6 +15,7 @@ from __future__ import annotations
 
 import glob
 import os
+import re
 from dataclasses import dataclass
 from functools import partial
 from pathlib import Path
@@ -118,7 +119,11 @@ def holdout_indices(size: int, count: int, seed: int) -> tuple[list[int], list[i
 
 
 class FileStereoDataset(StereoDataset):
-    """A data set of :class:`PairFiles`; 16-bit PNG disparities are divided by ``png_scale``."""
+    """A data set of :class:`PairFiles`; 16-bit PNG disparities are divided by ``png_scale``.
+    An ``occ`` mask marks occlusion with any nonzero value, or only with ``occ_value`` where a
+    subclass sets one (SCARED: 128)."""
+
+    occ_value: Optional[int] = None
 
     def __init__(self, pairs: Sequence[PairFiles], transform: Optional[Transform] = None,
                  png_scale: float = KITTI_SCALE, description: str = ""):
@@ -151,7 +156,7 @@ class FileStereoDataset(StereoDataset):
             occ = valid & (self._checked(_read_mask(pair.nocc_mask), shape, pair.nocc_mask) != 255)
         elif pair.occ is not None:
             masks = [pair.occ] if isinstance(pair.occ, Path) else pair.occ
-            occ = valid & np.logical_or.reduce([self._checked(_read_mask(m), shape, m) > 0 for m in masks])
+            occ = valid & np.logical_or.reduce([self._occluded(self._checked(_read_mask(m), shape, m)) for m in masks])
         elif pair.noc_disp is not None:
             noc = self._checked(self.read_disparity(pair.noc_disp), shape, pair.noc_disp)
             occ = valid & ~(np.isfinite(noc) & (noc > 0))
@@ -165,6 +170,9 @@ class FileStereoDataset(StereoDataset):
             if pair.occ_right is not None:
                 sample["occ_right"] = self._checked(_read_mask(pair.occ_right), shape, pair.occ_right) > 0
         return mark_out_of_frame(sample)
+
+    def _occluded(self, mask: np.ndarray) -> np.ndarray:
+        return mask > 0 if self.occ_value is None else mask == self.occ_value
 
     @staticmethod
     def _checked(array: np.ndarray, shape: tuple, path: Path) -> np.ndarray:
@@ -383,6 +391,85 @@ class ETH3D(FileStereoDataset):
         super().__init__(pairs, transform, description=f"under {base}")
 
 
+def _natural_key(name: str) -> tuple:
+    """Sort key comparing runs of digits as numbers (``frame2`` before ``frame10``), as STTR's
+    ``natsorted`` does."""
+    return tuple(int(part) if part.isdigit() else part for part in re.split(r"(\d+)", name))
+
+
+def _files_by_stem(folder: Path, extensions: Sequence[str]) -> dict[str, Path]:
+    """The files of ``folder`` with one of ``extensions``, by name without extension."""
+    files: dict[str, Path] = {}
+    for path in sorted(folder.iterdir()):
+        if path.is_file() and path.suffix.lower() in extensions:
+            if path.stem in files:
+                raise ValueError(f"{folder} holds both {files[path.stem].name} and {path.name}: which one is meant?")
+            files[path.stem] = path
+    return files
+
+
+def _name_list(names: Sequence[str], limit: int = 3) -> str:
+    shown = ", ".join(sorted(names, key=_natural_key)[:limit])
+    return shown + (f" and {len(names) - limit} more" if len(names) > limit else "")
+
+
+class Scared(FileStereoDataset):
+    """SCARED (the MICCAI 2019 endoscopic stereo challenge) as STTR prepared it:
+    ``{train,test}/left/*.png``, ``right/``, ``disparity/`` (float ``.tiff`` in STTR's release;
+    ``.pfm`` and the other disparity formats also read; the left view's ground truth, occluded
+    pixels included), ``occlusion/*.png`` (occluded where the value is 128, as STTR reads it).
+    The folder names ``img_left``, ``img_right``, ``disp_left`` and ``occ_left`` are read as
+    well, and ``root`` may itself be a split folder. Files pair by name (extension aside), in
+    natural order (``2`` before ``10``, as STTR's ``natsorted``); every folder present must hold
+    exactly the left images' names. Without ``disparity/`` the pairs have no ground truth,
+    without ``occlusion/`` occlusion is derived from the disparity. STTR's release holds
+    ``train/`` only, and STTR scores SCARED on it (its ``validation`` split reads ``train/``),
+    so ``train`` is also the default evaluation split; ``test`` names the challenge's test sets."""
+
+    LAYOUTS = (("left", "right", "disparity", "occlusion"), ("img_left", "img_right", "disp_left", "occ_left"))
+    occ_value = 128
+
+    def __init__(self, root: PathLike, split: str = "train", transform: Optional[Transform] = None):
+        root = Path(root)
+        base = root / split
+        if not base.is_dir() and any((root / layout[0]).is_dir() for layout in self.LAYOUTS):
+            base = root  # the split folder itself
+        found = [layout for layout in self.LAYOUTS if (base / layout[0]).is_dir()]
+        if len(found) > 1:
+            raise ValueError(f"{base} holds both {found[0][0]}/ and {found[1][0]}/: keep one SCARED layout")
+        if not found:
+            raise ValueError(f"{type(self).__name__}: no samples found under {base} (no left/ or img_left/ folder)")
+        left_dir, right_dir, disp_dir, occ_dir = (base / name for name in found[0])
+        lefts = _files_by_stem(left_dir, IMAGE_EXTENSIONS)
+        rights = self._paired(lefts, left_dir, right_dir, IMAGE_EXTENSIONS, required=True)
+        disps = self._paired(lefts, left_dir, disp_dir, DISPARITY_EXTENSIONS)
+        masks = self._paired(lefts, left_dir, occ_dir, IMAGE_EXTENSIONS) if disps else {}  # no GT: nothing to mask
+        pairs = [PairFiles(lefts[stem], rights[stem], stem, disps.get(stem), occ=masks.get(stem))
+                 for stem in sorted(lefts, key=_natural_key)]
+        super().__init__(pairs, transform, description=f"in {left_dir}")
+
+    @staticmethod
+    def _paired(lefts: dict, left_dir: Path, folder: Path, extensions: Sequence[str], required: bool = False) -> dict:
+        """``folder``'s files by stem, which must be exactly the left images' stems; {} where an
+        optional folder is absent."""
+        if not folder.is_dir():
+            if required and lefts:
+                raise ValueError(f"{folder} does not exist: {left_dir} holds {len(lefts)} left images "
+                                 "without right ones")
+            return {}
+        files = _files_by_stem(folder, extensions)
+        missing, extra = set(lefts) - set(files), set(files) - set(lefts)
+        if missing or extra:
+            problems = []
+            if missing:
+                problems.append(f"{len(missing)} of {len(lefts)} left images have no file in {folder.name}/ "
+                                f"({_name_list(missing)})")
+            if extra:
+                problems.append(f"{len(extra)} files of {folder.name}/ have no left image ({_name_list(extra)})")
+            raise ValueError(f"SCARED files under {folder.parent} do not pair up: " + "; ".join(problems))
+        return files
+
+
 def expand_paths(spec: Union[PathLike, Sequence[PathLike]], extensions: Sequence[str] = IMAGE_EXTENSIONS) -> list[Path]:
     """Files named by ``spec``: a file, a folder (its files with ``extensions``, sorted), a glob
     pattern (sorted matches), or a list of those."""
@@ -493,6 +580,7 @@ DATASETS = {
     "eth3d": (ETH3D, "training", "training"),
     "sintel": (Sintel, "training", "training"),
     "sintel_clean": (partial(Sintel, image_pass="clean"), "training", "training"),
+    "scared": (Scared, "train", "train"),  # STTR scores train/ zero-shot
     "folder": (_folder, None, None),
 }
 
