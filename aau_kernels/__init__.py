@@ -1,11 +1,11 @@
 """Fused kernels of AAUformer: window attention, row attention and Sinkhorn (SPEC §1), and the
-layer norm the model runs between them.
+layer norm the model runs between them (alone or fused with the residual add before it).
 
 Each op has a pure-PyTorch ``torch`` backend (the definition) and fused backends
 registered in :mod:`aau_kernels.dispatch`.
 """
 from .dispatch import available_backends, get_backend, set_backend, use_backend
-from .layer_norm import layer_norm
+from .layer_norm import add_layer_norm, layer_norm
 from .row_attention import row_attention, row_logits
 from .sinkhorn import sinkhorn, sinkhorn_
 from .window_attention import window_attention
@@ -17,6 +17,7 @@ __all__ = [
     "sinkhorn",
     "sinkhorn_",
     "layer_norm",
+    "add_layer_norm",
     "available_backends",
     "set_backend",
     "get_backend",

@@ -1,4 +1,5 @@
-"""LayerNorm through ``aau_kernels.layer_norm`` (one fused kernel per call on the triton backend)."""
+"""LayerNorm through ``aau_kernels.layer_norm`` and ``add_layer_norm`` (one fused kernel per call on
+the triton backend)."""
 from __future__ import annotations
 
 from typing import Optional
@@ -23,6 +24,14 @@ class LayerNorm(nn.LayerNorm):
         self.backend, self.to_autocast = backend, to_autocast
 
     def forward(self, x: torch.Tensor) -> torch.Tensor:
+        return ak.layer_norm(x, self.weight, self.bias, eps=self.eps, out_dtype=self._out_dtype(x),
+                             backend=self.backend)
+
+    def add(self, x: torch.Tensor, residual: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+        """``(x + residual, self(x + residual))`` in one fused kernel on the triton backend."""
+        return ak.add_layer_norm(x, residual, self.weight, self.bias, eps=self.eps, out_dtype=self._out_dtype(x),
+                                 backend=self.backend)
+
+    def _out_dtype(self, x: torch.Tensor) -> Optional[torch.dtype]:
         device = x.device.type
-        out_dtype = torch.get_autocast_dtype(device) if self.to_autocast and torch.is_autocast_enabled(device) else None
-        return ak.layer_norm(x, self.weight, self.bias, eps=self.eps, out_dtype=out_dtype, backend=self.backend)
+        return torch.get_autocast_dtype(device) if self.to_autocast and torch.is_autocast_enabled(device) else None

@@ -101,8 +101,8 @@ class SwinBlock(nn.Module):
         self.mlp = Mlp(dim, int(round(dim * mlp_ratio)), recompute)
 
     def forward(self, x: torch.Tensor) -> torch.Tensor:
-        x = x + self.attn(self.norm1(x), self.shift)
-        return x + self.mlp(self.norm2(x))
+        x, normed = self.norm2.add(x, self.attn(self.norm1(x), self.shift))  # the residual add fused into the norm
+        return x + self.mlp(normed)
 
 
 def rstb_conv(dim: int, kind: str) -> nn.Module:

@@ -1,8 +1,10 @@
-"""Layer normalisation over the last dimension with float32 statistics.
+"""Layer normalisation over the last dimension with float32 statistics, alone or after a residual add.
 
 Not one of SPEC §1's three ops: at the model's channel counts (48–768) torch's CUDA kernel
 spends one thread block per row, and the model's 55 layer norms took a quarter of its GPU time
 (bench/results/model_profile_s2.md). The triton backend normalises a tile of rows per program.
+``add_layer_norm`` fuses the residual add before a norm (the Swin blocks' ``x + attn(...)``),
+which was a separate elementwise kernel whose output the norm read again.
 """
 from __future__ import annotations
 
@@ -14,7 +16,9 @@ from .. import checks, dispatch
 from . import reference
 
 OP = "layer_norm"
+ADD_OP = "add_layer_norm"
 dispatch.register(OP, "torch", reference.layer_norm)
+dispatch.register(ADD_OP, "torch", reference.add_layer_norm)
 dispatch.load_backends(__name__)
 
 
@@ -28,6 +32,32 @@ def layer_norm(x: torch.Tensor, weight: torch.Tensor, bias: torch.Tensor, *, eps
     weights; CPU autocast would keep x's dtype, this op does not); a layer that feeds a Linear
     under autocast can ask for the autocast dtype.
     """
+    _check_norm_arguments(x, weight, bias, eps)
+    out_dtype = _output_dtype(out_dtype, x.dtype, weight.dtype)
+    args, kwargs = (x, weight, bias), dict(eps=float(eps), out_dtype=out_dtype)
+    return dispatch.resolve(OP, backend, x.device, args, kwargs)(*args, **kwargs)
+
+
+def add_layer_norm(x: torch.Tensor, residual: torch.Tensor, weight: torch.Tensor, bias: torch.Tensor, *,
+                   eps: float = 1e-5, out_dtype: Optional[torch.dtype] = None,
+                   backend: Optional[str] = None) -> tuple[torch.Tensor, torch.Tensor]:
+    """``(total, layer_norm(total, weight, bias, eps=eps, out_dtype=out_dtype))`` with
+    ``total = x + residual``, exactly torch's add (dtype the promotion of x's and residual's, e.g.
+    float32 for a float32 stream plus a bfloat16 branch). The norm is of the rounded total, as a
+    separate ``layer_norm`` call on it would be; ``out_dtype`` defaults to the promotion of the
+    total's and weight's dtypes. ``residual`` must have x's shape and device (no broadcasting).
+    """
+    _check_norm_arguments(x, weight, bias, eps)
+    checks.tensor("residual", residual, x.dim(), f"{list(x.shape)} like x")
+    checks.same_shape("residual", residual, "x", x)
+    if residual.device != x.device:
+        raise ValueError(f"residual is on {residual.device} but x is on {x.device}")
+    out_dtype = _output_dtype(out_dtype, torch.promote_types(x.dtype, residual.dtype), weight.dtype)
+    args, kwargs = (x, residual, weight, bias), dict(eps=float(eps), out_dtype=out_dtype)
+    return dispatch.resolve(ADD_OP, backend, x.device, args, kwargs)(*args, **kwargs)
+
+
+def _check_norm_arguments(x, weight, bias, eps) -> None:
     checks.tensor("x", x, x.dim() if isinstance(x, torch.Tensor) else 1, "[..., C]")
     if x.dim() == 0:
         raise ValueError("x must have a channel dimension ([..., C]), got a 0-dimensional tensor")
@@ -42,9 +72,11 @@ def layer_norm(x: torch.Tensor, weight: torch.Tensor, bias: torch.Tensor, *, eps
         raise ValueError(f"weight is on {weight.device} but x is on {x.device}")
     if isinstance(eps, bool) or not isinstance(eps, (int, float)) or not eps > 0:
         raise ValueError(f"eps must be a positive float, got {eps!r}")
+
+
+def _output_dtype(out_dtype: Optional[torch.dtype], normalised: torch.dtype, weight: torch.dtype) -> torch.dtype:
     if out_dtype is None:
-        out_dtype = torch.promote_types(x.dtype, weight.dtype)
-    elif out_dtype not in checks.FLOAT_DTYPES:
+        return torch.promote_types(normalised, weight)
+    if out_dtype not in checks.FLOAT_DTYPES:
         raise TypeError(f"out_dtype must be one of {checks.FLOAT_DTYPES}, got {out_dtype}")
-    args, kwargs = (x, weight, bias), dict(eps=float(eps), out_dtype=out_dtype)
-    return dispatch.resolve(OP, backend, x.device, args, kwargs)(*args, **kwargs)
+    return out_dtype

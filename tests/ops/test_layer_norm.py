@@ -1,4 +1,5 @@
-"""layer_norm: every backend against a float64 formula, forward and gradients; argument errors.
+"""layer_norm and add_layer_norm: every backend against a float64 formula, forward and gradients;
+argument errors; the custom ops' registration; the model's LayerNorm and Swin block.
 
 The triton cases run in the interpreter on CPU-only machines and on CUDA (marked gpu) on GPU
 machines; its outputs are allocated NaN-poisoned so an unwritten element fails.
@@ -144,3 +145,202 @@ def test_argument_errors():
         ak.layer_norm([1.0, 2.0], w[:2], torch.zeros(2))
     with pytest.raises(TypeError, match="out_dtype must be one of"):
         ak.layer_norm(x, w, torch.zeros(8), out_dtype=torch.int8)
+
+
+# add_layer_norm: (x + residual, layer_norm of that rounded total).
+
+def add_grads_of(fn, x, residual, weight, bias, grad_total, grad_normed):
+    """(total, normed, d_x, d_residual, d_weight, d_bias) of ``fn(x, residual, weight, bias)``."""
+    leaves = [t.detach().requires_grad_(True) for t in (x, residual, weight, bias)]
+    total, normed = fn(*leaves)
+    grads = torch.autograd.grad((total, normed), leaves, (grad_total.to(total.dtype), grad_normed.to(normed.dtype)))
+    return (total.detach(), normed.detach(), *grads)
+
+
+def assert_is_torch_add(total, x, residual):
+    """Bitwise torch's add, except under the interpreter, whose float32 → bfloat16 cast truncates (< 1 ulp)."""
+    expected = x + residual
+    assert total.dtype == expected.dtype
+    if total.dtype == torch.float32 or total.is_cuda:
+        assert torch.equal(total, expected)
+    else:
+        torch.testing.assert_close(total, expected, rtol=2**-7, atol=0)
+
+
+TOLERANCE = {torch.float64: 1e-10, torch.float32: 1e-5, torch.bfloat16: 1e-2, torch.float16: 2e-3}
+
+
+def assert_close_to(ours, expected, dtype):
+    t = TOLERANCE[dtype]
+    assert ours.dtype == dtype
+    torch.testing.assert_close(ours.double(), expected, rtol=t, atol=t * max(1.0, expected.abs().max().item()))
+
+
+def check_add_layer_norm(rng, shape, x_dtype, residual_dtype, out_dtype, device, backend, eps=1e-5):
+    """Outputs and the four gradients against float64 at the op's own rounded total: normed is the
+    formula of that total, d_x and d_residual are the total's incoming gradient plus the norm's."""
+    x, weight, bias = inputs(rng, shape, x_dtype, device)
+    residual = (torch.randn(shape, generator=rng) * 2 - 1).to(residual_dtype).to(device)
+    grad_total, grad_normed = (torch.randn(shape, generator=rng).to(device) for _ in range(2))
+    total, normed, d_x, d_residual, d_weight, d_bias = add_grads_of(
+        lambda *a: ak.add_layer_norm(*a, eps=eps, out_dtype=out_dtype, backend=backend),
+        x, residual, weight, bias, grad_total, grad_normed)
+    assert_is_torch_add(total, x, residual)
+    expected_out = out_dtype or torch.promote_types(total.dtype, weight.dtype)
+    ref_normed, ref_d_norm, ref_d_weight, ref_d_bias = grads_of(
+        lambda *a: formula(*a, eps), total.double(), weight.double(), bias.double(),
+        grad_normed.to(expected_out).double())
+    ref_d_total = grad_total.to(total.dtype).double() + ref_d_norm
+    assert_close_to(normed, ref_normed, expected_out)
+    assert_close_to(d_x, ref_d_total, x_dtype)
+    assert_close_to(d_residual, ref_d_total, residual_dtype)
+    assert_close_to(d_weight, ref_d_weight, torch.float32)
+    assert_close_to(d_bias, ref_d_bias, torch.float32)
+
+
+# (x, residual, out_dtype): level 0's float32 stream plus a bfloat16 branch (the output to a Linear
+# in the autocast dtype, or float32), the bfloat16 levels, float32.
+ADD_DTYPES = [(torch.float32, torch.bfloat16, None), (torch.float32, torch.bfloat16, torch.bfloat16),
+              (torch.bfloat16, torch.bfloat16, torch.bfloat16), (torch.float32, torch.float32, None)]
+
+
+@pytest.mark.parametrize("device", DEVICES)
+@pytest.mark.parametrize("shape", [(37, 33), (2, 5, 7, 48), (3, 130)])
+@pytest.mark.parametrize("x_dtype, residual_dtype, out_dtype", ADD_DTYPES)
+@pytest.mark.parametrize("tile_elems", [tri.TILE_ELEMS, 256])
+def test_add_triton_matches_float64_formula(device, shape, x_dtype, residual_dtype, out_dtype, tile_elems, rng,
+                                            poisoned, monkeypatch):
+    monkeypatch.setattr(tri, "TILE_ELEMS", tile_elems)
+    check_add_layer_norm(rng, shape, x_dtype, residual_dtype, out_dtype, device, "triton")
+
+
+@pytest.mark.parametrize("backend", ["torch", "cpp"])
+@pytest.mark.parametrize("x_dtype, residual_dtype, out_dtype", ADD_DTYPES + [(torch.float64, torch.float32, None)])
+def test_add_reference_backends_match_formula(backend, x_dtype, residual_dtype, out_dtype, rng):
+    check_add_layer_norm(rng, (5, 11, 24), x_dtype, residual_dtype, out_dtype, "cpu", backend, eps=1e-3)
+
+
+@pytest.mark.parametrize("device", DEVICES)
+def test_add_non_contiguous_inputs(device, rng, poisoned):
+    x, weight, bias = inputs(rng, (2, 6, 5, 16), torch.float32, device)
+    x = x.permute(0, 3, 1, 2).contiguous().permute(0, 2, 3, 1)  # channels last of a channels-first map
+    residual = torch.randn(2, 16, 6, 5, generator=rng).to(device, torch.bfloat16).permute(0, 2, 3, 1)
+    assert not (x.is_contiguous() or residual.is_contiguous())
+    total, normed = ak.add_layer_norm(x, residual, weight, bias, backend="triton")
+    assert_is_torch_add(total, x, residual)
+    torch.testing.assert_close(normed.double(), formula(total, weight, bias, 1e-5), rtol=1e-5, atol=1e-5)
+
+
+@pytest.mark.parametrize("device", DEVICES)
+def test_add_custom_ops_pass_opcheck(device, rng):
+    x, weight, bias = (t.requires_grad_(True) for t in inputs(rng, (3, 5, 24), torch.float32, device))
+    residual = torch.randn(x.shape, generator=rng).to(device, torch.bfloat16).requires_grad_(True)
+    torch.library.opcheck(tri.add_layer_norm_op, (x, residual, weight, bias, 1e-5, torch.bfloat16))
+    outputs = tri.add_layer_norm_op(x, residual, weight, bias, 1e-5, torch.bfloat16)
+    total, normed, mean, rstd = (t.detach() for t in outputs)
+    grad_normed, grad_total = torch.randn(x.shape, generator=rng).to(device, torch.bfloat16), torch.randn_like(total)
+    for extra in ((grad_total,), ()):  # with and without the total's own gradient
+        torch.library.opcheck(tri.layer_norm_bwd_op, (grad_normed, total, weight.detach(), mean, rstd, *extra))
+
+
+@pytest.mark.parametrize("device", DEVICES)
+def test_add_compiles_to_one_node_with_eager_gradients(device, rng):
+    x, weight, bias = inputs(rng, (4, 3, 40), torch.float32, device)
+    residual = torch.randn(x.shape, generator=rng).to(device, torch.bfloat16)
+    leaves = [t.requires_grad_(True) for t in (x, residual, weight, bias)]
+    graphs = []
+
+    def record(gm, example_inputs):
+        graphs.append(gm)
+        return gm.forward
+
+    def step(*a):
+        total, normed = ak.add_layer_norm(*a, backend="triton")
+        return total.sum() + (normed * normed).sum()
+
+    eager = step(*leaves)
+    eager_grads = torch.autograd.grad(eager, leaves)
+    for backend in (record, "aot_eager"):  # dynamo's graph under the op's autograd, then AOT's backward on the fakes
+        compiled = torch.compile(step, backend=backend, fullgraph=True)(*leaves)
+        torch.testing.assert_close(compiled, eager)
+        for a, b in zip(torch.autograd.grad(compiled, leaves), eager_grads):
+            torch.testing.assert_close(a, b)
+    op = torch.ops.aau_kernels.add_layer_norm_triton.default
+    calls = [n.target for n in graphs[0].graph.nodes if n.op == "call_function" and n.target.__name__ != "getitem"]
+    assert calls[0] is op and op not in calls[1:]  # the add and the norm are one node
+
+
+@pytest.mark.parametrize("device", DEVICES)
+def test_add_launches_directly_only_without_autograd(device, rng, monkeypatch):
+    x, weight, bias = inputs(rng, (3, 16), torch.float32, device)
+    weight.requires_grad_(True)
+    op, calls = tri.add_layer_norm_op, []
+    monkeypatch.setattr(tri, "add_layer_norm_op", lambda *a: calls.append(a) or op(*a))
+    with torch.no_grad():
+        ak.add_layer_norm(x, x, weight, bias, backend="triton")
+    assert not calls
+    ak.add_layer_norm(x, x, weight, bias, backend="triton")  # a gradient to record: through the op
+    assert len(calls) == 1
+
+
+def test_add_falls_back_for_float64(rng, monkeypatch):
+    from aau_kernels import dispatch
+
+    monkeypatch.setattr(dispatch, "_warned", set())
+    monkeypatch.setattr(tri, "INTERPRETING", True)  # CPU tensors pass the device check
+    x, weight, bias = inputs(rng, (3, 16), torch.float32, "cpu")
+    residual = torch.randn(x.shape, generator=rng, dtype=torch.float64)
+    with pytest.warns(RuntimeWarning, match=r"add_layer_norm: backend 'triton' cannot serve this call \(float64"):
+        total, normed = ak.add_layer_norm(x, residual, weight, bias, backend="triton")
+    assert total.dtype == normed.dtype == torch.float64
+    torch.testing.assert_close(normed, formula(x + residual, weight, bias, 1e-5))
+
+
+# The model's largest add + norm shapes (960×540 at stride 2): level 0's float32 stream plus a
+# bfloat16 branch, level 1 all bfloat16; the output feeds a Linear under autocast (bfloat16).
+@pytest.mark.gpu
+@pytest.mark.parametrize("shape, x_dtype", [((2, 272, 480, 48), torch.float32), ((2, 136, 240, 96), torch.bfloat16)])
+def test_gpu_add_bf16_at_model_shapes(shape, x_dtype, rng, poisoned):
+    check_add_layer_norm(rng, shape, x_dtype, torch.bfloat16, torch.bfloat16, "cuda", "triton")
+
+
+def test_module_add_is_the_add_then_the_norm(rng):
+    from aauformer.norm import LayerNorm
+
+    feeds_linear = LayerNorm(24, to_autocast=True)
+    with torch.no_grad():
+        feeds_linear.weight.copy_(torch.randn(24, generator=rng))
+    x, residual = torch.randn(5, 24, generator=rng), torch.randn(5, 24, generator=rng).bfloat16()
+    total, normed = feeds_linear.add(x, residual)
+    assert torch.equal(total, x + residual) and torch.equal(normed, feeds_linear(x + residual))
+    with torch.autocast("cpu", torch.bfloat16):
+        total, normed = feeds_linear.add(x, residual)
+        assert total.dtype == torch.float32 and torch.equal(normed, feeds_linear(x + residual))
+
+
+def test_swin_block_keeps_its_math():
+    from aauformer.swin import SwinBlock
+
+    torch.manual_seed(0)
+    block = SwinBlock(24, 3, 7, 3, 2.0, backend="torch")
+    x = torch.randn(2, 9, 11, 24)
+    stream = x + block.attn(block.norm1(x), block.shift)
+    assert torch.equal(block(x), stream + block.mlp(block.norm2(stream)))
+
+
+def test_add_argument_errors():
+    x, w, b = torch.randn(3, 8), torch.ones(8), torch.zeros(8)
+    with pytest.raises(TypeError, match="residual must be a torch.Tensor"):
+        ak.add_layer_norm(x, 1.0, w, b)
+    with pytest.raises(ValueError, match=r"residual must have shape \[3, 8\]"):
+        ak.add_layer_norm(x, torch.randn(8), w, b)  # no broadcasting
+    with pytest.raises(ValueError, match=r"residual and x must have the same shape, got \(3, 7\) and \(3, 8\)"):
+        ak.add_layer_norm(x, torch.randn(3, 7), w, b)
+    with pytest.raises(ValueError, match="residual is on meta but x is on cpu"):
+        ak.add_layer_norm(x, torch.randn(3, 8, device="meta"), w, b)
+    with pytest.raises(TypeError, match="residual must have a floating dtype"):
+        ak.add_layer_norm(x, torch.ones(3, 8, dtype=torch.int32), w, b)
+    with pytest.raises(ValueError, match=r"weight and bias must have shape \[8\]"):  # layer_norm's own checks
+        ak.add_layer_norm(x, x, torch.ones(7), torch.zeros(7))
+    with pytest.raises(TypeError, match="out_dtype must be one of"):
+        ak.add_layer_norm(x, x, w, b, out_dtype=torch.int8)
