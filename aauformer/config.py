@@ -45,6 +45,9 @@ class AAUformerConfig:
     backend: Optional[str] = None
 
     def __post_init__(self):
+        for field in dataclasses.fields(self):
+            if field.type in (bool, "bool") and not isinstance(getattr(self, field.name), bool):
+                raise ValueError(f"{field.name} must be True or False, got {getattr(self, field.name)!r}")
         self.num_heads = tuple(int(h) for h in self.num_heads)
         self.ape_grid = tuple(int(g) for g in self.ape_grid)
         if len(self.num_heads) != LEVELS:

@@ -209,6 +209,8 @@ def test_bad_inputs(base):
         base(x, x.to("meta"))
     with pytest.raises(ValueError, match="model name"):
         a.build_model("huge")
+    with pytest.raises(ValueError, match="recompute must be True or False, got 'false'"):
+        a.build_model("base", recompute="false")  # what `--set recompute=false` would pass
 
 
 def test_predict_accepts_numpy_gray_and_tensors(base, rng):
