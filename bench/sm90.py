@@ -168,6 +168,14 @@ def layer_norm_cases(dtypes) -> list[tuple[str, Callable]]:
                 cases.append((label, lambda x=x, w=w, b=b, o=out: layer_norm._forward(x, w, b, 1e-5, o)))
                 grad = torch.empty(x.shape, dtype=out)
                 cases.append((label + " bwd", lambda g=grad, x=x, w=w, m=mean, r=rstd: layer_norm._backward(g, x, w, m, r)))
+            for residual_dtype in dtypes:  # add_layer_norm: the Swin blocks' residual add fused in
+                residual = torch.empty(x.shape, dtype=residual_dtype)
+                total_dtype = torch.promote_types(dtype, residual_dtype)
+                label = f"add_layer_norm c{c} {_short(dtype)}+{_short(residual_dtype)}"
+                cases.append((label, lambda x=x, r=residual, w=w, b=b: layer_norm._add_forward(x, r, w, b, 1e-5, r.dtype)))
+                total, grad = torch.empty(x.shape, dtype=total_dtype), torch.empty(x.shape, dtype=residual_dtype)
+                cases.append((label + " bwd", lambda g=grad, t=total, w=w, m=mean, r=rstd:
+                              layer_norm._backward(g, t, w, m, r, grad_total=t)))
     return cases
 
 
