@@ -21,7 +21,8 @@ class AAUformerConfig:
     the paper's (``PAPER_PARAMETERS_M``). ``recompute`` changes neither weights nor outputs:
     under autograd the context adjustment's residual blocks and occlusion branch, and each MLP's
     GELU, run again in the backward pass instead of keeping their activations (≈ 400 MB of a
-    384×768 training step in bf16, for one more convolution per residual block).
+    384×768 training step in bf16, for the blocks' first convolutions, the occlusion branch and
+    the GELUs computed twice, and the checkpoints' host work).
     """
 
     embed_dim: int = 48

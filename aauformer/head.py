@@ -58,12 +58,21 @@ def _conv(x: torch.Tensor, conv: nn.Conv2d, out_channels: int, out_at: int = 0, 
 
 
 def _aligned_cat(tensors: list[torch.Tensor], multiple: int) -> torch.Tensor:
-    """Channels-last concatenation [N, C, H, W], zero-padded to a multiple of ``multiple`` channels."""
+    """Channels-last concatenation [N, C, H, W], zero-padded to a multiple of ``multiple``
+    channels: each input copied once into its channels (``torch.cat`` would keep NCHW when the
+    first input has one channel, and the padding and the relayout would be passes of their own)."""
     dtype = functools.reduce(torch.promote_types, [t.dtype for t in tensors])
-    cat = torch.cat([t.to(dtype) for t in tensors], dim=1)
-    if cat.shape[1] % multiple:
-        cat = F.pad(cat, (0, 0, 0, 0, 0, _round_up(cat.shape[1], multiple) - cat.shape[1]))
-    return cat.contiguous(memory_format=torch.channels_last)
+    n, _, h, w = tensors[0].shape
+    channels = sum(t.shape[1] for t in tensors)
+    out = torch.empty(n, _round_up(channels, multiple), h, w, dtype=dtype, device=tensors[0].device,
+                      memory_format=torch.channels_last)
+    at = 0
+    for t in tensors:
+        out[:, at : at + t.shape[1]] = t
+        at += t.shape[1]
+    if at < out.shape[1]:
+        out[:, at:] = 0
+    return out
 
 
 class ResBlock(nn.Module):
@@ -112,11 +121,11 @@ class ContextAdjustmentLayer(nn.Module):
         """disparity, occlusion: [N, 1, H, W]; image: normalised left [N, 3, H, W]. Outputs in
         the disparity's dtype; the convolutions run channels-last in the ambient autocast dtype.
 
-        Every convolution sees and writes a multiple of ``channel_multiple`` channels (default:
-        8 on CUDA, where cuDNN's tensor-core convolutions need 16-byte channel rows and
-        otherwise pad or fall back to direct kernels; 1 elsewhere): the 4-channel inputs and
-        1-channel outputs are zero-padded, and the residual blocks run on one state tensor
-        [disparity, features, zeros] instead of concatenating the disparity before each."""
+        ``channel_multiple`` (default: 8 on CUDA, where cuDNN's tensor-core convolutions need
+        16-byte channel rows and otherwise pad or fall back to direct kernels; 1 elsewhere): the
+        4-channel inputs, the 1-channel outputs and the residual blocks' state tensor
+        [disparity, features, zeros] (instead of concatenating the disparity before each block)
+        are zero-padded to a multiple of it (the default 16 and 64 feature channels already are)."""
         multiple = channel_multiple or (8 if image.is_cuda else 1)
         mean = disparity.mean(dim=(1, 2, 3), keepdim=True)
         std = disparity.std(dim=(1, 2, 3), keepdim=True, correction=0)

@@ -71,8 +71,8 @@ class WindowAttention(nn.Module):
 
 
 class Mlp(nn.Sequential):
-    """Linear → GELU → Linear. ``recompute``: under autograd the GELU's output (2·dim channels a
-    token at the defaults) is not kept for the second Linear's backward but recomputed."""
+    """Linear → GELU → Linear. ``recompute``: under autograd the GELU's output (``hidden``
+    channels a token) is not kept for the second Linear's backward but recomputed."""
 
     def __init__(self, dim: int, hidden: int, recompute: bool = False):
         super().__init__(nn.Linear(dim, hidden), nn.GELU(), nn.Linear(hidden, dim))

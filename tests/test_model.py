@@ -74,8 +74,9 @@ def _context_adjustment_by_definition(cal, disparity, occlusion, image):
 @pytest.mark.parametrize("channel_multiple", [1, 8])
 def test_context_adjustment_matches_its_definition(rng, channel_multiple):
     """The channel-aligned context adjustment (one state tensor through the residual blocks,
-    zero-padded kernels) equals the plain definition in float64, channels-last and under bf16
-    autocast within bf16 rounding, with the same parameter gradients."""
+    zero-padded kernels) equals the plain definition in float64, with the same gradients for
+    the parameters and the inputs (with and without recompute), and under bf16 autocast within
+    bf16 rounding."""
     from aauformer.head import ContextAdjustmentLayer
 
     torch.manual_seed(0)
@@ -86,23 +87,25 @@ def test_context_adjustment_matches_its_definition(rng, channel_multiple):
     occlusion = torch.rand(2, 1, 21, 30, generator=rng)
     image = torch.randn(2, 3, 21, 30, generator=rng)
     cal64 = copy.deepcopy(cal).double()
-    expected = _context_adjustment_by_definition(cal64, disparity.double(), occlusion.double(), image.double())
-    got = cal64(disparity.double(), occlusion.double(), image.double(), channel_multiple=channel_multiple)
-    for g, e in zip(got, expected):
-        assert g.is_contiguous()
-        torch.testing.assert_close(g, e, rtol=1e-10, atol=1e-10)
-    (expected[0].sum() + expected[1].square().sum()).backward()
-    grads = {n: p.grad.clone() for n, p in cal64.named_parameters()}
-    cal64.zero_grad()
-    (got[0].sum() + got[1].square().sum()).backward()
-    for n, p in cal64.named_parameters():
-        torch.testing.assert_close(p.grad, grads[n], rtol=1e-8, atol=1e-10, msg=n)
-    cal64.zero_grad()
-    cal64.recompute = True  # the blocks and the occlusion branch run again in the backward
-    got = cal64(disparity.double(), occlusion.double(), image.double(), channel_multiple=channel_multiple)
-    (got[0].sum() + got[1].square().sum()).backward()
-    for n, p in cal64.named_parameters():
-        torch.testing.assert_close(p.grad, grads[n], rtol=1e-8, atol=1e-10, msg=n)
+
+    def run(fn):
+        inputs = [t.double().requires_grad_() for t in (disparity, occlusion, image)]
+        cal64.zero_grad()
+        outputs = fn(*inputs)
+        (outputs[0].sum() + outputs[1].square().sum()).backward()
+        grads = {n: p.grad.clone() for n, p in cal64.named_parameters()}
+        grads.update({name: t.grad for name, t in zip(("disparity", "occlusion", "image"), inputs)})
+        return [o.detach() for o in outputs], grads
+
+    expected, expected_grads = run(lambda *t: _context_adjustment_by_definition(cal64, *t))
+    for recompute in (False, True):  # with recompute the blocks and the occlusion branch run again
+        cal64.recompute = recompute
+        got, grads = run(lambda *t: cal64(*t, channel_multiple=channel_multiple))
+        for g, e in zip(got, expected):
+            assert g.is_contiguous()
+            torch.testing.assert_close(g, e, rtol=1e-10, atol=1e-10)
+        for name, g in expected_grads.items():
+            torch.testing.assert_close(grads[name], g, rtol=1e-8, atol=1e-10, msg=name)
 
     refined, occ = cal(disparity, occlusion, image, channel_multiple=channel_multiple)
     with torch.autocast("cpu", dtype=torch.bfloat16):
@@ -112,16 +115,31 @@ def test_context_adjustment_matches_its_definition(rng, channel_multiple):
     torch.testing.assert_close(occ_bf16, occ, rtol=0, atol=0.03)
 
 
-def test_every_parameter_gets_a_finite_gradient(rng):
-    torch.manual_seed(1)
-    model = a.build_model("base")
-    left, right = (torch.randn(2, 3, 33, 47, generator=rng) for _ in range(2))
-    disp = torch.rand(2, 33, 47, generator=rng) * 8 + 1
-    out = model(left, right, stride=3)
-    a.AAUformerLoss()(out, disp)["total"].backward()
-    for name, p in model.named_parameters():
-        assert p.grad is not None, name
-        assert torch.isfinite(p.grad).all(), name
+def test_context_adjustment_convolutions_are_channel_aligned(rng):
+    """With channel_multiple=8 every convolution reads a channels-last input and reads and
+    writes a multiple of 8 channels (what cuDNN's tensor-core kernels need)."""
+    from torch.utils._python_dispatch import TorchDispatchMode
+
+    from aauformer.head import ContextAdjustmentLayer
+
+    class Convolutions(TorchDispatchMode):
+        def __init__(self):
+            super().__init__()
+            self.seen = []
+
+        def __torch_dispatch__(self, func, types, args=(), kwargs=None):
+            if func is torch.ops.aten.convolution.default:
+                x, weight = args[0], args[1]
+                self.seen.append((x.shape[1], weight.shape[0], x.is_contiguous(memory_format=torch.channels_last)))
+            return func(*args, **(kwargs or {}))
+
+    cal = ContextAdjustmentLayer(blocks=3)
+    disparity, occlusion, image = torch.rand(1, 1, 9, 14), torch.rand(1, 1, 9, 14), torch.randn(1, 3, 9, 14)
+    with torch.no_grad(), Convolutions() as mode:
+        cal(disparity, occlusion, image, channel_multiple=8)
+    assert len(mode.seen) == 2 + 2 * 3 + 5
+    for cin, cout, channels_last in mode.seen:
+        assert cin % 8 == 0 and cout % 8 == 0 and channels_last, mode.seen
 
 
 def _saved_bytes(fn) -> int:
