@@ -38,7 +38,7 @@ ALL_NOC = {
     "middlebury2014": ("finite disp0", "all, minus pixels failing the disp0/disp1 check (> 1 px)", "bad-2"),
     "eth3d": ("finite disp0GT", "mask0nocc == 255", "bad-1 (noc)"),
     "sintel": ("disparity > 0", "all, minus occlusions/ and outofframe/", "EPE, bad-3 (as STTR reports)"),
-    "scared": ("disparity > 0 and finite", "all, minus occlusion/ == 128", "EPE, bad-3 (as STTR reports)"),
+    "scared": ("disparity > 0 and finite", "all, minus occlusion/ == 128", "EPE, bad-3 (noc: STTR zeroes occluded GT)"),
     "folder": ("disparity > 0 and finite", "all, minus the occlusion files (or derived occlusion)", ""),
     "synthetic": ("every pixel (exact GT)", "all, minus the exact occlusion mask", ""),
     "motorcycle": ("finite GT (inf = none); the pair ships no occlusion mask", None, "EPE, bad-2, bad-3"),
