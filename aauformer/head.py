@@ -8,9 +8,10 @@ import torch
 import torch.nn as nn
 import torch.nn.functional as F
 from torch.nn.utils.parametrizations import weight_norm
-from torch.utils.checkpoint import checkpoint
 
 import aau_kernels as ak
+
+from .recompute import recomputed
 
 MASS_EPS = 1e-6
 
@@ -134,10 +135,11 @@ class ContextAdjustmentLayer(nn.Module):
         x = _conv(_aligned_cat([d, image], multiple), self.disp_in, self.features)
         state = _aligned_cat([d.to(x.dtype), x], multiple)
         for block in self.disp_blocks:
-            state = self._run(block, state)
+            state = recomputed(block, state, recompute=self.recompute)
         residual = _conv(state, self.disp_out, _round_up(1, multiple), in_at=1)[:, :1]
         refined = (d + residual.to(d.dtype)) * std + mean
-        y = self._run(self._occlusion_logits, _aligned_cat([(occlusion - 0.5) / 0.5, image], multiple), multiple)
+        y = _aligned_cat([(occlusion - 0.5) / 0.5, image], multiple)
+        y = recomputed(self._occlusion_logits, y, multiple, recompute=self.recompute)
         occ = torch.sigmoid(y[:, :1].to(d.dtype))
         return refined.contiguous(), occ.contiguous()
 
@@ -145,11 +147,6 @@ class ContextAdjustmentLayer(nn.Module):
         for layer in self.occ:
             y = layer(y) if isinstance(layer, nn.ReLU) else _conv(y, layer, _round_up(layer.out_channels, multiple))
         return y
-
-    def _run(self, fn, *args):
-        if self.recompute and torch.is_grad_enabled():
-            return checkpoint(fn, *args, use_reentrant=False, preserve_rng_state=False)
-        return fn(*args)
 
 
 class RegressionHead(nn.Module):

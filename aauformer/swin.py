@@ -10,10 +10,10 @@ from typing import Optional
 import torch
 import torch.nn as nn
 import torch.nn.functional as F
-from torch.utils.checkpoint import checkpoint
 
 import aau_kernels as ak
 
+from .recompute import recomputed
 from .config import STRIDES
 from .norm import LayerNorm
 
@@ -79,10 +79,7 @@ class Mlp(nn.Sequential):
         self.recompute = recompute
 
     def forward(self, x: torch.Tensor) -> torch.Tensor:
-        hidden = self[0](x)
-        if self.recompute and torch.is_grad_enabled():
-            return checkpoint(self._tail, hidden, use_reentrant=False, preserve_rng_state=False)
-        return self._tail(hidden)
+        return recomputed(self._tail, self[0](x), recompute=self.recompute)
 
     def _tail(self, hidden: torch.Tensor) -> torch.Tensor:
         return self[2](self[1](hidden))
