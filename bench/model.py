@@ -4,9 +4,10 @@ Inference latency (median of do_bench) and peak extra memory per stride, backend
 mode and precision; parameters and FLOPs (torch.utils.flop_counter on the reference path);
 one training step (forward, loss, backward, AdamW) at stride 3 on a 384×768 crop (also with
 cudnn.benchmark, and captured in a CUDA graph) and the largest crop that fits a 24 GB budget
-at strides 2 and 1; a profile of the fused model at
-stride 2 (share of GPU time per op); the fused model captured in a CUDA graph and replayed
-(what an application that reuses one input size can do: it removes the host's launch path).
+at strides 2 and 1; profiles of the fused model (share of GPU time per kernel and per op) at
+stride 2 and of its training step at stride 3; the fused model captured in a CUDA graph and
+replayed (what an application that reuses one input size can do: it removes the host's launch
+path).
 
     python bench/model.py --out DIR                    # everything
     python bench/model.py --strides 2 3 --no-train     # a subset
@@ -206,19 +207,17 @@ def measure_training(args, results: ResultFile):
         torch.cuda.empty_cache()
 
 
-def profile_rows(left, right, stride=2):
-    """Share of CUDA time of the fused model (bf16 inference): per kernel, and per launching op
-    and input shapes (which layer a kernel such as a strided copy belongs to)."""
+def profile_rows(work, warmup=3):
+    """Share of CUDA time of one call of ``work``: per kernel, and per launching op and input
+    shapes (which layer a kernel such as a strided copy belongs to)."""
     from torch.profiler import ProfilerActivity, profile
 
-    model = build("triton").eval()
-    with torch.no_grad(), torch.autocast("cuda", torch.bfloat16):
-        for _ in range(3):
-            model(left, right, stride)
+    for _ in range(warmup):
+        work()
+    torch.cuda.synchronize()
+    with profile(activities=[ProfilerActivity.CPU, ProfilerActivity.CUDA], record_shapes=True) as prof:
+        work()
         torch.cuda.synchronize()
-        with profile(activities=[ProfilerActivity.CPU, ProfilerActivity.CUDA], record_shapes=True) as prof:
-            model(left, right, stride)
-            torch.cuda.synchronize()
     kernels = [e for e in prof.key_averages() if e.device_type.name == "CUDA" and e.self_device_time_total > 0]
     total = sum(e.self_device_time_total for e in kernels)
 
@@ -264,10 +263,23 @@ def main():
     notes = f"parameters {info['parameters']}; GFLOPs per stride {info['gflops']}; paper Table 7 (RTX 3090) {PAPER_TABLE7}"
     measure_inference(args, left, right, ResultFile(
         "model_inference", ["stride", "backend", "compiled", "graphed", "precision", "ms", "host_ms", "peak_mb", "error"], out, notes))
-    if args.profile:
-        by_kernel, by_op = profile_rows(left, right)
-        write_results("model_profile_s2", by_kernel, ["kernel", "calls", "ms", "share_%"], out)
-        write_results("model_profile_ops_s2", by_op, ["op", "calls", "ms", "share_%"], out)
+    if args.profile:  # the fused model: bf16 inference at stride 2, one bf16 training step at stride 3
+        model = build("triton")
+        train_step = training_step_fn(model, 3, 384, 768, "bf16")
+
+        def inference():
+            with torch.no_grad(), torch.autocast("cuda", torch.bfloat16):
+                model.eval()(left, right, 2)
+
+        def training():
+            model.train()
+            train_step()
+
+        for name, work in (("s2", inference), ("train_s3", training)):
+            by_kernel, by_op = profile_rows(work)
+            write_results(f"model_profile_{name}", by_kernel, ["kernel", "calls", "ms", "share_%"], out)
+            write_results(f"model_profile_ops_{name}", by_op, ["op", "calls", "ms", "share_%"], out)
+        del model, train_step
     if args.resolutions:
         measure_resolutions(args, ResultFile("model_resolution", ["resolution", "stride", "backend", "ms", "host_ms", "peak_mb", "error"], out))
     if args.train:
