@@ -3,7 +3,7 @@
 Inference latency (median of do_bench) and peak extra memory per stride, backend, compile
 mode and precision; parameters and FLOPs (torch.utils.flop_counter on the reference path);
 one training step (forward, loss, backward, AdamW) at stride 3 on a 384×768 crop (also with
-cudnn.benchmark, and captured in a CUDA graph) and the largest crop that fits a 24 GB budget
+cudnn.benchmark, captured in a CUDA graph, and under torch.compile) and the largest crop that fits a 24 GB budget
 at strides 2 and 1; profiles of the fused model (share of GPU time per kernel and per op) at
 stride 2 and of its training step at stride 3; the fused model captured in a CUDA graph and
 replayed (what an application that reuses one input size can do: it removes the host's launch
@@ -202,6 +202,10 @@ def measure_training(args, results: ResultFile):
             except Exception as err:  # a capture failure is a result too
                 result = {"error": error_text(err)}
             results.add(dict(stride=3, crop="384x768", backend=backend, precision="bf16", graphed=True, **result))
+            if args.compile:  # Inductor's fused forward and backward, with their host launches cut to a few
+                torch._dynamo.reset()
+                result = try_measure(training_step_fn(torch.compile(model), 3, 384, 768, "bf16"), warmup_ms=25, rep_ms=100)
+                results.add(dict(stride=3, crop="384x768", backend=backend, precision="bf16", compiled=True, **result))
         del model
         gc.collect()
         torch.cuda.empty_cache()
@@ -284,7 +288,7 @@ def main():
         measure_resolutions(args, ResultFile("model_resolution", ["resolution", "stride", "backend", "ms", "host_ms", "peak_mb", "error"], out))
     if args.train:
         measure_training(args, ResultFile(
-            "model_training", ["stride", "crop", "backend", "precision", "cudnn_benchmark", "graphed", "ms", "host_ms", "peak_mb",
+            "model_training", ["stride", "crop", "backend", "precision", "cudnn_benchmark", "graphed", "compiled", "ms", "host_ms", "peak_mb",
                                "fits_24gb", "error"], out))
 
 
