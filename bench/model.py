@@ -3,11 +3,11 @@
 Inference latency (median of do_bench) and peak extra memory per stride, backend, compile
 mode and precision; parameters and FLOPs (torch.utils.flop_counter on the reference path);
 one training step (forward, loss, backward, AdamW) at stride 3 on a 384×768 crop (also with
-cudnn.benchmark, captured in a CUDA graph, and under torch.compile) and the largest crop that fits a 24 GB budget
-at strides 2 and 1; profiles of the fused model (share of GPU time per kernel and per op) at
-stride 2 and of its training step at stride 3; the fused model captured in a CUDA graph and
-replayed (what an application that reuses one input size can do: it removes the host's launch
-path).
+cudnn.benchmark, captured in a CUDA graph, and under torch.compile) and the largest crop that
+fits a 24 GB budget at strides 2 and 1; profiles of the fused model (share of GPU time per
+kernel and per op) at stride 2 and of its training step at stride 3; the fused model captured
+in a CUDA graph and replayed (what an application that reuses one input size can do: it
+removes the host's launch path).
 
     python bench/model.py --out DIR                    # everything
     python bench/model.py --strides 2 3 --no-train     # a subset
