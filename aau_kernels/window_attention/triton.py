@@ -6,8 +6,9 @@ the window partition, the region mask and the relative-position bias are index a
 inside the kernels: no padded, rolled, partitioned, bias or mask tensor is built.
 
 Programs: each program serves one head and loops over a run of consecutive windows, stepping
-from one to the next with carries (no integer division in the loop), a launch of about 16
-(forward) / 8 (backward) programs per SM.
+from one to the next with carries (no integer division in the loop) and loading the next
+window's rows before it computes the current one, a launch of about 16 (forward) / 8
+(backward) programs per SM.
 Program ids put the head fastest, so the heads of a window, which share the 128-byte lines of
 the packed layout, run side by side. The bias tile of the head is gathered from the table once
 per program and stays in registers: as 4096 scattered loads it is more L1 traffic than a
@@ -145,8 +146,11 @@ def _row_offsets(batch, oy, ox, head, s_b, s_h, s_w, s_n):
 
 
 @triton.jit
-def _load_rows(ptr, rows, s_d, valid, HEAD_DIM: tl.constexpr, HEAD_BLOCK: tl.constexpr, INTERPRET: tl.constexpr):
-    """[BLOCK, HEAD_BLOCK] tile of rows (zeros where not valid), in the dtype tl.dot takes."""
+def _load_window(ptr, batch, oy, ox, head, s_b, s_h, s_w, s_n, s_d, valid,
+                 HEAD_DIM: tl.constexpr, HEAD_BLOCK: tl.constexpr, INTERPRET: tl.constexpr):
+    """One head's [BLOCK, HEAD_BLOCK] rows of a window's tokens from a [B, H, W, heads, d]
+    tensor (zeros where not valid), in the dtype tl.dot takes."""
+    rows = _row_offsets(batch, oy, ox, head, s_b, s_h, s_w, s_n)
     dim = tl.arange(0, HEAD_BLOCK)
     mask = valid[:, None] & (dim[None, :] < HEAD_DIM)
     tile = tl.load(ptr + rows[:, None] + dim[None, :] * s_d, mask=mask, other=0.0)
@@ -225,7 +229,7 @@ def _window_attention_fwd_kernel(
     """One head, windows group · WINDOWS_PER_PROGRAM + i (i < WINDOWS_PER_PROGRAM):
     O = softmax(scale · Q Kᵀ + bias, masked) V for each window's tokens.
 
-    Windows ≥ n_windows (the last round) are masked out. The trip count is a constexpr: the
+    Windows ≥ n_windows (in the last program) are masked out. The trip count is a constexpr: the
     interpreter of Triton 3.6 cannot loop to a runtime bound.
     """
     pid = tl.program_id(0)
@@ -233,18 +237,35 @@ def _window_attention_fwd_kernel(
     group = pid // heads
     bias_log2 = _bias_log2(TABLE, head, st_r, st_n, WINDOW, BLOCK)
 
+    # Each round loads the next window's q, k, v before it computes the current one, so that
+    # the loads' latency (the loop is latency-bound: a few µs of work per window) overlaps
+    # the softmax and the two products. Windows from `end` on (the next program's) count as
+    # past the end, so the last round loads nothing.
     window_id, batch, win_y, win_x = _first_window(group, n_win_h, n_win_w, WINDOWS_PER_PROGRAM)
+    end = tl.minimum(n_windows, window_id + WINDOWS_PER_PROGRAM)
+    oy, ox, valid, label, interior = _window_tokens(window_id, batch, win_y, win_x, end, n_win_h, n_win_w,
+                                                    H, W, shift, WINDOW, BLOCK)
+    q = _load_window(Q, batch, oy, ox, head, sq_b, sq_h, sq_w, sq_n, sq_d, valid, HEAD_DIM, HEAD_BLOCK, INTERPRET)
+    k = _load_window(K, batch, oy, ox, head, sk_b, sk_h, sk_w, sk_n, sk_d, valid, HEAD_DIM, HEAD_BLOCK, INTERPRET)
+    v = _load_window(V, batch, oy, ox, head, sv_b, sv_h, sv_w, sv_n, sv_d, valid, HEAD_DIM, HEAD_BLOCK, INTERPRET)
     for i in range(WINDOWS_PER_PROGRAM):
-        oy, ox, valid, label, interior = _window_tokens(window_id, batch, win_y, win_x, n_windows, n_win_h, n_win_w,
-                                                        H, W, shift, WINDOW, BLOCK)
-        q = _load_rows(Q, _row_offsets(batch, oy, ox, head, sq_b, sq_h, sq_w, sq_n), sq_d, valid, HEAD_DIM, HEAD_BLOCK, INTERPRET)
-        k = _load_rows(K, _row_offsets(batch, oy, ox, head, sk_b, sk_h, sk_w, sk_n), sk_d, valid, HEAD_DIM, HEAD_BLOCK, INTERPRET)
-        v = _load_rows(V, _row_offsets(batch, oy, ox, head, sv_b, sv_h, sv_w, sv_n), sv_d, valid, HEAD_DIM, HEAD_BLOCK, INTERPRET)
+        next_id, next_batch, next_y, next_x = _next_window(window_id, batch, win_y, win_x, n_win_h, n_win_w)
+        next_oy, next_ox, next_valid, next_label, next_interior = _window_tokens(
+            next_id, next_batch, next_y, next_x, end, n_win_h, n_win_w, H, W, shift, WINDOW, BLOCK)
+        next_q = _load_window(Q, next_batch, next_oy, next_ox, head, sq_b, sq_h, sq_w, sq_n, sq_d, next_valid,
+                              HEAD_DIM, HEAD_BLOCK, INTERPRET)
+        next_k = _load_window(K, next_batch, next_oy, next_ox, head, sk_b, sk_h, sk_w, sk_n, sk_d, next_valid,
+                              HEAD_DIM, HEAD_BLOCK, INTERPRET)
+        next_v = _load_window(V, next_batch, next_oy, next_ox, head, sv_b, sv_h, sv_w, sv_n, sv_d, next_valid,
+                              HEAD_DIM, HEAD_BLOCK, INTERPRET)
 
         p, inv_sum = _probabilities(q, k, bias_log2, valid, label, interior, qk_scale, PRECISION)
         out = tl.dot(p.to(v.dtype), v, input_precision=PRECISION) * inv_sum[:, None]
         _store_rows(OUT, _row_offsets(batch, oy, ox, head, so_b, so_h, so_w, so_n), so_d, valid, out, HEAD_DIM, HEAD_BLOCK)
-        window_id, batch, win_y, win_x = _next_window(window_id, batch, win_y, win_x, n_win_h, n_win_w)
+
+        window_id, batch, win_y, win_x = next_id, next_batch, next_y, next_x
+        oy, ox, valid, label, interior = next_oy, next_ox, next_valid, next_label, next_interior
+        q, k, v = next_q, next_k, next_v
 
 
 @triton.jit(do_not_specialize=SIZE_ARGS)
@@ -268,14 +289,27 @@ def _window_attention_bwd_kernel(
     bias_log2 = _bias_log2(TABLE, head, st_r, st_n, WINDOW, BLOCK)
     ds_sum = tl.zeros([BLOCK, BLOCK], dtype=tl.float32)
 
+    # The next window's rows load before the current one's products, as in the forward.
     window_id, batch, win_y, win_x = _first_window(group, n_win_h, n_win_w, WINDOWS_PER_PROGRAM)
+    end = tl.minimum(n_windows, window_id + WINDOWS_PER_PROGRAM)
+    oy, ox, valid, label, interior = _window_tokens(window_id, batch, win_y, win_x, end, n_win_h, n_win_w,
+                                                    H, W, shift, WINDOW, BLOCK)
+    q = _load_window(Q, batch, oy, ox, head, sq_b, sq_h, sq_w, sq_n, sq_d, valid, HEAD_DIM, HEAD_BLOCK, INTERPRET)
+    k = _load_window(K, batch, oy, ox, head, sk_b, sk_h, sk_w, sk_n, sk_d, valid, HEAD_DIM, HEAD_BLOCK, INTERPRET)
+    v = _load_window(V, batch, oy, ox, head, sv_b, sv_h, sv_w, sv_n, sv_d, valid, HEAD_DIM, HEAD_BLOCK, INTERPRET)
+    do = _load_window(DO, batch, oy, ox, head, sdo_b, sdo_h, sdo_w, sdo_n, sdo_d, valid, HEAD_DIM, HEAD_BLOCK, INTERPRET)
     for i in range(WINDOWS_PER_PROGRAM):
-        oy, ox, valid, label, interior = _window_tokens(window_id, batch, win_y, win_x, n_windows, n_win_h, n_win_w,
-                                                        H, W, shift, WINDOW, BLOCK)
-        q = _load_rows(Q, _row_offsets(batch, oy, ox, head, sq_b, sq_h, sq_w, sq_n), sq_d, valid, HEAD_DIM, HEAD_BLOCK, INTERPRET)
-        k = _load_rows(K, _row_offsets(batch, oy, ox, head, sk_b, sk_h, sk_w, sk_n), sk_d, valid, HEAD_DIM, HEAD_BLOCK, INTERPRET)
-        v = _load_rows(V, _row_offsets(batch, oy, ox, head, sv_b, sv_h, sv_w, sv_n), sv_d, valid, HEAD_DIM, HEAD_BLOCK, INTERPRET)
-        do = _load_rows(DO, _row_offsets(batch, oy, ox, head, sdo_b, sdo_h, sdo_w, sdo_n), sdo_d, valid, HEAD_DIM, HEAD_BLOCK, INTERPRET)
+        next_id, next_batch, next_y, next_x = _next_window(window_id, batch, win_y, win_x, n_win_h, n_win_w)
+        next_oy, next_ox, next_valid, next_label, next_interior = _window_tokens(
+            next_id, next_batch, next_y, next_x, end, n_win_h, n_win_w, H, W, shift, WINDOW, BLOCK)
+        next_q = _load_window(Q, next_batch, next_oy, next_ox, head, sq_b, sq_h, sq_w, sq_n, sq_d, next_valid,
+                              HEAD_DIM, HEAD_BLOCK, INTERPRET)
+        next_k = _load_window(K, next_batch, next_oy, next_ox, head, sk_b, sk_h, sk_w, sk_n, sk_d, next_valid,
+                              HEAD_DIM, HEAD_BLOCK, INTERPRET)
+        next_v = _load_window(V, next_batch, next_oy, next_ox, head, sv_b, sv_h, sv_w, sv_n, sv_d, next_valid,
+                              HEAD_DIM, HEAD_BLOCK, INTERPRET)
+        next_do = _load_window(DO, next_batch, next_oy, next_ox, head, sdo_b, sdo_h, sdo_w, sdo_n, sdo_d, next_valid,
+                               HEAD_DIM, HEAD_BLOCK, INTERPRET)
 
         p, inv_sum = _probabilities(q, k, bias_log2, valid, label, interior, qk_scale, PRECISION)
         p = p * inv_sum[:, None]
@@ -290,7 +324,10 @@ def _window_attention_bwd_kernel(
         _store_rows(DQ, rows, sg_d, valid, dq, HEAD_DIM, HEAD_BLOCK)
         _store_rows(DK, rows, sg_d, valid, dk, HEAD_DIM, HEAD_BLOCK)
         _store_rows(DV, rows, sg_d, valid, dv, HEAD_DIM, HEAD_BLOCK)
-        window_id, batch, win_y, win_x = _next_window(window_id, batch, win_y, win_x, n_win_h, n_win_w)
+
+        window_id, batch, win_y, win_x = next_id, next_batch, next_y, next_x
+        oy, ox, valid, label, interior = next_oy, next_ox, next_valid, next_label, next_interior
+        q, k, v, do = next_q, next_k, next_v, next_do
 
     t = tl.arange(0, BLOCK)
     tl.store(DTILE + pid.to(tl.int64) * BLOCK * BLOCK + t[:, None] * BLOCK + t[None, :], ds_sum)
@@ -368,7 +405,8 @@ def _forward(q, k, v, table, window: int, shift: int, scale: float) -> torch.Ten
             *q.stride(), *k.stride(), *v.stride(), *out.stride(), *table.stride(),
             g.h, g.w, g.heads, g.n_windows, g.n_win_h, g.n_win_w, g.shift, scale * LOG2E,
             **g.constexprs(window), WINDOWS_PER_PROGRAM=per_program,
-            num_warps=FORWARD.num_warps, num_stages=FORWARD.num_stages, maxnreg=FORWARD.maxnreg,
+            num_warps=FORWARD.num_warps, num_stages=FORWARD.num_stages,
+            maxnreg=FORWARD.maxnreg if q.element_size() == 2 else None,  # float32 tiles spill under the cap
         )
     return out
 
