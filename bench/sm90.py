@@ -148,8 +148,8 @@ def sinkhorn_cases() -> list[tuple[str, Callable]]:
         u, v = torch.empty(r, 11, n + 1), torch.empty(r, 11, m + 1)
         live, grad = torch.empty(r, n, 2, dtype=torch.int32), torch.empty(r, n + 1, m + 1)
         cases.append((f"sinkhorn {name}", lambda s=scores: sinkhorn.sinkhorn_fwd(s, phi, 10)))
-        cases.append((f"sinkhorn {name} bwd", lambda s=scores, u=u, v=v, live=live, g=grad:
-                      sinkhorn.sinkhorn_bwd(g, s, phi, u, v, live, 10)))
+        cases.append((f"sinkhorn {name} bwd", lambda u=u, v=v, live=live, g=grad:
+                      sinkhorn.sinkhorn_bwd(g, g, phi, u, v, live, 10, torch.float32)))
     return cases
 
 

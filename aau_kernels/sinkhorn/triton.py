@@ -15,8 +15,10 @@ plan, whose column sums give ``v_{t+1} = v_t + a − log(column mass)``; the las
 log T. No running max is needed: after a column update every term is ≤ ν_j ≤ 1, a row mass is
 ≥ μ_i/(n+m) (≥ ν_m/(n+1), the dustbin-column term, when t = 1) and a column mass ≥ ν_j/(n+m),
 because every update rescales the previous plan by at least the smallest marginal. One exp per
-element and pass. Saved for the backward: ``u_t, v_t`` for t = 0..T and the live column
-ranges — O(R·(n+m)·T) memory.
+element and pass. Saved for the backward: ``u_t, v_t`` for t = 0..T, the live column ranges
+— O(R·(n+m)·T) memory — and log T itself, from which the backward rebuilds
+``Z = log T − u_T − v_T − log(n+m)``: the caller holds log T anyway (the loss reads it), so
+the scores, a second tensor of the same size, are not kept.
 
 Backward, the exact gradient of the unrolled loop. With the softmaxes of the two updates
 ``P^u_t = exp(Z + u_t + v_t − b)`` (over j) and ``P^v_t = exp(Z + u_{t−1} + v_t − a)`` (over i):
@@ -90,6 +92,16 @@ def _load_z(s_row, stride_i, stride_j, rows, cols, n, m, lo, hi, phi):
                 mask=(rows < n)[:, None] & live[None, :], other=float("-inf")).to(tl.float32)
     z = tl.where((cols == m)[None, :], tl.where(rows <= n, phi, float("-inf"))[:, None], z)
     return tl.where((rows == n)[:, None], tl.where(cols <= m, phi, float("-inf"))[None, :], z)
+
+
+@triton.jit
+def _load_z_of_plan(plan_row, stride_i, stride_j, rows, cols, n, m, lo, hi, phi, u_last, v_last, log_nm):
+    """Z rebuilt from the forward's output: Z = log T − u_T,i − v_T,j − log(n+m) on the scores
+    (float32 rounding of the potentials only), phi and −inf as in ``_load_z``. The backward
+    keeps log T, which its caller holds anyway, instead of a second copy of the scores."""
+    z = _load_z(plan_row, stride_i, stride_j, rows, cols, n, m, lo, hi, phi)
+    scored = (rows < n)[:, None] & (cols < m)[None, :]
+    return tl.where(scored, z - (u_last + log_nm)[:, None] - v_last[None, :], z)
 
 
 @triton.jit
@@ -187,14 +199,14 @@ def _sinkhorn_fwd_kernel(
 
 @triton.jit
 def _sinkhorn_bwd_replay_kernel(
-    s_ptr, phi_ptr, g_ptr, u_ptr, v_ptr, live_ptr, du_ptr, dv_ptr,
+    plan_ptr, phi_ptr, g_ptr, u_ptr, v_ptr, live_ptr, du_ptr, dv_ptr,
     n, m, iters, log_n, log_m, log_nm,
-    stride_sr, stride_si, stride_sj, stride_gr, stride_gi, stride_gj,
+    stride_pr, stride_pi, stride_pj, stride_gr, stride_gi, stride_gj,
     BLOCK_I: tl.constexpr, BLOCK_J: tl.constexpr, STAGES: tl.constexpr,
 ):
     """du_t, dv_t for t = T..1 (stored at index t − 1), walking the iterations backwards."""
     r = tl.program_id(0).to(tl.int64)
-    s_row = s_ptr + r * stride_sr
+    plan_row = plan_ptr + r * stride_pr
     g_row = g_ptr + r * stride_gr
     u_row = u_ptr + r * (iters + 1) * (n + 1)
     v_row = v_ptr + r * (iters + 1) * (m + 1)
@@ -209,16 +221,17 @@ def _sinkhorn_bwd_replay_kernel(
     num_strips = (n + BLOCK_I) // BLOCK_I  # ⌈(n + 1) / BLOCK_I⌉
 
     # t = T: log T = Z + u_T + v_T + c gives du_T = Σ_j G and dv_T = Σ_i G − Σ_i du_T P^u_T.
-    v = tl.load(v_row + iters * (m + 1) + cols, mask=col_ok, other=0.0)
+    v_last = tl.load(v_row + iters * (m + 1) + cols, mask=col_ok, other=0.0)
+    v = v_last
     dv_acc = tl.zeros([BLOCK_I, BLOCK_J], tl.float32)  # column sums reduce once per pass
     for s in tl.range(0, num_strips, num_stages=STAGES):
         rows = s * BLOCK_I + strip
         row_ok = rows <= n
         lo, hi = _live_columns(live_row, rows, n, m)
-        z = _load_z(s_row, stride_si, stride_sj, rows, cols, n, m, lo, hi, phi)
+        u = tl.load(u_row + iters * (n + 1) + rows, mask=row_ok, other=0.0)
+        z = _load_z_of_plan(plan_row, stride_pi, stride_pj, rows, cols, n, m, lo, hi, phi, u, v_last, log_nm)
         g = tl.load(g_row + rows[:, None] * stride_gi + cols[None, :] * stride_gj,
                     mask=row_ok[:, None] & col_ok[None, :], other=0.0).to(tl.float32)
-        u = tl.load(u_row + iters * (n + 1) + rows, mask=row_ok, other=0.0)
         log_mu = _log_marginal(rows, n, log_m, log_nm)
         du = tl.sum(g, 1)
         p_u = tl.exp2((z + (u - log_mu)[:, None] + v[None, :]) * LOG2E)
@@ -240,7 +253,8 @@ def _sinkhorn_bwd_replay_kernel(
             rows = s * BLOCK_I + strip
             row_ok = rows <= n
             lo, hi = _live_columns(live_row, rows, n, m)
-            z = _load_z(s_row, stride_si, stride_sj, rows, cols, n, m, lo, hi, phi)
+            u_last = tl.load(u_row + iters * (n + 1) + rows, mask=row_ok, other=0.0)
+            z = _load_z_of_plan(plan_row, stride_pi, stride_pj, rows, cols, n, m, lo, hi, phi, u_last, v_last, log_nm)
             u_prev = tl.load(u_row + (t - 1) * (n + 1) + rows, mask=row_ok, other=0.0)
             log_mu = _log_marginal(rows, n, log_m, log_nm)
             p_v = tl.exp2((z + u_prev[:, None] + (v - log_nu)[None, :]) * LOG2E)
@@ -254,9 +268,9 @@ def _sinkhorn_bwd_replay_kernel(
 
 @triton.jit
 def _sinkhorn_bwd_scores_kernel(
-    s_ptr, phi_ptr, g_ptr, u_ptr, v_ptr, live_ptr, du_ptr, dv_ptr, ds_ptr, dphi_ptr,
+    plan_ptr, phi_ptr, g_ptr, u_ptr, v_ptr, live_ptr, du_ptr, dv_ptr, ds_ptr, dphi_ptr,
     n, m, iters, log_n, log_m, log_nm,
-    stride_sr, stride_si, stride_sj, stride_gr, stride_gi, stride_gj,
+    stride_pr, stride_pi, stride_pj, stride_gr, stride_gi, stride_gj,
     TILE_I: tl.constexpr, TILE_J: tl.constexpr,
 ):
     """dS on one TILE_I × TILE_J tile; the tile's d phi partial sum (dustbin entries of dZ)."""
@@ -276,12 +290,15 @@ def _sinkhorn_bwd_scores_kernel(
     has_dustbin = (row0 + TILE_I > n) | ((tile_j + 1) * TILE_J > m)
     if has_scores | has_dustbin:
         phi = tl.load(phi_ptr).to(tl.float32)
-        z = _load_z(s_ptr + r * stride_sr, stride_si, stride_sj, rows, cols, n, m, lo, hi, phi)
+        u_row = u_ptr + r * (iters + 1) * (n + 1)
+        v_row = v_ptr + r * (iters + 1) * (m + 1)
+        u_last = tl.load(u_row + iters * (n + 1) + rows, mask=row_ok, other=0.0)
+        v_last = tl.load(v_row + iters * (m + 1) + cols, mask=col_ok, other=0.0)
+        z = _load_z_of_plan(plan_ptr + r * stride_pr, stride_pi, stride_pj, rows, cols, n, m, lo, hi, phi,
+                            u_last, v_last, log_nm)
         log_mu = _log_marginal(rows, n, log_m, log_nm)
         log_nu = _log_marginal(cols, m, log_n, log_nm)
         nu = tl.exp2(log_nu * LOG2E)
-        u_row = u_ptr + r * (iters + 1) * (n + 1)
-        v_row = v_ptr + r * (iters + 1) * (m + 1)
         du_row = du_ptr + r * iters * (n + 1)
         dv_row = dv_ptr + r * iters * (m + 1)
         z2 = z * LOG2E
@@ -381,49 +398,51 @@ def _(scores, phi, iters):
 
 
 @torch.library.custom_op("aau_kernels::sinkhorn_triton_bwd", mutates_args=())
-def sinkhorn_bwd(grad: torch.Tensor, scores: torch.Tensor, phi: torch.Tensor, u: torch.Tensor, v: torch.Tensor,
-                 live: torch.Tensor, iters: int) -> tuple[torch.Tensor, torch.Tensor]:
-    """Gradients w.r.t. scores (dtype of scores) and phi (shape and dtype of phi)."""
-    r, n, m = scores.shape
-    device = scores.device
-    with on_device_of(scores):
+def sinkhorn_bwd(grad: torch.Tensor, log_plan: torch.Tensor, phi: torch.Tensor, u: torch.Tensor, v: torch.Tensor,
+                 live: torch.Tensor, iters: int, scores_dtype: torch.dtype) -> tuple[torch.Tensor, torch.Tensor]:
+    """Gradients w.r.t. the scores (``scores_dtype``) and phi (shape and dtype of phi), from the
+    forward's log T (the scores are rebuilt from it and the potentials)."""
+    r, n, m = log_plan.shape[0], log_plan.shape[1] - 1, log_plan.shape[2] - 1
+    device = log_plan.device
+    with on_device_of(log_plan):
         du = _empty((r, iters, n + 1), torch.float32, device)
         dv = _empty((r, iters, m + 1), torch.float32, device)
         block_i, block_j, num_warps = _blocks(n, m)
-        args = (n, m, iters, *_logs(n, m), *scores.stride(), *grad.stride())
+        args = (n, m, iters, *_logs(n, m), *log_plan.stride(), *grad.stride())
         if iters > 0:
             _sinkhorn_bwd_replay_kernel[(r,)](
-                scores, phi, grad, u, v, live, du, dv, *args,
+                log_plan, phi, grad, u, v, live, du, dv, *args,
                 BLOCK_I=block_i, BLOCK_J=block_j, STAGES=STRIP_STAGES, num_warps=num_warps,
             )
         tile_i = min(SCORE_TILE[0], triton.next_power_of_2(n + 1))
         tile_j = min(SCORE_TILE[1], triton.next_power_of_2(m + 1))
         grid = (r * triton.cdiv(n + 1, tile_i), triton.cdiv(m + 1, tile_j))
-        d_scores = _empty((r, n, m), scores.dtype, device)
+        d_scores = _empty((r, n, m), scores_dtype, device)
         d_phi_parts = _empty(grid, torch.float32, device)
         _sinkhorn_bwd_scores_kernel[grid](
-            scores, phi, grad, u, v, live, du, dv, d_scores, d_phi_parts, *args,
+            log_plan, phi, grad, u, v, live, du, dv, d_scores, d_phi_parts, *args,
             TILE_I=tile_i, TILE_J=tile_j, num_warps=_num_warps(tile_i * tile_j),
         )
         return d_scores, d_phi_parts.sum().to(phi.dtype).reshape(phi.shape)
 
 
 @sinkhorn_bwd.register_fake
-def _(grad, scores, phi, u, v, live, iters):
-    return scores.new_empty(scores.shape), torch.empty_like(phi)
+def _(grad, log_plan, phi, u, v, live, iters, scores_dtype):
+    r, n1, m1 = log_plan.shape
+    return log_plan.new_empty((r, n1 - 1, m1 - 1), dtype=scores_dtype), torch.empty_like(phi)
 
 
 def _setup_context(ctx, inputs, output):
     scores, phi, iters = inputs
-    _, u, v, live = output
-    ctx.save_for_backward(scores, phi, u, v, live)
+    log_plan, u, v, live = output
+    ctx.save_for_backward(log_plan, phi, u, v, live)
     ctx.mark_non_differentiable(u, v, live)
-    ctx.iters = iters
+    ctx.iters, ctx.scores_dtype = iters, scores.dtype
 
 
 def _backward(ctx, grad, _grad_u, _grad_v, _grad_live):
-    scores, phi, u, v, live = ctx.saved_tensors
-    d_scores, d_phi = sinkhorn_bwd(grad, scores, phi, u, v, live, ctx.iters)
+    log_plan, phi, u, v, live = ctx.saved_tensors
+    d_scores, d_phi = sinkhorn_bwd(grad, log_plan, phi, u, v, live, ctx.iters, ctx.scores_dtype)
     return d_scores, d_phi, None
 
 

@@ -185,6 +185,23 @@ def test_non_contiguous_scores(rng, poisoned, device):
 
 
 @pytest.mark.parametrize("device", DEVICES)
+def test_backward_keeps_the_plan_not_the_scores(rng, device):
+    """Autograd keeps log T (which the caller holds anyway) and the potentials, not the scores."""
+    scores = masked_scores(rng, 2, 6, 7, "lower").float().to(device).requires_grad_(True)
+    saved = []
+    with torch.autograd.graph.saved_tensors_hooks(lambda t: saved.append(t) or t, lambda t: t):
+        log_plan = ak.sinkhorn(scores, torch.tensor(0.3, device=device), iters=3, backend="triton")
+    storages = {t.untyped_storage().data_ptr() for t in saved}
+    assert log_plan.untyped_storage().data_ptr() in storages
+    assert scores.untyped_storage().data_ptr() not in storages
+    log_plan = ak.sinkhorn(scores, torch.tensor(0.3, device=device), iters=3, backend="triton")
+    with torch.no_grad():
+        log_plan.add_(1.0)  # the saved plan changed: the backward must refuse it
+    with pytest.raises(RuntimeError, match="modified by an inplace operation"):
+        log_plan.sum().backward()
+
+
+@pytest.mark.parametrize("device", DEVICES)
 def test_registration_opcheck_and_compile(rng, device):
     scores = masked_scores(rng, 2, 4, 5, "lower").float().to(device).requires_grad_(True)
     phi = torch.tensor(0.1, device=device, requires_grad=True)
@@ -192,7 +209,7 @@ def test_registration_opcheck_and_compile(rng, device):
     log_plan, u, v, live = tri.sinkhorn_fwd(scores, phi, 2)
     assert log_plan.requires_grad and not (u.requires_grad or v.requires_grad or live.requires_grad)
     grad = torch.randn(log_plan.shape, generator=rng).to(device)
-    torch.library.opcheck(tri.sinkhorn_bwd, (grad, scores.detach(), phi.detach(), u, v, live, 2))
+    torch.library.opcheck(tri.sinkhorn_bwd, (grad, log_plan.detach(), phi.detach(), u, v, live, 2, scores.dtype))
 
     def loss(s, p):
         return (ak.sinkhorn(s, p, iters=2, backend="triton").exp() * grad).sum()
