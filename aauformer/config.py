@@ -19,10 +19,11 @@ class AAUformerConfig:
     the defaults). The three sizes differ in ``blocks_per_rstb`` (``base`` 2, ``middle`` 4,
     ``large`` 6) and in ``mlp_ratio`` (2, 3, 3.25), chosen so that the parameter counts land at
     the paper's (``PAPER_PARAMETERS_M``). ``recompute`` changes neither weights nor outputs:
-    under autograd the context adjustment's residual blocks and occlusion branch, and each MLP's
-    GELU, run again in the backward pass instead of keeping their activations (≈ 400 MB of a
-    384×768 training step in bf16, for the blocks' first convolutions, the occlusion branch and
-    the GELUs computed twice, and the checkpoints' host work).
+    under autograd the context adjustment's residual blocks and occlusion branch, each Swin
+    block's attention branch (norm, qkv, window attention, projection, residual add and second
+    norm) and each MLP's GELU run again in the backward pass instead of keeping their
+    activations (fused model at a 384×768 crop in bf16: ≈ 1.35 GB → 0.7 GB kept for the
+    backward; the cost is that work done twice, and the checkpoints' host work).
     """
 
     embed_dim: int = 48

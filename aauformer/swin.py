@@ -86,20 +86,26 @@ class Mlp(nn.Sequential):
 
 
 class SwinBlock(nn.Module):
-    """Pre-LN Swin block: x + WSA(LN(x)), then x + MLP(LN(x))."""
+    """Pre-LN Swin block: x + WSA(LN(x)), then x + MLP(LN(x)). ``recompute``: under autograd the
+    attention branch keeps only its input x (which its first norm keeps anyway) and runs again
+    in the backward; so do the MLP's GELU and second Linear."""
 
     def __init__(self, dim: int, heads: int, window: int, shift: int, mlp_ratio: float, backend=None,
                  recompute: bool = False):
         super().__init__()
-        self.shift = shift
+        self.shift, self.recompute = shift, recompute
         self.norm1 = LayerNorm(dim, backend, to_autocast=True)
         self.attn = WindowAttention(dim, heads, window, backend)
         self.norm2 = LayerNorm(dim, backend, to_autocast=True)
         self.mlp = Mlp(dim, int(round(dim * mlp_ratio)), recompute)
 
     def forward(self, x: torch.Tensor) -> torch.Tensor:
-        x, normed = self.norm2.add(x, self.attn(self.norm1(x), self.shift))  # the residual add fused into the norm
+        x, normed = recomputed(self._attention, x, recompute=self.recompute)
         return x + self.mlp(normed)
+
+    def _attention(self, x: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+        """(x + WSA(LN(x)), the second norm of that sum): the residual add fused into the norm."""
+        return self.norm2.add(x, self.attn(self.norm1(x), self.shift))
 
 
 def rstb_conv(dim: int, kind: str) -> nn.Module:

@@ -156,8 +156,9 @@ def _saved_bytes(fn) -> int:
 
 
 def test_recompute_keeps_gradients_and_frees_activations(rng):
-    """``recompute`` (the head's residual blocks and occlusion branch, the MLPs' GELU outputs)
-    gives the same gradients while autograd keeps far fewer bytes."""
+    """``recompute`` (the head's residual blocks and occlusion branch, the Swin blocks' attention
+    branches, the MLPs' GELU outputs) gives the same gradients while autograd keeps far fewer
+    bytes."""
     left, right = (torch.randn(1, 3, 48, 80, generator=rng) for _ in range(2))
     disp = torch.rand(1, 48, 80, generator=rng) * 8 + 1
     grads, saved = {}, {}
@@ -167,7 +168,7 @@ def test_recompute_keeps_gradients_and_frees_activations(rng):
         out, saved[recompute] = _saved_bytes(lambda: model(left, right, stride=2))
         a.AAUformerLoss()(out, disp)["total"].backward()
         grads[recompute] = {n: p.grad for n, p in model.named_parameters()}
-    assert saved[True] < 0.9 * saved[False], saved
+    assert saved[True] < 0.6 * saved[False], saved  # 0.51 (0.79 without the attention branches)
     for name, g in grads[False].items():
         torch.testing.assert_close(grads[True][name], g, rtol=1e-5, atol=1e-7, msg=name)
 
