@@ -70,7 +70,8 @@ class Launch:
 
 # The forward's choice is bench/tune.py's on an H200 (2026-12-20, s2 L0 bf16 with gradients on:
 # 1.84× the earlier 4 warps / 2 stages / no cap): 8 warps capped at 128 registers a thread
-# keep two programs (16 warps) resident per SM. The backward (220 registers at 8 warps on
+# keep two programs (16 warps) resident per SM (16-bit tiles; float32 ones would spill under
+# the cap, so they run uncapped, one program per SM). The backward (220 registers at 8 warps on
 # sm_90, Triton 3.6: one resident) runs several waves, so the partial last wave costs little,
 # with few enough programs that their partial table gradients (BLOCK² floats each) stay
 # ≈ 17 MB; the tune sweep found nothing 5 % better. Its tiles below 64 slots run 4 warps.
