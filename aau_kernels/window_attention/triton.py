@@ -161,6 +161,16 @@ def _load_window(ptr, batch, oy, ox, head, s_b, s_h, s_w, s_n, s_d, valid,
 
 
 @triton.jit
+def _load_qkv(Q, K, V, sq_b, sq_h, sq_w, sq_n, sq_d, sk_b, sk_h, sk_w, sk_n, sk_d, sv_b, sv_h, sv_w, sv_n, sv_d,
+              batch, oy, ox, head, valid, HEAD_DIM: tl.constexpr, HEAD_BLOCK: tl.constexpr, INTERPRET: tl.constexpr):
+    """The q, k and v tiles of one head and window."""
+    q = _load_window(Q, batch, oy, ox, head, sq_b, sq_h, sq_w, sq_n, sq_d, valid, HEAD_DIM, HEAD_BLOCK, INTERPRET)
+    k = _load_window(K, batch, oy, ox, head, sk_b, sk_h, sk_w, sk_n, sk_d, valid, HEAD_DIM, HEAD_BLOCK, INTERPRET)
+    v = _load_window(V, batch, oy, ox, head, sv_b, sv_h, sv_w, sv_n, sv_d, valid, HEAD_DIM, HEAD_BLOCK, INTERPRET)
+    return q, k, v
+
+
+@triton.jit
 def _store_rows(ptr, rows, s_d, valid, tile, HEAD_DIM: tl.constexpr, HEAD_BLOCK: tl.constexpr):
     dim = tl.arange(0, HEAD_BLOCK)
     mask = valid[:, None] & (dim[None, :] < HEAD_DIM)
@@ -246,19 +256,15 @@ def _window_attention_fwd_kernel(
     end = tl.minimum(n_windows, window_id + WINDOWS_PER_PROGRAM)
     oy, ox, valid, label, interior = _window_tokens(window_id, batch, win_y, win_x, end, n_win_h, n_win_w,
                                                     H, W, shift, WINDOW, BLOCK)
-    q = _load_window(Q, batch, oy, ox, head, sq_b, sq_h, sq_w, sq_n, sq_d, valid, HEAD_DIM, HEAD_BLOCK, INTERPRET)
-    k = _load_window(K, batch, oy, ox, head, sk_b, sk_h, sk_w, sk_n, sk_d, valid, HEAD_DIM, HEAD_BLOCK, INTERPRET)
-    v = _load_window(V, batch, oy, ox, head, sv_b, sv_h, sv_w, sv_n, sv_d, valid, HEAD_DIM, HEAD_BLOCK, INTERPRET)
+    q, k, v = _load_qkv(Q, K, V, sq_b, sq_h, sq_w, sq_n, sq_d, sk_b, sk_h, sk_w, sk_n, sk_d, sv_b, sv_h, sv_w, sv_n, sv_d,
+                        batch, oy, ox, head, valid, HEAD_DIM, HEAD_BLOCK, INTERPRET)
     for i in range(WINDOWS_PER_PROGRAM):
         next_id, next_batch, next_y, next_x = _next_window(window_id, batch, win_y, win_x, n_win_h, n_win_w)
         next_oy, next_ox, next_valid, next_label, next_interior = _window_tokens(
             next_id, next_batch, next_y, next_x, end, n_win_h, n_win_w, H, W, shift, WINDOW, BLOCK)
-        next_q = _load_window(Q, next_batch, next_oy, next_ox, head, sq_b, sq_h, sq_w, sq_n, sq_d, next_valid,
-                              HEAD_DIM, HEAD_BLOCK, INTERPRET)
-        next_k = _load_window(K, next_batch, next_oy, next_ox, head, sk_b, sk_h, sk_w, sk_n, sk_d, next_valid,
-                              HEAD_DIM, HEAD_BLOCK, INTERPRET)
-        next_v = _load_window(V, next_batch, next_oy, next_ox, head, sv_b, sv_h, sv_w, sv_n, sv_d, next_valid,
-                              HEAD_DIM, HEAD_BLOCK, INTERPRET)
+        next_q, next_k, next_v = _load_qkv(
+            Q, K, V, sq_b, sq_h, sq_w, sq_n, sq_d, sk_b, sk_h, sk_w, sk_n, sk_d, sv_b, sv_h, sv_w, sv_n, sv_d,
+            next_batch, next_oy, next_ox, head, next_valid, HEAD_DIM, HEAD_BLOCK, INTERPRET)
 
         p, inv_sum = _probabilities(q, k, bias_log2, valid, label, interior, qk_scale, PRECISION)
         out = tl.dot(p.to(v.dtype), v, input_precision=PRECISION) * inv_sum[:, None]
@@ -295,20 +301,16 @@ def _window_attention_bwd_kernel(
     end = tl.minimum(n_windows, window_id + WINDOWS_PER_PROGRAM)
     oy, ox, valid, label, interior = _window_tokens(window_id, batch, win_y, win_x, end, n_win_h, n_win_w,
                                                     H, W, shift, WINDOW, BLOCK)
-    q = _load_window(Q, batch, oy, ox, head, sq_b, sq_h, sq_w, sq_n, sq_d, valid, HEAD_DIM, HEAD_BLOCK, INTERPRET)
-    k = _load_window(K, batch, oy, ox, head, sk_b, sk_h, sk_w, sk_n, sk_d, valid, HEAD_DIM, HEAD_BLOCK, INTERPRET)
-    v = _load_window(V, batch, oy, ox, head, sv_b, sv_h, sv_w, sv_n, sv_d, valid, HEAD_DIM, HEAD_BLOCK, INTERPRET)
+    q, k, v = _load_qkv(Q, K, V, sq_b, sq_h, sq_w, sq_n, sq_d, sk_b, sk_h, sk_w, sk_n, sk_d, sv_b, sv_h, sv_w, sv_n, sv_d,
+                        batch, oy, ox, head, valid, HEAD_DIM, HEAD_BLOCK, INTERPRET)
     do = _load_window(DO, batch, oy, ox, head, sdo_b, sdo_h, sdo_w, sdo_n, sdo_d, valid, HEAD_DIM, HEAD_BLOCK, INTERPRET)
     for i in range(WINDOWS_PER_PROGRAM):
         next_id, next_batch, next_y, next_x = _next_window(window_id, batch, win_y, win_x, n_win_h, n_win_w)
         next_oy, next_ox, next_valid, next_label, next_interior = _window_tokens(
             next_id, next_batch, next_y, next_x, end, n_win_h, n_win_w, H, W, shift, WINDOW, BLOCK)
-        next_q = _load_window(Q, next_batch, next_oy, next_ox, head, sq_b, sq_h, sq_w, sq_n, sq_d, next_valid,
-                              HEAD_DIM, HEAD_BLOCK, INTERPRET)
-        next_k = _load_window(K, next_batch, next_oy, next_ox, head, sk_b, sk_h, sk_w, sk_n, sk_d, next_valid,
-                              HEAD_DIM, HEAD_BLOCK, INTERPRET)
-        next_v = _load_window(V, next_batch, next_oy, next_ox, head, sv_b, sv_h, sv_w, sv_n, sv_d, next_valid,
-                              HEAD_DIM, HEAD_BLOCK, INTERPRET)
+        next_q, next_k, next_v = _load_qkv(
+            Q, K, V, sq_b, sq_h, sq_w, sq_n, sq_d, sk_b, sk_h, sk_w, sk_n, sk_d, sv_b, sv_h, sv_w, sv_n, sv_d,
+            next_batch, next_oy, next_ox, head, next_valid, HEAD_DIM, HEAD_BLOCK, INTERPRET)
         next_do = _load_window(DO, next_batch, next_oy, next_ox, head, sdo_b, sdo_h, sdo_w, sdo_n, sdo_d, next_valid,
                                HEAD_DIM, HEAD_BLOCK, INTERPRET)
 
