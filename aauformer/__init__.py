@@ -1,7 +1,7 @@
 """AAUformer stereo matching on fused kernels (see ``aau_kernels``)."""
 from .checkpoint import load_checkpoint, save_checkpoint
 from .config import AAUformerConfig
-from .graphs import CudaGraphForward
+from .graphs import CudaGraphForward, CudaGraphTrainStep
 from .loss import AAUformerLoss, LossWeights, occlusion_from_disparity
 from .model import AAUformer, Prediction, build_model
 
@@ -10,6 +10,7 @@ __all__ = [
     "AAUformerConfig",
     "AAUformerLoss",
     "CudaGraphForward",
+    "CudaGraphTrainStep",
     "LossWeights",
     "Prediction",
     "build_model",

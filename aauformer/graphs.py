@@ -1,4 +1,5 @@
-"""Inference replayed from CUDA graphs: one capture per input size, stride and precision.
+"""CUDA graphs: inference replayed with one capture per input size, stride and precision, and
+the training step before the optimizer replayed from one capture.
 
 At 960×540 the fused model's eager forward is bound by the host (issuing its ~800 kernels takes
 longer than the GPU needs to run them); a graph captured once is replayed with one launch.
@@ -7,7 +8,7 @@ from __future__ import annotations
 
 import contextlib
 from collections import OrderedDict
-from typing import Optional
+from typing import Callable, Iterable, Optional
 
 import torch
 import torch.nn as nn
@@ -88,3 +89,71 @@ class CudaGraphForward:
             outputs = forward()
         self.captures += 1
         return graph, static_left, static_right, outputs
+
+
+class CudaGraphTrainStep:
+    """``runner(batch)`` = ``fn(batch)`` for the part of a training step before the optimizer's
+    (forward, loss, backward, and what only reads or rescales the gradients, such as clipping),
+    replayed from a CUDA graph captured at call ``warmup + 1``; the optimizer steps eagerly
+    after it. ``batch``: a dict of tensors whose keys, shapes and dtypes stay those of the first
+    call (fixed-size crops). In the eager fused step, issuing a few thousand small kernels costs
+    the host more time than the GPU needs to run them.
+
+    The first ``warmup`` calls run eagerly on a side stream (kernels compiled, library
+    workspaces allocated) and are real steps. Before each of them, and before the capture, the
+    parameters' gradients are set to None; the captured backward then writes them into the
+    graph's memory, and each replay overwrites them there (gradients reset in between are put
+    back before the replay). After a replay, ``fn``'s output is the graph's own tensors,
+    overwritten by the next call. ``fn`` must not synchronise with the host (no ``.item()``);
+    autocast inside it needs ``cache_enabled=False`` (its weight-cast cache would free, on
+    leaving the context, casts the graph reads)."""
+
+    def __init__(self, fn: Callable[[dict], object], params: Iterable[torch.Tensor], warmup: int = 2):
+        self.fn, self.params = fn, list(params)
+        devices = {p.device for p in self.params}
+        if len(devices) != 1 or next(iter(devices)).type != "cuda":
+            raise ValueError(f"CUDA graphs need parameters on one CUDA device, got {sorted(map(str, devices))}")
+        if warmup < 1:
+            raise ValueError(f"warmup must be at least 1, got {warmup}")
+        self.device, self.warmup, self.calls = devices.pop(), warmup, 0
+        self._graph = self._static = self._grads = self._output = None
+
+    def __call__(self, batch: dict) -> object:
+        self.calls += 1
+        if self._graph is not None:
+            self._check(batch)
+            for key, t in batch.items():
+                self._static[key].copy_(t, non_blocking=True)
+            for p, grad in zip(self.params, self._grads):
+                if p.grad is not grad:
+                    p.grad = grad
+            self._graph.replay()
+            return self._output
+        for p in self.params:
+            p.grad = None
+        current = torch.cuda.current_stream(self.device)
+        if self.calls <= self.warmup:
+            side = torch.cuda.Stream(self.device)
+            side.wait_stream(current)
+            with torch.cuda.stream(side):
+                output = self.fn(batch)
+            current.wait_stream(side)
+            return output
+        self._static = {key: t.clone() for key, t in batch.items()}
+        graph = torch.cuda.CUDAGraph()
+        # thread_local: the autograd engine's worker thread runs the captured backward.
+        with torch.cuda.graph(graph, capture_error_mode="thread_local"):
+            self._output = self.fn(self._static)
+        self._graph, self._grads = graph, [p.grad for p in self.params]
+        graph.replay()  # a capture records the step without running it
+        return self._output
+
+    def _check(self, batch: dict) -> None:
+        if batch.keys() != self._static.keys():
+            raise ValueError(f"the batch has keys {sorted(batch)}, the captured step {sorted(self._static)}")
+        for key, t in batch.items():
+            static = self._static[key]
+            if t.shape != static.shape or t.dtype != static.dtype:
+                raise ValueError(f"batch[{key!r}] is {tuple(t.shape)} {t.dtype}, the captured step's "
+                                 f"{tuple(static.shape)} {static.dtype}: a CUDA graph replays one input size "
+                                 "(crop the images to one size)")

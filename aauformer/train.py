@@ -39,6 +39,7 @@ from .data import (ColorJitter, Compose, RandomCrop, RightImageJitter, StereoSub
 from .data.datasets import DATASETS
 from .evaluate import DEFAULT_MAX_DISP, mask_descriptions, score_images
 from .metrics import image_means
+from .graphs import CudaGraphTrainStep
 from .imaging import normalize
 from .inference import BACKENDS, Predictor, resolve_device
 from .loss import AAUformerLoss
@@ -81,6 +82,7 @@ class TrainConfig:
     warmup: int = 0  # linear warm-up of both rates over the first N steps
     clip: float = 0.1  # max gradient norm (STTR's value); 0 disables clipping
     precision: str = "auto"  # bf16 on CUDA, fp32 on CPU
+    cuda_graph: bool = False  # replay forward, loss and backward from a CUDA graph (one process, one input size)
     stride: int = 3
     backend: str = "auto"
     device: str = "auto"
@@ -407,6 +409,9 @@ def train(cfg: TrainConfig) -> dict:
 
 
 def _train(cfg: TrainConfig, proc: _Process) -> dict:
+    if cfg.cuda_graph and (proc.device.type != "cuda" or proc.world > 1):
+        where = f"{proc.world} processes" if proc.world > 1 else f"device {proc.device}"
+        raise ValueError(f"--cuda_graph runs on one CUDA device in one process, this run has {where}")
     batch_size = cfg.batch_size or proc.world
     if batch_size % proc.world:
         raise ValueError(f"batch size {batch_size} does not split over {proc.world} processes")
@@ -466,21 +471,29 @@ def _train(cfg: TrainConfig, proc: _Process) -> dict:
             print(f"validating on {len(val_set)} pairs every {cfg.val_every} steps -> {out / 'val.csv'}, "
                   f"{ckpt_dir / BEST} (lowest EPE, all pixels)", file=sys.stderr)
 
+    max_norm = cfg.clip if cfg.clip > 0 else float("inf")
+
+    def gradients(batch: dict) -> tuple[dict, torch.Tensor]:
+        """Loss terms and the gradient norm before clipping; the gradients, clipped, in .grad."""
+        with torch.autocast(proc.device.type, dtype=torch.bfloat16, enabled=precision == "bf16",
+                            cache_enabled=not cfg.cuda_graph):
+            outputs = net(normalize(batch["left"]), normalize(batch["right"]), cfg.stride)
+        terms = _per_sample_loss(criterion, outputs, batch)
+        terms["total"].backward()
+        return terms, torch.nn.utils.clip_grad_norm_(model.parameters(), max_norm)
+
+    step_gradients = CudaGraphTrainStep(gradients, model.parameters()) if cfg.cuda_graph else gradients
     losses, checkpoint = [], None
     tick = time.perf_counter()
     try:
         for step, batch in zip(range(start_step + 1, cfg.steps + 1), loader):
-            batch = {k: v.to(proc.device, non_blocking=True) if torch.is_tensor(v) else v for k, v in batch.items()}
-            with torch.autocast(proc.device.type, dtype=torch.bfloat16, enabled=precision == "bf16"):
-                outputs = net(normalize(batch["left"]), normalize(batch["right"]), cfg.stride)
-            terms = _per_sample_loss(criterion, outputs, batch)
+            batch = {k: v.to(proc.device, non_blocking=True) for k, v in batch.items() if torch.is_tensor(v)}
             factor = lr_factor(cfg, step, decay_every)
             for group, base_lr in zip(optimizer.param_groups, (cfg.lr, cfg.head_lr)):
                 group["lr"] = base_lr * factor
-            optimizer.zero_grad(set_to_none=True)
-            terms["total"].backward()
-            max_norm = cfg.clip if cfg.clip > 0 else float("inf")
-            grad_norm = torch.nn.utils.clip_grad_norm_(model.parameters(), max_norm)
+            if not cfg.cuda_graph:
+                optimizer.zero_grad(set_to_none=True)
+            terms, grad_norm = step_gradients(batch)
             # Gradients are all-reduced before this point, so every rank takes the same branch.
             skipped = not bool(torch.isfinite(grad_norm))
             if not skipped:
@@ -577,6 +590,9 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     option("--warmup", type=int, metavar="N", help="raise both rates linearly over the first N steps (default 0)")
     option("--clip", type=float, help=f"max gradient norm, 0 = off (default {d.clip:g})")
     option("--precision", choices=("auto", "fp32", "bf16"), help="auto: bf16 autocast on CUDA, fp32 on CPU")
+    option("--cuda_graph", action="store_true",
+           help="replay forward, loss and backward from a CUDA graph captured at step 3 (one CUDA process; every "
+                "batch the same size, e.g. with --crop): the eager step is bound by the host's kernel launches")
     option("--stride", type=int, choices=STRIDES, help=f"attention stride (default {d.stride})")
     option("--backend", choices=BACKENDS, help="kernel backend (default auto: triton on CUDA, cpp/torch on CPU)")
     option("--device", help="auto, cpu or cuda (under torchrun each rank takes cuda:LOCAL_RANK)")

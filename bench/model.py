@@ -26,7 +26,7 @@ import torch
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
 import aauformer  # noqa: E402
-from bench.common import ResultFile, capture_graph, environment, error_text, try_measure, write_results  # noqa: E402
+from bench.common import ResultFile, environment, error_text, try_measure, write_results  # noqa: E402
 
 HEIGHT, WIDTH = 540, 960
 BUDGET_GB = 24
@@ -129,18 +129,28 @@ def measure_resolutions(args, results: ResultFile):
         del model
 
 
-def training_step_fn(model, stride, h, w, precision, capturable=False):
+def training_step_fn(model, stride, h, w, precision, graphed=False):
+    """One training step: forward, loss, backward, AdamW. ``graphed``: what ``aauformer train
+    --cuda_graph`` does — forward, loss and backward replayed from a CUDA graph captured at the
+    third call (the first two warm up), the optimizer step eager."""
     left, right = inputs(h, w, seed=1)
-    disp = torch.rand(1, h, w, device="cuda") * 60 + 1
+    batch = {"left": left, "right": right, "disp": torch.rand(1, h, w, device="cuda") * 60 + 1}
     criterion = aauformer.AAUformerLoss()
-    opt = torch.optim.AdamW(model.parameters(), lr=1e-4, weight_decay=1e-4, capturable=capturable)
+    opt = torch.optim.AdamW(model.parameters(), lr=1e-4, weight_decay=1e-4)
+
+    def gradients(batch):
+        with torch.autocast("cuda", torch.bfloat16, enabled=precision == "bf16", cache_enabled=not graphed):
+            out = model(batch["left"], batch["right"], stride)
+        loss = criterion(out, batch["disp"])["total"]
+        loss.backward()
+        return loss
+
+    runner = aauformer.CudaGraphTrainStep(gradients, model.parameters()) if graphed else gradients
 
     def step():
-        with torch.autocast("cuda", torch.bfloat16, enabled=precision == "bf16"):
-            out = model(left, right, stride)
-        loss = criterion(out, disp)["total"]
-        opt.zero_grad(set_to_none=True)
-        loss.backward()
+        if not graphed:
+            opt.zero_grad(set_to_none=True)
+        loss = runner(batch)
         opt.step()
         return loss
 
@@ -148,24 +158,16 @@ def training_step_fn(model, stride, h, w, precision, capturable=False):
 
 
 def graphed_training_step(model, stride, h, w, precision):
-    """The training step (forward, loss, backward, AdamW with ``capturable=True``) captured once
-    in a CUDA graph and replayed — what a trainer on fixed-size crops can do — and the peak MB
-    of the warm-ups and the capture (the graph keeps that pool; replays allocate nothing). The
-    step sets the gradients to None before its backward, so the captured backward writes them
-    afresh in the graph's pool."""
-    step = training_step_fn(model, stride, h, w, precision, capturable=True)
+    """The graphed training step and the peak MB of its warm-ups and capture (the graph keeps
+    that pool; replays allocate nothing)."""
+    step = training_step_fn(model, stride, h, w, precision, graphed=True)
     torch.cuda.synchronize()
     base = torch.cuda.memory_allocated()
     torch.cuda.reset_peak_memory_stats()
-    graph, loss = capture_graph(step, warmup=3)
+    for _ in range(3):
+        step()
     torch.cuda.synchronize()
-    pool_mb = (torch.cuda.max_memory_allocated() - base) / 2**20
-
-    def replay():
-        graph.replay()
-        return loss
-
-    return replay, pool_mb
+    return step, (torch.cuda.max_memory_allocated() - base) / 2**20
 
 
 def measure_training(args, results: ResultFile):
@@ -196,9 +198,9 @@ def measure_training(args, results: ResultFile):
                 torch.backends.cudnn.benchmark = previous
             results.add(dict(stride=3, crop="384x768", backend=backend, precision="bf16", cudnn_benchmark=True, **result))
             try:
-                replay, pool_mb = graphed_training_step(model, 3, 384, 768, "bf16")
-                result = {**try_measure(replay, warmup_ms=25, rep_ms=100), "peak_mb": pool_mb}
-                del replay
+                graphed_step, pool_mb = graphed_training_step(model, 3, 384, 768, "bf16")
+                result = {**try_measure(graphed_step, warmup_ms=25, rep_ms=100), "peak_mb": pool_mb}
+                del graphed_step
             except Exception as err:  # a capture failure is a result too
                 result = {"error": error_text(err)}
             results.add(dict(stride=3, crop="384x768", backend=backend, precision="bf16", graphed=True, **result))

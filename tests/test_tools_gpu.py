@@ -92,3 +92,59 @@ def test_cuda_graph_cache_evicts_the_least_recent_size():
             assert set(out) == {"disp"}
             torch.testing.assert_close(out["disp"], model(*pairs[size], 3)["disp"], rtol=1e-4, atol=1e-4)
     assert runner.captures == 3
+
+
+@pytest.mark.parametrize("backend", ["triton", "torch"])
+def test_cuda_graph_train_step_matches_eager(backend):
+    """Five AdamW steps with the forward, loss and backward replayed from a graph: the same losses,
+    gradient norms and weights as eager steps from the same start (fp32: the same kernels)."""
+    criterion = aauformer.AAUformerLoss()
+    batches = [{"left": torch.randn(2, 3, 48, 96, device="cuda"), "right": torch.randn(2, 3, 48, 96, device="cuda"),
+                "disp": torch.rand(2, 48, 96, device="cuda") * 12 + 1} for _ in range(5)]
+
+    def trained(graphed):
+        torch.manual_seed(0)
+        model = aauformer.build_model("base", backend=backend, **TINY_MODEL).cuda().train()
+        opt = torch.optim.AdamW(model.parameters(), lr=1e-3)
+
+        def gradients(batch):
+            loss = criterion(model(batch["left"], batch["right"], 3), batch["disp"])["total"]
+            loss.backward()
+            return loss, torch.nn.utils.clip_grad_norm_(model.parameters(), 1.0)
+
+        step = aauformer.CudaGraphTrainStep(gradients, model.parameters()) if graphed else gradients
+        history = []
+        for batch in batches:
+            opt.zero_grad(set_to_none=True)  # after the capture the runner puts its gradients back
+            loss, norm = step(batch)
+            history.append((loss.item(), norm.item()))
+            opt.step()
+        return history, model
+
+    (eager, eager_model), (graphed, graphed_model) = trained(False), trained(True)
+    np.testing.assert_allclose(graphed, eager, rtol=1e-4)
+    for (name, a), b in zip(eager_model.named_parameters(), graphed_model.parameters()):
+        torch.testing.assert_close(b, a, rtol=1e-4, atol=1e-5, msg=name)
+
+
+def test_cuda_graph_train_step_refuses_another_input_size():
+    model = aauformer.build_model("base", **TINY_MODEL).cuda().train()
+
+    def gradients(batch):
+        model(batch["left"], batch["right"], 3)["disp"].mean().backward()
+
+    step = aauformer.CudaGraphTrainStep(gradients, model.parameters(), warmup=1)
+    batch = {"left": torch.randn(1, 3, 48, 96, device="cuda"), "right": torch.randn(1, 3, 48, 96, device="cuda")}
+    step(batch)
+    step(batch)  # the capture
+    with pytest.raises(ValueError, match=r"batch\['left'\] is \(1, 3, 64, 96\).*captured step's \(1, 3, 48, 96\)"):
+        step({k: torch.randn(1, 3, 64, 96, device="cuda") for k in batch})
+
+
+def test_training_with_cuda_graph_matches_eager(tmp_path):
+    cfg = tr.TrainConfig(model_overrides=TINY_MODEL, synthetic_size=(64, 128), synthetic_disparity=(2.0, 16.0),
+                         stride=3, batch_size=2, workers=0, progress=False, steps=5, save_every=5, device="cuda",
+                         precision="fp32")
+    eager = tr.train(dataclasses.replace(cfg, out=str(tmp_path / "eager")))
+    graphed = tr.train(dataclasses.replace(cfg, out=str(tmp_path / "graphed"), cuda_graph=True))
+    np.testing.assert_allclose(graphed["losses"], eager["losses"], rtol=1e-4)

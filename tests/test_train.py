@@ -15,6 +15,7 @@ import torch
 from safetensors import safe_open
 from safetensors.torch import load_file
 
+import aauformer
 from aauformer import evaluate, train as tr
 from aauformer.checkpoint import read_checkpoint
 from aauformer.cli import main as cli_main
@@ -115,6 +116,8 @@ def test_command_line_errors_are_one_line(tmp_path, capsys):
     assert "error: unknown device 'gpu'" in capsys.readouterr().err
     assert cli_main(["train", "--crop", "16x8", "--out", str(tmp_path / "run")]) == 2  # before the run folder
     assert "error: crop must be at least 16x16, got 16x8" in capsys.readouterr().err
+    assert cli_main(["train", "--cuda_graph", "--device", "cpu", "--out", str(tmp_path / "run")]) == 2
+    assert "error: --cuda_graph runs on one CUDA device in one process, this run has device cpu" in capsys.readouterr().err
     assert not (tmp_path / "run").exists()
 
 
@@ -190,6 +193,11 @@ def test_resuming_an_older_checkpoint_does_not_mix_histories(tmp_path):
     branch = tr.train(tiny(tmp_path / "b", resume=str(older), steps=3, keep_checkpoints=1))
     assert branch["checkpoint"] == tmp_path / "b" / "checkpoints" / "step_0000003.safetensors"
     assert branch["checkpoint"].is_file()
+
+
+def test_cuda_graph_train_step_needs_cuda_parameters():
+    with pytest.raises(ValueError, match=r"parameters on one CUDA device, got \['cpu'\]"):
+        aauformer.CudaGraphTrainStep(lambda batch: None, torch.nn.Linear(2, 2).parameters())
 
 
 def test_a_batch_of_mixed_image_sizes_asks_for_a_crop():
