@@ -116,7 +116,7 @@ class CudaGraphTrainStep:
         if warmup < 1:
             raise ValueError(f"warmup must be at least 1, got {warmup}")
         self.device, self.warmup, self.calls = devices.pop(), warmup, 0
-        self._graph = self._static = self._grads = self._output = None
+        self._graph = self._static = self._grads = self._output = self._side = None
 
     def __call__(self, batch: dict) -> object:
         self.calls += 1
@@ -133,11 +133,11 @@ class CudaGraphTrainStep:
             p.grad = None
         current = torch.cuda.current_stream(self.device)
         if self.calls <= self.warmup:
-            side = torch.cuda.Stream(self.device)
-            side.wait_stream(current)
-            with torch.cuda.stream(side):
+            self._side = self._side or torch.cuda.Stream(self.device)
+            self._side.wait_stream(current)
+            with torch.cuda.stream(self._side):
                 output = self.fn(batch)
-            current.wait_stream(side)
+            current.wait_stream(self._side)
             return output
         self._static = {key: t.clone() for key, t in batch.items()}
         graph = torch.cuda.CUDAGraph()
@@ -145,6 +145,9 @@ class CudaGraphTrainStep:
         with torch.cuda.graph(graph, capture_error_mode="thread_local"):
             self._output = self.fn(self._static)
         self._graph, self._grads = graph, [p.grad for p in self.params]
+        # The warm-ups' memory is cached for the side stream, which nothing uses again.
+        self._side = None
+        torch.cuda.empty_cache()
         graph.replay()  # a capture records the step without running it
         return self._output
 

@@ -122,9 +122,11 @@ def test_cuda_graph_train_step_matches_eager(backend):
         return history, model
 
     (eager, eager_model), (graphed, graphed_model) = trained(False), trained(True)
-    np.testing.assert_allclose(graphed, eager, rtol=1e-4)
+    # Same kernels; the margin covers cuDNN weight-gradient algorithms that add in any order
+    # (AdamW turns a tiny gradient's sign into a step of lr = 1e-3).
+    np.testing.assert_allclose(graphed, eager, rtol=1e-3)
     for (name, a), b in zip(eager_model.named_parameters(), graphed_model.parameters()):
-        torch.testing.assert_close(b, a, rtol=1e-4, atol=1e-5, msg=name)
+        torch.testing.assert_close(b, a, rtol=1e-3, atol=2e-4, msg=name)
 
 
 def test_cuda_graph_train_step_refuses_another_input_size():
@@ -147,4 +149,4 @@ def test_training_with_cuda_graph_matches_eager(tmp_path):
                          precision="fp32")
     eager = tr.train(dataclasses.replace(cfg, out=str(tmp_path / "eager")))
     graphed = tr.train(dataclasses.replace(cfg, out=str(tmp_path / "graphed"), cuda_graph=True))
-    np.testing.assert_allclose(graphed["losses"], eager["losses"], rtol=1e-4)
+    np.testing.assert_allclose(graphed["losses"], eager["losses"], rtol=1e-3)
