@@ -141,13 +141,14 @@ class CudaGraphTrainStep:
             return output
         self._static = {key: t.clone() for key, t in batch.items()}
         graph = torch.cuda.CUDAGraph()
-        # thread_local: the autograd engine's worker thread runs the captured backward.
-        with torch.cuda.graph(graph, capture_error_mode="thread_local"):
+        # On the warm-ups' stream: a caller still holding a warm-up's loss keeps its autograd
+        # graph, whose gradient-accumulation nodes then run on the stream they were made on.
+        # thread_local: a data loader's pinning thread may make CUDA calls meanwhile.
+        self._side.wait_stream(current)
+        with torch.cuda.graph(graph, stream=self._side, capture_error_mode="thread_local"):
             self._output = self.fn(self._static)
+        current.wait_stream(self._side)
         self._graph, self._grads = graph, [p.grad for p in self.params]
-        # The warm-ups' memory is cached for the side stream, which nothing uses again.
-        self._side = None
-        torch.cuda.empty_cache()
         graph.replay()  # a capture records the step without running it
         return self._output
 

@@ -474,10 +474,11 @@ def _train(cfg: TrainConfig, proc: _Process) -> dict:
     max_norm = cfg.clip if cfg.clip > 0 else float("inf")
 
     def gradients(batch: dict) -> tuple[dict, torch.Tensor]:
-        """Loss terms and the gradient norm before clipping; the gradients, clipped, in .grad."""
+        """Loss terms and the gradient norm before clipping (of normalised images); the gradients,
+        clipped, in .grad."""
         with torch.autocast(proc.device.type, dtype=torch.bfloat16, enabled=precision == "bf16",
                             cache_enabled=not cfg.cuda_graph):
-            outputs = net(normalize(batch["left"]), normalize(batch["right"]), cfg.stride)
+            outputs = net(batch["left"], batch["right"], cfg.stride)
         terms = _per_sample_loss(criterion, outputs, batch)
         terms["total"].backward()
         return terms, torch.nn.utils.clip_grad_norm_(model.parameters(), max_norm)
@@ -488,6 +489,7 @@ def _train(cfg: TrainConfig, proc: _Process) -> dict:
     try:
         for step, batch in zip(range(start_step + 1, cfg.steps + 1), loader):
             batch = {k: v.to(proc.device, non_blocking=True) for k, v in batch.items() if torch.is_tensor(v)}
+            batch["left"], batch["right"] = normalize(batch["left"]), normalize(batch["right"])  # outside a graph
             factor = lr_factor(cfg, step, decay_every)
             for group, base_lr in zip(optimizer.param_groups, (cfg.lr, cfg.head_lr)):
                 group["lr"] = base_lr * factor
