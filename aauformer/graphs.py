@@ -106,7 +106,9 @@ class CudaGraphTrainStep:
     back before the replay). After a replay, ``fn``'s output is the graph's own tensors,
     overwritten by the next call. ``fn`` must not synchronise with the host (no ``.item()``);
     autocast inside it needs ``cache_enabled=False`` (its weight-cast cache would free, on
-    leaving the context, casts the graph reads)."""
+    leaving the context, casts the graph reads). ``params`` must hold every leaf that ``fn``'s
+    backward reaches (a leaf outside it that has a gradient at the capture would accumulate
+    into it on every replay)."""
 
     def __init__(self, fn: Callable[[dict], object], params: Iterable[torch.Tensor], warmup: int = 2):
         self.fn, self.params = fn, list(params)
@@ -117,6 +119,10 @@ class CudaGraphTrainStep:
             raise ValueError(f"warmup must be at least 1, got {warmup}")
         self.device, self.warmup, self.calls = devices.pop(), warmup, 0
         self._graph = self._static = self._grads = self._output = self._side = None
+
+    @property
+    def captured(self) -> bool:
+        return self._graph is not None
 
     def __call__(self, batch: dict) -> object:
         self.calls += 1

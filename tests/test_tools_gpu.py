@@ -4,6 +4,7 @@ import dataclasses
 import numpy as np
 import pytest
 import torch
+from safetensors.torch import load_file
 
 import aauformer
 from aauformer import train as tr
@@ -94,10 +95,11 @@ def test_cuda_graph_cache_evicts_the_least_recent_size():
     assert runner.captures == 3
 
 
-@pytest.mark.parametrize("backend", ["triton", "torch"])
-def test_cuda_graph_train_step_matches_eager(backend):
-    """Five AdamW steps with the forward, loss and backward replayed from a graph: the same losses,
-    gradient norms and weights as eager steps from the same start (fp32: the same kernels)."""
+@pytest.mark.parametrize("backend,precision", [("triton", "fp32"), ("torch", "fp32"), ("triton", "bf16")])
+def test_cuda_graph_train_step_matches_eager(backend, precision):
+    """Five AdamW steps with the forward, loss and backward (recomputing, under bf16 autocast
+    without its cache) replayed from a graph: the same losses, gradient norms and weights as
+    eager steps from the same start (the same kernels)."""
     criterion = aauformer.AAUformerLoss()
     batches = [{"left": torch.randn(2, 3, 48, 96, device="cuda"), "right": torch.randn(2, 3, 48, 96, device="cuda"),
                 "disp": torch.rand(2, 48, 96, device="cuda") * 12 + 1} for _ in range(5)]
@@ -108,7 +110,9 @@ def test_cuda_graph_train_step_matches_eager(backend):
         opt = torch.optim.AdamW(model.parameters(), lr=1e-3)
 
         def gradients(batch):
-            loss = criterion(model(batch["left"], batch["right"], 3), batch["disp"])["total"]
+            with torch.autocast("cuda", torch.bfloat16, enabled=precision == "bf16", cache_enabled=not graphed):
+                out = model(batch["left"], batch["right"], 3)
+            loss = criterion(out, batch["disp"])["total"]
             loss.backward()
             return loss, torch.nn.utils.clip_grad_norm_(model.parameters(), 1.0)
 
@@ -124,9 +128,9 @@ def test_cuda_graph_train_step_matches_eager(backend):
     (eager, eager_model), (graphed, graphed_model) = trained(False), trained(True)
     # Same kernels; the margin covers cuDNN weight-gradient algorithms that add in any order
     # (AdamW turns a tiny gradient's sign into a step of lr = 1e-3).
-    np.testing.assert_allclose(graphed, eager, rtol=1e-3)
+    np.testing.assert_allclose(graphed, eager, rtol={"fp32": 1e-3, "bf16": 1e-2}[precision])
     for (name, a), b in zip(eager_model.named_parameters(), graphed_model.parameters()):
-        torch.testing.assert_close(b, a, rtol=1e-3, atol=2e-4, msg=name)
+        torch.testing.assert_close(b, a, rtol=1e-3, atol={"fp32": 2e-4, "bf16": 2e-3}[precision], msg=name)
 
 
 def test_cuda_graph_train_step_refuses_another_input_size():
@@ -143,10 +147,26 @@ def test_cuda_graph_train_step_refuses_another_input_size():
         step({k: torch.randn(1, 3, 64, 96, device="cuda") for k in batch})
 
 
-def test_training_with_cuda_graph_matches_eager(tmp_path):
+def test_training_with_cuda_graph_matches_eager(tmp_path, monkeypatch):
+    """``--cuda_graph`` captures at step 3 and gives the eager run's losses, gradient norms and
+    final weights."""
+    runners = []
+
+    class Recorded(aauformer.CudaGraphTrainStep):
+        def __init__(self, *args, **kwargs):
+            super().__init__(*args, **kwargs)
+            runners.append(self)
+
+    monkeypatch.setattr(tr, "CudaGraphTrainStep", Recorded)
     cfg = tr.TrainConfig(model_overrides=TINY_MODEL, synthetic_size=(64, 128), synthetic_disparity=(2.0, 16.0),
-                         stride=3, batch_size=2, workers=0, progress=False, steps=5, save_every=5, device="cuda",
-                         precision="fp32")
+                         stride=3, batch_size=2, workers=0, progress=False, steps=6, save_every=6, device="cuda",
+                         precision="fp32", lr=1e-3, head_lr=1e-3)
     eager = tr.train(dataclasses.replace(cfg, out=str(tmp_path / "eager")))
     graphed = tr.train(dataclasses.replace(cfg, out=str(tmp_path / "graphed"), cuda_graph=True))
+    assert len(runners) == 1 and runners[0].captured and runners[0].calls == 6
     np.testing.assert_allclose(graphed["losses"], eager["losses"], rtol=1e-3)
+    norms = [[row["grad_norm"] for row in read_csv_log(out / "log.csv")] for out in (eager["out"], graphed["out"])]
+    np.testing.assert_allclose(norms[1], norms[0], rtol=1e-3)
+    eager_weights, graphed_weights = load_file(eager["checkpoint"]), load_file(graphed["checkpoint"])
+    for name, weight in eager_weights.items():
+        torch.testing.assert_close(graphed_weights[name], weight, rtol=1e-3, atol=2e-4, msg=name)
