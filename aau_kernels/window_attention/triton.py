@@ -6,9 +6,8 @@ the window partition, the region mask and the relative-position bias are index a
 inside the kernels: no padded, rolled, partitioned, bias or mask tensor is built.
 
 Programs: each program serves one head and loops over a run of consecutive windows, stepping
-from one to the next with carries (no integer division in the loop) and loading the next
-window's rows before it computes the current one, a launch of about 16 (forward) / 8
-(backward) programs per SM.
+from one to the next with carries (no integer division in the loop), a launch of about 16
+(forward) / 8 (backward) programs per SM.
 Program ids put the head fastest, so the heads of a window, which share the 128-byte lines of
 the packed layout, run side by side. The bias tile of the head is gathered from the table once
 per program and stays in registers: as 4096 scattered loads it is more L1 traffic than a
@@ -70,8 +69,7 @@ class Launch:
 
 # The forward's choice is bench/tune.py's on an H200 (2026-12-20, s2 L0 bf16 with gradients on:
 # 1.84× the earlier 4 warps / 2 stages / no cap): 8 warps capped at 128 registers a thread
-# keep two programs (16 warps) resident per SM (16-bit tiles; float32 ones would spill under
-# the cap, so they run uncapped, one program per SM). The backward (220 registers at 8 warps on
+# keep two programs (16 warps) resident per SM. The backward (220 registers at 8 warps on
 # sm_90, Triton 3.6: one resident) runs several waves, so the partial last wave costs little,
 # with few enough programs that their partial table gradients (BLOCK² floats each) stay
 # ≈ 17 MB; the tune sweep found nothing 5 % better. Its tiles below 64 slots run 4 warps.
@@ -147,27 +145,14 @@ def _row_offsets(batch, oy, ox, head, s_b, s_h, s_w, s_n):
 
 
 @triton.jit
-def _load_window(ptr, batch, oy, ox, head, s_b, s_h, s_w, s_n, s_d, valid,
-                 HEAD_DIM: tl.constexpr, HEAD_BLOCK: tl.constexpr, INTERPRET: tl.constexpr):
-    """One head's [BLOCK, HEAD_BLOCK] rows of a window's tokens from a [B, H, W, heads, d]
-    tensor (zeros where not valid), in the dtype tl.dot takes."""
-    rows = _row_offsets(batch, oy, ox, head, s_b, s_h, s_w, s_n)
+def _load_rows(ptr, rows, s_d, valid, HEAD_DIM: tl.constexpr, HEAD_BLOCK: tl.constexpr, INTERPRET: tl.constexpr):
+    """[BLOCK, HEAD_BLOCK] tile of rows (zeros where not valid), in the dtype tl.dot takes."""
     dim = tl.arange(0, HEAD_BLOCK)
     mask = valid[:, None] & (dim[None, :] < HEAD_DIM)
     tile = tl.load(ptr + rows[:, None] + dim[None, :] * s_d, mask=mask, other=0.0)
     if INTERPRET:
         tile = tile.to(tl.float32)
     return tile
-
-
-@triton.jit
-def _load_qkv(Q, K, V, sq_b, sq_h, sq_w, sq_n, sq_d, sk_b, sk_h, sk_w, sk_n, sk_d, sv_b, sv_h, sv_w, sv_n, sv_d,
-              batch, oy, ox, head, valid, HEAD_DIM: tl.constexpr, HEAD_BLOCK: tl.constexpr, INTERPRET: tl.constexpr):
-    """The q, k and v tiles of one head and window."""
-    q = _load_window(Q, batch, oy, ox, head, sq_b, sq_h, sq_w, sq_n, sq_d, valid, HEAD_DIM, HEAD_BLOCK, INTERPRET)
-    k = _load_window(K, batch, oy, ox, head, sk_b, sk_h, sk_w, sk_n, sk_d, valid, HEAD_DIM, HEAD_BLOCK, INTERPRET)
-    v = _load_window(V, batch, oy, ox, head, sv_b, sv_h, sv_w, sv_n, sv_d, valid, HEAD_DIM, HEAD_BLOCK, INTERPRET)
-    return q, k, v
 
 
 @triton.jit
@@ -240,7 +225,7 @@ def _window_attention_fwd_kernel(
     """One head, windows group · WINDOWS_PER_PROGRAM + i (i < WINDOWS_PER_PROGRAM):
     O = softmax(scale · Q Kᵀ + bias, masked) V for each window's tokens.
 
-    Windows ≥ n_windows (in the last program) are masked out. The trip count is a constexpr: the
+    Windows ≥ n_windows (the last round) are masked out. The trip count is a constexpr: the
     interpreter of Triton 3.6 cannot loop to a runtime bound.
     """
     pid = tl.program_id(0)
@@ -248,31 +233,18 @@ def _window_attention_fwd_kernel(
     group = pid // heads
     bias_log2 = _bias_log2(TABLE, head, st_r, st_n, WINDOW, BLOCK)
 
-    # Each round loads the next window's q, k, v before it computes the current one, so that
-    # the loads' latency (the loop is latency-bound: a few µs of work per window) overlaps
-    # the softmax and the two products. Windows from `end` on (the next program's) count as
-    # past the end, so the last round loads nothing.
     window_id, batch, win_y, win_x = _first_window(group, n_win_h, n_win_w, WINDOWS_PER_PROGRAM)
-    end = tl.minimum(n_windows, window_id + WINDOWS_PER_PROGRAM)
-    oy, ox, valid, label, interior = _window_tokens(window_id, batch, win_y, win_x, end, n_win_h, n_win_w,
-                                                    H, W, shift, WINDOW, BLOCK)
-    q, k, v = _load_qkv(Q, K, V, sq_b, sq_h, sq_w, sq_n, sq_d, sk_b, sk_h, sk_w, sk_n, sk_d, sv_b, sv_h, sv_w, sv_n, sv_d,
-                        batch, oy, ox, head, valid, HEAD_DIM, HEAD_BLOCK, INTERPRET)
     for i in range(WINDOWS_PER_PROGRAM):
-        next_id, next_batch, next_y, next_x = _next_window(window_id, batch, win_y, win_x, n_win_h, n_win_w)
-        next_oy, next_ox, next_valid, next_label, next_interior = _window_tokens(
-            next_id, next_batch, next_y, next_x, end, n_win_h, n_win_w, H, W, shift, WINDOW, BLOCK)
-        next_q, next_k, next_v = _load_qkv(
-            Q, K, V, sq_b, sq_h, sq_w, sq_n, sq_d, sk_b, sk_h, sk_w, sk_n, sk_d, sv_b, sv_h, sv_w, sv_n, sv_d,
-            next_batch, next_oy, next_ox, head, next_valid, HEAD_DIM, HEAD_BLOCK, INTERPRET)
+        oy, ox, valid, label, interior = _window_tokens(window_id, batch, win_y, win_x, n_windows, n_win_h, n_win_w,
+                                                        H, W, shift, WINDOW, BLOCK)
+        q = _load_rows(Q, _row_offsets(batch, oy, ox, head, sq_b, sq_h, sq_w, sq_n), sq_d, valid, HEAD_DIM, HEAD_BLOCK, INTERPRET)
+        k = _load_rows(K, _row_offsets(batch, oy, ox, head, sk_b, sk_h, sk_w, sk_n), sk_d, valid, HEAD_DIM, HEAD_BLOCK, INTERPRET)
+        v = _load_rows(V, _row_offsets(batch, oy, ox, head, sv_b, sv_h, sv_w, sv_n), sv_d, valid, HEAD_DIM, HEAD_BLOCK, INTERPRET)
 
         p, inv_sum = _probabilities(q, k, bias_log2, valid, label, interior, qk_scale, PRECISION)
         out = tl.dot(p.to(v.dtype), v, input_precision=PRECISION) * inv_sum[:, None]
         _store_rows(OUT, _row_offsets(batch, oy, ox, head, so_b, so_h, so_w, so_n), so_d, valid, out, HEAD_DIM, HEAD_BLOCK)
-
-        window_id, batch, win_y, win_x = next_id, next_batch, next_y, next_x
-        oy, ox, valid, label, interior = next_oy, next_ox, next_valid, next_label, next_interior
-        q, k, v = next_q, next_k, next_v
+        window_id, batch, win_y, win_x = _next_window(window_id, batch, win_y, win_x, n_win_h, n_win_w)
 
 
 @triton.jit(do_not_specialize=SIZE_ARGS)
@@ -296,23 +268,14 @@ def _window_attention_bwd_kernel(
     bias_log2 = _bias_log2(TABLE, head, st_r, st_n, WINDOW, BLOCK)
     ds_sum = tl.zeros([BLOCK, BLOCK], dtype=tl.float32)
 
-    # The next window's rows load before the current one's products, as in the forward.
     window_id, batch, win_y, win_x = _first_window(group, n_win_h, n_win_w, WINDOWS_PER_PROGRAM)
-    end = tl.minimum(n_windows, window_id + WINDOWS_PER_PROGRAM)
-    oy, ox, valid, label, interior = _window_tokens(window_id, batch, win_y, win_x, end, n_win_h, n_win_w,
-                                                    H, W, shift, WINDOW, BLOCK)
-    q, k, v = _load_qkv(Q, K, V, sq_b, sq_h, sq_w, sq_n, sq_d, sk_b, sk_h, sk_w, sk_n, sk_d, sv_b, sv_h, sv_w, sv_n, sv_d,
-                        batch, oy, ox, head, valid, HEAD_DIM, HEAD_BLOCK, INTERPRET)
-    do = _load_window(DO, batch, oy, ox, head, sdo_b, sdo_h, sdo_w, sdo_n, sdo_d, valid, HEAD_DIM, HEAD_BLOCK, INTERPRET)
     for i in range(WINDOWS_PER_PROGRAM):
-        next_id, next_batch, next_y, next_x = _next_window(window_id, batch, win_y, win_x, n_win_h, n_win_w)
-        next_oy, next_ox, next_valid, next_label, next_interior = _window_tokens(
-            next_id, next_batch, next_y, next_x, end, n_win_h, n_win_w, H, W, shift, WINDOW, BLOCK)
-        next_q, next_k, next_v = _load_qkv(
-            Q, K, V, sq_b, sq_h, sq_w, sq_n, sq_d, sk_b, sk_h, sk_w, sk_n, sk_d, sv_b, sv_h, sv_w, sv_n, sv_d,
-            next_batch, next_oy, next_ox, head, next_valid, HEAD_DIM, HEAD_BLOCK, INTERPRET)
-        next_do = _load_window(DO, next_batch, next_oy, next_ox, head, sdo_b, sdo_h, sdo_w, sdo_n, sdo_d, next_valid,
-                               HEAD_DIM, HEAD_BLOCK, INTERPRET)
+        oy, ox, valid, label, interior = _window_tokens(window_id, batch, win_y, win_x, n_windows, n_win_h, n_win_w,
+                                                        H, W, shift, WINDOW, BLOCK)
+        q = _load_rows(Q, _row_offsets(batch, oy, ox, head, sq_b, sq_h, sq_w, sq_n), sq_d, valid, HEAD_DIM, HEAD_BLOCK, INTERPRET)
+        k = _load_rows(K, _row_offsets(batch, oy, ox, head, sk_b, sk_h, sk_w, sk_n), sk_d, valid, HEAD_DIM, HEAD_BLOCK, INTERPRET)
+        v = _load_rows(V, _row_offsets(batch, oy, ox, head, sv_b, sv_h, sv_w, sv_n), sv_d, valid, HEAD_DIM, HEAD_BLOCK, INTERPRET)
+        do = _load_rows(DO, _row_offsets(batch, oy, ox, head, sdo_b, sdo_h, sdo_w, sdo_n), sdo_d, valid, HEAD_DIM, HEAD_BLOCK, INTERPRET)
 
         p, inv_sum = _probabilities(q, k, bias_log2, valid, label, interior, qk_scale, PRECISION)
         p = p * inv_sum[:, None]
@@ -327,10 +290,7 @@ def _window_attention_bwd_kernel(
         _store_rows(DQ, rows, sg_d, valid, dq, HEAD_DIM, HEAD_BLOCK)
         _store_rows(DK, rows, sg_d, valid, dk, HEAD_DIM, HEAD_BLOCK)
         _store_rows(DV, rows, sg_d, valid, dv, HEAD_DIM, HEAD_BLOCK)
-
-        window_id, batch, win_y, win_x = next_id, next_batch, next_y, next_x
-        oy, ox, valid, label, interior = next_oy, next_ox, next_valid, next_label, next_interior
-        q, k, v, do = next_q, next_k, next_v, next_do
+        window_id, batch, win_y, win_x = _next_window(window_id, batch, win_y, win_x, n_win_h, n_win_w)
 
     t = tl.arange(0, BLOCK)
     tl.store(DTILE + pid.to(tl.int64) * BLOCK * BLOCK + t[:, None] * BLOCK + t[None, :], ds_sum)
@@ -408,8 +368,7 @@ def _forward(q, k, v, table, window: int, shift: int, scale: float) -> torch.Ten
             *q.stride(), *k.stride(), *v.stride(), *out.stride(), *table.stride(),
             g.h, g.w, g.heads, g.n_windows, g.n_win_h, g.n_win_w, g.shift, scale * LOG2E,
             **g.constexprs(window), WINDOWS_PER_PROGRAM=per_program,
-            num_warps=FORWARD.num_warps, num_stages=FORWARD.num_stages,
-            maxnreg=FORWARD.maxnreg if q.element_size() == 2 else None,  # float32 tiles spill under the cap
+            num_warps=FORWARD.num_warps, num_stages=FORWARD.num_stages, maxnreg=FORWARD.maxnreg,
         )
     return out
 
