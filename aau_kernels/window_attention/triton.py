@@ -69,7 +69,8 @@ class Launch:
 
 # The forward's choice is bench/tune.py's on an H200 (2026-12-20, s2 L0 bf16 with gradients on:
 # 1.84× the earlier 4 warps / 2 stages / no cap): 8 warps capped at 128 registers a thread
-# keep two programs (16 warps) resident per SM. The backward (220 registers at 8 warps on
+# keep two programs (16 warps) resident per SM (16-bit tiles; float32 ones would spill under
+# the cap, so they run uncapped, one program per SM). The backward (220 registers at 8 warps on
 # sm_90, Triton 3.6: one resident) runs several waves, so the partial last wave costs little,
 # with few enough programs that their partial table gradients (BLOCK² floats each) stay
 # ≈ 17 MB; the tune sweep found nothing 5 % better. Its tiles below 64 slots run 4 warps.
@@ -368,7 +369,8 @@ def _forward(q, k, v, table, window: int, shift: int, scale: float) -> torch.Ten
             *q.stride(), *k.stride(), *v.stride(), *out.stride(), *table.stride(),
             g.h, g.w, g.heads, g.n_windows, g.n_win_h, g.n_win_w, g.shift, scale * LOG2E,
             **g.constexprs(window), WINDOWS_PER_PROGRAM=per_program,
-            num_warps=FORWARD.num_warps, num_stages=FORWARD.num_stages, maxnreg=FORWARD.maxnreg,
+            num_warps=FORWARD.num_warps, num_stages=FORWARD.num_stages,
+            maxnreg=FORWARD.maxnreg if q.element_size() == 2 else None,  # float32 tiles spill under the cap
         )
     return out
 
