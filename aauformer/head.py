@@ -1,16 +1,15 @@
 """Regression head (STTR's design, SPEC §2): optimal transport, raw regression, context adjustment."""
 from __future__ import annotations
 
-import functools
 from typing import Optional
 
 import torch
 import torch.nn as nn
-import torch.nn.functional as F
 from torch.nn.utils.parametrizations import weight_norm
 
 import aau_kernels as ak
 
+from .conv import aligned_cat, aligned_conv, round_up
 from .recompute import recomputed
 
 MASS_EPS = 1e-6
@@ -36,46 +35,6 @@ def raw_regression(log_plan: torch.Tensor, stride: int) -> tuple[torch.Tensor, t
     return disparity, (1.0 - mass).clamp(0.0, 1.0)
 
 
-def _round_up(n: int, multiple: int) -> int:
-    return -(-n // multiple) * multiple
-
-
-def _placed(conv: nn.Conv2d, out_channels: int, in_channels: int, out_at: int = 0, in_at: int = 0):
-    """``conv``'s weight and bias placed at output channels ``out_at…`` and input channels
-    ``in_at…`` of a zero kernel [out_channels, in_channels, k, k]: the same convolution on wider
-    tensors, reading none of their other channels and writing exact zeros to the others."""
-    weight, bias = conv.weight, conv.bias
-    o, i = weight.shape[:2]
-    if (o, i) != (out_channels, in_channels):  # (a zero-width F.pad breaks the ONNX export)
-        weight = F.pad(weight, (0, 0, 0, 0, in_at, in_channels - in_at - i, out_at, out_channels - out_at - o))
-    if bias is not None and o != out_channels:
-        bias = F.pad(bias, (out_at, out_channels - out_at - o))
-    return weight, bias
-
-
-def _conv(x: torch.Tensor, conv: nn.Conv2d, out_channels: int, out_at: int = 0, in_at: int = 0) -> torch.Tensor:
-    weight, bias = _placed(conv, out_channels, x.shape[1], out_at, in_at)
-    return F.conv2d(x, weight, bias, padding=conv.padding)
-
-
-def _aligned_cat(tensors: list[torch.Tensor], multiple: int) -> torch.Tensor:
-    """Channels-last concatenation [N, C, H, W], zero-padded to a multiple of ``multiple``
-    channels: each input copied once into its channels (``torch.cat`` would keep NCHW when the
-    first input has one channel, and the padding and the relayout would be passes of their own)."""
-    dtype = functools.reduce(torch.promote_types, [t.dtype for t in tensors])
-    n, _, h, w = tensors[0].shape
-    channels = sum(t.shape[1] for t in tensors)
-    out = torch.empty(n, _round_up(channels, multiple), h, w, dtype=dtype, device=tensors[0].device,
-                      memory_format=torch.channels_last)
-    at = 0
-    for t in tensors:
-        out[:, at : at + t.shape[1]] = t
-        at += t.shape[1]
-    if at < out.shape[1]:
-        out[:, at:] = 0
-    return out
-
-
 class ResBlock(nn.Module):
     """WDSR-style residual block that sees the normalised disparity at its input."""
 
@@ -86,11 +45,12 @@ class ResBlock(nn.Module):
         self.act = nn.ReLU(inplace=True)
 
     def forward(self, state: torch.Tensor) -> torch.Tensor:
-        """state [N, S, H, W]: the disparity, the features, zeros. conv1 reads the first two (its
-        input is cat(disparity, features)); conv2 writes the features' channels only, so the
-        residual sum carries the disparity and the zeros through unchanged."""
-        hidden = self.act(_conv(state, self.conv1, self.conv1.out_channels))
-        return state + _conv(hidden, self.conv2, state.shape[1], out_at=1)
+        """state [N, S, H, W]: the disparity, the features, ones, zeros. conv1 reads the first
+        two (its input is cat(disparity, features)) and folds its bias into the ones; conv2
+        writes the features' channels only, so the residual sum carries the disparity, the ones
+        and the zeros through unchanged."""
+        hidden = self.act(aligned_conv(state, self.conv1, self.conv1.out_channels, fold_bias=True))
+        return state + aligned_conv(hidden, self.conv2, state.shape[1], out_at=1)
 
 
 class ContextAdjustmentLayer(nn.Module):
@@ -125,27 +85,32 @@ class ContextAdjustmentLayer(nn.Module):
         ``channel_multiple`` (default: 8 on CUDA, where cuDNN's tensor-core convolutions need
         16-byte channel rows and otherwise pad or fall back to direct kernels; 1 elsewhere): the
         4-channel inputs, the 1-channel outputs and the residual blocks' state tensor
-        [disparity, features, zeros] (instead of concatenating the disparity before each block)
-        are zero-padded to a multiple of it (the default 16 and 64 feature channels already are)."""
+        [disparity, features, ones, zeros] (instead of concatenating the disparity before each
+        block) are zero-padded to a multiple of it (the default 16 and 64 feature channels
+        already are). The inputs of disp_in, of the blocks' conv1 and of the occlusion branch
+        carry a channel of ones into which those convolutions fold their biases (aauformer.conv)."""
         multiple = channel_multiple or (8 if image.is_cuda else 1)
         mean = disparity.mean(dim=(1, 2, 3), keepdim=True)
         std = disparity.std(dim=(1, 2, 3), keepdim=True, correction=0)
         d = (disparity - mean) / (std + 1e-6)
         image = image.to(d.dtype)
-        x = _conv(_aligned_cat([d, image], multiple), self.disp_in, self.features)
-        state = _aligned_cat([d.to(x.dtype), x], multiple)
+        x = aligned_conv(aligned_cat([d, image], multiple, ones=True), self.disp_in, self.features, fold_bias=True)
+        state = aligned_cat([d.to(x.dtype), x], multiple, ones=True)
         for block in self.disp_blocks:
             state = recomputed(block, state, recompute=self.recompute)
-        residual = _conv(state, self.disp_out, _round_up(1, multiple), in_at=1)[:, :1]
+        residual = aligned_conv(state, self.disp_out, round_up(1, multiple), in_at=1)[:, :1]
         refined = (d + residual.to(d.dtype)) * std + mean
-        y = _aligned_cat([(occlusion - 0.5) / 0.5, image], multiple)
+        y = aligned_cat([(occlusion - 0.5) / 0.5, image], multiple, ones=True)
         y = recomputed(self._occlusion_logits, y, multiple, recompute=self.recompute)
         occ = torch.sigmoid(y[:, :1].to(d.dtype))
         return refined.contiguous(), occ.contiguous()
 
     def _occlusion_logits(self, y: torch.Tensor, multiple: int) -> torch.Tensor:
-        for layer in self.occ:
-            y = layer(y) if isinstance(layer, nn.ReLU) else _conv(y, layer, _round_up(layer.out_channels, multiple))
+        """The occlusion branch on [occlusion, image, ones, zeros]; the first convolution folds
+        its bias into the ones."""
+        for index, layer in enumerate(self.occ):
+            y = layer(y) if isinstance(layer, nn.ReLU) else aligned_conv(
+                y, layer, round_up(layer.out_channels, multiple), fold_bias=index == 0)
         return y
 
 

@@ -15,6 +15,7 @@ import aau_kernels as ak
 
 from .recompute import recomputed
 from .config import STRIDES
+from .conv import aligned_conv, round_up
 from .norm import LayerNorm
 
 
@@ -108,17 +109,32 @@ class SwinBlock(nn.Module):
         return self.norm2.add(x, self.attn(self.norm1(x), self.shift))
 
 
+class ConvBottleneck(nn.Sequential):
+    """SwinIR's light RSTB convolution: 3×3 (C → C/4), LeakyReLU, 1×1, LeakyReLU, 3×3 (C/4 → C).
+
+    ``channel_multiple`` (default: 8 on CUDA, 1 elsewhere): the C/4 channels are carried
+    zero-padded to a multiple of it (aauformer.conv) — C/4 = 12 at the first level would put
+    two of the three convolutions on cuDNN's direct kernels."""
+
+    def __init__(self, dim: int):
+        super().__init__(
+            nn.Conv2d(dim, dim // 4, 3, padding=1),
+            nn.LeakyReLU(0.2, inplace=True),
+            nn.Conv2d(dim // 4, dim // 4, 1),
+            nn.LeakyReLU(0.2, inplace=True),
+            nn.Conv2d(dim // 4, dim, 3, padding=1),
+        )
+
+    def forward(self, x: torch.Tensor, channel_multiple: Optional[int] = None) -> torch.Tensor:
+        mid = round_up(self[0].out_channels, channel_multiple or (8 if x.is_cuda else 1))
+        y = self[1](aligned_conv(x, self[0], mid))
+        y = self[3](aligned_conv(y, self[2], mid))
+        return aligned_conv(y, self[4], self[4].out_channels)
+
+
 def rstb_conv(dim: int, kind: str) -> nn.Module:
     """SwinIR's convolution at the end of an RSTB: one 3×3, or the light 3×3-1×1-3×3 bottleneck."""
-    if kind == "1conv":
-        return nn.Conv2d(dim, dim, 3, padding=1)
-    return nn.Sequential(
-        nn.Conv2d(dim, dim // 4, 3, padding=1),
-        nn.LeakyReLU(0.2, inplace=True),
-        nn.Conv2d(dim // 4, dim // 4, 1),
-        nn.LeakyReLU(0.2, inplace=True),
-        nn.Conv2d(dim // 4, dim, 3, padding=1),
-    )
+    return nn.Conv2d(dim, dim, 3, padding=1) if kind == "1conv" else ConvBottleneck(dim)
 
 
 class RSTB(nn.Module):

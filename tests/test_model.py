@@ -142,6 +142,56 @@ def test_context_adjustment_convolutions_are_channel_aligned(rng):
         assert cin % 8 == 0 and cout % 8 == 0 and channels_last, mode.seen
 
 
+@pytest.mark.parametrize("channel_multiple", [1, 8])
+def test_rstb_bottleneck_with_padded_channels_matches_the_plain_convolutions(rng, channel_multiple, monkeypatch):
+    """The RSTB bottleneck on C/4 channels padded to a multiple of 8 (C = 36: 9 → 16) equals the
+    three plain convolutions in float64, gradients included; padded, each convolution reads
+    and writes a multiple of 8 channels."""
+    from aauformer.swin import ConvBottleneck
+
+    torch.manual_seed(0)
+    block = ConvBottleneck(36).double()
+    x = torch.randn(2, 36, 11, 13, generator=rng, dtype=torch.float64).to(memory_format=torch.channels_last)
+
+    def run(fn):
+        leaf = x.clone().requires_grad_()
+        block.zero_grad()
+        out = fn(leaf)
+        out.square().sum().backward()
+        return out.detach(), leaf.grad, {n: p.grad.clone() for n, p in block.named_parameters()}
+
+    expected = run(lambda t: torch.nn.Sequential(*block)(t))
+    got = run(lambda t: block(t, channel_multiple=channel_multiple))
+    torch.testing.assert_close(got[0], expected[0], rtol=1e-12, atol=1e-12)
+    torch.testing.assert_close(got[1], expected[1], rtol=1e-10, atol=1e-12)
+    for name, g in expected[2].items():
+        torch.testing.assert_close(got[2][name], g, rtol=1e-10, atol=1e-12, msg=name)
+    channels = []
+    original = torch.nn.functional.conv2d
+
+    def recording(inp, weight, *args, **kwargs):
+        channels.append((inp.shape[1], weight.shape[0]))
+        return original(inp, weight, *args, **kwargs)
+
+    monkeypatch.setattr(torch.nn.functional, "conv2d", recording)
+    with torch.no_grad():
+        block(x, channel_multiple=channel_multiple)
+    assert channels == ([(36, 9), (9, 9), (9, 36)] if channel_multiple == 1 else [(36, 16), (16, 16), (16, 36)])
+
+
+def test_a_bias_folds_only_into_an_odd_same_padded_kernel():
+    from aauformer.conv import aligned_cat, aligned_conv
+
+    torch.manual_seed(0)
+    x = torch.randn(1, 3, 5, 6, dtype=torch.float64)
+    conv = torch.nn.Conv2d(3, 4, 3, padding=1).double()
+    folded = aligned_conv(aligned_cat([x], 8, ones=True), conv, 8, fold_bias=True)
+    torch.testing.assert_close(folded[:, :4], conv(x), rtol=1e-12, atol=1e-12)  # borders included
+    assert folded[:, 4:].abs().max() == 0
+    with pytest.raises(ValueError, match="odd kernel with 'same' padding, got 2x2 with padding"):
+        aligned_conv(aligned_cat([x], 1, ones=True), torch.nn.Conv2d(3, 4, 2).double(), 4, fold_bias=True)
+
+
 def _saved_bytes(fn) -> int:
     """Bytes of the distinct storages autograd keeps for the backward of ``fn()``."""
     storages = {}

@@ -1,0 +1,76 @@
+"""Convolutions on channel-aligned tensors.
+
+cuDNN's tensor-core convolutions want channel counts that are multiples of 8 (16-byte rows in
+half precision); with others it pads or falls back to direct kernels several times slower. The
+model's narrow tensors (the head's 1-, 4- and 17-channel ones, the RSTB bottleneck's C/4) are
+therefore carried zero-padded to a multiple, and each convolution runs with its weights placed
+into a zero kernel of the padded size: the same convolution, reading none of the padding and
+writing exact zeros to it. A tensor may also carry a channel of ones (``aligned_cat(...,
+ones=True)``) into which a convolution folds its bias (``fold_bias``): channels-last cuDNN
+convolutions leave the bias to a separate broadcast add, a full pass over the output that here
+costs as much as a fifth of the convolution.
+"""
+from __future__ import annotations
+
+import functools
+from typing import Optional
+
+import torch
+import torch.nn as nn
+import torch.nn.functional as F
+
+
+def round_up(n: int, multiple: int) -> int:
+    return -(-n // multiple) * multiple
+
+
+def placed_weights(conv: nn.Conv2d, out_channels: int, in_channels: int, out_at: int = 0, in_at: int = 0,
+                   fold_bias: bool = False) -> tuple[torch.Tensor, Optional[torch.Tensor]]:
+    """``conv``'s weight and bias placed at output channels ``out_at…`` and input channels
+    ``in_at…`` of a zero kernel [out_channels, in_channels, k, k]. ``fold_bias``: the input
+    holds ones in the channel right after those read; the bias goes to that channel's centre
+    tap and none is returned (with 'same' padding the centre tap always reads the pixel itself,
+    so it adds exactly the bias everywhere, in the convolution's own accumulator)."""
+    weight, bias = conv.weight, conv.bias
+    o, i, kh, kw = weight.shape
+    if fold_bias and bias is not None:
+        if kh % 2 == 0 or kw % 2 == 0 or tuple(conv.padding) != (kh // 2, kw // 2):
+            raise ValueError(f"a bias folds into the centre tap of an odd kernel with 'same' padding, got "
+                             f"{kh}x{kw} with padding {conv.padding}")
+        tap = F.pad(bias.view(o, 1, 1, 1), (kw // 2, kw // 2, kh // 2, kh // 2))
+        weight, bias, i = torch.cat([weight, tap], dim=1), None, i + 1
+    if (o, i) != (out_channels, in_channels):  # (a zero-width F.pad breaks the ONNX export)
+        weight = F.pad(weight, (0, 0, 0, 0, in_at, in_channels - in_at - i, out_at, out_channels - out_at - o))
+    if bias is not None and o != out_channels:
+        bias = F.pad(bias, (out_at, out_channels - out_at - o))
+    return weight, bias
+
+
+def aligned_conv(x: torch.Tensor, conv: nn.Conv2d, out_channels: int, out_at: int = 0, in_at: int = 0,
+                 fold_bias: bool = False) -> torch.Tensor:
+    """``conv`` on the channels ``in_at…`` of ``x``, written to channels ``out_at…`` of an
+    ``out_channels``-channel output (zeros elsewhere); ``fold_bias``: see :func:`placed_weights`."""
+    weight, bias = placed_weights(conv, out_channels, x.shape[1], out_at, in_at, fold_bias)
+    return F.conv2d(x, weight, bias, padding=conv.padding)
+
+
+def aligned_cat(tensors: list[torch.Tensor], multiple: int, ones: bool = False) -> torch.Tensor:
+    """Channels-last concatenation [N, C, H, W], zero-padded to a multiple of ``multiple``
+    channels, with ``ones``: a channel of ones right after the inputs (for a bias to fold
+    into). Each input is copied once into its channels (``torch.cat`` would keep NCHW when the
+    first input has one channel, and the padding and the relayout would be passes of their own)."""
+    dtype = functools.reduce(torch.promote_types, [t.dtype for t in tensors])
+    n, _, h, w = tensors[0].shape
+    channels = sum(t.shape[1] for t in tensors)
+    out = torch.empty(n, round_up(channels + ones, multiple), h, w, dtype=dtype, device=tensors[0].device,
+                      memory_format=torch.channels_last)
+    at = 0
+    for t in tensors:
+        out[:, at : at + t.shape[1]] = t
+        at += t.shape[1]
+    if ones:
+        out[:, at] = 1
+        at += 1
+    if at < out.shape[1]:
+        out[:, at:] = 0
+    return out
