@@ -127,10 +127,13 @@ def test_cuda_graph_train_step_matches_eager(backend, precision):
 
     (eager, eager_model), (graphed, graphed_model) = trained(False), trained(True)
     # Same kernels; the margin covers cuDNN weight-gradient algorithms that add in any order
-    # (AdamW turns a tiny gradient's sign into a step of lr = 1e-3).
+    # (AdamW turns a tiny gradient's sign into a step of lr = 1e-3: in bf16 one weight in ~10⁵
+    # differed by 2.3e-3 on an H100, a different one in each run; the losses and gradient
+    # norms catch a graph that replays wrongly).
     np.testing.assert_allclose(graphed, eager, rtol={"fp32": 1e-3, "bf16": 1e-2}[precision])
     for (name, a), b in zip(eager_model.named_parameters(), graphed_model.parameters()):
-        torch.testing.assert_close(b, a, rtol=1e-3, atol={"fp32": 2e-4, "bf16": 2e-3}[precision], msg=name)
+        torch.testing.assert_close(b, a, rtol=1e-3, atol={"fp32": 2e-4, "bf16": 1e-2}[precision],
+                                   msg=lambda text, name=name: f"{name}: {text}")
 
 
 def test_cuda_graph_train_step_refuses_another_input_size():
