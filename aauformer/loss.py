@@ -107,12 +107,13 @@ class AAUformerLoss(nn.Module):
         left_tap = target.floor().clamp(0, w - 1)
         frac = (target - left_tap).clamp(0, 1)
         right_tap = (left_tap + 1).clamp(max=w - 1)
-        plan = log_plan[:, :, :w, :]
-        log_t = torch.logaddexp(
-            plan.gather(-1, left_tap.long()[..., None])[..., 0] + torch.log1p(-frac),
-            plan.gather(-1, right_tap.long()[..., None])[..., 0] + torch.log(frac),
-        )
-        rr = _masked_mean(-log_t, matched_low) + _masked_mean(-log_plan[:, :, :w, w], occ_low)
+        # One gather of the three plan entries a low-res pixel reads (the target's two taps, its
+        # dustbin column), rows < w of the plan: its backward makes one plan-sized gradient,
+        # where a slice, two gathers and a select kept two alive through the head's backward.
+        columns = torch.stack([left_tap, right_tap, torch.full_like(left_tap, w)], dim=-1).long()
+        taps = log_plan.gather(-1, columns)
+        log_t = torch.logaddexp(taps[..., 0] + torch.log1p(-frac), taps[..., 1] + torch.log(frac))
+        rr = _masked_mean(-log_t, matched_low) + _masked_mean(-taps[..., 2], occ_low)
 
         l1_raw = _masked_mean(F.smooth_l1_loss(outputs["disp_low"].float(), disp_low, reduction="none"), matched_low)
         gt = torch.where(matched, disp, 0.0)

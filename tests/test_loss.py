@@ -159,3 +159,85 @@ def test_loss_makes_no_host_tensors():
     with _NoHostTensors():
         terms = a.AAUformerLoss()(outputs, disp)
     assert terms["total"].device.type == "meta"
+
+
+def _relative_response_by_pixel(log_plan, disp, stride):
+    """L_rr by its definition, pixel by pixel in float64 (SPEC §3): the low-res ground truth is
+    the full-resolution pixel (s·y + ⌊s/2⌋, s·x + ⌊s/2⌋); matched pixels read T linearly
+    interpolated at x − d/s, occluded ones the dustbin column."""
+    n, h, w1, _ = log_plan.shape
+    w = w1 - 1
+    occluded = a.occlusion_from_disparity(disp)
+    matched_terms, occluded_terms = [], []
+    for b in range(n):
+        for y in range(h):
+            for x in range(w):
+                gy, gx = stride * y + stride // 2, stride * x + stride // 2
+                if gy >= disp.shape[1] or gx >= disp.shape[2]:
+                    continue
+                d = float(disp[b, gy, gx])
+                if bool(occluded[b, gy, gx]):
+                    occluded_terms.append(-log_plan[b, y, x, w])
+                elif math.isfinite(d) and d > 0 and x - d / stride >= 0:
+                    t = x - d / stride
+                    left = min(max(math.floor(t), 0), w - 1)
+                    frac = min(max(t - left, 0.0), 1.0)
+                    right = min(left + 1, w - 1)
+                    matched_terms.append(-torch.logaddexp(log_plan[b, y, x, left] + math.log1p(-frac),
+                                                          log_plan[b, y, x, right] + math.log(frac)))
+    mean = lambda terms: torch.stack(terms).mean() if terms else log_plan.sum() * 0  # noqa: E731
+    return mean(matched_terms) + mean(occluded_terms)
+
+
+def test_relative_response_and_its_plan_gradient_match_the_definition():
+    """Random plan and disparities (fractional targets, occlusions, targets past the left edge
+    and on the last column, where both taps are one column): L_rr and d L_rr / d log T equal the
+    pixel-by-pixel definition in float64."""
+    gen = torch.Generator().manual_seed(3)
+    n, h, w, stride = 2, 4, 7, 2
+    log_plan = torch.randn(n, h, w + 1, w + 1, generator=gen, dtype=torch.float64)
+    disp = torch.rand(n, h * stride, w * stride, generator=gen, dtype=torch.float64) * 9 + 0.3
+    disp[0, :, -3:] = 0.5  # targets near the last column
+    outputs = {"log_plan": log_plan.clone().requires_grad_(), "disp_low": torch.zeros(n, h, w, dtype=torch.float64),
+               "disp": torch.zeros(n, h * stride, w * stride, dtype=torch.float64),
+               "occ": torch.full((n, h * stride, w * stride), 0.5, dtype=torch.float64), "stride": stride}
+    rr = a.AAUformerLoss(a.LossWeights(rr=1, l1_raw=0, l1=0, occ_bce=0))(outputs, disp)["rr"]
+    rr.backward()
+    expected_plan = log_plan.clone().requires_grad_()
+    expected = _relative_response_by_pixel(expected_plan, disp, stride)
+    expected.backward()
+    torch.testing.assert_close(rr, expected.float() if rr.dtype == torch.float32 else expected, rtol=1e-5, atol=1e-6)
+    torch.testing.assert_close(outputs["log_plan"].grad.double(), expected_plan.grad, rtol=1e-5, atol=1e-6)
+    assert expected_plan.grad.abs().sum() > 0
+
+
+def test_relative_response_backward_makes_one_plan_sized_gradient():
+    """The loss reads the plan through one gather, so its backward makes one plan-sized
+    gradient (a zero tensor and the scatter into it): the plan's slices, select and two
+    gathers made six, and left two alive through the head's backward, the training step's
+    peak, until Sinkhorn's backward took them."""
+    n, h, w, stride = 1, 6, 16, 2
+    outputs = {"log_plan": torch.randn(n, h, w + 1, w + 1).requires_grad_(), "disp_low": torch.zeros(n, h, w),
+               "disp": torch.zeros(n, h * stride, w * stride), "occ": torch.full((n, h * stride, w * stride), 0.5),
+               "stride": stride}
+    disp = torch.rand(n, h * stride, w * stride) * 8 + 0.5
+    rr = a.AAUformerLoss(a.LossWeights(rr=1, l1_raw=0, l1=0, occ_bce=0))(outputs, disp)["rr"]
+    plan_numel = outputs["log_plan"].numel()
+
+    class PlanSized(torch.utils._python_dispatch.TorchDispatchMode):
+        """Storages of the plan's size (or its [.., w, w+1] rows') that ops make."""
+
+        def __init__(self):
+            super().__init__()
+            self.storages = set()
+
+        def __torch_dispatch__(self, func, types, args=(), kwargs=None):
+            out = func(*args, **(kwargs or {}))
+            for t in torch.utils._pytree.tree_leaves(out):
+                if isinstance(t, torch.Tensor) and t.numel() >= 0.9 * plan_numel and not t._is_view():
+                    self.storages.add(t.untyped_storage().data_ptr())
+            return out
+
+    with PlanSized() as mode:
+        rr.backward()
+    assert len(mode.storages) <= 2
