@@ -24,6 +24,12 @@ def round_up(n: int, multiple: int) -> int:
     return -(-n // multiple) * multiple
 
 
+def alignment(x: torch.Tensor, multiple: Optional[int] = None) -> int:
+    """``multiple`` if given, else the alignment the convolutions on ``x`` need: 8 channels on
+    CUDA (cuDNN's tensor cores), 1 elsewhere."""
+    return multiple or (8 if x.is_cuda else 1)
+
+
 def placed_weights(conv: nn.Conv2d, out_channels: int, in_channels: int, out_at: int = 0, in_at: int = 0,
                    fold_bias: bool = False) -> tuple[torch.Tensor, Optional[torch.Tensor]]:
     """``conv``'s weight and bias placed at output channels ``out_at…`` and input channels

@@ -9,7 +9,7 @@ from torch.nn.utils.parametrizations import weight_norm
 
 import aau_kernels as ak
 
-from .conv import aligned_cat, aligned_conv, round_up
+from .conv import aligned_cat, aligned_conv, alignment, round_up
 from .recompute import recomputed
 
 MASS_EPS = 1e-6
@@ -89,7 +89,7 @@ class ContextAdjustmentLayer(nn.Module):
         block) are zero-padded to a multiple of it (the default 16 and 64 feature channels
         already are). The inputs of disp_in, of the blocks' conv1 and of the occlusion branch
         carry a channel of ones into which those convolutions fold their biases (aauformer.conv)."""
-        multiple = channel_multiple or (8 if image.is_cuda else 1)
+        multiple = alignment(image, channel_multiple)
         mean = disparity.mean(dim=(1, 2, 3), keepdim=True)
         std = disparity.std(dim=(1, 2, 3), keepdim=True, correction=0)
         d = (disparity - mean) / (std + 1e-6)

@@ -15,7 +15,7 @@ import aau_kernels as ak
 
 from .recompute import recomputed
 from .config import STRIDES
-from .conv import aligned_conv, round_up
+from .conv import aligned_conv, alignment, round_up
 from .norm import LayerNorm
 
 
@@ -126,7 +126,7 @@ class ConvBottleneck(nn.Sequential):
         )
 
     def forward(self, x: torch.Tensor, channel_multiple: Optional[int] = None) -> torch.Tensor:
-        mid = round_up(self[0].out_channels, channel_multiple or (8 if x.is_cuda else 1))
+        mid = round_up(self[0].out_channels, alignment(x, channel_multiple))
         y = self[1](aligned_conv(x, self[0], mid))
         y = self[3](aligned_conv(y, self[2], mid))
         return aligned_conv(y, self[4], self[4].out_channels)

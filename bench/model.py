@@ -159,7 +159,7 @@ def training_step_fn(model, stride, h, w, precision, graphed=False):
 
 def graphed_training_step(model, stride, h, w, precision):
     """The graphed training step and the peak MB of its warm-ups and capture (the graph keeps
-    that pool; replays allocate nothing)."""
+    that pool; a replay allocates only the eager AdamW step's temporaries)."""
     step = training_step_fn(model, stride, h, w, precision, graphed=True)
     torch.cuda.synchronize()
     base = torch.cuda.memory_allocated()

@@ -185,7 +185,9 @@ def _relative_response_by_pixel(log_plan, disp, stride):
                     right = min(left + 1, w - 1)
                     matched_terms.append(-torch.logaddexp(log_plan[b, y, x, left] + math.log1p(-frac),
                                                           log_plan[b, y, x, right] + math.log(frac)))
-    mean = lambda terms: torch.stack(terms).mean() if terms else log_plan.sum() * 0  # noqa: E731
+    def mean(terms):
+        return torch.stack(terms).mean() if terms else log_plan.sum() * 0
+
     return mean(matched_terms) + mean(occluded_terms)
 
 
@@ -206,7 +208,7 @@ def test_relative_response_and_its_plan_gradient_match_the_definition():
     expected_plan = log_plan.clone().requires_grad_()
     expected = _relative_response_by_pixel(expected_plan, disp, stride)
     expected.backward()
-    torch.testing.assert_close(rr, expected.float() if rr.dtype == torch.float32 else expected, rtol=1e-5, atol=1e-6)
+    torch.testing.assert_close(rr.double(), expected, rtol=1e-5, atol=1e-6)
     torch.testing.assert_close(outputs["log_plan"].grad.double(), expected_plan.grad, rtol=1e-5, atol=1e-6)
     assert expected_plan.grad.abs().sum() > 0
 
