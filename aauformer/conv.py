@@ -8,7 +8,8 @@ into a zero kernel of the padded size: the same convolution, reading none of the
 writing exact zeros to it. A tensor may also carry a channel of ones (``aligned_cat(...,
 ones=True)``) into which a convolution folds its bias (``fold_bias``): channels-last cuDNN
 convolutions leave the bias to a separate broadcast add, a full pass over the output that here
-costs as much as a fifth of the convolution.
+costs as much as a fifth of the convolution. :class:`ReLU` rectifies in place and, in the
+backward, masks the incoming gradient in place too.
 """
 from __future__ import annotations
 
@@ -18,6 +19,7 @@ from typing import Optional
 import torch
 import torch.nn as nn
 import torch.nn.functional as F
+from torch.autograd.function import once_differentiable
 
 
 def round_up(n: int, multiple: int) -> int:
@@ -80,3 +82,33 @@ def aligned_cat(tensors: list[torch.Tensor], multiple: int, ones: bool = False) 
     if at < out.shape[1]:
         out[:, at:] = 0
     return out
+
+
+class _ReLUInPlace(torch.autograd.Function):
+    @staticmethod
+    def forward(ctx, x):
+        ctx.mark_dirty(x)
+        ctx.save_for_backward(x.relu_())
+        return x
+
+    @staticmethod
+    @once_differentiable
+    def backward(ctx, grad):
+        (out,) = ctx.saved_tensors
+        if grad.is_contiguous() or grad.is_contiguous(memory_format=torch.channels_last):
+            return torch.ops.aten.threshold_backward.grad_input(grad, out, 0, grad_input=grad)
+        return torch.ops.aten.threshold_backward(grad, out, 0)  # expanded or overlapping: no writes
+
+
+class ReLU(nn.Module):
+    """``nn.ReLU(inplace=True)`` whose backward also works in place: it zeroes the incoming
+    gradient where the output is 0 instead of writing a new tensor. The gradient of a
+    convolution's input is a fresh tensor used once, so at full resolution this saves one
+    activation-sized buffer per layer at the backward's peak (36 MB for the context adjustment's
+    64-channel hidden tensors at 384×768). A gradient without a dense layout (an expanded one)
+    is masked out of place."""
+
+    def forward(self, x: torch.Tensor) -> torch.Tensor:
+        if torch.is_grad_enabled() and x.requires_grad and not (torch.compiler.is_compiling() or torch.jit.is_tracing()):
+            return _ReLUInPlace.apply(x)
+        return x.relu_()

@@ -192,6 +192,39 @@ def test_a_bias_folds_only_into_an_odd_same_padded_kernel():
         aligned_conv(aligned_cat([x], 1, ones=True), torch.nn.Conv2d(3, 4, 2).double(), 4, fold_bias=True)
 
 
+def test_relu_masks_its_incoming_gradient_in_place(rng):
+    """The head's ReLU: the gradient of F.relu in float64, written into the buffer it received
+    (one activation-sized tensor fewer at the backward's peak), and out of place for an expanded
+    gradient (which has no room for in-place writes)."""
+    from aauformer.conv import ReLU
+
+    seen = {}
+
+    class Probe(torch.autograd.Function):  # a copy whose backward notes the gradient it receives
+        @staticmethod
+        def forward(ctx, t):
+            return t.clone()
+
+        @staticmethod
+        def backward(ctx, grad):
+            seen["out"] = grad.data_ptr()
+            return grad
+
+    x = torch.randn(2, 5, 7, 3, generator=rng, dtype=torch.float64).to(memory_format=torch.channels_last)
+    x.requires_grad_()
+    weight = torch.randn(2, 5, 7, 3, generator=rng, dtype=torch.float64)
+    y = ReLU()(Probe.apply(x))
+    y.register_hook(lambda grad: seen.update(into=grad.data_ptr()))
+    (y * weight).sum().backward()
+    torch.testing.assert_close(x.grad, weight * (x > 0), rtol=0, atol=0)
+    assert seen["into"] == seen["out"]
+
+    x.grad = None
+    ReLU()(Probe.apply(x)).sum().backward()  # the sum's gradient is an expanded scalar
+    torch.testing.assert_close(x.grad, (x > 0).double(), rtol=0, atol=0)
+    assert torch.equal(ReLU()(x.detach().clone()), x.detach().relu())  # without autograd: relu_
+
+
 def _saved_bytes(fn) -> int:
     """Bytes of the distinct storages autograd keeps for the backward of ``fn()``."""
     storages = {}
