@@ -250,6 +250,7 @@ def main():
     parser.add_argument("--no-compile", dest="compile", action="store_false")
     parser.add_argument("--no-graph", dest="graph", action="store_false",
                         help="skip the CUDA-graph rows (inference captured once, replayed)")
+    parser.add_argument("--no-inference", dest="inference", action="store_false")
     parser.add_argument("--no-train", dest="train", action="store_false")
     parser.add_argument("--train-strides", type=int, nargs="+", default=[3, 2, 1],
                         help="strides of the training rows (3: the 384×768 crop, its cudnn.benchmark and CUDA-graph rows)")
@@ -267,8 +268,9 @@ def main():
     (out / "model_info.json").write_text(json.dumps({"environment": environment(), **info}, indent=1))
 
     notes = f"parameters {info['parameters']}; GFLOPs per stride {info['gflops']}; paper Table 7 (RTX 3090) {PAPER_TABLE7}"
-    measure_inference(args, left, right, ResultFile(
-        "model_inference", ["stride", "backend", "compiled", "graphed", "precision", "ms", "host_ms", "peak_mb", "error"], out, notes))
+    if args.inference:
+        measure_inference(args, left, right, ResultFile(
+            "model_inference", ["stride", "backend", "compiled", "graphed", "precision", "ms", "host_ms", "peak_mb", "error"], out, notes))
     if args.profile:  # the fused model: bf16 inference at stride 2, one bf16 training step at stride 3
         model = build("triton")
         train_step = training_step_fn(model, 3, 384, 768, "bf16")

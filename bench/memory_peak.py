@@ -1,0 +1,185 @@
+"""Where a training step's peak GPU memory sits: the op that reaches it and the tensors alive then.
+
+A ``TorchDispatchMode`` sees every op of the step, forward and backward (the autograd engine
+carries the mode into its thread; recomputed forwards run inside the backward), reads the
+allocator's peak after each one and tags each fresh output allocation with the op, module and
+autograd node that made it. A first traced step finds the op during which the peak is reached;
+a second, identical one stops right after that op and lists the live allocator blocks
+(``torch.cuda.memory._snapshot``) by their tag. Same step as bench/model.py's training rows:
+forward, loss, backward, AdamW, bf16 autocast, batch 1.
+
+    python bench/memory_peak.py --backends triton torch --out DIR   # stride 3, 384×768
+"""
+from __future__ import annotations
+
+import argparse
+import collections
+import json
+import sys
+from pathlib import Path
+
+import torch
+from torch.utils._python_dispatch import TorchDispatchMode
+from torch.utils._pytree import tree_flatten
+
+sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
+
+import aauformer  # noqa: E402
+from bench.common import RESULTS, environment, markdown_table  # noqa: E402
+
+MB = 2**20
+BEFORE = ("(allocated before the step)", "", "", "", "")
+INSIDE = ("(inside an op: not one of its outputs)", "", "", "", "")
+
+
+class PeakTracer(TorchDispatchMode):
+    """Counts ops, follows ``max_memory_allocated`` and tags fresh output storages.
+
+    ``stop_at``: after that op, ``snapshot`` holds the allocator's blocks and ``allocated_then``
+    what was allocated."""
+
+    def __init__(self, module_path: list[str], stop_at: int | None = None, device: str = "cuda"):
+        super().__init__()
+        self.module_path, self.stop_at, self.device = module_path, stop_at, device
+        self.phase = "forward"
+        self.index = 0
+        self.peak, self.peak_op = 0, None
+        self.owner: dict[int, tuple] = {}
+        self.snapshot = self.allocated_then = self.stop_op = None
+
+    def __torch_dispatch__(self, func, types, args=(), kwargs=None):
+        out = func(*args, **(kwargs or {}))
+        self.index += 1
+        node = torch._C._current_autograd_node()
+        where = (self.phase, self.module_path[-1] if self.module_path else "", node.name() if node is not None else "", str(func))
+        inputs = {t.untyped_storage().data_ptr() for t in tree_flatten((args, kwargs))[0] if isinstance(t, torch.Tensor)}
+        for t in tree_flatten(out)[0]:
+            if isinstance(t, torch.Tensor) and t.device.type == self.device:
+                ptr = t.untyped_storage().data_ptr()
+                if ptr not in inputs:  # a view or an in-place result keeps its first tag
+                    self.owner[ptr] = ((*where, f"{tuple(t.shape)} {str(t.dtype).removeprefix('torch.')}"),
+                                       t.untyped_storage().nbytes())
+        peak = torch.cuda.max_memory_allocated()
+        if peak > self.peak:
+            self.peak, self.peak_op = peak, (self.index, *where)
+        if self.index == self.stop_at:
+            self.allocated_then = torch.cuda.memory_allocated()
+            self.snapshot = torch.cuda.memory._snapshot()
+            self.stop_op = (self.index, *where)
+        return out
+
+
+def module_path_hooks(model: torch.nn.Module, path: list[str]):
+    """Forward hooks that keep ``path`` = the names of the modules being run, outermost first."""
+    def enter(name):
+        return lambda module, args: path.append(name)
+
+    def leave(module, args, output):
+        path.pop()  # (a hook that returns something replaces the output)
+
+    # always_call: a recomputation that stops early (non-reentrant checkpointing) leaves by an exception
+    return [hook for name, module in model.named_modules() if name
+            for hook in (module.register_forward_pre_hook(enter(name)),
+                         module.register_forward_hook(leave, always_call=True))]
+
+
+def live_blocks(snapshot: dict) -> list[tuple[int, int, int]]:
+    """(address, size, requested size) of every allocated block of the snapshot."""
+    blocks = []
+    for segment in snapshot["segments"]:
+        address = segment["address"]
+        for block in segment["blocks"]:
+            if block["state"] == "active_allocated":
+                blocks.append((block.get("address", address), block["size"], block.get("requested_size", 0)))
+            address += block["size"]
+    return blocks
+
+
+def trace(backend: str, stride: int, h: int, w: int, device: str = "cuda") -> dict:
+    torch.manual_seed(0)
+    model = aauformer.build_model("base", backend=backend).to(device).train()
+    gen = torch.Generator(device=device).manual_seed(1)
+    left, right = (torch.randn(1, 3, h, w, generator=gen, device=device) for _ in range(2))
+    disp = torch.rand(1, h, w, generator=gen, device=device) * 60 + 1
+    criterion = aauformer.AAUformerLoss()
+    opt = torch.optim.AdamW(model.parameters(), lr=1e-4, weight_decay=1e-4)
+    path: list[str] = []
+    hooks = module_path_hooks(model, path)
+
+    def step(tracer=None):
+        opt.zero_grad(set_to_none=True)
+        with torch.autocast(device, torch.bfloat16):
+            out = model(left, right, stride)
+        loss = criterion(out, disp)["total"]
+        if tracer is not None:
+            tracer.phase = "backward"
+        loss.backward()
+        if tracer is not None:
+            tracer.phase = "optimizer"
+        opt.step()
+
+    def traced(stop_at=None):
+        torch.cuda.synchronize()
+        before = {address for address, _, _ in live_blocks(torch.cuda.memory._snapshot())}
+        base = torch.cuda.memory_allocated()
+        torch.cuda.reset_peak_memory_stats()
+        tracer = PeakTracer(path, stop_at, device)
+        with tracer:
+            step(tracer)
+        torch.cuda.synchronize()
+        return tracer, base, before
+
+    step()  # JIT, AdamW's states
+    first, base, _ = traced()
+    second, _, before = traced(stop_at=first.peak_op[0])
+    for handle in hooks:
+        handle.remove()
+
+    groups = collections.defaultdict(lambda: [0, 0])
+    for address, size, requested in live_blocks(second.snapshot):
+        key, nbytes = second.owner.get(address, (BEFORE if address in before else INSIDE, None))
+        if nbytes is not None and nbytes != requested:  # the tagged output was freed, the address reused
+            key = INSIDE
+        groups[key][0] += 1
+        groups[key][1] += size
+    rows = [dict(phase=k[0], module=k[1], autograd_node=k[2], op=k[3], tensor=k[4],
+                 blocks=n, mb=round(size / MB, 1)) for k, (n, size) in groups.items()]
+    rows.sort(key=lambda r: -r["mb"])
+    peak_op = dict(zip(("index", "phase", "module", "autograd_node", "op"), first.peak_op))
+    return dict(backend=backend, stride=stride, crop=f"{h}x{w}", base_mb=round(base / MB, 1),
+                peak_mb=round(first.peak / MB, 1), peak_extra_mb=round((first.peak - base) / MB, 1),
+                ops=first.index, peak_op=peak_op,
+                same_op_in_second_step=second.stop_op is not None and second.stop_op[1:] == first.peak_op[1:],
+                allocated_after_peak_op_mb=round(second.allocated_then / MB, 1), live=rows)
+
+
+def main(argv=None):
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("--backends", nargs="+", default=["triton", "torch"])
+    parser.add_argument("--stride", type=int, default=3)
+    parser.add_argument("--crop", type=int, nargs=2, default=[384, 768], metavar=("H", "W"))
+    parser.add_argument("--top", type=int, default=25, help="rows of the table per backend")
+    parser.add_argument("--out", type=Path, default=RESULTS)
+    args = parser.parse_args(argv)
+    if not torch.cuda.is_available():
+        parser.error("needs a CUDA device")
+    args.out.mkdir(parents=True, exist_ok=True)
+    results = [trace(backend, args.stride, *args.crop) for backend in args.backends]
+    env = environment()
+    (args.out / "memory_peak.json").write_text(json.dumps(dict(environment=env, results=results), indent=1))
+    lines = ["# memory_peak", "", ", ".join(f"{k} {v}" for k, v in env.items()), ""]
+    for r in results:
+        op = r["peak_op"]
+        lines += [f"## {r['backend']}, stride {r['stride']}, {r['crop']}", "",
+                  f"Peak {r['peak_mb']} MB ({r['peak_extra_mb']} MB above the {r['base_mb']} MB allocated before the step), "
+                  f"reached in op {op['index']} of {r['ops']}: {op['op']} ({op['phase']}, module {op['module'] or '-'}, "
+                  f"autograd node {op['autograd_node'] or '-'}); {r['allocated_after_peak_op_mb']} MB allocated right after it "
+                  f"(the rest was the op's own scratch). Second step stopped at the same op: {r['same_op_in_second_step']}.",
+                  "", "Live blocks after that op, by the op that allocated them:", "",
+                  markdown_table(r["live"][: args.top], ["mb", "blocks", "phase", "module", "autograd_node", "op", "tensor"]), ""]
+    (args.out / "memory_peak.md").write_text("\n".join(lines))
+    print("\n".join(lines))
+
+
+if __name__ == "__main__":
+    main()
