@@ -83,18 +83,21 @@ def measure_cuda(fn: Callable[[], object], warmup_ms: int = 50, rep_ms: int = 20
         result["host_ms"] = (time.perf_counter() - start) * 1e3 / host_calls
         torch.cuda.synchronize()
     if graph:
-        # A failed capture is retried once after emptying the allocator's cache: in the H100
-        # run of 2026-12-22 the first forward+backward capture of each process failed for
-        # every competitor of that shape and the next shape's, after an empty_cache, worked.
-        for attempt in range(2):
+        # A failed capture is retried once after emptying the allocator's cache (both errors
+        # are kept): in the runs of 2026-12-22 the first forward+backward shape of a window
+        # benchmark process failed to capture for every competitor, retry included, and every
+        # later shape captured.
+        errors = []
+        for _ in range(2):
             try:
                 result["graph_ms"] = graph_replay_ms(fn, rep_ms, ms)
-                result.pop("graph_error", None)
                 break
             except Exception as err:  # host synchronisation or CPU tensors inside fn
                 torch.cuda.synchronize()
                 torch.cuda.empty_cache()
-                result["graph_error"] = error_text(err) + (" (after a retry)" if attempt else "")
+                errors.append(error_text(err))
+        if errors:
+            result["graph_error"] = " | retry: ".join(errors) if "graph_ms" not in result else f"(retry captured) {errors[0]}"
     return result
 
 

@@ -24,6 +24,7 @@ respect to q, k, v and the table.
 from __future__ import annotations
 
 import argparse
+import math
 import sys
 import time
 from pathlib import Path
@@ -222,6 +223,13 @@ def run(args) -> list[dict]:
     fns = competitor_fns(dynamic=not args.static)
     hbm = copy_bandwidth_gbs()
     print(f"device-to-device copy: {hbm:.0f} GB/s")
+    if "fwd+bwd" in args.modes and "triton" in fns:
+        # The first forward+backward shape of a process has never captured (every competitor,
+        # retry included; later shapes do): a throwaway one at the smallest shape goes first.
+        primer = argparse.Namespace(**{**vars(args), "modes": ["fwd+bwd"], "competitors": ["triton"]})
+        print("priming the forward+backward graph capture:", flush=True)
+        measure_group(fns, primer, min(SHAPES, key=lambda name: math.prod(SHAPES[name])), args.dtypes[0], gen, hbm,
+                      lambda group: None)
     rows, start = [], time.perf_counter()
     for shape_name in args.shapes:  # the model's largest level first, in both dtypes
         for dtype_name in args.dtypes:
