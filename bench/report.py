@@ -72,12 +72,12 @@ def plot_vs_resolution(rows, path):
     plt.close(fig)
 
 
-def find(rows, graphed=False, cudnn_benchmark=False, **match):
-    """The first row whose fields equal ``match`` and that has a timing (rows written before
-    the CUDA-graph and cudnn.benchmark rows existed count as neither)."""
+def find(rows, graphed=False, cudnn_benchmark=False, compiled=False, **match):
+    """The first row whose fields equal ``match`` and that has a timing (rows without a
+    CUDA-graph, cudnn.benchmark or compile field count as neither)."""
     return next((r for r in rows if all(r.get(k) == v for k, v in match.items())
                  and bool(r.get("graphed")) == graphed and bool(r.get("cudnn_benchmark")) == cudnn_benchmark
-                 and "ms" in r), None)
+                 and bool(r.get("compiled")) == compiled and "ms" in r), None)
 
 
 def ratio_row(target, measured, goal, met):
@@ -116,12 +116,16 @@ def target_rows(inference, training) -> list[dict]:
     memory = eager["peak_mb"] / ours["peak_mb"] if both else None
     rows.append(ratio_row("training step s3 speed-up vs reference eager", f"{speed:.2f}×" if both else "", "≥ 4×",
                           None if speed is None else speed >= 4))
-    graphed = find(training, stride=3, backend="triton", graphed=True)
-    speed = eager["ms"] / graphed["ms"] if graphed and eager else None
-    rows.append(ratio_row("training step s3 speed-up vs reference eager, fused in a CUDA graph",
-                          f"{speed:.2f}×" if speed else "", "≥ 4×", None if speed is None else speed >= 4))
     rows.append(ratio_row("training step s3 peak memory, reference / fused", f"{memory:.2f}×" if both else "", "≥ 3×",
                           None if memory is None else memory >= 3))
+    for variant, fused in (("fused in a CUDA graph", find(training, stride=3, backend="triton", graphed=True)),
+                           ("fused + compile", find(training, stride=3, backend="triton", compiled=True))):
+        speed = eager["ms"] / fused["ms"] if fused and eager else None
+        memory = eager["peak_mb"] / fused["peak_mb"] if fused and eager else None
+        rows.append(ratio_row(f"training step s3 speed-up vs reference eager, {variant}",
+                              f"{speed:.2f}×" if speed else "", "≥ 4×", None if speed is None else speed >= 4))
+        rows.append(ratio_row(f"training step s3 peak memory, reference eager / {variant}",
+                              f"{memory:.2f}×" if memory else "", "≥ 3×", None if memory is None else memory >= 3))
     return rows
 
 
@@ -187,7 +191,7 @@ def main(argv=None):
                   "", f"![resolution]({link(results / 'model_resolution.png')})", ""]
     if training_rows:
         lines += ["## One training step (forward, loss, backward, AdamW), bf16 autocast", "",
-                  markdown_table(training_rows, ["stride", "crop", "backend", "cudnn_benchmark", "graphed", "ms",
+                  markdown_table(training_rows, ["stride", "crop", "backend", "cudnn_benchmark", "graphed", "compiled", "ms",
                                                  "peak_mb", "fits_24gb", "error"]), ""]
     profile = load(results, "model_profile_s2")
     if profile:

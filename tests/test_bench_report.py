@@ -32,6 +32,7 @@ def test_report_judges_targets_and_links_plots(tmp_path):
     ])
     write(tmp_path, "model_training", [
         dict(stride=3, crop="384x768", backend="triton", cudnn_benchmark=True, ms=1.0, peak_mb=1.0),  # not the default
+        dict(stride=3, crop="384x768", backend="triton", compiled=True, ms=25.0, peak_mb=1500.0),  # nor this
         dict(stride=3, crop="384x768", backend="torch", ms=50.0, peak_mb=6000.0),
         dict(stride=3, crop="384x768", backend="triton", ms=10.0, peak_mb=1000.0),
         dict(stride=3, crop="384x768", backend="triton", graphed=True, ms=2.0, peak_mb=1100.0),
@@ -56,6 +57,9 @@ def test_report_judges_targets_and_links_plots(tmp_path):
     assert verdicts["training step s3 speed-up vs reference eager"] == ("5.00×", "yes")
     assert verdicts["training step s3 peak memory, reference / fused"] == ("6.00×", "yes")
     assert verdicts["training step s3 speed-up vs reference eager, fused in a CUDA graph"] == ("25.00×", "yes")
+    assert verdicts["training step s3 peak memory, reference eager / fused in a CUDA graph"] == ("5.45×", "yes")
+    assert verdicts["training step s3 speed-up vs reference eager, fused + compile"] == ("2.00×", "NO")
+    assert verdicts["training step s3 peak memory, reference eager / fused + compile"] == ("4.00×", "yes")
     assert "triton + CUDA graph" in text and "triton + compile + CUDA graph" in text
     assert "Test Card" in text and "10.83 M parameters" in text and "OutOfMemoryError" in text
     assert "## CPU: the cpp backend against the reference" in text and "| sinkhorn | 1 |" in text
