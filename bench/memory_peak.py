@@ -9,6 +9,7 @@ a second, identical one stops right after that op and lists the live allocator b
 forward, loss, backward, AdamW, bf16 autocast, batch 1.
 
     python bench/memory_peak.py --backends triton torch --out DIR   # stride 3, 384×768
+    python bench/memory_peak.py --cuda-graph --out DIR               # the graphed step's capture
 """
 from __future__ import annotations
 
@@ -95,41 +96,60 @@ def live_blocks(snapshot: dict) -> list[tuple[int, int, int]]:
     return blocks
 
 
-def trace(backend: str, stride: int, h: int, w: int, device: str = "cuda") -> dict:
+def trace(backend: str, stride: int, h: int, w: int, device: str = "cuda", graphed: bool = False) -> dict:
+    """``graphed``: the step of ``aauformer train --cuda_graph``; the traced step is the capture
+    (two eager warm-ups first, a fresh graph for each trace)."""
     torch.manual_seed(0)
     model = aauformer.build_model("base", backend=backend).to(device).train()
     gen = torch.Generator(device=device).manual_seed(1)
-    left, right = (torch.randn(1, 3, h, w, generator=gen, device=device) for _ in range(2))
-    disp = torch.rand(1, h, w, generator=gen, device=device) * 60 + 1
+    batch = {"left": torch.randn(1, 3, h, w, generator=gen, device=device),
+             "right": torch.randn(1, 3, h, w, generator=gen, device=device),
+             "disp": torch.rand(1, h, w, generator=gen, device=device) * 60 + 1}
     criterion = aauformer.AAUformerLoss()
     opt = torch.optim.AdamW(model.parameters(), lr=1e-4, weight_decay=1e-4)
     path: list[str] = []
     hooks = module_path_hooks(model, path)
+    current: dict = {"tracer": None}
 
-    def step(tracer=None):
-        opt.zero_grad(set_to_none=True)
-        with torch.autocast(device, torch.bfloat16):
-            out = model(left, right, stride)
-        loss = criterion(out, disp)["total"]
-        if tracer is not None:
-            tracer.phase = "backward"
+    def set_phase(phase):
+        if current["tracer"] is not None:
+            current["tracer"].phase = phase
+
+    def gradients(batch):  # as bench/model.py's training rows
+        with torch.autocast(device, torch.bfloat16, cache_enabled=not graphed):
+            out = model(batch["left"], batch["right"], stride)
+        loss = criterion(out, batch["disp"])["total"]
+        set_phase("backward")
         loss.backward()
-        if tracer is not None:
-            tracer.phase = "optimizer"
-        opt.step()
+        return loss
+
+    def make_step():
+        runner = aauformer.CudaGraphTrainStep(gradients, model.parameters()) if graphed else gradients
+
+        def step():
+            if not graphed:
+                opt.zero_grad(set_to_none=True)
+            runner(batch)
+            set_phase("optimizer")
+            opt.step()
+
+        for _ in range(2 if graphed else 1):  # JIT, AdamW's states; the graph's warm-ups
+            step()
+        return step
 
     def traced(stop_at=None):
+        step = make_step()
         torch.cuda.synchronize()
         before = {address for address, _, _ in live_blocks(torch.cuda.memory._snapshot())}
         base = torch.cuda.memory_allocated()
         torch.cuda.reset_peak_memory_stats()
-        tracer = PeakTracer(path, stop_at, device)
+        tracer = current["tracer"] = PeakTracer(path, stop_at, device)
         with tracer:
-            step(tracer)
+            step()
         torch.cuda.synchronize()
+        current["tracer"] = None
         return tracer, base, before
 
-    step()  # JIT, AdamW's states
     first, base, _ = traced()
     second, _, before = traced(stop_at=first.peak_op[0])
     for handle in hooks:
@@ -146,7 +166,7 @@ def trace(backend: str, stride: int, h: int, w: int, device: str = "cuda") -> di
                  blocks=n, mb=round(size / MB, 1)) for k, (n, size) in groups.items()]
     rows.sort(key=lambda r: -r["mb"])
     peak_op = dict(zip(("index", "phase", "module", "autograd_node", "op"), first.peak_op))
-    return dict(backend=backend, stride=stride, crop=f"{h}x{w}", base_mb=round(base / MB, 1),
+    return dict(backend=backend, stride=stride, crop=f"{h}x{w}", graphed=graphed, base_mb=round(base / MB, 1),
                 peak_mb=round(first.peak / MB, 1), peak_extra_mb=round((first.peak - base) / MB, 1),
                 ops=first.index, peak_op=peak_op,
                 same_op_in_second_step=second.stop_op is not None and second.stop_op[1:] == first.peak_op[1:],
@@ -159,18 +179,19 @@ def main(argv=None):
     parser.add_argument("--stride", type=int, default=3)
     parser.add_argument("--crop", type=int, nargs=2, default=[384, 768], metavar=("H", "W"))
     parser.add_argument("--top", type=int, default=25, help="rows of the table per backend")
+    parser.add_argument("--cuda-graph", action="store_true", help="trace the capture of the graphed step instead")
     parser.add_argument("--out", type=Path, default=RESULTS)
     args = parser.parse_args(argv)
     if not torch.cuda.is_available():
         parser.error("needs a CUDA device")
     args.out.mkdir(parents=True, exist_ok=True)
-    results = [trace(backend, args.stride, *args.crop) for backend in args.backends]
+    results = [trace(backend, args.stride, *args.crop, graphed=args.cuda_graph) for backend in args.backends]
     env = environment()
     (args.out / "memory_peak.json").write_text(json.dumps(dict(environment=env, results=results), indent=1))
     lines = ["# memory_peak", "", ", ".join(f"{k} {v}" for k, v in env.items()), ""]
     for r in results:
         op = r["peak_op"]
-        lines += [f"## {r['backend']}, stride {r['stride']}, {r['crop']}", "",
+        lines += [f"## {r['backend']}, stride {r['stride']}, {r['crop']}{', the CUDA-graph capture' if r['graphed'] else ''}", "",
                   f"Peak {r['peak_mb']} MB ({r['peak_extra_mb']} MB above the {r['base_mb']} MB allocated before the step), "
                   f"reached in op {op['index']} of {r['ops']}: {op['op']} ({op['phase']}, module {op['module'] or '-'}, "
                   f"autograd node {op['autograd_node'] or '-'}); {r['allocated_after_peak_op_mb']} MB allocated right after it "
