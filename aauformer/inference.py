@@ -4,16 +4,20 @@ from __future__ import annotations
 
 import argparse
 import contextlib
+import copy
 import warnings
 from typing import Optional
 
 import cv2
 import numpy as np
 import torch
+import torch.nn as nn
+from torch.nn.utils import parametrize
 
 from .checkpoint import load_checkpoint
 from .graphs import CudaGraphForward
 from .model import MIN_SIZE, AAUformer, Prediction, build_model
+from .swin import PatchEmbed
 
 PRECISIONS = {"fp32": None, "bf16": torch.bfloat16, "fp16": torch.float16}
 BACKENDS = ("auto", "torch", "cpp", "triton")
@@ -51,6 +55,45 @@ def autocast(device: torch.device, precision: str):
         raise ValueError(f"precision must be one of {tuple(PRECISIONS)}, got {precision!r}")
     dtype = PRECISIONS[precision]
     return contextlib.nullcontext() if dtype is None else torch.autocast(device.type, dtype=dtype)
+
+
+def autocast_weights(model: nn.Module, dtype: torch.dtype) -> nn.Module:
+    """A copy of ``model`` for inference under ``torch.autocast(dtype=dtype)``, with the same
+    outputs and without the weight casts: autocast casts every convolution and linear weight to
+    ``dtype`` on every forward (333 casting kernels a forward of the base model; issuing them
+    is about a fifth of the host's time in eager inference on an H100), so the copy stores those weights
+    in ``dtype`` already, weight-normalised ones computed once first. Casting commutes with what
+    the model does to a weight before the convolution (slicing, zero padding, concatenation, a
+    matmul that autocast runs in ``dtype`` too), so under that autocast the outputs are
+    identical; without it the copy's half-precision weights meet float32 inputs and fail. The
+    norms, position tables and transport parameter stay float32 as they were."""
+    model = copy.deepcopy(model).eval()
+    for parent in list(model.modules()):
+        for name, child in list(parent.named_children()):
+            if isinstance(child, nn.Conv2d) and parametrize.is_parametrized(child):
+                setattr(parent, name, _plain_conv(child))
+    for module in model.modules():
+        if isinstance(module, (nn.Conv2d, nn.Linear, PatchEmbed)):
+            for name in ("weight", "bias"):
+                param = getattr(module, name)
+                if param is not None:
+                    param.data = param.data.to(dtype)
+    for param in model.parameters():
+        param.requires_grad_(False)
+        param.grad = None  # (a training model's gradients came along)
+    return model
+
+
+def _plain_conv(conv: nn.Conv2d) -> nn.Conv2d:
+    """A plain ``nn.Conv2d`` holding ``conv``'s computed (parametrised) weight. (Removing the
+    parametrisation instead would edit its class, which a deep copy shares with the original.)"""
+    plain = nn.Conv2d(conv.in_channels, conv.out_channels, conv.kernel_size, conv.stride, conv.padding,
+                      conv.dilation, conv.groups, conv.bias is not None, conv.padding_mode, device=conv.weight.device)
+    with torch.no_grad():
+        plain.weight.copy_(conv.weight)
+        if conv.bias is not None:
+            plain.bias.copy_(conv.bias)
+    return plain
 
 
 def resize_factor(height: int, width: int, scale: Optional[float] = None, max_size: Optional[int] = None) -> float:
@@ -134,7 +177,9 @@ class Predictor:
     only vertical context beyond a band is lost.
 
     ``cuda_graph`` replays the model from CUDA graphs (:class:`CudaGraphForward`; a CUDA model
-    only): the same outputs, without the host's per-kernel launch cost."""
+    only): the same outputs, without the host's per-kernel launch cost. With a half
+    ``precision`` the predictor runs :func:`autocast_weights`'s copy of ``model``, made here:
+    weights loaded into ``model`` later are not seen."""
 
     def __init__(self, model: AAUformer, stride: int = 3, precision: str = "fp32",
                  scale: Optional[float] = None, max_size: Optional[int] = None,
@@ -156,7 +201,10 @@ class Predictor:
         if cuda_graph and tile is not None:
             raise ValueError("cuda_graph and tile do not combine: every band (its rows place it in the image) "
                              "would keep a graph and its memory, the memory tiling is there to save")
-        self.graphed = {"forward": CudaGraphForward(model, outputs=("disp", "occ"))} if cuda_graph else {}
+        # The model under half-precision autocast, with its weights cast once (same outputs).
+        dtype = PRECISIONS[precision]
+        self.runner = model if dtype is None else autocast_weights(model, dtype)
+        self.graphed = {"forward": CudaGraphForward(self.runner, outputs=("disp", "occ"))} if cuda_graph else {}
 
     def __call__(self, left: np.ndarray, right: np.ndarray) -> Prediction:
         if left.shape[:2] != right.shape[:2]:
@@ -179,12 +227,12 @@ class Predictor:
     def _predict_bands(self, left: np.ndarray, right: np.ndarray) -> Prediction:
         height = left.shape[0]
         if self.tile is None or self.tile >= height:
-            return self.model.predict(left, right, stride=self.stride, **self.graphed)
+            return self.runner.predict(left, right, stride=self.stride, **self.graphed)
         bands = row_bands(height, self.tile, self.tile_overlap, self.stride)
         disparity, occlusion = np.zeros(left.shape[:2]), np.zeros(left.shape[:2])
         total = np.zeros((height, 1))
         for (start, stop), weight in zip(bands, band_weights(bands)):
-            pred = self.model.predict(left[start:stop], right[start:stop], stride=self.stride,
+            pred = self.runner.predict(left[start:stop], right[start:stop], stride=self.stride,
                                       image_rows=(start, height))
             weight = weight[:, None]
             disparity[start:stop] += weight * pred.disparity

@@ -7,7 +7,8 @@ cudnn.benchmark, captured in a CUDA graph, and under torch.compile) and the larg
 fits a 24 GB budget at strides 2 and 1; profiles of the fused model (share of GPU time per
 kernel and per op) at stride 2 and of its training step at stride 3; the fused model captured
 in a CUDA graph and replayed (what an application that reuses one input size can do: it
-removes the host's launch path).
+removes the host's launch path). bf16 inference runs the model as ``aauformer infer`` does,
+with its convolution and linear weights cast once (``autocast_weights``: the same outputs).
 
     python bench/model.py --out DIR                    # everything
     python bench/model.py --strides 2 3 --no-train     # a subset
@@ -26,6 +27,7 @@ import torch
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
 import aauformer  # noqa: E402
+from aauformer.inference import autocast_weights  # noqa: E402
 from bench.common import ResultFile, environment, error_text, try_measure, write_results  # noqa: E402
 
 HEIGHT, WIDTH = 540, 960
@@ -41,6 +43,12 @@ def inputs(h, w, seed=0):
 def build(backend):
     torch.manual_seed(0)
     return aauformer.build_model("base", backend=backend).cuda()
+
+
+def for_inference(model, precision):
+    """The model as ``aauformer infer`` runs it: in bf16, :func:`aauformer.inference.autocast_weights`'s
+    copy (weights cast once, the same outputs under autocast)."""
+    return autocast_weights(model, torch.bfloat16) if precision == "bf16" else model.eval()
 
 
 def count_flops(model, left, right, stride):
@@ -75,13 +83,14 @@ def measure_inference(args, left, right, results: ResultFile):
     modes = ["eager"] + ["compile"] * args.compile + ["graph"] * args.graph + ["compile_graph"] * (args.compile and args.graph)
     for backend in args.backends:
         model = build(backend).eval()
+        nets = {precision: for_inference(model, precision) for precision in args.precisions}
         for mode in modes:
             compiled = mode in ("compile", "compile_graph")
-            runner = torch.compile(model) if compiled else model
             for stride in args.strides:
                 if compiled and stride not in args.compile_strides:
                     continue
                 for precision in args.precisions:
+                    runner = torch.compile(nets[precision]) if compiled else nets[precision]
                     if compiled:
                         torch._dynamo.reset()  # a fresh graph per shape and dtype (recompile limit)
 
@@ -105,7 +114,7 @@ def measure_inference(args, left, right, results: ResultFile):
                                      **result, wall_s=round(time.perf_counter() - start, 1)))
                     gc.collect()
                     torch.cuda.empty_cache()
-        del model
+        del model, nets
 
 
 RESOLUTIONS = [(270, 480), (540, 960), (1080, 1920)]
@@ -114,7 +123,7 @@ RESOLUTIONS = [(270, 480), (540, 960), (1080, 1920)]
 def measure_resolutions(args, results: ResultFile):
     """bf16 inference latency and memory vs input size at strides 2 and 3 (eager)."""
     for backend in args.backends:
-        model = build(backend).eval()
+        model = for_inference(build(backend), "bf16")
         for h, w in RESOLUTIONS:
             left, right = inputs(h, w, seed=2)
             for stride in (2, 3):
@@ -274,10 +283,11 @@ def main():
     if args.profile:  # the fused model: bf16 inference at stride 2, one bf16 training step at stride 3
         model = build("triton")
         train_step = training_step_fn(model, 3, 384, 768, "bf16")
+        net = for_inference(model, "bf16")
 
         def inference():
             with torch.no_grad(), torch.autocast("cuda", torch.bfloat16):
-                model.eval()(left, right, 2)
+                net(left, right, 2)
 
         def training():
             model.train()
@@ -287,7 +297,7 @@ def main():
             by_kernel, by_op = profile_rows(work)
             write_results(f"model_profile_{name}", by_kernel, ["kernel", "calls", "ms", "share_%"], out)
             write_results(f"model_profile_ops_{name}", by_op, ["op", "calls", "ms", "share_%"], out)
-        del model, train_step
+        del model, net, train_step
     if args.resolutions:
         measure_resolutions(args, ResultFile("model_resolution", ["resolution", "stride", "backend", "ms", "host_ms", "peak_mb", "error"], out))
     if args.train:

@@ -15,7 +15,7 @@ import aauformer
 from aauformer import evaluate, io
 from aauformer.cli import main
 from aauformer.data import SyntheticConfig
-from aauformer.inference import Predictor, band_weights, row_bands
+from aauformer.inference import Predictor, autocast_weights, band_weights, row_bands
 from aauformer.model import Prediction
 from aauformer.predict import output_stems
 from tests.stereo_files import pair, write_pfm, write_png
@@ -262,6 +262,31 @@ def test_tiled_aauformer_prediction(checkpoint):
     assert np.isfinite(tiled.disparity).all() and (tiled.disparity >= 0).all()
     assert ((tiled.occlusion >= 0) & (tiled.occlusion <= 1)).all()
     assert not np.allclose(tiled.disparity, whole.disparity)
+
+
+@pytest.mark.parametrize("backend", ["torch", "cpp"])
+def test_autocast_weights_give_the_same_outputs_without_the_casts(rng, backend):
+    """The copy with half-precision convolution and linear weights (weight norm baked) gives,
+    under bf16 autocast, exactly the original's outputs; the norms and tables stay float32 and
+    the original model is untouched."""
+    torch.manual_seed(0)
+    model = aauformer.build_model("base", backend=backend).eval()
+    for p in model.parameters():  # non-trivial values everywhere (zero-initialised biases too)
+        p.data.add_(torch.randn_like(p) * 0.02)
+    before = {k: v.clone() for k, v in model.state_dict().items()}
+    copy = autocast_weights(model, torch.bfloat16)
+    left, right = (torch.rand(1, 3, 40, 64, generator=rng) for _ in range(2))
+    with torch.no_grad(), torch.autocast("cpu", dtype=torch.bfloat16):
+        expected, got = model(left, right, 2), copy(left, right, 2)
+    for key in ("disp", "occ", "disp_low", "log_plan"):
+        assert torch.equal(got[key], expected[key]), key
+    dtypes = {name: p.dtype for name, p in copy.named_parameters()}
+    assert dtypes["head.cal.disp_blocks.0.conv1.weight"] == dtypes["encoder.0.cross.qkv.weight"] == torch.bfloat16
+    assert dtypes["patch_embed.weight"] == torch.bfloat16
+    assert dtypes["encoder.0.cross.norm.weight"] == dtypes["head.phi"] == torch.float32
+    assert not any("parametrizations" in name for name in dtypes)
+    for key, value in model.state_dict().items():
+        assert torch.equal(value, before[key]), key
 
 
 def test_half_precision_on_the_cpu_warns():

@@ -8,7 +8,7 @@ from safetensors.torch import load_file
 
 import aauformer
 from aauformer import train as tr
-from aauformer.inference import Predictor
+from aauformer.inference import Predictor, autocast_weights
 from aauformer.runlog import read_csv_log
 from tests.stereo_files import pair
 
@@ -39,6 +39,20 @@ def test_predict_on_cuda(precision):
     pred = Predictor(model, stride=3, precision=precision, scale=2.0)(p["left"], p["right"])
     assert pred.disparity.shape == p["left"].shape[:2] and np.isfinite(pred.disparity).all()
     assert ((pred.occlusion >= 0) & (pred.occlusion <= 1)).all()
+
+
+@pytest.mark.parametrize("backend", ["triton", "torch"])
+def test_autocast_weights_match_the_model_on_cuda(backend):
+    """bf16 weights cast once give the model's bf16-autocast outputs on CUDA (same kernels, same
+    inputs), at a size where every kernel path of the model runs."""
+    torch.manual_seed(0)
+    model = aauformer.build_model("base", backend=backend).cuda().eval()
+    copy = autocast_weights(model, torch.bfloat16)
+    left, right = (torch.rand(1, 3, 96, 160, device="cuda") for _ in range(2))
+    with torch.no_grad(), torch.autocast("cuda", torch.bfloat16):
+        expected, got = model(left, right, 2), copy(left, right, 2)
+    for key in ("disp", "occ", "log_plan"):
+        torch.testing.assert_close(got[key], expected[key], rtol=0, atol=0, msg=key)
 
 
 @pytest.mark.parametrize("backend", ["triton", "torch"])  # torch: the reference path must be capturable too
