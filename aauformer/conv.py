@@ -8,8 +8,8 @@ into a zero kernel of the padded size: the same convolution, reading none of the
 writing exact zeros to it. A tensor may also carry a channel of ones (``aligned_cat(...,
 ones=True)``) into which a convolution folds its bias (``fold_bias``): channels-last cuDNN
 convolutions leave the bias to a separate broadcast add, a full pass over the output that here
-costs as much as a fifth of the convolution. :class:`ReLU` rectifies in place and, in the
-backward, masks the incoming gradient in place too.
+costs as much as a fifth of the convolution. :class:`ReLUBeforeConv` rectifies a convolution's input in
+place and, in the backward, masks the incoming gradient in place too.
 """
 from __future__ import annotations
 
@@ -100,13 +100,16 @@ class _ReLUInPlace(torch.autograd.Function):
         return torch.ops.aten.threshold_backward(grad, out, 0)  # expanded or overlapping: no writes
 
 
-class ReLU(nn.Module):
-    """``nn.ReLU(inplace=True)`` whose backward also works in place: it zeroes the incoming
-    gradient where the output is 0 instead of writing a new tensor. The gradient of a
-    convolution's input is a fresh tensor used once, so at full resolution this saves one
-    activation-sized buffer per layer at the backward's peak (36 MB for the context adjustment's
-    64-channel hidden tensors at 384×768). A gradient without a dense layout (an expanded one)
-    is masked out of place."""
+class ReLUBeforeConv(nn.Module):
+    """``nn.ReLU(inplace=True)`` for a tensor whose only consumer is a convolution, with a
+    backward that works in place too: it zeroes the incoming gradient where the output is 0
+    instead of writing a new tensor. A convolution's input gradient is a fresh tensor that
+    nothing else holds, so at full resolution this saves one activation-sized buffer per layer
+    at the backward's peak (36 MB for the context adjustment's 64-channel hidden tensors at
+    384×768). Elsewhere it would be wrong: a gradient shared with another input (a residual
+    sum hands its gradient to both terms), passed in by the caller or kept by a hook would be
+    overwritten. A gradient without a dense layout (an expanded one) is masked out of place.
+    Not twice differentiable; under ``torch.compile`` and tracing it is a plain ``relu_``."""
 
     def forward(self, x: torch.Tensor) -> torch.Tensor:
         if torch.is_grad_enabled() and x.requires_grad and not (torch.compiler.is_compiling() or torch.jit.is_tracing()):

@@ -9,7 +9,7 @@ from torch.nn.utils.parametrizations import weight_norm
 
 import aau_kernels as ak
 
-from .conv import ReLU, aligned_cat, aligned_conv, alignment, round_up
+from .conv import ReLUBeforeConv, aligned_cat, aligned_conv, alignment, round_up
 from .recompute import recomputed
 
 MASS_EPS = 1e-6
@@ -42,7 +42,7 @@ class ResBlock(nn.Module):
         super().__init__()
         self.conv1 = weight_norm(nn.Conv2d(features + 1, features * expansion, 3, padding=1))
         self.conv2 = weight_norm(nn.Conv2d(features * expansion, features, 3, padding=1))
-        self.act = ReLU()
+        self.act = ReLUBeforeConv()
 
     def forward(self, state: torch.Tensor) -> torch.Tensor:
         """state [N, S, H, W]: the disparity, the features, ones, zeros. conv1 reads the first
@@ -73,8 +73,8 @@ class ContextAdjustmentLayer(nn.Module):
             return weight_norm(nn.Conv2d(cin, cout, 3, padding=1))
 
         self.occ = nn.Sequential(
-            wn(4, features), wn(features, features), ReLU(),
-            wn(features, features), wn(features, features), ReLU(),
+            wn(4, features), wn(features, features), ReLUBeforeConv(),
+            wn(features, features), wn(features, features), ReLUBeforeConv(),
             nn.Conv2d(features, 1, 3, padding=1),
         )
 
@@ -109,7 +109,7 @@ class ContextAdjustmentLayer(nn.Module):
         """The occlusion branch on [occlusion, image, ones, zeros]; the first convolution folds
         its bias into the ones."""
         for index, layer in enumerate(self.occ):
-            y = layer(y) if isinstance(layer, ReLU) else aligned_conv(
+            y = layer(y) if isinstance(layer, ReLUBeforeConv) else aligned_conv(
                 y, layer, round_up(layer.out_channels, multiple), fold_bias=index == 0)
         return y
 

@@ -66,16 +66,23 @@ def autocast_weights(model: nn.Module, dtype: torch.dtype) -> nn.Module:
     the model does to a weight before the convolution (slicing, zero padding, concatenation, a
     matmul that autocast runs in ``dtype`` too), so under that autocast the outputs are
     identical; without it the copy's half-precision weights meet float32 inputs and fail. The
-    norms, position tables and transport parameter stay float32 as they were."""
+    norms, position tables and transport parameter stay float32 as they were. The argument
+    holds for this model's modules: a parametrisation other than on a plain Conv2d's weight,
+    or a module hook, is refused. The copy is for inference only (its state_dict differs)."""
     model = copy.deepcopy(model).eval()
     for parent in list(model.modules()):
         for name, child in list(parent.named_children()):
-            if isinstance(child, nn.Conv2d) and parametrize.is_parametrized(child):
+            if parametrize.is_parametrized(child):
+                if type(child).__mro__[1] is not nn.Conv2d or set(child.parametrizations) != {"weight"}:
+                    raise ValueError(f"autocast_weights bakes parametrised Conv2d weights only, {name!r} is a "
+                                     f"{type(child).__mro__[1].__name__} parametrising {sorted(child.parametrizations)}")
                 setattr(parent, name, _plain_conv(child))
-    for module in model.modules():
+    for name, module in model.named_modules():
+        if module._forward_hooks or module._forward_pre_hooks:
+            raise ValueError(f"autocast_weights copies no module hooks, {name!r} has some")
         if isinstance(module, (nn.Conv2d, nn.Linear, PatchEmbed)):
-            for name in ("weight", "bias"):
-                param = getattr(module, name)
+            for attr in ("weight", "bias"):
+                param = getattr(module, attr)
                 if param is not None:
                     param.data = param.data.to(dtype)
     for param in model.parameters():

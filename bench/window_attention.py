@@ -223,11 +223,11 @@ def run(args) -> list[dict]:
     fns = competitor_fns(dynamic=not args.static)
     hbm = copy_bandwidth_gbs()
     print(f"device-to-device copy: {hbm:.0f} GB/s")
-    if "fwd+bwd" in args.modes and "triton" in fns:
+    if "fwd+bwd" in args.modes:
         # The first forward+backward shape of a process has never captured (every competitor,
         # retry included; later shapes do): a throwaway one at the smallest shape goes first.
-        primer = argparse.Namespace(**{**vars(args), "modes": ["fwd+bwd"], "competitors": ["triton"]})
-        print("priming the forward+backward graph capture:", flush=True)
+        primer = argparse.Namespace(**{**vars(args), "modes": ["fwd+bwd"], "competitors": args.competitors[:1]})
+        print("priming the forward+backward graph capture (not a result):", flush=True)
         measure_group(fns, primer, min(SHAPES, key=lambda name: math.prod(SHAPES[name])), args.dtypes[0], gen, hbm,
                       lambda group: None)
     rows, start = [], time.perf_counter()
@@ -248,8 +248,9 @@ def _line(row: dict) -> str:
     head = f"{row['dtype']:5} {row['shape']:5} {row['mode']:8} {row['competitor']:9}"
     if "ms" not in row:
         return f"{head} {row.get('error', '?')}"
+    graph = f" graph {row['graph_ms']:.4f} ms" if "graph_ms" in row else f" graph: {row.get('graph_error', '-')[:160]}"
     return (f"{head} {row['ms']:8.4f} ms {row['peak_mb']:8.1f} MB {row['gbs']:7.0f} GB/s "
-            f"({row['pct_hbm']:4.1f} % of copy) rel err {row['rel_err']:.1e} first call {row['first_s']:.1f} s")
+            f"({row['pct_hbm']:4.1f} % of copy) rel err {row['rel_err']:.1e} first call {row['first_s']:.1f} s{graph}")
 
 
 COLUMNS = ["dtype", "shape", "mode", "competitor", "ms", "host_ms", "graph_ms", "peak_mb", "gbs", "pct_hbm", "speedup", "rel_err", "first_s",

@@ -9,6 +9,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 import torch
+from torch.utils._python_dispatch import TorchDispatchMode
 
 import aau_kernels as ak
 import aauformer
@@ -17,6 +18,7 @@ from aauformer.cli import main
 from aauformer.data import SyntheticConfig
 from aauformer.inference import Predictor, autocast_weights, band_weights, row_bands
 from aauformer.model import Prediction
+from aauformer.swin import PatchEmbed
 from aauformer.predict import output_stems
 from tests.stereo_files import pair, write_pfm, write_png
 
@@ -276,17 +278,49 @@ def test_autocast_weights_give_the_same_outputs_without_the_casts(rng, backend):
     before = {k: v.clone() for k, v in model.state_dict().items()}
     copy = autocast_weights(model, torch.bfloat16)
     left, right = (torch.rand(1, 3, 40, 64, generator=rng) for _ in range(2))
-    with torch.no_grad(), torch.autocast("cpu", dtype=torch.bfloat16):
-        expected, got = model(left, right, 2), copy(left, right, 2)
+    casts = {}
+    for name, net in (("model", model), ("copy", copy)):
+        with torch.no_grad(), torch.autocast("cpu", dtype=torch.bfloat16), ParameterCasts() as counter:
+            casts[name], outputs = counter, net(left, right, 2)
+        if name == "model":
+            expected = outputs
     for key in ("disp", "occ", "disp_low", "log_plan"):
-        assert torch.equal(got[key], expected[key]), key
+        assert torch.equal(outputs[key], expected[key]), key
+    assert casts["model"].count > 100 and casts["copy"].count == 0, (casts["model"].count, casts["copy"].count)
+    for name, module in copy.named_modules():
+        if isinstance(module, (torch.nn.Conv2d, torch.nn.Linear, PatchEmbed)):
+            assert module.weight.dtype == torch.bfloat16, name
+            assert module.bias is None or module.bias.dtype == torch.bfloat16, name
     dtypes = {name: p.dtype for name, p in copy.named_parameters()}
-    assert dtypes["head.cal.disp_blocks.0.conv1.weight"] == dtypes["encoder.0.cross.qkv.weight"] == torch.bfloat16
-    assert dtypes["patch_embed.weight"] == torch.bfloat16
     assert dtypes["encoder.0.cross.norm.weight"] == dtypes["head.phi"] == torch.float32
     assert not any("parametrizations" in name for name in dtypes)
     for key, value in model.state_dict().items():
         assert torch.equal(value, before[key]), key
+
+
+def test_autocast_weights_refuses_what_it_cannot_keep_exact():
+    from torch.nn.utils.parametrizations import weight_norm
+
+    linear = torch.nn.Sequential(weight_norm(torch.nn.Linear(4, 4)))
+    with pytest.raises(ValueError, match="parametrised Conv2d weights only, '0' is a Linear"):
+        autocast_weights(linear, torch.bfloat16)
+    hooked = torch.nn.Sequential(torch.nn.Conv2d(3, 3, 1))
+    hooked[0].register_forward_hook(lambda module, args, output: output * 2)
+    with pytest.raises(ValueError, match="no module hooks, '0' has some"):
+        autocast_weights(hooked, torch.bfloat16)
+
+
+class ParameterCasts(TorchDispatchMode):
+    """Counts the copies made of parameters (autocast's weight casts)."""
+
+    def __enter__(self):
+        self.count = 0
+        return super().__enter__()
+
+    def __torch_dispatch__(self, func, types, args=(), kwargs=None):
+        if func is torch.ops.aten._to_copy.default and isinstance(args[0], torch.nn.Parameter):
+            self.count += 1
+        return func(*args, **(kwargs or {}))
 
 
 def test_half_precision_on_the_cpu_warns():

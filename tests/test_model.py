@@ -196,7 +196,7 @@ def test_relu_masks_its_incoming_gradient_in_place(rng):
     """The head's ReLU: the gradient of F.relu in float64, written into the buffer it received
     (one activation-sized tensor fewer at the backward's peak), and out of place for an expanded
     gradient (which has no room for in-place writes)."""
-    from aauformer.conv import ReLU
+    from aauformer.conv import ReLUBeforeConv as ReLU
 
     seen = {}
 

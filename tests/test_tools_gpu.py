@@ -47,6 +47,8 @@ def test_autocast_weights_match_the_model_on_cuda(backend):
     inputs), at a size where every kernel path of the model runs."""
     torch.manual_seed(0)
     model = aauformer.build_model("base", backend=backend).cuda().eval()
+    for p in model.parameters():  # non-trivial values everywhere (zero-initialised biases too)
+        p.data.add_(torch.randn_like(p) * 0.02)
     copy = autocast_weights(model, torch.bfloat16)
     left, right = (torch.rand(1, 3, 96, 160, device="cuda") for _ in range(2))
     with torch.no_grad(), torch.autocast("cuda", torch.bfloat16):
