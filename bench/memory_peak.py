@@ -4,9 +4,10 @@ A ``TorchDispatchMode`` sees every op of the step, forward and backward (the aut
 carries the mode into its thread; recomputed forwards run inside the backward), reads the
 allocator's peak after each one and tags each fresh output allocation with the op, module and
 autograd node that made it. A first traced step finds the op during which the peak is reached;
-a second, identical one stops right after that op and lists the live allocator blocks
-(``torch.cuda.memory._snapshot``) by their tag. Same step as bench/model.py's training rows:
-forward, loss, backward, AdamW, bf16 autocast, batch 1.
+a second, identical one takes a snapshot of the allocator right after that op and lists its
+live blocks (``torch.cuda.memory._snapshot``) by their tag. Same step as bench/model.py's
+training rows: forward, loss, backward, AdamW, bf16 autocast, batch 1; the peak above what was
+allocated before the step counts the step's gradients (none are held between steps).
 
     python bench/memory_peak.py --backends triton torch --out DIR   # stride 3, 384×768
     python bench/memory_peak.py --cuda-graph --out DIR               # the graphed step's capture
@@ -53,9 +54,9 @@ class PeakTracer(TorchDispatchMode):
         self.index += 1
         node = torch._C._current_autograd_node()
         where = (self.phase, self.module_path[-1] if self.module_path else "", node.name() if node is not None else "", str(func))
-        inputs = {t.untyped_storage().data_ptr() for t in tree_flatten((args, kwargs))[0] if isinstance(t, torch.Tensor)}
+        inputs = {t.untyped_storage().data_ptr() for t in tree_flatten((args, kwargs))[0] if _strided(t)}
         for t in tree_flatten(out)[0]:
-            if isinstance(t, torch.Tensor) and t.device.type == self.device:
+            if _strided(t) and t.device.type == self.device:
                 ptr = t.untyped_storage().data_ptr()
                 if ptr not in inputs:  # a view or an in-place result keeps its first tag
                     self.owner[ptr] = ((*where, f"{tuple(t.shape)} {str(t.dtype).removeprefix('torch.')}"),
@@ -68,6 +69,11 @@ class PeakTracer(TorchDispatchMode):
             self.snapshot = torch.cuda.memory._snapshot()
             self.stop_op = (self.index, *where)
         return out
+
+
+def _strided(t) -> bool:
+    """A tensor with one storage (sparse ones have none)."""
+    return isinstance(t, torch.Tensor) and t.layout == torch.strided
 
 
 def module_path_hooks(model: torch.nn.Module, path: list[str]):
@@ -127,11 +133,10 @@ def trace(backend: str, stride: int, h: int, w: int, device: str = "cuda", graph
         runner = aauformer.CudaGraphTrainStep(gradients, model.parameters()) if graphed else gradients
 
         def step():
-            if not graphed:
-                opt.zero_grad(set_to_none=True)
             runner(batch)
             set_phase("optimizer")
             opt.step()
+            opt.zero_grad(set_to_none=True)  # (the graphed step puts its own back before a replay)
 
         for _ in range(2 if graphed else 1):  # JIT, AdamW's states; the graph's warm-ups
             step()
@@ -150,10 +155,12 @@ def trace(backend: str, stride: int, h: int, w: int, device: str = "cuda", graph
         current["tracer"] = None
         return tracer, base, before
 
-    first, base, _ = traced()
-    second, _, before = traced(stop_at=first.peak_op[0])
-    for handle in hooks:
-        handle.remove()
+    try:
+        first, base, _ = traced()
+        second, _, before = traced(stop_at=first.peak_op[0])
+    finally:
+        for handle in hooks:
+            handle.remove()
 
     groups = collections.defaultdict(lambda: [0, 0])
     for address, size, requested in live_blocks(second.snapshot):

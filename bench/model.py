@@ -157,10 +157,11 @@ def training_step_fn(model, stride, h, w, precision, graphed=False):
     runner = aauformer.CudaGraphTrainStep(gradients, model.parameters()) if graphed else gradients
 
     def step():
-        if not graphed:
-            opt.zero_grad(set_to_none=True)
         loss = runner(batch)
         opt.step()
+        # No gradients are held between steps, so the peak above what was allocated before a
+        # step counts the step's own (the graphed step puts its graph's back before a replay).
+        opt.zero_grad(set_to_none=True)
         return loss
 
     return step
@@ -182,7 +183,10 @@ def graphed_training_step(model, stride, h, w, precision):
 def measure_training(args, results: ResultFile):
     """One step per stride and backend with cuDNN's default algorithm choice; at stride 3 also with
     ``cudnn.benchmark`` (the crop is fixed, so cuDNN may time its algorithms once: its default
-    picks FFT tiling for the head's float32 weight gradients, thousands of small launches)."""
+    picks FFT tiling for the head's float32 weight gradients, thousands of small launches).
+    ``peak_mb``: above the weights and AdamW's state, the step's gradients included
+    (``gradients_in_peak``; rows before 2026-12-22's fifth run held the previous step's
+    gradients in the baseline, so their peaks leave the gradients out)."""
     crops = {3: [(384, 768)], 2: [(384, 768), (320, 640), (256, 512)], 1: [(256, 512), (192, 384), (128, 256)]}
     for backend in args.backends:
         model = build(backend).train()
@@ -192,7 +196,7 @@ def measure_training(args, results: ResultFile):
             for h, w in sizes:
                 result = try_measure(training_step_fn(model, stride, h, w, "bf16"), warmup_ms=25, rep_ms=100)
                 row = dict(stride=stride, crop=f"{h}x{w}", backend=backend, precision="bf16", cudnn_benchmark=False,
-                           **result)
+                           gradients_in_peak=True, **result)
                 row["fits_24gb"] = "error" not in result and result["peak_mb"] / 1024 < BUDGET_GB
                 results.add(row)
                 if stride != 3 and row["fits_24gb"]:
@@ -205,18 +209,21 @@ def measure_training(args, results: ResultFile):
                 result = try_measure(training_step_fn(model, 3, 384, 768, "bf16"), warmup_ms=25, rep_ms=100)
             finally:
                 torch.backends.cudnn.benchmark = previous
-            results.add(dict(stride=3, crop="384x768", backend=backend, precision="bf16", cudnn_benchmark=True, **result))
+            results.add(dict(stride=3, crop="384x768", backend=backend, precision="bf16", cudnn_benchmark=True,
+                             gradients_in_peak=True, **result))
             try:
                 graphed_step, pool_mb = graphed_training_step(model, 3, 384, 768, "bf16")
                 result = {**try_measure(graphed_step, warmup_ms=25, rep_ms=100), "peak_mb": pool_mb}
                 del graphed_step
             except Exception as err:  # a capture failure is a result too
                 result = {"error": error_text(err)}
-            results.add(dict(stride=3, crop="384x768", backend=backend, precision="bf16", graphed=True, **result))
+            results.add(dict(stride=3, crop="384x768", backend=backend, precision="bf16", graphed=True,
+                             gradients_in_peak=True, **result))
             if args.compile:  # Inductor's fused forward and backward, with their host launches cut to a few
                 torch._dynamo.reset()
                 result = try_measure(training_step_fn(torch.compile(model), 3, 384, 768, "bf16"), warmup_ms=25, rep_ms=100)
-                results.add(dict(stride=3, crop="384x768", backend=backend, precision="bf16", compiled=True, **result))
+                results.add(dict(stride=3, crop="384x768", backend=backend, precision="bf16", compiled=True,
+                                 gradients_in_peak=True, **result))
         del model
         gc.collect()
         torch.cuda.empty_cache()

@@ -116,8 +116,10 @@ def target_rows(inference, training) -> list[dict]:
     memory = eager["peak_mb"] / ours["peak_mb"] if both else None
     rows.append(ratio_row("training step s3 speed-up vs reference eager", f"{speed:.2f}×" if both else "", "≥ 4×",
                           None if speed is None else speed >= 4))
-    rows.append(ratio_row("training step s3 peak memory, reference / fused", f"{memory:.2f}×" if both else "", "≥ 3×",
-                          None if memory is None else memory >= 3))
+    counted = "" if both and ours.get("gradients_in_peak") and eager.get("gradients_in_peak") else \
+        " (gradients not counted)"
+    rows.append(ratio_row(f"training step s3 peak memory, reference / fused{counted}", f"{memory:.2f}×" if both else "",
+                          "≥ 3×", None if memory is None else memory >= 3))
     for variant, fused in (("fused in a CUDA graph", find(training, stride=3, backend="triton", graphed=True)),
                            ("fused + compile", find(training, stride=3, backend="triton", compiled=True))):
         speed = eager["ms"] / fused["ms"] if fused and eager else None

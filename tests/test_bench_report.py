@@ -33,8 +33,8 @@ def test_report_judges_targets_and_links_plots(tmp_path):
     write(tmp_path, "model_training", [
         dict(stride=3, crop="384x768", backend="triton", cudnn_benchmark=True, ms=1.0, peak_mb=1.0),  # not the default
         dict(stride=3, crop="384x768", backend="triton", compiled=True, ms=25.0, peak_mb=1500.0),  # nor this
-        dict(stride=3, crop="384x768", backend="torch", ms=50.0, peak_mb=6000.0),
-        dict(stride=3, crop="384x768", backend="triton", ms=10.0, peak_mb=1000.0),
+        dict(stride=3, crop="384x768", backend="torch", ms=50.0, peak_mb=6000.0, gradients_in_peak=True),
+        dict(stride=3, crop="384x768", backend="triton", ms=10.0, peak_mb=1000.0, gradients_in_peak=True),
         dict(stride=3, crop="384x768", backend="triton", graphed=True, ms=2.0, peak_mb=1100.0),
     ])
     (tmp_path / "model_info.json").write_text(json.dumps({"parameters": 10_830_000, "gflops": {"2": 123.0}}))
@@ -64,3 +64,10 @@ def test_report_judges_targets_and_links_plots(tmp_path):
     assert "Test Card" in text and "10.83 M parameters" in text and "OutOfMemoryError" in text
     assert "## CPU: the cpp backend against the reference" in text and "| sinkhorn | 1 |" in text
     assert "(../model_latency.png)" in text and (tmp_path / "model_latency.png").stat().st_size > 0
+
+
+def test_training_memory_rows_without_their_gradients_say_so():
+    training = [dict(stride=3, crop="384x768", backend="torch", ms=50.0, peak_mb=6000.0),
+                dict(stride=3, crop="384x768", backend="triton", ms=10.0, peak_mb=1000.0)]
+    targets = {r["target"]: r["measured"] for r in report.target_rows([], training)}
+    assert targets["training step s3 peak memory, reference / fused (gradients not counted)"] == "6.00×"
