@@ -35,6 +35,33 @@ def raw_regression(log_plan: torch.Tensor, stride: int) -> tuple[torch.Tensor, t
     return disparity, (1.0 - mass).clamp(0.0, 1.0)
 
 
+class PlanGradients(torch.autograd.Function):
+    """Identity on the log plan where its two consumers' gradients meet: the head's raw
+    regression (dense, computed last, after the context adjustment's backward) and the loss
+    (which may send a sparse one, three entries per pixel, :func:`sparse_plan_gradient_ok`).
+    Autograd sums them here, the sparse into the dense in place, and the backward hands on a
+    dense gradient whatever arrived."""
+
+    @staticmethod
+    def forward(ctx, log_plan):
+        return log_plan.view_as(log_plan)
+
+    @staticmethod
+    def backward(ctx, grad):
+        if torch.compiler.is_compiling():  # the loss sends a dense one there
+            return grad
+        return grad.to_dense() if grad.is_sparse else grad
+
+
+def sparse_plan_gradient_ok(log_plan: torch.Tensor) -> bool:
+    """Whether a consumer of ``log_plan`` (the head's output) may give it a sparse gradient:
+    it passed through :class:`PlanGradients`, in an eager step (not under torch.compile or a
+    CUDA-graph capture)."""
+    if torch.compiler.is_compiling() or (log_plan.is_cuda and torch.cuda.is_current_stream_capturing()):
+        return False
+    return isinstance(log_plan.grad_fn, PlanGradients._backward_cls)
+
+
 class ResBlock(nn.Module):
     """WDSR-style residual block that sees the normalised disparity at its input."""
 
@@ -136,6 +163,8 @@ class RegressionHead(nn.Module):
         """log_plan: [N, h, w+1, w+1] of the valid low-res grid; image: [N, 3, H, W]. The raw
         regression runs at the plan's precision, the context adjustment under the caller's
         autocast (its full-resolution convolutions are the head's main cost)."""
+        if log_plan.requires_grad:
+            log_plan = PlanGradients.apply(log_plan)
         n, h, w = log_plan.shape[0], log_plan.shape[1], log_plan.shape[2] - 1
         big_h, big_w = image.shape[-2:]
         dtype = self.phi.dtype

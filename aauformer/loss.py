@@ -8,6 +8,8 @@ import torch
 import torch.nn as nn
 import torch.nn.functional as F
 
+from .head import sparse_plan_gradient_ok
+
 PROB_EPS = 1e-6
 
 
@@ -88,7 +90,7 @@ class AAUformerLoss(nn.Module):
         matched = is_valid & ~occ
 
         s = outputs["stride"]
-        log_plan = outputs["log_plan"].float()
+        log_plan = outputs["log_plan"]
         n, h, w = outputs["disp_low"].shape
         big_h, big_w = disp.shape[-2:]
         ys = torch.arange(h, device=disp.device) * s + s // 2
@@ -108,10 +110,12 @@ class AAUformerLoss(nn.Module):
         frac = (target - left_tap).clamp(0, 1)
         right_tap = (left_tap + 1).clamp(max=w - 1)
         # One gather of the three plan entries a low-res pixel reads (the target's two taps, its
-        # dustbin column), rows < w of the plan: its backward makes one plan-sized gradient,
-        # where a slice, two gathers and a select kept two alive through the head's backward.
+        # dustbin column), rows < w of the plan. Its backward runs first and a dense gradient
+        # would stay allocated, plan-sized, through the head's whole backward (the training
+        # step's memory peak) until the head's gradient joins it; where the head allows it the
+        # gradient is sparse instead, three entries a pixel.
         columns = torch.stack([left_tap, right_tap, torch.full_like(left_tap, w)], dim=-1).long()
-        taps = log_plan.gather(-1, columns)
+        taps = log_plan.gather(-1, columns, sparse_grad=sparse_plan_gradient_ok(log_plan)).float()
         log_t = torch.logaddexp(taps[..., 0] + torch.log1p(-frac), taps[..., 1] + torch.log(frac))
         rr = _masked_mean(-log_t, matched_low) + _masked_mean(-taps[..., 2], occ_low)
 

@@ -243,3 +243,87 @@ def test_relative_response_backward_makes_one_plan_sized_gradient():
     with PlanSized() as mode:
         rr.backward()
     assert len(mode.storages) <= 2
+
+
+def test_the_loss_gives_the_head_plan_a_sparse_gradient():
+    """Through the head's PlanGradients the loss's plan gradient is sparse (three entries a
+    pixel, no plan-sized tensor made), PlanGradients hands on a dense one, and it equals the
+    dense gather's gradient in float64; a plan that did not come through it gets a dense one."""
+    from aauformer.head import PlanGradients, sparse_plan_gradient_ok
+
+    gen = torch.Generator().manual_seed(5)
+    n, h, w, stride = 2, 4, 9, 2
+    base = torch.randn(n, h, w + 1, w + 1, generator=gen, dtype=torch.float64, requires_grad=True)
+    disp = torch.rand(n, h * stride, w * stride, generator=gen, dtype=torch.float64) * 9 + 0.3
+    disp[1, :, :5] = 0  # some pixels without ground truth
+
+    def rr(log_plan):
+        outputs = {"log_plan": log_plan, "disp_low": torch.zeros(n, h, w, dtype=torch.float64),
+                   "disp": torch.zeros(n, h * stride, w * stride, dtype=torch.float64),
+                   "occ": torch.full((n, h * stride, w * stride), 0.5, dtype=torch.float64), "stride": stride}
+        return a.AAUformerLoss(a.LossWeights(rr=1, l1_raw=0, l1=0, occ_bce=0))(outputs, disp)["rr"]
+
+    through = PlanGradients.apply(base)
+    assert sparse_plan_gradient_ok(through) and not sparse_plan_gradient_ok(base)
+    assert not sparse_plan_gradient_ok(base * 1)
+    (at_plan,) = torch.autograd.grad(rr(through), through, retain_graph=True)
+    assert at_plan.layout == torch.sparse_coo and at_plan._nnz() <= 3 * n * h * w
+    (dense,) = torch.autograd.grad(rr(base), base)
+    (got,) = torch.autograd.grad(rr(through), base)
+    assert got.layout == torch.strided and dense.layout == torch.strided
+    torch.testing.assert_close(got, dense, rtol=1e-12, atol=1e-12)
+    torch.testing.assert_close(at_plan.to_dense(), dense, rtol=1e-12, atol=1e-12)
+
+
+def test_model_gradients_are_the_same_with_the_sparse_plan_gradient(monkeypatch):
+    """The whole training step's parameter gradients do not depend on the loss's sparse plan
+    gradient (only the order of a few additions does)."""
+    gen = torch.Generator().manual_seed(6)
+    left, right = (torch.rand(1, 3, 32, 64, generator=gen) for _ in range(2))
+    disp = torch.rand(1, 32, 64, generator=gen) * 10 + 1
+    from aauformer.head import sparse_plan_gradient_ok
+
+    grads = {}
+    for sparse in (True, False):
+        monkeypatch.setattr("aauformer.loss.sparse_plan_gradient_ok", lambda t, sparse=sparse: sparse)
+        torch.manual_seed(0)
+        model = a.build_model("base")
+        outputs = model(left, right, 2)
+        assert sparse_plan_gradient_ok(outputs["log_plan"])  # what the unpatched loss asks
+        a.AAUformerLoss()(outputs, disp)["total"].backward()
+        grads[sparse] = {name: p.grad for name, p in model.named_parameters()}
+    for name, g in grads[False].items():
+        torch.testing.assert_close(grads[True][name], g, msg=name)
+
+
+def test_no_dense_plan_gradient_lives_through_the_head_backward():
+    """In the model's backward, no plan-shaped dense tensor is made until the context
+    adjustment's convolutions are done (the training step's peak is among them): the loss's
+    plan gradient stays sparse until the head's joins it, before Sinkhorn's backward."""
+    gen = torch.Generator().manual_seed(7)
+    left, right = (torch.rand(1, 3, 32, 64, generator=gen) for _ in range(2))
+    disp = torch.rand(1, 32, 64, generator=gen) * 10 + 1
+    torch.manual_seed(0)
+    model = a.build_model("base", backend="cpp")
+    outputs = model(left, right, 2)
+    loss = a.AAUformerLoss()(outputs, disp)["total"]
+    plan_rows = outputs["log_plan"].shape[-2:]
+
+    class Order(torch.utils._python_dispatch.TorchDispatchMode):
+        def __init__(self):
+            super().__init__()
+            self.ops = []
+
+        def __torch_dispatch__(self, func, types, args=(), kwargs=None):
+            out = func(*args, **(kwargs or {}))
+            plan_shaped = any(isinstance(t, torch.Tensor) and t.layout == torch.strided and t.shape[-2:] == plan_rows
+                              for t in torch.utils._pytree.tree_leaves(out))
+            self.ops.append((str(func), plan_shaped))
+            return out
+
+    with Order() as order:
+        loss.backward()
+    sinkhorn = min(i for i, (name, _) in enumerate(order.ops) if "sinkhorn" in name)
+    head_conv = max(i for i, (name, _) in enumerate(order.ops[:sinkhorn]) if name.startswith("aten.convolution_backward"))
+    first_plan = min(i for i, (_, plan_shaped) in enumerate(order.ops) if plan_shaped)
+    assert head_conv < first_plan < sinkhorn, (head_conv, first_plan, sinkhorn, order.ops[first_plan][0])
