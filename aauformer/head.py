@@ -16,16 +16,16 @@ MASS_EPS = 1e-6
 
 
 def raw_regression(log_plan: torch.Tensor, stride: int) -> tuple[torch.Tensor, torch.Tensor]:
-    """Disparity and occlusion per left pixel from a log transport plan log T [R, n+1, m+1].
+    """Disparity and occlusion per left pixel from a log transport plan log T [..., n+1, m+1].
 
     Takes the 3 columns around argmax_j T[i, j<m], renormalises their mass m_i (guarded by
     ``MASS_EPS``), and returns d = stride · Σ_J T_ij/m_i · max(i − j, 0) and occlusion 1 − m_i.
     Only the taps are exponentiated: T itself (as large as the scores) is never formed.
     """
-    match = log_plan[:, :-1, :-1]
-    r, n, m = match.shape
+    match = log_plan[..., :-1, :-1]
+    n, m = match.shape[-2:]
     best = match.argmax(dim=-1, keepdim=True)
-    cols = best + torch.arange(-1, 2, device=log_plan.device)  # [R, n, 3]
+    cols = best + torch.arange(-1, 2, device=log_plan.device)  # [..., n, 3]
     inside = (cols >= 0) & (cols < m)
     taps = match.gather(-1, cols.clamp(0, m - 1)).exp() * inside
     mass = taps.sum(dim=-1)
@@ -169,8 +169,10 @@ class RegressionHead(nn.Module):
         big_h, big_w = image.shape[-2:]
         dtype = self.phi.dtype
         with torch.autocast(device_type=log_plan.device.type, enabled=False):
-            disp_low, occ_low = raw_regression(log_plan.flatten(0, 1), stride)
-        disp_low, occ_low = disp_low.view(n, 1, h, w), occ_low.view(n, 1, h, w)
+            # On the 4-D plan itself (no flattened view): the head's plan gradient is then a
+            # tensor of its own, into which autograd adds the loss's sparse one in place.
+            disp_low, occ_low = raw_regression(log_plan, stride)
+        disp_low, occ_low = disp_low.unsqueeze(1), occ_low.unsqueeze(1)
 
         def upsample(t):
             t = t.repeat_interleave(stride, dim=2).repeat_interleave(stride, dim=3)

@@ -65,6 +65,29 @@ def _masked_mean(values: torch.Tensor, mask: torch.Tensor) -> torch.Tensor:
     return torch.where(mask, values, 0.0).sum() / mask.sum().clamp(min=1)
 
 
+class _SparseGradGather(torch.autograd.Function):
+    """``torch.gather(x, dim, index)`` whose gradient is a sparse COO tensor (one entry per
+    gathered element) in a plain backward, and dense, differentiable, under create_graph."""
+
+    @staticmethod
+    def forward(ctx, x, dim, index):
+        ctx.save_for_backward(index)
+        ctx.dim, ctx.shape = dim, x.shape
+        return x.gather(dim, index)
+
+    @staticmethod
+    def backward(ctx, grad):
+        (index,) = ctx.saved_tensors
+        if torch.is_grad_enabled():
+            return grad.new_zeros(ctx.shape).scatter_add(ctx.dim, index, grad), None, None
+        dim = ctx.dim % index.dim()
+        coords = [index if k == dim else
+                  torch.arange(size, device=index.device).view([-1 if i == k else 1 for i in range(index.dim())])
+                  .expand_as(index) for k, size in enumerate(index.shape)]
+        indices = torch.stack(coords).flatten(1)
+        return torch.sparse_coo_tensor(indices, grad.reshape(-1), ctx.shape, check_invariants=False), None, None
+
+
 class AAUformerLoss(nn.Module):
     """w1·L_rr + w2·SmoothL1(disp_low) + w3·SmoothL1(disp) + w4·BCE(occ).
 
@@ -115,7 +138,8 @@ class AAUformerLoss(nn.Module):
         # step's memory peak) until the head's gradient joins it; where the head allows it the
         # gradient is sparse instead, three entries a pixel.
         columns = torch.stack([left_tap, right_tap, torch.full_like(left_tap, w)], dim=-1).long()
-        taps = log_plan.gather(-1, columns, sparse_grad=sparse_plan_gradient_ok(log_plan)).float()
+        taps = (_SparseGradGather.apply if sparse_plan_gradient_ok(log_plan) else torch.gather)(log_plan, -1, columns)
+        taps = taps.float()
         log_t = torch.logaddexp(taps[..., 0] + torch.log1p(-frac), taps[..., 1] + torch.log(frac))
         rr = _masked_mean(-log_t, matched_low) + _masked_mean(-taps[..., 2], occ_low)
 

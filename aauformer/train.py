@@ -391,9 +391,11 @@ def _collate(samples: list[dict]) -> dict:
 def _per_sample_loss(criterion: AAUformerLoss, outputs: dict, batch: dict) -> dict:
     """Mean over the batch of each sample's loss terms (so the update does not depend on how
     the global batch is split over processes)."""
+    n = batch["disp"].shape[0]
     terms = []
-    for i in range(batch["disp"].shape[0]):
-        one = {k: v[i:i + 1] if torch.is_tensor(v) else v for k, v in outputs.items()}
+    for i in range(n):
+        # (a batch of one is passed whole: a slice would keep the loss's plan gradient dense)
+        one = outputs if n == 1 else {k: v[i:i + 1] if torch.is_tensor(v) else v for k, v in outputs.items()}
         terms.append(criterion(one, batch["disp"][i:i + 1], batch["occ"][i:i + 1], batch["valid"][i:i + 1]))
     return {k: torch.stack([t[k] for t in terms]).mean() for k in LOSS_TERMS}
 

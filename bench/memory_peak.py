@@ -7,7 +7,10 @@ autograd node that made it. A first traced step finds the op during which the pe
 a second, identical one takes a snapshot of the allocator right after that op and lists its
 live blocks (``torch.cuda.memory._snapshot``) by their tag. Same step as bench/model.py's
 training rows: forward, loss, backward, AdamW, bf16 autocast, batch 1; the peak above what was
-allocated before the step counts the step's gradients (none are held between steps).
+allocated before the step counts the step's gradients (none are held between steps). The mode
+itself changes one thing: under any dispatch mode autograd sums gradients out of place (a mode
+makes every tensor count as a subclass), so where two gradients of one tensor meet the trace
+shows an allocation an untraced step does not make.
 
     python bench/memory_peak.py --backends triton torch --out DIR   # stride 3, 384×768
     python bench/memory_peak.py --cuda-graph --out DIR               # the graphed step's capture

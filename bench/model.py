@@ -168,13 +168,15 @@ def training_step_fn(model, stride, h, w, precision, graphed=False):
 
 
 def graphed_training_step(model, stride, h, w, precision):
-    """The graphed training step and the peak MB of its warm-ups and capture (the graph keeps
-    that pool; a replay allocates only the eager AdamW step's temporaries)."""
+    """The graphed training step and the peak MB of its second warm-up and its capture (the
+    graph keeps that pool; a replay allocates only the eager AdamW step's temporaries). The
+    baseline follows the first warm-up, which made AdamW's state, as the eager rows' does."""
     step = training_step_fn(model, stride, h, w, precision, graphed=True)
+    step()
     torch.cuda.synchronize()
     base = torch.cuda.memory_allocated()
     torch.cuda.reset_peak_memory_stats()
-    for _ in range(3):
+    for _ in range(2):
         step()
     torch.cuda.synchronize()
     return step, (torch.cuda.max_memory_allocated() - base) / 2**20

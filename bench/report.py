@@ -124,9 +124,11 @@ def target_rows(inference, training) -> list[dict]:
                            ("fused + compile", find(training, stride=3, backend="triton", compiled=True))):
         speed = eager["ms"] / fused["ms"] if fused and eager else None
         memory = eager["peak_mb"] / fused["peak_mb"] if fused and eager else None
+        counted = "" if fused and eager and fused.get("gradients_in_peak") and eager.get("gradients_in_peak") else \
+            " (gradients not counted)"
         rows.append(ratio_row(f"training step s3 speed-up vs reference eager, {variant}",
                               f"{speed:.2f}×" if speed else "", "≥ 4×", None if speed is None else speed >= 4))
-        rows.append(ratio_row(f"training step s3 peak memory, reference eager / {variant}",
+        rows.append(ratio_row(f"training step s3 peak memory, reference eager / {variant}{counted}",
                               f"{memory:.2f}×" if memory else "", "≥ 3×", None if memory is None else memory >= 3))
     return rows
 

@@ -32,10 +32,11 @@ def test_report_judges_targets_and_links_plots(tmp_path):
     ])
     write(tmp_path, "model_training", [
         dict(stride=3, crop="384x768", backend="triton", cudnn_benchmark=True, ms=1.0, peak_mb=1.0),  # not the default
-        dict(stride=3, crop="384x768", backend="triton", compiled=True, ms=25.0, peak_mb=1500.0),  # nor this
+        dict(stride=3, crop="384x768", backend="triton", compiled=True, ms=25.0, peak_mb=1500.0,  # nor this
+             gradients_in_peak=True),
         dict(stride=3, crop="384x768", backend="torch", ms=50.0, peak_mb=6000.0, gradients_in_peak=True),
         dict(stride=3, crop="384x768", backend="triton", ms=10.0, peak_mb=1000.0, gradients_in_peak=True),
-        dict(stride=3, crop="384x768", backend="triton", graphed=True, ms=2.0, peak_mb=1100.0),
+        dict(stride=3, crop="384x768", backend="triton", graphed=True, ms=2.0, peak_mb=1100.0, gradients_in_peak=True),
     ])
     (tmp_path / "model_info.json").write_text(json.dumps({"parameters": 10_830_000, "gflops": {"2": 123.0}}))
     (tmp_path / "cpu.md").write_text("# cpu\n\nenv line\n\n| op | ms |\n|---|---|\n| sinkhorn | 1 |\n")

@@ -327,3 +327,49 @@ def test_no_dense_plan_gradient_lives_through_the_head_backward():
     head_conv = max(i for i, (name, _) in enumerate(order.ops[:sinkhorn]) if name.startswith("aten.convolution_backward"))
     first_plan = min(i for i, (_, plan_shaped) in enumerate(order.ops) if plan_shaped)
     assert head_conv < first_plan < sinkhorn, (head_conv, first_plan, sinkhorn, order.ops[first_plan][0])
+
+
+def test_the_plan_gradients_meet_in_place():
+    """The model's backward allocates one plan-sized tensor: the head's plan gradient, into
+    which autograd adds the loss's sparse one (a plan-shaped view there, or a dense loss
+    gradient, would make a second). Counted with the profiler's memory events: a dispatch
+    mode would itself make autograd's sums out of place."""
+    from torch.profiler import ProfilerActivity, profile
+
+    gen = torch.Generator().manual_seed(7)
+    left, right = (torch.rand(1, 3, 32, 64, generator=gen) for _ in range(2))
+    disp = torch.rand(1, 32, 64, generator=gen) * 10 + 1
+    torch.manual_seed(0)
+    model = a.build_model("base", backend="cpp")
+    outputs = model(left, right, 2)
+    loss = a.AAUformerLoss()(outputs, disp)["total"]
+    plan_bytes = outputs["log_plan"].numel() * outputs["log_plan"].element_size()
+    with profile(activities=[ProfilerActivity.CPU], profile_memory=True) as prof:
+        loss.backward()
+    allocations = [e for e in prof.profiler.kineto_results.events() if e.name() == "[memory]" and e.nbytes() == plan_bytes]
+    assert len(allocations) == 1, len(allocations)
+
+
+def test_a_second_order_backward_through_the_sparse_plan_gradient():
+    """create_graph: the loss's gather gives a dense, differentiable gradient there, the same
+    second derivative as the plain gather's (float64)."""
+    from aauformer.head import PlanGradients
+
+    gen = torch.Generator().manual_seed(8)
+    n, h, w, stride = 1, 3, 8, 2
+    base = torch.randn(n, h, w + 1, w + 1, generator=gen, dtype=torch.float64, requires_grad=True)
+    disp = torch.rand(n, h * stride, w * stride, generator=gen, dtype=torch.float64) * 7 + 0.3
+    probe = torch.randn(n, h, w + 1, w + 1, generator=gen, dtype=torch.float64)
+
+    def hessian_probe(log_plan):
+        outputs = {"log_plan": log_plan, "disp_low": torch.zeros(n, h, w, dtype=torch.float64),
+                   "disp": torch.zeros(n, h * stride, w * stride, dtype=torch.float64),
+                   "occ": torch.full((n, h * stride, w * stride), 0.5, dtype=torch.float64), "stride": stride}
+        rr = a.AAUformerLoss(a.LossWeights(rr=1, l1_raw=0, l1=0, occ_bce=0))(outputs, disp)["rr"]
+        (grad,) = torch.autograd.grad(rr, base, create_graph=True)
+        return torch.autograd.grad((grad * probe).sum(), base)[0]
+
+    expected = hessian_probe(base * 1)  # (NaN where a tap has weight 0: log 0 inside logaddexp)
+    torch.testing.assert_close(hessian_probe(PlanGradients.apply(base)), expected, rtol=1e-12, atol=1e-12,
+                               equal_nan=True)
+    assert expected.nan_to_num().abs().sum() > 0
