@@ -296,17 +296,21 @@ def test_model_gradients_are_the_same_with_the_sparse_plan_gradient(monkeypatch)
         torch.testing.assert_close(grads[True][name], g, msg=name)
 
 
-def test_no_dense_plan_gradient_lives_through_the_head_backward():
-    """In the model's backward, no plan-shaped dense tensor is made until the context
-    adjustment's convolutions are done (the training step's peak is among them): the loss's
-    plan gradient stays sparse until the head's joins it, before Sinkhorn's backward."""
+def _small_training_loss():
+    """(outputs, total loss) of a small model's training forward, cpp backend, stride 2."""
     gen = torch.Generator().manual_seed(7)
     left, right = (torch.rand(1, 3, 32, 64, generator=gen) for _ in range(2))
     disp = torch.rand(1, 32, 64, generator=gen) * 10 + 1
     torch.manual_seed(0)
-    model = a.build_model("base", backend="cpp")
-    outputs = model(left, right, 2)
-    loss = a.AAUformerLoss()(outputs, disp)["total"]
+    outputs = a.build_model("base", backend="cpp")(left, right, 2)
+    return outputs, a.AAUformerLoss()(outputs, disp)["total"]
+
+
+def test_no_dense_plan_gradient_lives_through_the_head_backward():
+    """In the model's backward, no plan-shaped dense tensor is made until the context
+    adjustment's convolutions are done (the training step's peak is among them): the loss's
+    plan gradient stays sparse until the head's joins it, before Sinkhorn's backward."""
+    outputs, loss = _small_training_loss()
     plan_rows = outputs["log_plan"].shape[-2:]
 
     class Order(torch.utils._python_dispatch.TorchDispatchMode):
@@ -336,13 +340,7 @@ def test_the_plan_gradients_meet_in_place():
     mode would itself make autograd's sums out of place."""
     from torch.profiler import ProfilerActivity, profile
 
-    gen = torch.Generator().manual_seed(7)
-    left, right = (torch.rand(1, 3, 32, 64, generator=gen) for _ in range(2))
-    disp = torch.rand(1, 32, 64, generator=gen) * 10 + 1
-    torch.manual_seed(0)
-    model = a.build_model("base", backend="cpp")
-    outputs = model(left, right, 2)
-    loss = a.AAUformerLoss()(outputs, disp)["total"]
+    outputs, loss = _small_training_loss()
     plan_bytes = outputs["log_plan"].numel() * outputs["log_plan"].element_size()
     with profile(activities=[ProfilerActivity.CPU], profile_memory=True) as prof:
         loss.backward()
