@@ -5,8 +5,8 @@ carries the mode into its thread; recomputed forwards run inside the backward), 
 allocator's peak after each one and tags each fresh output allocation with the op, module and
 autograd node that made it. A first traced step finds the op during which the peak is reached;
 a second, identical one takes a snapshot of the allocator right after that op and lists its
-live blocks (``torch.cuda.memory._snapshot``) by their tag. Same step as bench/model.py's
-training rows: forward, loss, backward, AdamW, bf16 autocast, batch 1; the peak above what was
+live blocks (``torch.cuda.memory._snapshot``) by their tag. The step is bench/model.py's
+training rows' (``training_step_fn``): forward, loss, backward, AdamW, bf16 autocast, batch 1; the peak above what was
 allocated before the step counts the step's gradients (none are held between steps). The mode
 itself changes one thing: under any dispatch mode autograd sums gradients out of place (a mode
 makes every tensor count as a subclass), so where two gradients of one tensor meet the trace
@@ -29,8 +29,8 @@ from torch.utils._pytree import tree_flatten
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
-import aauformer  # noqa: E402
 from bench.common import RESULTS, environment, markdown_table  # noqa: E402
+from bench.model import build, training_step_fn  # noqa: E402
 
 MB = 2**20
 BEFORE = ("(allocated before the step)", "", "", "", "")
@@ -43,9 +43,9 @@ class PeakTracer(TorchDispatchMode):
     ``stop_at``: after that op, ``snapshot`` holds the allocator's blocks and ``allocated_then``
     what was allocated."""
 
-    def __init__(self, module_path: list[str], stop_at: int | None = None, device: str = "cuda"):
+    def __init__(self, module_path: list[str], stop_at: int | None = None):
         super().__init__()
-        self.module_path, self.stop_at, self.device = module_path, stop_at, device
+        self.module_path, self.stop_at = module_path, stop_at
         self.phase = "forward"
         self.index = 0
         self.peak, self.peak_op = 0, None
@@ -59,7 +59,7 @@ class PeakTracer(TorchDispatchMode):
         where = (self.phase, self.module_path[-1] if self.module_path else "", node.name() if node is not None else "", str(func))
         inputs = {t.untyped_storage().data_ptr() for t in tree_flatten((args, kwargs))[0] if _strided(t)}
         for t in tree_flatten(out)[0]:
-            if _strided(t) and t.device.type == self.device:
+            if _strided(t) and t.is_cuda:
                 ptr = t.untyped_storage().data_ptr()
                 if ptr not in inputs:  # a view or an in-place result keeps its first tag
                     self.owner[ptr] = ((*where, f"{tuple(t.shape)} {str(t.dtype).removeprefix('torch.')}"),
@@ -105,17 +105,10 @@ def live_blocks(snapshot: dict) -> list[tuple[int, int, int]]:
     return blocks
 
 
-def trace(backend: str, stride: int, h: int, w: int, device: str = "cuda", graphed: bool = False) -> dict:
+def trace(backend: str, stride: int, h: int, w: int, graphed: bool = False) -> dict:
     """``graphed``: the step of ``aauformer train --cuda_graph``; the traced step is the capture
     (two eager warm-ups first, a fresh graph for each trace)."""
-    torch.manual_seed(0)
-    model = aauformer.build_model("base", backend=backend).to(device).train()
-    gen = torch.Generator(device=device).manual_seed(1)
-    batch = {"left": torch.randn(1, 3, h, w, generator=gen, device=device),
-             "right": torch.randn(1, 3, h, w, generator=gen, device=device),
-             "disp": torch.rand(1, h, w, generator=gen, device=device) * 60 + 1}
-    criterion = aauformer.AAUformerLoss()
-    opt = torch.optim.AdamW(model.parameters(), lr=1e-4, weight_decay=1e-4)
+    model = build(backend).train()
     path: list[str] = []
     hooks = module_path_hooks(model, path)
     current: dict = {"tracer": None}
@@ -124,23 +117,8 @@ def trace(backend: str, stride: int, h: int, w: int, device: str = "cuda", graph
         if current["tracer"] is not None:
             current["tracer"].phase = phase
 
-    def gradients(batch):  # as bench/model.py's training rows
-        with torch.autocast(device, torch.bfloat16, cache_enabled=not graphed):
-            out = model(batch["left"], batch["right"], stride)
-        loss = criterion(out, batch["disp"])["total"]
-        set_phase("backward")
-        loss.backward()
-        return loss
-
     def make_step():
-        runner = aauformer.CudaGraphTrainStep(gradients, model.parameters()) if graphed else gradients
-
-        def step():
-            runner(batch)
-            set_phase("optimizer")
-            opt.step()
-            opt.zero_grad(set_to_none=True)  # (the graphed step puts its own back before a replay)
-
+        step = training_step_fn(model, stride, h, w, "bf16", graphed=graphed, on_phase=set_phase)
         for _ in range(2 if graphed else 1):  # JIT, AdamW's states; the graph's warm-ups
             step()
         return step
@@ -151,7 +129,7 @@ def trace(backend: str, stride: int, h: int, w: int, device: str = "cuda", graph
         before = {address for address, _, _ in live_blocks(torch.cuda.memory._snapshot())}
         base = torch.cuda.memory_allocated()
         torch.cuda.reset_peak_memory_stats()
-        tracer = current["tracer"] = PeakTracer(path, stop_at, device)
+        tracer = current["tracer"] = PeakTracer(path, stop_at)
         with tracer:
             step()
         torch.cuda.synchronize()

@@ -138,10 +138,11 @@ def measure_resolutions(args, results: ResultFile):
         del model
 
 
-def training_step_fn(model, stride, h, w, precision, graphed=False):
+def training_step_fn(model, stride, h, w, precision, graphed=False, on_phase=lambda phase: None):
     """One training step: forward, loss, backward, AdamW. ``graphed``: what ``aauformer train
     --cuda_graph`` does — forward, loss and backward replayed from a CUDA graph captured at the
-    third call (the first two warm up), the optimizer step eager."""
+    third call (the first two warm up), the optimizer step eager. ``on_phase`` is told when the
+    backward and the optimizer step begin (bench/memory_peak.py)."""
     left, right = inputs(h, w, seed=1)
     batch = {"left": left, "right": right, "disp": torch.rand(1, h, w, device="cuda") * 60 + 1}
     criterion = aauformer.AAUformerLoss()
@@ -151,6 +152,7 @@ def training_step_fn(model, stride, h, w, precision, graphed=False):
         with torch.autocast("cuda", torch.bfloat16, enabled=precision == "bf16", cache_enabled=not graphed):
             out = model(batch["left"], batch["right"], stride)
         loss = criterion(out, batch["disp"])["total"]
+        on_phase("backward")
         loss.backward()
         return loss
 
@@ -158,6 +160,7 @@ def training_step_fn(model, stride, h, w, precision, graphed=False):
 
     def step():
         loss = runner(batch)
+        on_phase("optimizer")
         opt.step()
         # No gradients are held between steps, so the peak above what was allocated before a
         # step counts the step's own (the graphed step puts its graph's back before a replay).

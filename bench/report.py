@@ -85,6 +85,13 @@ def ratio_row(target, measured, goal, met):
             "met": "not measured" if met is None else ("yes" if met else "NO")}
 
 
+def _gradients_note(fused, eager) -> str:
+    """How a training memory ratio reads when its rows' peaks leave the gradients out (rows
+    measured before the benchmark counted them)."""
+    counted = fused and eager and fused.get("gradients_in_peak") and eager.get("gradients_in_peak")
+    return "" if counted else " (gradients not counted)"
+
+
 def target_rows(inference, training) -> list[dict]:
     """The whole-model targets of the fused-model issue, from the measured rows."""
     rows = []
@@ -116,19 +123,16 @@ def target_rows(inference, training) -> list[dict]:
     memory = eager["peak_mb"] / ours["peak_mb"] if both else None
     rows.append(ratio_row("training step s3 speed-up vs reference eager", f"{speed:.2f}×" if both else "", "≥ 4×",
                           None if speed is None else speed >= 4))
-    counted = "" if both and ours.get("gradients_in_peak") and eager.get("gradients_in_peak") else \
-        " (gradients not counted)"
-    rows.append(ratio_row(f"training step s3 peak memory, reference / fused{counted}", f"{memory:.2f}×" if both else "",
+    rows.append(ratio_row(f"training step s3 peak memory, reference / fused{_gradients_note(ours, eager)}",
+                          f"{memory:.2f}×" if both else "",
                           "≥ 3×", None if memory is None else memory >= 3))
     for variant, fused in (("fused in a CUDA graph", find(training, stride=3, backend="triton", graphed=True)),
                            ("fused + compile", find(training, stride=3, backend="triton", compiled=True))):
         speed = eager["ms"] / fused["ms"] if fused and eager else None
         memory = eager["peak_mb"] / fused["peak_mb"] if fused and eager else None
-        counted = "" if fused and eager and fused.get("gradients_in_peak") and eager.get("gradients_in_peak") else \
-            " (gradients not counted)"
         rows.append(ratio_row(f"training step s3 speed-up vs reference eager, {variant}",
                               f"{speed:.2f}×" if speed else "", "≥ 4×", None if speed is None else speed >= 4))
-        rows.append(ratio_row(f"training step s3 peak memory, reference eager / {variant}{counted}",
+        rows.append(ratio_row(f"training step s3 peak memory, reference eager / {variant}{_gradients_note(fused, eager)}",
                               f"{memory:.2f}×" if memory else "", "≥ 3×", None if memory is None else memory >= 3))
     return rows
 
