@@ -71,13 +71,14 @@ class ResBlock(nn.Module):
         self.conv2 = weight_norm(nn.Conv2d(features * expansion, features, 3, padding=1))
         self.act = ReLUBeforeConv()
 
-    def forward(self, state: torch.Tensor) -> torch.Tensor:
-        """state [N, S, H, W]: the disparity, the features, ones, zeros. conv1 reads the first
-        two (its input is cat(disparity, features)) and folds its bias into the ones; conv2
-        writes the features' channels only, so the residual sum carries the disparity, the ones
-        and the zeros through unchanged."""
-        hidden = self.act(aligned_conv(state, self.conv1, self.conv1.out_channels, fold_bias=True))
-        return state + aligned_conv(hidden, self.conv2, state.shape[1], out_at=1)
+    def forward(self, x: torch.Tensor, d: torch.Tensor, multiple: int) -> torch.Tensor:
+        """x [N, F', H, W]: the features, zero-padded to F' = a multiple of ``multiple``
+        channels; d [N, 1, H, W]: the normalised disparity. conv1 reads [d, x, ones] built here
+        and folds its bias into the ones, so that only x (not that wider tensor) is the
+        residual stream: recomputation keeps one x per block, not one of its conv1 inputs."""
+        hidden = self.act(aligned_conv(aligned_cat([d, x[:, : self.conv2.out_channels]], multiple, ones=True),
+                                       self.conv1, self.conv1.out_channels, fold_bias=True))
+        return x + aligned_conv(hidden, self.conv2, x.shape[1])
 
 
 class ContextAdjustmentLayer(nn.Module):
@@ -111,21 +112,22 @@ class ContextAdjustmentLayer(nn.Module):
 
         ``channel_multiple`` (default: 8 on CUDA, where cuDNN's tensor-core convolutions need
         16-byte channel rows and otherwise pad or fall back to direct kernels; 1 elsewhere): the
-        4-channel inputs, the 1-channel outputs and the residual blocks' state tensor
-        [disparity, features, ones, zeros] (instead of concatenating the disparity before each
-        block) are zero-padded to a multiple of it (the default 16 and 64 feature channels
-        already are). The inputs of disp_in, of the blocks' conv1 and of the occlusion branch
-        carry a channel of ones into which those convolutions fold their biases (aauformer.conv)."""
+        4-channel inputs, the 1-channel outputs, the features and each block's conv1 input
+        [disparity, features, ones, zeros] are zero-padded to a multiple of it (the default 16
+        and 64 feature channels already are). The inputs of disp_in, of the blocks' conv1 and
+        of the occlusion branch carry a channel of ones into which those convolutions fold
+        their biases (aauformer.conv)."""
         multiple = alignment(image, channel_multiple)
         mean = disparity.mean(dim=(1, 2, 3), keepdim=True)
         std = disparity.std(dim=(1, 2, 3), keepdim=True, correction=0)
         d = (disparity - mean) / (std + 1e-6)
         image = image.to(d.dtype)
-        x = aligned_conv(aligned_cat([d, image], multiple, ones=True), self.disp_in, self.features, fold_bias=True)
-        state = aligned_cat([d.to(x.dtype), x], multiple, ones=True)
+        x = aligned_conv(aligned_cat([d, image], multiple, ones=True), self.disp_in,
+                         round_up(self.features, multiple), fold_bias=True)
+        d_x = d.to(x.dtype)
         for block in self.disp_blocks:
-            state = recomputed(block, state, recompute=self.recompute)
-        residual = aligned_conv(state, self.disp_out, round_up(1, multiple), in_at=1)[:, :1]
+            x = recomputed(block, x, d_x, multiple, recompute=self.recompute)
+        residual = aligned_conv(x, self.disp_out, round_up(1, multiple))[:, :1]
         refined = (d + residual.to(d.dtype)) * std + mean
         y = aligned_cat([(occlusion - 0.5) / 0.5, image], multiple, ones=True)
         y = recomputed(self._occlusion_logits, y, multiple, recompute=self.recompute)

@@ -173,6 +173,7 @@ class AAUformer(nn.Module):
             cross.matching_scores(x, s, valid_h, valid_w, out=plan[:, :-1, :-1])
         with torch.autocast(device_type=left.device.type, enabled=False):  # transport in float32
             log_plan = self.head.transport(scores) if plan is None else self.head.transport_(plan)
+        scores = None  # the transport keeps only its plan: the scores need not live through the head
         return self.head(log_plan.view(n, valid_h, valid_w + 1, valid_w + 1), left, s)
 
     @torch.no_grad()

@@ -72,24 +72,23 @@ class WindowAttention(nn.Module):
 
 
 class Mlp(nn.Sequential):
-    """Linear → GELU → Linear. ``recompute``: under autograd the GELU's output (``hidden``
-    channels a token) is not kept for the second Linear's backward but recomputed."""
+    """Linear → GELU → Linear. ``recompute``: under autograd only the input is kept (the caller's
+    norm output, which the first Linear would keep anyway); the hidden activations (``hidden``
+    channels a token, twice the input's at the default ratio, in the autocast dtype) are
+    recomputed in the backward, the first Linear included."""
 
     def __init__(self, dim: int, hidden: int, recompute: bool = False):
         super().__init__(nn.Linear(dim, hidden), nn.GELU(), nn.Linear(hidden, dim))
         self.recompute = recompute
 
     def forward(self, x: torch.Tensor) -> torch.Tensor:
-        return recomputed(self._tail, self[0](x), recompute=self.recompute)
-
-    def _tail(self, hidden: torch.Tensor) -> torch.Tensor:
-        return self[2](self[1](hidden))
+        return recomputed(super().forward, x, recompute=self.recompute)
 
 
 class SwinBlock(nn.Module):
     """Pre-LN Swin block: x + WSA(LN(x)), then x + MLP(LN(x)). ``recompute``: under autograd the
     attention branch keeps only its input x (which its first norm keeps anyway) and runs again
-    in the backward; so do the MLP's GELU and second Linear."""
+    in the backward; so does the MLP."""
 
     def __init__(self, dim: int, heads: int, window: int, shift: int, mlp_ratio: float, backend=None,
                  recompute: bool = False):

@@ -40,17 +40,20 @@ INSIDE = ("(inside an op: not one of its outputs)", "", "", "", "")
 class PeakTracer(TorchDispatchMode):
     """Counts ops, follows ``max_memory_allocated`` and tags fresh output storages.
 
-    ``stop_at``: after that op, ``snapshot`` holds the allocator's blocks and ``allocated_then``
-    what was allocated."""
+    ``stop_at``: after that op, ``snapshot`` holds the allocator's blocks, ``allocated_then``
+    what was allocated and ``owner_then`` the tags as they stood (later ops reuse addresses,
+    often with the same size, so the tags at the end of the step would name the wrong tensors)."""
 
     def __init__(self, module_path: list[str], stop_at: int | None = None):
         super().__init__()
         self.module_path, self.stop_at = module_path, stop_at
         self.phase = "forward"
+        self.phase_starts = {"forward": 1}  # phase -> index of its first op
+        self.phase_peaks: dict[str, int] = {}  # phase -> the allocator's peak during its ops
         self.index = 0
         self.peak, self.peak_op = 0, None
         self.owner: dict[int, tuple] = {}
-        self.snapshot = self.allocated_then = self.stop_op = None
+        self.snapshot = self.allocated_then = self.owner_then = self.stop_op = None
 
     def __torch_dispatch__(self, func, types, args=(), kwargs=None):
         out = func(*args, **(kwargs or {}))
@@ -65,11 +68,13 @@ class PeakTracer(TorchDispatchMode):
                     self.owner[ptr] = ((*where, f"{tuple(t.shape)} {str(t.dtype).removeprefix('torch.')}"),
                                        t.untyped_storage().nbytes())
         peak = torch.cuda.max_memory_allocated()
+        self.phase_peaks[self.phase] = max(self.phase_peaks.get(self.phase, 0), peak)
         if peak > self.peak:
             self.peak, self.peak_op = peak, (self.index, *where)
         if self.index == self.stop_at:
             self.allocated_then = torch.cuda.memory_allocated()
             self.snapshot = torch.cuda.memory._snapshot()
+            self.owner_then = dict(self.owner)
             self.stop_op = (self.index, *where)
         return out
 
@@ -116,6 +121,8 @@ def trace(backend: str, stride: int, h: int, w: int, graphed: bool = False) -> d
     def set_phase(phase):
         if current["tracer"] is not None:
             current["tracer"].phase = phase
+            current["tracer"].phase_starts[phase] = current["tracer"].index + 1
+            torch.cuda.reset_peak_memory_stats()  # each phase's own peak (the step's is their maximum)
 
     def make_step():
         step = training_step_fn(model, stride, h, w, "bf16", graphed=graphed, on_phase=set_phase)
@@ -145,7 +152,7 @@ def trace(backend: str, stride: int, h: int, w: int, graphed: bool = False) -> d
 
     groups = collections.defaultdict(lambda: [0, 0])
     for address, size, requested in live_blocks(second.snapshot):
-        key, nbytes = second.owner.get(address, (BEFORE if address in before else INSIDE, None))
+        key, nbytes = second.owner_then.get(address, (BEFORE if address in before else INSIDE, None))
         if nbytes is not None and nbytes != requested:  # the tagged output was freed, the address reused
             key = INSIDE
         groups[key][0] += 1
@@ -156,7 +163,8 @@ def trace(backend: str, stride: int, h: int, w: int, graphed: bool = False) -> d
     peak_op = dict(zip(("index", "phase", "module", "autograd_node", "op"), first.peak_op))
     return dict(backend=backend, stride=stride, crop=f"{h}x{w}", graphed=graphed, base_mb=round(base / MB, 1),
                 peak_mb=round(first.peak / MB, 1), peak_extra_mb=round((first.peak - base) / MB, 1),
-                ops=first.index, peak_op=peak_op,
+                ops=first.index, phase_starts=first.phase_starts,
+                phase_peaks_extra_mb={k: round((v - base) / MB, 1) for k, v in first.phase_peaks.items()}, peak_op=peak_op,
                 same_op_in_second_step=second.stop_op is not None and second.stop_op[1:] == first.peak_op[1:],
                 allocated_after_peak_op_mb=round(second.allocated_then / MB, 1), live=rows)
 
@@ -182,8 +190,10 @@ def main(argv=None):
         lines += [f"## {r['backend']}, stride {r['stride']}, {r['crop']}{', the CUDA-graph capture' if r['graphed'] else ''}", "",
                   f"Peak {r['peak_mb']} MB ({r['peak_extra_mb']} MB above the {r['base_mb']} MB allocated before the step), "
                   f"reached in op {op['index']} of {r['ops']}: {op['op']} ({op['phase']}, module {op['module'] or '-'}, "
-                  f"autograd node {op['autograd_node'] or '-'}); {r['allocated_after_peak_op_mb']} MB allocated right after it "
-                  f"(the rest was the op's own scratch). Second step stopped at the same op: {r['same_op_in_second_step']}.",
+                  f"autograd node {op['autograd_node'] or '-'}; phases start at ops "
+                  f"{', '.join(f'{k} {v}' for k, v in r['phase_starts'].items())}); {r['allocated_after_peak_op_mb']} MB allocated right after it "
+                  f"(the rest was the op's own scratch). Second step stopped at the same op: {r['same_op_in_second_step']}. "
+                  f"Each phase's peak above the baseline: {', '.join(f'{k} {v} MB' for k, v in r['phase_peaks_extra_mb'].items())}.",
                   "", "Live blocks after that op, by the op that allocated them:", "",
                   markdown_table(r["live"][: args.top], ["mb", "blocks", "phase", "module", "autograd_node", "op", "tensor"]), ""]
     (args.out / "memory_peak.md").write_text("\n".join(lines))

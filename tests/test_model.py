@@ -5,6 +5,7 @@ import numpy as np
 import pytest
 import torch
 
+import aau_kernels as ak
 import aauformer as a
 from aauformer.config import PAPER_PARAMETERS_M
 from aauformer.imaging import normalize, to_batch
@@ -240,7 +241,7 @@ def _saved_bytes(fn) -> int:
 
 def test_recompute_keeps_gradients_and_frees_activations(rng):
     """``recompute`` (the head's residual blocks and occlusion branch, the Swin blocks' attention
-    branches, the MLPs' GELU outputs) gives the same gradients while autograd keeps far fewer
+    branches, the MLPs' hidden activations) gives the same gradients while autograd keeps far fewer
     bytes."""
     left, right = (torch.randn(1, 3, 48, 80, generator=rng) for _ in range(2))
     disp = torch.rand(1, 48, 80, generator=rng) * 8 + 1
@@ -251,9 +252,63 @@ def test_recompute_keeps_gradients_and_frees_activations(rng):
         out, saved[recompute] = _saved_bytes(lambda: model(left, right, stride=2))
         a.AAUformerLoss()(out, disp)["total"].backward()
         grads[recompute] = {n: p.grad for n, p in model.named_parameters()}
-    assert saved[True] < 0.6 * saved[False], saved  # 0.51 (0.79 without the attention branches)
+    assert saved[True] < 0.45 * saved[False], saved  # 0.39 (0.51 with the first Linear kept, 0.79 without the attention branches)
     for name, g in grads[False].items():
         torch.testing.assert_close(grads[True][name], g, rtol=1e-5, atol=1e-7, msg=name)
+
+
+@pytest.mark.skipif("triton" not in ak.available_backends(), reason="triton backend not available")
+def test_matching_scores_are_freed_before_the_head(rng, monkeypatch):
+    """The Triton transport keeps only its plan for the backward, so the [N·h, w, w] scores (as
+    large as the plan) must be gone before the head's full-resolution work, where a training
+    step's memory peaks. (The reference's and the C++ transports save the scores themselves.)"""
+    import weakref
+
+    from aauformer.cross import CrossAttention
+
+    model = a.build_model("base", backend="triton", embed_dim=16, num_heads=(1, 2, 4, 8), cal_blocks=2).train()
+    scores, alive_in_head = [], []
+    matching_scores = CrossAttention.matching_scores
+
+    def spy(self, *args, **kwargs):
+        out = matching_scores(self, *args, **kwargs)
+        scores.append(weakref.ref(out))
+        return out
+
+    monkeypatch.setattr(CrossAttention, "matching_scores", spy)
+    model.head.register_forward_pre_hook(lambda module, args: alive_in_head.append(scores[-1]() is not None))
+    left, right = (torch.randn(1, 3, 16, 24, generator=rng) for _ in range(2))
+    out = model(left, right, stride=4)
+    assert out["log_plan"].requires_grad and alive_in_head == [False]
+
+
+@pytest.mark.parametrize("channel_multiple", [1, 8])
+def test_recomputed_residual_blocks_keep_only_the_features(rng, channel_multiple, monkeypatch):
+    """Under recompute each residual block of the context adjustment keeps its input features
+    (padded to the channel multiple) and the shared normalised disparity, not the wider conv1
+    input [disparity, features, ones, zeros]."""
+    from aauformer import head as head_module
+
+    cal = head_module.ContextAdjustmentLayer(blocks=3, features=12, recompute=True)
+    kept = {}
+    recomputed = head_module.recomputed
+
+    def spy(fn, *args, recompute):
+        kept.update({t.untyped_storage().data_ptr(): t.untyped_storage().nbytes() for t in args
+                     if isinstance(t, torch.Tensor)})
+        return recomputed(fn, *args, recompute=recompute)
+
+    monkeypatch.setattr(head_module, "recomputed", spy)
+    h, w = 9, 14
+    disparity = torch.rand(1, 1, h, w, generator=rng, requires_grad=True)
+    refined, occ = cal(disparity, torch.rand(1, 1, h, w, generator=rng), torch.randn(1, 3, h, w, generator=rng),
+                       channel_multiple=channel_multiple)
+    features = -(-12 // channel_multiple) * channel_multiple
+    occlusion_input = -(-(1 + 3 + 1) // channel_multiple) * channel_multiple
+    per_pixel = 3 * features + 1 + occlusion_input  # 3 blocks' features, the disparity, the occlusion branch
+    assert sum(kept.values()) == per_pixel * h * w * 4
+    (refined.sum() + occ.sum()).backward()
+    assert disparity.grad is not None and torch.isfinite(disparity.grad).all()
 
 
 def test_parameter_counts_and_sizes():
