@@ -88,8 +88,9 @@ def ratio_row(target, measured, goal, met):
 def _gradients_note(fused, eager) -> str:
     """How a training memory ratio reads when its rows' peaks leave the gradients out (rows
     measured before the benchmark counted them)."""
-    counted = fused and eager and fused.get("gradients_in_peak") and eager.get("gradients_in_peak")
-    return "" if counted else " (gradients not counted)"
+    if not (fused and eager):
+        return ""
+    return "" if fused.get("gradients_in_peak") and eager.get("gradients_in_peak") else " (gradients not counted)"
 
 
 def target_rows(inference, training) -> list[dict]:
