@@ -21,9 +21,10 @@ class AAUformerConfig:
     the paper's (``PAPER_PARAMETERS_M``). ``recompute`` changes neither weights nor outputs:
     under autograd the context adjustment's residual blocks and occlusion branch, each Swin
     block's attention branch (norm, qkv, window attention, projection, residual add and second
-    norm) and each MLP's GELU run again in the backward pass instead of keeping their
-    activations (fused model at a 384×768 crop in bf16: ≈ 1.35 GB → 0.7 GB kept for the
-    backward; the cost is that work done twice, and the checkpoints' host work).
+    norm) and each MLP run again in the backward pass instead of keeping their activations
+    (fused model at a 384×768 crop in bf16, counted with saved-tensor hooks: ≈ 1.46 GB →
+    0.58 GB kept for the backward; the cost is that work done twice, and the checkpoints'
+    host work).
     """
 
     embed_dim: int = 48

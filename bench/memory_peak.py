@@ -67,8 +67,7 @@ class PeakTracer(TorchDispatchMode):
                 if ptr not in inputs:  # a view or an in-place result keeps its first tag
                     self.owner[ptr] = ((*where, f"{tuple(t.shape)} {str(t.dtype).removeprefix('torch.')}"),
                                        t.untyped_storage().nbytes())
-        peak = torch.cuda.max_memory_allocated()
-        self.phase_peaks[self.phase] = max(self.phase_peaks.get(self.phase, 0), peak)
+        peak = self._note_peak()
         if peak > self.peak:
             self.peak, self.peak_op = peak, (self.index, *where)
         if self.index == self.stop_at:
@@ -77,6 +76,21 @@ class PeakTracer(TorchDispatchMode):
             self.owner_then = dict(self.owner)
             self.stop_op = (self.index, *where)
         return out
+
+    def _note_peak(self) -> int:
+        """The allocator's peak since the phase began, kept as that phase's."""
+        peak = torch.cuda.max_memory_allocated()
+        self.phase_peaks[self.phase] = max(self.phase_peaks.get(self.phase, 0), peak)
+        return peak
+
+    def enter_phase(self, phase: str) -> None:
+        """Starts ``phase`` after the last op; each phase then has its own peak (the step's is
+        their maximum). A peak reached between ops, after the last one's reading, counts too."""
+        peak = self._note_peak()
+        if peak > self.peak:
+            self.peak, self.peak_op = peak, (self.index, self.phase, "", "", f"(between ops, before {phase})")
+        self.phase, self.phase_starts[phase] = phase, self.index + 1
+        torch.cuda.reset_peak_memory_stats()
 
 
 def _strided(t) -> bool:
@@ -120,9 +134,7 @@ def trace(backend: str, stride: int, h: int, w: int, graphed: bool = False) -> d
 
     def set_phase(phase):
         if current["tracer"] is not None:
-            current["tracer"].phase = phase
-            current["tracer"].phase_starts[phase] = current["tracer"].index + 1
-            torch.cuda.reset_peak_memory_stats()  # each phase's own peak (the step's is their maximum)
+            current["tracer"].enter_phase(phase)
 
     def make_step():
         step = training_step_fn(model, stride, h, w, "bf16", graphed=graphed, on_phase=set_phase)
@@ -150,6 +162,9 @@ def trace(backend: str, stride: int, h: int, w: int, graphed: bool = False) -> d
         for handle in hooks:
             handle.remove()
 
+    if second.snapshot is None:
+        raise RuntimeError(f"the second traced step ran {second.index} ops and never reached the first's peak op "
+                           f"{first.peak_op[0]}: the two steps differ")
     groups = collections.defaultdict(lambda: [0, 0])
     for address, size, requested in live_blocks(second.snapshot):
         key, nbytes = second.owner_then.get(address, (BEFORE if address in before else INSIDE, None))

@@ -72,3 +72,5 @@ def test_training_memory_rows_without_their_gradients_say_so():
                 dict(stride=3, crop="384x768", backend="triton", ms=10.0, peak_mb=1000.0)]
     targets = {r["target"]: r["measured"] for r in report.target_rows([], training)}
     assert targets["training step s3 peak memory, reference / fused (gradients not counted)"] == "6.00×"
+    # a variant not measured has no ratio, hence nothing to say about its gradients
+    assert targets["training step s3 peak memory, reference eager / fused in a CUDA graph"] == ""

@@ -72,16 +72,18 @@ def _context_adjustment_by_definition(cal, disparity, occlusion, image):
     return refined, torch.sigmoid(cal.occ(torch.cat([(occlusion - 0.5) / 0.5, image], dim=1)))
 
 
+@pytest.mark.parametrize("features", [16, 12])
 @pytest.mark.parametrize("channel_multiple", [1, 8])
-def test_context_adjustment_matches_its_definition(rng, channel_multiple):
-    """The channel-aligned context adjustment (one state tensor through the residual blocks,
-    zero-padded kernels) equals the plain definition in float64, with the same gradients for
-    the parameters and the inputs (with and without recompute), and under bf16 autocast within
-    bf16 rounding."""
+def test_context_adjustment_matches_its_definition(rng, channel_multiple, features):
+    """The channel-aligned context adjustment (the padded features as the residual stream, each
+    block building its conv1 input, zero-padded kernels) equals the plain definition in
+    float64, with the same gradients for the parameters and the inputs (with and without
+    recompute), and under bf16 autocast within bf16 rounding; also with a feature count that
+    is not a multiple of the alignment (the features then carry zero channels)."""
     from aauformer.head import ContextAdjustmentLayer
 
     torch.manual_seed(0)
-    cal = ContextAdjustmentLayer(blocks=2)
+    cal = ContextAdjustmentLayer(blocks=2, features=features)
     for p in cal.parameters():
         p.data.normal_(0, 0.3)
     disparity = torch.rand(2, 1, 21, 30, generator=rng) * 20
@@ -257,7 +259,7 @@ def test_recompute_keeps_gradients_and_frees_activations(rng):
         torch.testing.assert_close(grads[True][name], g, rtol=1e-5, atol=1e-7, msg=name)
 
 
-@pytest.mark.skipif("triton" not in ak.available_backends(), reason="triton backend not available")
+@pytest.mark.skipif(not {"cpp", "triton"} <= set(ak.available_backends()), reason="needs the cpp and triton backends")
 def test_matching_scores_are_freed_before_the_head(rng, monkeypatch):
     """The Triton transport keeps only its plan for the backward, so the [N·h, w, w] scores (as
     large as the plan) must be gone before the head's full-resolution work, where a training
@@ -266,7 +268,8 @@ def test_matching_scores_are_freed_before_the_head(rng, monkeypatch):
 
     from aauformer.cross import CrossAttention
 
-    model = a.build_model("base", backend="triton", embed_dim=16, num_heads=(1, 2, 4, 8), cal_blocks=2).train()
+    model = a.build_model("base", backend="cpp", embed_dim=16, num_heads=(1, 2, 4, 8), cal_blocks=2).train()
+    model.head.backend = "triton"  # only the transport runs on Triton (the interpreter is slow)
     scores, alive_in_head = [], []
     matching_scores = CrossAttention.matching_scores
 
