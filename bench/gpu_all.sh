@@ -10,13 +10,13 @@
 #   WINDOW_ARGS="--budget-s 60" MODEL_ARGS="--strides 2 3 --no-train" bash bench/gpu_all.sh OUT
 #   ARCHIVE=/tmp/out/results.tgz bash bench/gpu_all.sh OUT   # OUT packed after every step
 #
-# STAGES picks any of build, tests, tune, kernels, model (model: bench/model.py, then
-# bench/profile_host.py; tune: bench/tune.py's launch-parameter
+# STAGES picks any of build, tests, tune, kernels, model, memory (model: bench/model.py, then
+# bench/profile_host.py; memory: bench/memory_peak.py's trace of the training step; tune: bench/tune.py's launch-parameter
 # search, before the benchmarks, so that a short lease learns first what to ship). The build
 # (CPU only) runs beside the GPU test suites, which are compile-bound and also run side by
 # side; the benchmarks run one at a time after them, so that nothing else competes for the GPU.
 # Each step has its own time limit (seconds, from the environment: BUILD_S, TEST_S, TUNE_S,
-# KERNEL_S, MODEL_S, PROFILE_S; WINDOW_S, ROW_S, SINKHORN_S override KERNEL_S for one benchmark) so that
+# KERNEL_S, MODEL_S, PROFILE_S, MEMORY_S; WINDOW_S, ROW_S, SINKHORN_S override KERNEL_S for one benchmark) so that
 # one slow step cannot starve the rest, and each writes its log
 # before the next starts; with pytest-timeout installed, no single test runs longer than
 # PER_TEST_S. TUNE_ARGS, WINDOW_ARGS, ROW_ARGS, SINKHORN_ARGS and MODEL_ARGS pass extra options
@@ -29,7 +29,7 @@ OUT=$(mkdir -p "${1:-bench/results}" && cd "${1:-bench/results}" && pwd)
 case "$(realpath -m "${ARCHIVE:-/}")/" in
   "$OUT"/*) echo "ARCHIVE must lie outside OUT ($OUT), got $ARCHIVE" >&2; exit 2 ;;
 esac
-STAGES=${STAGES:-build tests tune kernels model}
+STAGES=${STAGES:-build tests tune kernels model memory}
 PY=${PYTHON:-python3}
 export PYTHONUNBUFFERED=1
 
@@ -53,8 +53,8 @@ has_stage() { case " $STAGES " in *" $1 "*) return 0 ;; *) return 1 ;; esac; }
 
 for stage in $STAGES; do
   case $stage in
-    build|tests|tune|kernels|model) ;;
-    *) echo "unknown stage: $stage (build, tests, tune, kernels, model)" >&2; exit 2 ;;
+    build|tests|tune|kernels|model|memory) ;;
+    *) echo "unknown stage: $stage (build, tests, tune, kernels, model, memory)" >&2; exit 2 ;;
   esac
 done
 
@@ -90,4 +90,7 @@ fi
 if has_stage model; then
   step bench_model "${MODEL_S:-1500}" $PY bench/model.py --out "$OUT" ${MODEL_ARGS:-}
   step profile_host "${PROFILE_S:-120}" $PY bench/profile_host.py --out "$OUT"
+fi
+if has_stage memory; then
+  step memory_peak "${MEMORY_S:-150}" $PY bench/memory_peak.py --out "$OUT"
 fi
