@@ -11,12 +11,14 @@
 #   ARCHIVE=/tmp/out/results.tgz bash bench/gpu_all.sh OUT   # OUT packed after every step
 #
 # STAGES picks any of build, tests, tune, kernels, model, memory (model: bench/model.py, then
-# bench/profile_host.py; memory: bench/memory_peak.py's trace of the training step; tune: bench/tune.py's launch-parameter
-# search, before the benchmarks, so that a short lease learns first what to ship). The build
+# bench/profile_host.py; memory: bench/memory_peak.py's trace of the training step; tune:
+# bench/tune.py's launch-parameter search, before the benchmarks, so that a short lease
+# learns first what to ship). The build
 # (CPU only) runs beside the GPU test suites, which are compile-bound and also run side by
 # side; the benchmarks run one at a time after them, so that nothing else competes for the GPU.
 # Each step has its own time limit (seconds, from the environment: BUILD_S, TEST_S, TUNE_S,
-# KERNEL_S, MODEL_S, PROFILE_S, MEMORY_S; WINDOW_S, ROW_S, SINKHORN_S override KERNEL_S for one benchmark) so that
+# KERNEL_S, MODEL_S, PROFILE_S, MEMORY_S; WINDOW_S, ROW_S, SINKHORN_S override KERNEL_S for
+# one benchmark) so that
 # one slow step cannot starve the rest, and each writes its log
 # before the next starts; with pytest-timeout installed, no single test runs longer than
 # PER_TEST_S. TUNE_ARGS, WINDOW_ARGS, ROW_ARGS, SINKHORN_ARGS and MODEL_ARGS pass extra options

@@ -291,6 +291,7 @@ def test_recomputed_residual_blocks_keep_only_the_features(rng, channel_multiple
     (padded to the channel multiple) and the shared normalised disparity, not the wider conv1
     input [disparity, features, ones, zeros]."""
     from aauformer import head as head_module
+    from aauformer.conv import round_up
 
     cal = head_module.ContextAdjustmentLayer(blocks=3, features=12, recompute=True)
     kept = {}
@@ -306,8 +307,8 @@ def test_recomputed_residual_blocks_keep_only_the_features(rng, channel_multiple
     disparity = torch.rand(1, 1, h, w, generator=rng, requires_grad=True)
     refined, occ = cal(disparity, torch.rand(1, 1, h, w, generator=rng), torch.randn(1, 3, h, w, generator=rng),
                        channel_multiple=channel_multiple)
-    features = -(-12 // channel_multiple) * channel_multiple
-    occlusion_input = -(-(1 + 3 + 1) // channel_multiple) * channel_multiple
+    features = round_up(12, channel_multiple)
+    occlusion_input = round_up(1 + 3 + 1, channel_multiple)
     per_pixel = 3 * features + 1 + occlusion_input  # 3 blocks' features, the disparity, the occlusion branch
     assert sum(kept.values()) == per_pixel * h * w * 4
     (refined.sum() + occ.sum()).backward()
