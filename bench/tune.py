@@ -16,8 +16,10 @@ next parameter; ``--rounds`` passes). Settings searched:
 
 Every configuration's output (forward) and gradients are compared with those of the shipped
 one (``rel_diff``: max |difference| / max |shipped|); a configuration that fails to compile or
-run is a row with its error. Medians of ``triton.testing.do_bench``. Results: ``tune.json``
-and ``tune.md`` in ``--out``.
+run is a row with its error. The objective is the median of CUDA-graph replays (``graph_ms``:
+the GPU's time alone; the host's launch path, ≈ 0.25 ms for the window op with autograd on,
+would otherwise hide a 0.07 ms kernel); the ``do_bench`` median (``ms``) is kept beside it.
+Results: ``tune.json`` and ``tune.md`` in ``--out``.
 
     python -m bench.tune --out DIR [--kernels window_fwd,row] [--budget-s 60] [--rounds 1]
 """
@@ -45,8 +47,8 @@ from bench import sinkhorn as sinkhorn_bench
 from bench import window_attention as window_bench
 
 KERNELS = ("window_fwd", "window_bwd", "row", "sinkhorn")
-COLUMNS = ["kernel", "config", "shipped", "fwd ms", "fwd+bwd ms", "× shipped", "rel_diff", "first_s",
-           "fwd+bwd peak_mb", "error"]
+COLUMNS = ["kernel", "config", "shipped", "fwd graph_ms", "fwd+bwd graph_ms", "× shipped", "fwd ms", "fwd+bwd ms",
+           "rel_diff", "first_s", "fwd+bwd peak_mb", "error"]
 
 
 # ---- the ops at the model's shapes: (closures by pass, setting context for a config) --------
@@ -145,9 +147,10 @@ def evaluate(passes: dict, setting, config: dict, expected) -> dict:
             row["rel_diff"] = rel_diff(flat(first()), expected)
             row["first_s"] = time.perf_counter() - started
             for name, fn in passes.items():
-                measured = common.measure_cuda(fn, warmup_ms=10, rep_ms=50, host_calls=0)  # within the budget
-                row[f"{name} ms"] = measured["ms"]
-                row[f"{name} peak_mb"] = measured["peak_mb"]
+                measured = common.measure_cuda(fn, warmup_ms=10, rep_ms=50, host_calls=0, graph=True)
+                for key in ("ms", "graph_ms", "peak_mb", "graph_error"):
+                    if key in measured:
+                        row[f"{name} {key}"] = measured[key]
     except Exception as err:  # noqa: BLE001 - a configuration that cannot run is a result
         torch.cuda.synchronize()
         torch.cuda.empty_cache()
@@ -156,7 +159,7 @@ def evaluate(passes: dict, setting, config: dict, expected) -> dict:
 
 
 def objective(row: dict, name: str) -> float:
-    ms = row.get(f"{name} ms")
+    ms = row.get(f"{name} graph_ms")
     return ms if ms is not None and row.get("rel_diff", math.inf) < 0.05 else math.inf
 
 
@@ -201,10 +204,10 @@ def search(kernel: str, rounds: int, budget_s: float, results: common.ResultFile
     def cost(config):
         row = evaluate(passes, setting, config, expected)
         row.update(kernel=kernel, shipped=config == shipped)
-        if row["shipped"] and f"{target} ms" in row:
-            shipped_ms.append(row[f"{target} ms"])
-        if shipped_ms and row.get(f"{target} ms"):
-            row["× shipped"] = shipped_ms[0] / row[f"{target} ms"]
+        if row["shipped"] and f"{target} graph_ms" in row:
+            shipped_ms.append(row[f"{target} graph_ms"])
+        if shipped_ms and row.get(f"{target} graph_ms"):
+            row["× shipped"] = shipped_ms[0] / row[f"{target} graph_ms"]
         results.add(row)
         return objective(row, target)
 

@@ -1,7 +1,7 @@
 """bench/tune.py's coordinate search (the GPU timing itself runs only on a GPU)."""
 import math
 
-from bench.tune import coordinate_search
+from bench.tune import coordinate_search, objective
 
 CHOICES = {"a": [0, 1, 2, 3, 4], "b": [0, 1, 2, 3, 4]}
 
@@ -57,3 +57,9 @@ def test_zero_rounds_evaluates_only_the_shipped_configuration():
     cost, calls = counting(lambda c: c["a"])
     assert coordinate_search({"a": 1, "b": 1}, CHOICES, cost, rounds=0, out_of_time=lambda: False) == {"a": 1, "b": 1}
     assert calls == [{"a": 1, "b": 1}]
+
+
+def test_the_objective_is_the_graph_time_of_a_config_with_matching_outputs():
+    assert objective({"fwd ms": 0.25, "fwd graph_ms": 0.07, "rel_diff": 0.0}, "fwd") == 0.07
+    assert objective({"fwd ms": 0.25, "rel_diff": 0.0}, "fwd") == math.inf  # host-bound median only
+    assert objective({"fwd graph_ms": 0.07, "rel_diff": 0.2}, "fwd") == math.inf

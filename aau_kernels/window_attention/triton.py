@@ -67,15 +67,14 @@ class Launch:
     maxnreg: Optional[int] = None
 
 
-# The forward's choice is bench/tune.py's on an H200 (2026-12-20, s2 L0 bf16 with gradients on:
-# 1.84× the earlier 4 warps / 2 stages / no cap): 8 warps capped at 128 registers a thread
-# keep two programs (16 warps) resident per SM (16-bit tiles; float32 ones would spill under
-# the cap, so they run uncapped, one program per SM). The backward (220 registers at 8 warps on
-# sm_90, Triton 3.6: one resident) runs several waves, so the partial last wave costs little,
-# with few enough programs that their partial table gradients (BLOCK² floats each) stay
-# ≈ 17 MB; the tune sweep found nothing 5 % better. Its tiles below 64 slots run 4 warps.
-FORWARD = Launch(programs_per_sm=16, num_warps=8, num_stages=1, maxnreg=128)
-BACKWARD = Launch(programs_per_sm=8, num_warps=8, num_stages=2)
+# Both chosen by a sweep timed in CUDA graphs (GPU time alone) on an H200, 2026-12-23, s2 L0
+# bf16 (bench/NOTES.md): 4 warps, 2 stages, 128 registers a thread — forward 0.134 → 0.065 ms,
+# backward 0.385 → 0.169 ms against the earlier 8-warp choices, which a host-bound sweep had
+# picked. The cap applies to 16-bit tiles only (float32 ones would spill under it). The
+# backward's programs each write a BLOCK² float32 partial table gradient, so few programs keep
+# those ≈ 17 MB.
+FORWARD = Launch(programs_per_sm=16, num_warps=4, num_stages=2, maxnreg=128)
+BACKWARD = Launch(programs_per_sm=8, num_warps=4, num_stages=2, maxnreg=128)
 # The interpreter runs programs one after another, so two groups per head cost nothing and
 # still exercise the loop over windows and the cross-program reduction.
 INTERPRETER_GROUPS = 2
@@ -386,8 +385,8 @@ def _backward(grad_out, q, k, v, table, window: int, shift: int, scale: float):
         *q.stride(), *k.stride(), *v.stride(), *grad_out.stride(), *dq.stride(), *table.stride(),
         g.h, g.w, g.heads, g.n_windows, g.n_win_h, g.n_win_w, g.shift, scale * LOG2E, scale,
         **g.constexprs(window), WINDOWS_PER_PROGRAM=per_program,
-        num_warps=BACKWARD.num_warps if g.block == 64 else 4, num_stages=BACKWARD.num_stages,
-        maxnreg=BACKWARD.maxnreg,
+        num_warps=BACKWARD.num_warps, num_stages=BACKWARD.num_stages,
+        maxnreg=BACKWARD.maxnreg if q.element_size() == 2 else None,
     )
     dtable = _empty(table.shape, table.dtype, table.device)
     span = 2 * window - 1
