@@ -5,8 +5,9 @@
 Each case calls an op's host code on CPU tensors; every kernel launch it makes is compiled
 (Triton -> PTX -> cubin with Triton's own ptxas) instead of run, so no output is computed.
 For each launch it records the shared memory, the registers and spill bytes per thread that
-`ptxas -v` reports, and the grid, and marks a launch that fails to compile, needs more shared
-memory than an H100 block may have (227 KB), or exceeds a grid limit. `model` is the
+`ptxas -v` reports, the kernel's SASS instructions and CTA barriers (static, whole kernel), and
+the grid, and marks a launch that fails to compile, needs more shared memory than an H100
+block may have (227 KB), or exceeds a grid limit. `model` is the
 model's configurations (bf16 and fp32, head dim 16) at 960×540; `all` adds fp16 and head
 dims 32 and 64. Exit status 1 when any launch fails those checks.
 
@@ -50,7 +51,7 @@ TARGET = GPUTarget("cuda", 90, 32)
 H100_SMS = 132
 MAX_SHARED = 227 * 1024  # bytes of shared memory one block may use on sm_90
 MAX_GRID = (2**31 - 1, 65535, 65535)
-COLUMNS = ["case", "kernel", "status", "shared_kb", "regs", "spill_bytes", "warps", "grid"]
+COLUMNS = ["case", "kernel", "status", "shared_kb", "regs", "spill_bytes", "warps", "sass", "barriers", "grid"]
 
 
 def ptxas_report(ptx: str) -> tuple[int, int]:
@@ -63,6 +64,19 @@ def ptxas_report(ptx: str) -> tuple[int, int]:
                               capture_output=True, text=True, check=True)
     log = done.stdout + done.stderr
     return int(re.findall(r"Used (\d+) registers", log)[-1]), int(re.findall(r"(\d+) bytes spill stores", log)[-1])
+
+
+def sass_counts(cubin: bytes) -> tuple[int, int]:
+    """(SASS instructions, CTA barrier instructions) of the whole kernel, counted statically in
+    the listing of the nvdisasm beside Triton's ptxas."""
+    nvdisasm = os.path.join(os.path.dirname(get_ptxas(TARGET.arch).path), "nvdisasm")
+    with tempfile.TemporaryDirectory() as tmp:
+        path = os.path.join(tmp, "kernel.cubin")
+        with open(path, "wb") as f:
+            f.write(cubin)
+        listing = subprocess.run([nvdisasm, "-c", path], capture_output=True, text=True, check=True).stdout
+    instructions = [line for line in listing.splitlines() if re.search(r"/\*[0-9a-f]{4,}\*/", line)]
+    return len(instructions), sum(" BAR." in line for line in instructions)
 
 
 class Recorder:
@@ -82,12 +96,14 @@ class Recorder:
             kernel = triton.compile(ASTSource(fn, signature, constexprs, attrs), target=TARGET,
                                     options=options.__dict__)
             regs, spills = ptxas_report(kernel.asm["ptx"])
+            sass, barriers = sass_counts(kernel.asm["cubin"])
             grid = tuple(grid(bound) if callable(grid) else grid)
             shared = kernel.metadata.shared
             problems = [f"shared {shared} B > {MAX_SHARED}"] if shared > MAX_SHARED else []
             problems += [f"grid axis {a} = {n} > {top}" for a, (n, top) in enumerate(zip(grid, MAX_GRID)) if n > top]
             row.update(status="; ".join(problems) or "ok", shared_kb=round(shared / 1024, 1), regs=regs,
-                       spill_bytes=spills, warps=options.num_warps, grid="×".join(map(str, grid)))
+                       spill_bytes=spills, warps=options.num_warps, sass=sass, barriers=barriers,
+                       grid="×".join(map(str, grid)))
         except Exception as err:  # a kernel that does not compile is a result
             row.update(status=f"compile error: {type(err).__name__}: {str(err).strip()[:300]}")
         self.rows.append(row)
@@ -213,7 +229,8 @@ def main(argv=None) -> int:
     args = parser.parse_args(argv)
     rows = compile_all(args.cases)
     notes = (f"sm_90a compile of every kernel launch ({args.cases} cases), no GPU: ptxas registers and spill "
-             "stores per thread, shared memory per block, launch grid.")
+             "stores per thread, shared memory per block, SASS instructions and CTA barriers of the whole kernel "
+             "(static counts), launch grid.")
     version = ".".join(triton.__version__.split(".")[:2])
     common.write_results(f"sm90_{args.cases}_triton{version}", rows, COLUMNS, args.out, notes)
     failed = [r for r in rows if r["status"] != "ok"]

@@ -48,7 +48,7 @@ from bench import window_attention as window_bench
 
 KERNELS = ("window_fwd", "window_bwd", "row", "sinkhorn")
 COLUMNS = ["kernel", "config", "shipped", "fwd graph_ms", "fwd+bwd graph_ms", "× shipped", "fwd ms", "fwd+bwd ms",
-           "rel_diff", "first_s", "fwd+bwd peak_mb", "error"]
+           "rel_diff", "first_s", "fwd peak_mb", "fwd+bwd peak_mb", "error"]
 
 
 # ---- the ops at the model's shapes: (closures by pass, setting context for a config) --------
@@ -148,9 +148,11 @@ def evaluate(passes: dict, setting, config: dict, expected) -> dict:
             row["first_s"] = time.perf_counter() - started
             for name, fn in passes.items():
                 measured = common.measure_cuda(fn, warmup_ms=10, rep_ms=50, host_calls=0, graph=True)
-                for key in ("ms", "graph_ms", "peak_mb", "graph_error"):
+                for key in ("ms", "graph_ms", "peak_mb"):
                     if key in measured:
                         row[f"{name} {key}"] = measured[key]
+                if "graph_ms" not in measured:  # untimed on the GPU alone: never the objective's best
+                    row["error"] = f"{name}: CUDA-graph capture failed: {measured.get('graph_error', '')}"
     except Exception as err:  # noqa: BLE001 - a configuration that cannot run is a result
         torch.cuda.synchronize()
         torch.cuda.empty_cache()
@@ -209,6 +211,9 @@ def search(kernel: str, rounds: int, budget_s: float, results: common.ResultFile
         if shipped_ms and row.get(f"{target} graph_ms"):
             row["× shipped"] = shipped_ms[0] / row[f"{target} graph_ms"]
         results.add(row)
+        if row["shipped"] and objective(row, target) == math.inf:
+            raise RuntimeError(f"{kernel}: the shipped configuration could not be timed ({row.get('error', '')}), "
+                               "so no other can be compared with it")
         return objective(row, target)
 
     coordinate_search(shipped, choices, cost, rounds, lambda: time.perf_counter() - start > budget_s)
@@ -227,7 +232,7 @@ def main(argv=None) -> None:
         parser.error(f"unknown kernels {sorted(unknown)} (choose from {', '.join(KERNELS)})")
     if not torch.cuda.is_available():
         sys.exit("bench.tune needs a CUDA GPU")
-    results = common.ResultFile("tune", COLUMNS, args.out, notes=__doc__.split("\n\n")[1])
+    results = common.ResultFile("tune", COLUMNS, args.out, notes="\n\n".join(__doc__.split("\n\n")[1:4]))
     for kernel in kernels:
         search(kernel, args.rounds, args.budget_s, results)
 

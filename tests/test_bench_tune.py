@@ -61,5 +61,10 @@ def test_zero_rounds_evaluates_only_the_shipped_configuration():
 
 def test_the_objective_is_the_graph_time_of_a_config_with_matching_outputs():
     assert objective({"fwd ms": 0.25, "fwd graph_ms": 0.07, "rel_diff": 0.0}, "fwd") == 0.07
-    assert objective({"fwd ms": 0.25, "rel_diff": 0.0}, "fwd") == math.inf  # host-bound median only
-    assert objective({"fwd graph_ms": 0.07, "rel_diff": 0.2}, "fwd") == math.inf
+    assert objective({"fwd ms": 0.05, "fwd graph_ms": 0.07, "rel_diff": 0.0}, "fwd") == 0.07  # not the do_bench time
+    assert objective({"fwd graph_ms": 0.07, "rel_diff": 0.049}, "fwd") == 0.07
+    for unusable in ({"fwd ms": 0.25, "rel_diff": 0.0},  # host-bound median only: no capture
+                     {"fwd graph_ms": 0.07, "rel_diff": 0.05},  # outputs differ from the shipped ones
+                     {"fwd graph_ms": 0.07},  # an error row: outputs never compared
+                     {"fwd+bwd graph_ms": 0.07, "rel_diff": 0.0}):  # another pass's time
+        assert objective(unusable, "fwd") == math.inf

@@ -67,14 +67,19 @@ class Launch:
     maxnreg: Optional[int] = None
 
 
-# Both chosen by a sweep timed in CUDA graphs (GPU time alone) on an H200, 2026-12-23, s2 L0
-# bf16 (bench/NOTES.md): 4 warps, 2 stages, 128 registers a thread — forward 0.134 → 0.065 ms,
-# backward 0.385 → 0.169 ms against the earlier 8-warp choices, which a host-bound sweep had
-# picked. The cap applies to 16-bit tiles only (float32 ones would spill under it). The
-# backward's programs each write a BLOCK² float32 partial table gradient, so few programs keep
-# those ≈ 17 MB.
+# 16-bit tiles: chosen by a sweep timed in CUDA graphs (GPU time alone) on an H200, 2026-12-23,
+# s2 L0 bf16, d = 16, M = 7 (bench/NOTES.md): 4 warps, 2 stages, 128 registers a thread —
+# forward 0.134 → 0.065 ms, backward 0.385 → 0.169 ms against the earlier 8-warp choices, which
+# a host-bound sweep had picked. Under the cap the backward spills ≈ 276 B a thread and the
+# forward 24 B (ptxas for sm_90, Triton 3.9); both were still the fastest. The backward's
+# programs each write a BLOCK² float32 partial table gradient, so few programs keep those
+# ≈ 17 MB.
 FORWARD = Launch(programs_per_sm=16, num_warps=4, num_stages=2, maxnreg=128)
 BACKWARD = Launch(programs_per_sm=8, num_warps=4, num_stages=2, maxnreg=128)
+# float32 tiles keep the earlier uncapped 8-warp launches: at 4 warps the float32 backward
+# spills ≈ 270 B a thread where 8 warps spill none, and neither width was timed in float32.
+FLOAT32_FORWARD = Launch(programs_per_sm=16, num_warps=8, num_stages=1)
+FLOAT32_BACKWARD = Launch(programs_per_sm=8, num_warps=8, num_stages=2)
 # The interpreter runs programs one after another, so two groups per head cost nothing and
 # still exercise the loop over windows and the cross-program reduction.
 INTERPRETER_GROUPS = 2
@@ -361,15 +366,15 @@ def _plan(g: _Geometry, device: torch.device, programs_per_sm: int) -> tuple[int
 def _forward(q, k, v, table, window: int, shift: int, scale: float) -> torch.Tensor:
     g = _Geometry(q, window, shift)
     out = _empty(q.shape, q.dtype, q.device)
-    per_program, groups = _plan(g, q.device, FORWARD.programs_per_sm)
+    launch = FORWARD if q.element_size() == 2 else FLOAT32_FORWARD
+    per_program, groups = _plan(g, q.device, launch.programs_per_sm)
     with on_device_of(q):
         _window_attention_fwd_kernel[(groups * g.heads,)](
             q, k, v, table, out,
             *q.stride(), *k.stride(), *v.stride(), *out.stride(), *table.stride(),
             g.h, g.w, g.heads, g.n_windows, g.n_win_h, g.n_win_w, g.shift, scale * LOG2E,
             **g.constexprs(window), WINDOWS_PER_PROGRAM=per_program,
-            num_warps=FORWARD.num_warps, num_stages=FORWARD.num_stages,
-            maxnreg=FORWARD.maxnreg if q.element_size() == 2 else None,  # float32 tiles spill under the cap
+            num_warps=launch.num_warps, num_stages=launch.num_stages, maxnreg=launch.maxnreg,
         )
     return out
 
@@ -378,15 +383,16 @@ def _backward(grad_out, q, k, v, table, window: int, shift: int, scale: float):
     grad_out = grad_out.to(q.dtype)  # tl.dot needs dO in the dtype of P and V
     g = _Geometry(q, window, shift)
     dq, dk, dv = (_empty(q.shape, q.dtype, q.device) for _ in range(3))
-    per_program, groups = _plan(g, q.device, BACKWARD.programs_per_sm)
+    launch = BACKWARD if q.element_size() == 2 else FLOAT32_BACKWARD
+    per_program, groups = _plan(g, q.device, launch.programs_per_sm)
     tiles = _empty((groups, g.heads, g.block, g.block), torch.float32, q.device)
     _window_attention_bwd_kernel[(groups * g.heads,)](
         q, k, v, table, grad_out, dq, dk, dv, tiles,
         *q.stride(), *k.stride(), *v.stride(), *grad_out.stride(), *dq.stride(), *table.stride(),
         g.h, g.w, g.heads, g.n_windows, g.n_win_h, g.n_win_w, g.shift, scale * LOG2E, scale,
         **g.constexprs(window), WINDOWS_PER_PROGRAM=per_program,
-        num_warps=BACKWARD.num_warps, num_stages=BACKWARD.num_stages,
-        maxnreg=BACKWARD.maxnreg if q.element_size() == 2 else None,
+        num_warps=launch.num_warps if g.block == 64 else 4,  # windows of M ≤ 5: tiles of 16 or 32 slots
+        num_stages=launch.num_stages, maxnreg=launch.maxnreg,
     )
     dtable = _empty(table.shape, table.dtype, table.device)
     span = 2 * window - 1
