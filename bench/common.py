@@ -52,6 +52,23 @@ def patched(module, **values):
             setattr(module, name, value)
 
 
+def build_in_parallel(commands: list[list[str]], workers: int) -> list[int]:
+    """Run each command in a child process, ``workers`` at a time, from the repository's root
+    (output discarded); their exit codes. The benchmarks build their torch.compile competitors
+    this way before timing anything: Inductor's on-disk caches then serve the timed process
+    (on the CPU backend, 2026-12-23: a static graph's first call 35 s cold, 3 s warm)."""
+    import subprocess
+    from concurrent.futures import ThreadPoolExecutor
+
+    root = Path(__file__).resolve().parent.parent
+
+    def run(command):
+        return subprocess.run(command, cwd=root, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL).returncode
+
+    with ThreadPoolExecutor(max(1, workers)) as pool:
+        return list(pool.map(run, commands))
+
+
 def measure_cuda(fn: Callable[[], object], warmup_ms: int = 50, rep_ms: int = 200, host_calls: int = 10,
                  graph: bool = False) -> dict:
     """Median ms (``do_bench``), peak extra MB and host ms of one call of ``fn``.

@@ -30,12 +30,16 @@ plain attention (sdpa) 4d·N and 8d·N; row_logits three (6d·N) and six (12d·N
 pairs j ≤ i. Recomputation in the backward is not counted. ``rel_err``: the forward output's
 largest error over the first rows against the float64 reference, relative to its largest value
 (sdpa against the reference with zero tables); ``first_s``: that first call (JIT, compile).
+Before any timing, ``--compile-workers`` child processes build the compile and flex
+competitors in parallel (one per shape and implementation), so that the timed process finds
+them in Inductor's on-disk caches.
 """
 from __future__ import annotations
 
 import argparse
 import contextlib
 import json
+import os
 import subprocess
 import sys
 import time
@@ -45,7 +49,7 @@ import torch.nn.functional as F
 
 import aau_kernels as ak
 from aau_kernels.row_attention import reference, triton as row_triton
-from bench.common import error_text, patched, try_measure, write_results
+from bench.common import build_in_parallel, error_text, patched, try_measure, write_results
 
 D = 16
 HEIGHT, WIDTH = 540, 960
@@ -168,15 +172,46 @@ def run_one(spec: dict) -> dict:
         return _measure_spec(spec)
 
 
-def _measure_spec(spec: dict) -> dict:
+def _spec_inputs(spec: dict):
+    """(function, its inputs, all five tensors) of one spec."""
     r, heads, w = shape(spec["stride"], spec["level"])
     tensors = make_inputs(r, heads, w)
     if spec["op"] == "row_attention":
         fn, used = attention_fns(spec["impl"])
-        inputs = tensors[used]
-    else:
-        fn = logits_fns(spec["impl"])
-        inputs = [tensors[i] for i in (0, 1, 3, 4)]
+        return fn, tensors[used], tensors
+    return logits_fns(spec["impl"]), [tensors[i] for i in (0, 1, 3, 4)], tensors
+
+
+def warm_spec(spec: dict) -> None:
+    """Call a spec's function once (and its backward for fwdbwd), untimed: a --warm child that
+    leaves torch.compile's build in Inductor's on-disk caches."""
+    fn, inputs, _ = _spec_inputs(spec)
+    out = fn(*inputs)
+    if spec["pass"] == "fwdbwd":
+        torch.autograd.grad(out, inputs, torch.randn_like(out))
+    torch.cuda.synchronize()
+
+
+def warm_compiled(specs: list[dict], workers: int) -> None:
+    """Build every torch.compile competitor of ``specs`` in ``workers`` parallel child processes
+    first, one per (op, stride, level, impl), with its backward where a fwdbwd spec needs it."""
+    jobs = {}
+    for spec in specs:
+        if spec["impl"] in ("compile", "flex"):
+            key = (spec["op"], spec["stride"], spec["level"], spec["impl"])
+            if key not in jobs or spec["pass"] == "fwdbwd":
+                jobs[key] = spec
+    if not jobs or workers < 1:
+        return
+    started = time.perf_counter()
+    codes = build_in_parallel([[sys.executable, "-m", "bench.row_attention", "--warm", json.dumps(spec)]
+                               for spec in jobs.values()], workers)
+    print(f"built {len(jobs)} compiled competitors in {workers} processes: {time.perf_counter() - started:.0f} s "
+          f"({sum(c != 0 for c in codes)} exited with an error)", flush=True)
+
+
+def _measure_spec(spec: dict) -> dict:
+    fn, inputs, tensors = _spec_inputs(spec)
     started = time.perf_counter()
     try:  # the first call (Triton JIT, torch.compile) happens here, outside the timings
         check = {"rel_err": relative_error(spec["op"], spec["impl"], fn, tensors)}
@@ -213,10 +248,16 @@ def main(argv=None) -> None:
     parser.add_argument("--ops", default="attention,logits")
     parser.add_argument("--competitor-shapes", default="2:0,1:0",
                         help="stride:level pairs where compile and flex run (compile skips stride 1)")
+    parser.add_argument("--compile-workers", type=int, default=max(1, (os.cpu_count() or 2) // 2),
+                        help="child processes that build the compile and flex competitors first (0: none)")
     parser.add_argument("--child", default=None, help=argparse.SUPPRESS)
+    parser.add_argument("--warm", default=None, help=argparse.SUPPRESS)
     args = parser.parse_args(argv)
     if args.child:
         print(json.dumps(run_one(json.loads(args.child))))
+        return
+    if args.warm:
+        warm_spec(json.loads(args.warm))
         return
 
     started = time.perf_counter()
@@ -242,6 +283,7 @@ def main(argv=None) -> None:
     if "attention" not in args.ops.split(","):
         specs = [s for s in specs if s["op"] != "row_attention"]
 
+    warm_compiled(specs, args.compile_workers)
     rows = []
     for spec in specs:
         isolate = spec["impl"] == "flex" and spec["stride"] == 1

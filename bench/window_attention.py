@@ -2,7 +2,8 @@
 
 Competitors, all computing SPEC §1.1 (pad, roll, region + validity mask, bias, crop):
   eager     the torch reference (aau_kernels/window_attention/reference.py)
-  compiled  the same under torch.compile (dynamic shapes, so one graph serves every level)
+  compiled  the same under torch.compile (a static graph per shape; ``--dynamic`` for one
+            graph with dynamic shapes, which Inductor built 5× more slowly in a CPU test)
   sdpa      pad/roll/partition, then F.scaled_dot_product_attention with the bias and the
             mask folded into one float attn_mask in q's dtype, backend pinned to
             EFFICIENT_ATTENTION (the one that takes a float mask and returns its gradient)
@@ -10,13 +11,20 @@ Competitors, all computing SPEC §1.1 (pad, roll, region + validity mask, bias, 
             per-window mask; the whole function compiled
   triton    ours (aau_kernels.window_attention, backend="triton")
 
-Per row: median ms (triton.testing.do_bench), peak extra MB of one call (outputs and gradients
-included), achieved GB/s against the bytes floor, the first call's seconds (compilation, not
-in the timings), the relative error against the float32 reference (of the output for fwd,
-of the four gradients for fwd+bwd), and for ours the speedup over the fastest competitor. Bytes floor: q, k, v read once and out written once (fwd); plus
-dO read and dq, dk, dv written (fwd+bwd). Inputs are views of one packed qkv tensor (the
+Per row: median ms (triton.testing.do_bench of eager calls: for a fast kernel, often the host's
+launch path, see host_ms), graph_ms (CUDA-graph replays: the GPU's time alone), peak extra MB of
+one call (outputs and gradients included), achieved GB/s and % of the copy rate at the bytes
+floor (from ms, and from graph_ms), the first call's seconds (compilation, not in the timings),
+the relative error against the float32 reference (of the output for fwd, of the four
+gradients for fwd+bwd), and for ours the speedup over the fastest competitor (by ms and by
+graph_ms). Bytes floor: q, k, v read once and out written once (fwd); plus dO read and dq,
+dk, dv written (fwd+bwd). Inputs are views of one packed qkv tensor (the
 model's layout, ``--layout packed``) or three contiguous tensors; gradients are taken with
 respect to q, k, v and the table.
+
+The compiled competitors (compiled, flex) are first built for every (shape, dtype) by
+``--compile-workers`` child processes in parallel, untimed, so that the timed process's first
+calls find the builds in Inductor's on-disk caches.
 
     python bench/window_attention.py   # everything; no new shape is started after --budget-s 120
     python bench/window_attention.py --shapes s2l0 --dtypes bf16 --competitors sdpa,triton
@@ -25,6 +33,7 @@ from __future__ import annotations
 
 import argparse
 import math
+import os
 import sys
 import time
 from pathlib import Path
@@ -46,6 +55,7 @@ SHAPES = {
 }
 DTYPES = {"bf16": torch.bfloat16, "fp16": torch.float16}
 COMPETITORS = ("triton", "sdpa", "eager", "flex", "compiled")  # timed in this order: long compiles last
+COMPILED = ("flex", "compiled")
 MODES = ("fwd", "fwd+bwd")
 
 
@@ -168,22 +178,11 @@ def relative_error(actual, expected) -> float:
     return max(((a.float() - e).abs().max() / e.abs().max()).item() for a, e in zip(actual, expected))
 
 
-def measure_group(fns, args, shape_name, dtype_name, gen, hbm, save) -> list[dict]:
-    """Every competitor and mode at one (shape, dtype); ``save(rows)`` after each, so that a run
-    stopped by its time limit keeps what it measured."""
-    q, k, v, table, grad = make_inputs(SHAPES[shape_name], DTYPES[dtype_name], args.layout, gen)
+def calls(fns, args, q, k, v, table, grad):
+    """{(mode, competitor): a call returning the outputs compared with the reference}."""
     kwargs = dict(window=WINDOW, shift=args.shift, scale=HEAD_DIM**-0.5)
-    # Float32 reference outputs for the self-check of every competitor.
-    ref_inputs = [t.detach().float().requires_grad_() for t in (q, k, v, table)]
-    ref_out = reference.window_attention(*ref_inputs, **kwargs)
-    expected = {"fwd": (ref_out.detach(),),
-                "fwd+bwd": torch.autograd.grad(ref_out, ref_inputs, grad.float())}
-    del ref_inputs, ref_out
-    unit = q.numel() * q.element_size()  # bytes of one of q, k, v, out
-
-    rows = []
+    out = {}
     for mode in args.modes:
-        by_name = {}
         for name in args.competitors:
             fn = fns[name]
             if mode == "fwd":
@@ -193,34 +192,99 @@ def measure_group(fns, args, shape_name, dtype_name, gen, hbm, save) -> list[dic
             else:
                 def call(fn=fn):
                     return torch.autograd.grad(fn(q, k, v, table, **kwargs), (q, k, v, table), grad)
-            row = dict(dtype=dtype_name, shape=shape_name, mode=mode, competitor=name)
-            try:
-                start = time.perf_counter()
-                outputs = call()  # compiles, outside the timings
-                torch.cuda.synchronize()
-                row["first_s"] = time.perf_counter() - start
-                row["rel_err"] = relative_error(outputs, expected[mode])
-                del outputs
-                row.update(common.try_measure(call, warmup_ms=args.warmup_ms, rep_ms=args.rep_ms, graph=True))
-            except Exception as err:  # noqa: BLE001 - a failing competitor is a result
-                torch.cuda.empty_cache()
-                row["error"] = common.error_text(err)
-            if "ms" in row:
-                row["gbs"] = (4 if mode == "fwd" else 8) * unit / row["ms"] / 1e6
-                row["pct_hbm"] = 100 * row["gbs"] / hbm
-                by_name[name] = row
-            rows.append(row)
-            print(_line(row), flush=True)
-            save(rows)
-        others = [r["ms"] for n, r in by_name.items() if n != "triton"]
-        if "triton" in by_name and others:
-            by_name["triton"]["speedup"] = min(others) / by_name["triton"]["ms"]
+            out[mode, name] = call
+    return out
+
+
+def add_speedups(rows: list[dict]) -> None:
+    """Ours against the fastest other competitor of the same (dtype, shape, mode): ``speedup``
+    by the do_bench medians, ``graph_speedup`` by the graph replays."""
+    groups = {}
+    for row in rows:
+        groups.setdefault((row.get("dtype"), row.get("shape"), row.get("mode")), []).append(row)
+    for group in groups.values():
+        ours = next((r for r in group if r.get("competitor") == "triton"), None)
+        if ours is None:
+            continue
+        for key, out in (("ms", "speedup"), ("graph_ms", "graph_speedup")):
+            others = [r[key] for r in group if r.get("competitor") != "triton" and key in r]
+            if others and key in ours:
+                ours[out] = min(others) / ours[key]
+
+
+def measure_group(fns, args, shape_name, dtype_name, gen, hbm, save) -> list[dict]:
+    """Every competitor and mode at one (shape, dtype); ``save(rows)`` after each, so that a run
+    stopped by its time limit keeps what it measured."""
+    q, k, v, table, grad = make_inputs(SHAPES[shape_name], DTYPES[dtype_name], args.layout, gen)
+    kwargs = dict(window=WINDOW, shift=args.shift, scale=HEAD_DIM**-0.5)
+    by_key = calls(fns, args, q, k, v, table, grad)
+    # Float32 reference outputs for the self-check of every competitor.
+    ref_inputs = [t.detach().float().requires_grad_() for t in (q, k, v, table)]
+    ref_out = reference.window_attention(*ref_inputs, **kwargs)
+    expected = {"fwd": (ref_out.detach(),),
+                "fwd+bwd": torch.autograd.grad(ref_out, ref_inputs, grad.float())}
+    del ref_inputs, ref_out
+    unit = q.numel() * q.element_size()  # bytes of one of q, k, v, out
+
+    rows = []
+    for (mode, name), call in by_key.items():
+        row = dict(dtype=dtype_name, shape=shape_name, mode=mode, competitor=name)
+        try:
+            start = time.perf_counter()
+            outputs = call()  # compiles, outside the timings
+            torch.cuda.synchronize()
+            row["first_s"] = time.perf_counter() - start
+            row["rel_err"] = relative_error(outputs, expected[mode])
+            del outputs
+            row.update(common.try_measure(call, warmup_ms=args.warmup_ms, rep_ms=args.rep_ms, graph=True))
+        except Exception as err:  # noqa: BLE001 - a failing competitor is a result
+            torch.cuda.empty_cache()
+            row["error"] = common.error_text(err)
+        floor = (4 if mode == "fwd" else 8) * unit
+        if "ms" in row:
+            row["gbs"] = floor / row["ms"] / 1e6
+            row["pct_hbm"] = 100 * row["gbs"] / hbm
+        if "graph_ms" in row:
+            row["graph_pct_hbm"] = 100 * floor / row["graph_ms"] / 1e6 / hbm
+        rows.append(row)
+        print(_line(row), flush=True)
+        save(rows)
+    add_speedups(rows)
     return rows
+
+
+def warm_compiled(args) -> None:
+    """Build the compiled competitors of every (shape, dtype) in ``args.compile_workers``
+    parallel child processes, untimed (errors are left for the timed run to record)."""
+    compiled = [c for c in args.competitors if c in COMPILED]
+    if not compiled or args.compile_workers < 1:
+        return
+    command = [sys.executable, "-m", "bench.window_attention", "--competitors", ",".join(compiled),
+               "--modes", ",".join(args.modes), "--shift", str(args.shift), "--layout", args.layout]
+    command += ["--dynamic"] if args.dynamic else []
+    jobs = [f"{shape}:{dtype}" for shape in args.shapes for dtype in args.dtypes]
+    start = time.perf_counter()
+    codes = common.build_in_parallel([command + ["--warm", job] for job in jobs], args.compile_workers)
+    print(f"built {','.join(compiled)} for {len(jobs)} (shape, dtype) groups in {args.compile_workers} processes: "
+          f"{time.perf_counter() - start:.0f} s ({sum(c != 0 for c in codes)} exited with an error)", flush=True)
+
+
+def warm_group(args) -> None:
+    """One --warm child: every compiled competitor and mode at one (shape, dtype), called once."""
+    shape_name, dtype_name = args.warm.split(":")
+    gen = torch.Generator(device="cuda").manual_seed(0)
+    q, k, v, table, grad = make_inputs(SHAPES[shape_name], DTYPES[dtype_name], args.layout, gen)
+    for call in calls(competitor_fns(dynamic=args.dynamic), args, q, k, v, table, grad).values():
+        try:
+            call()
+        except Exception as err:  # noqa: BLE001 - the timed run records it
+            print(common.error_text(err), file=sys.stderr)
 
 
 def run(args) -> list[dict]:
     gen = torch.Generator(device="cuda").manual_seed(0)
-    fns = competitor_fns(dynamic=not args.static)
+    warm_compiled(args)
+    fns = competitor_fns(dynamic=args.dynamic)
     hbm = copy_bandwidth_gbs()
     print(f"device-to-device copy: {hbm:.0f} GB/s")
     if "fwd+bwd" in args.modes:
@@ -253,8 +317,8 @@ def _line(row: dict) -> str:
             f"({row['pct_hbm']:4.1f} % of copy) rel err {row['rel_err']:.1e} first call {row['first_s']:.1f} s{graph}")
 
 
-COLUMNS = ["dtype", "shape", "mode", "competitor", "ms", "host_ms", "graph_ms", "peak_mb", "gbs", "pct_hbm", "speedup", "rel_err", "first_s",
-           "error"]
+COLUMNS = ["dtype", "shape", "mode", "competitor", "ms", "host_ms", "graph_ms", "peak_mb", "gbs", "pct_hbm",
+           "graph_pct_hbm", "speedup", "graph_speedup", "rel_err", "first_s", "error"]
 
 
 def targets(rows: list[dict]) -> list[str]:
@@ -263,15 +327,25 @@ def targets(rows: list[dict]) -> list[str]:
         return next((r for r in rows if r["dtype"] == "bf16" and r["shape"] == "s2l0" and r["mode"] == mode
                      and r["competitor"] == name and "ms" in r), None)
 
+    def verdict(eager, graph, goal):
+        """Met by both timings, by the graph replays only, or missed."""
+        if eager >= goal:
+            return "met"
+        return "met in graph replay only (the do_bench median is above it)" if graph is not None and graph >= goal else "MISSED"
+
     lines = []
     both = get("fwd+bwd", "triton")
     if both and "speedup" in both:
-        lines.append(f"fwd+bwd s2l0 bf16: {both['speedup']:.2f}x the fastest competitor (target >= 3): "
-                     + ("met" if both["speedup"] >= 3 else "MISSED"))
+        graph = both.get("graph_speedup")
+        lines.append(f"fwd+bwd s2l0 bf16: {both['speedup']:.2f}x the fastest competitor by do_bench, "
+                     + (f"{graph:.2f}x in graphs" if graph is not None else "graphs not measured")
+                     + " (target >= 3): " + verdict(both["speedup"], graph, 3))
     fwd = get("fwd", "triton")
     if fwd:
-        lines.append(f"fwd s2l0 bf16: {fwd['pct_hbm']:.0f} % of the copy rate at the bytes floor (target >= 50): "
-                     + ("met" if fwd["pct_hbm"] >= 50 else "MISSED"))
+        graph = fwd.get("graph_pct_hbm")
+        lines.append(f"fwd s2l0 bf16: {fwd['pct_hbm']:.1f} % of the copy rate at the bytes floor by do_bench, "
+                     + (f"{graph:.1f} % in graphs" if graph is not None else "graphs not measured")
+                     + " (target >= 50): " + verdict(fwd["pct_hbm"], graph, 50))
     if both:
         b, h, w, heads = SHAPES["s2l0"]
         qkv_mb = 3 * b * h * w * heads * HEAD_DIM * 2 / 2**20
@@ -297,7 +371,11 @@ def build_parser() -> argparse.ArgumentParser:
     parser.add_argument("--competitors", type=csv(COMPETITORS), default=list(COMPETITORS), help=",".join(COMPETITORS))
     parser.add_argument("--shift", type=int, choices=(0, 3), default=3, help="the model alternates 0 and 3")
     parser.add_argument("--layout", choices=("packed", "separate"), default="packed")
-    parser.add_argument("--static", action="store_true", help="torch.compile with dynamic=False (recompiles per shape)")
+    parser.add_argument("--dynamic", action="store_true",
+                        help="torch.compile with dynamic shapes (one graph; Inductor builds it about 5x more slowly)")
+    parser.add_argument("--compile-workers", type=int, default=max(1, (os.cpu_count() or 2) // 2),
+                        help="child processes that build the compiled competitors first (0: none)")
+    parser.add_argument("--warm", help=argparse.SUPPRESS)
     parser.add_argument("--warmup-ms", type=int, default=10)
     parser.add_argument("--rep-ms", type=int, default=40)
     parser.add_argument("--budget-s", type=float, default=120,
@@ -311,6 +389,9 @@ def main(argv=None):
     args = parser.parse_args(argv)
     if not torch.cuda.is_available():
         parser.error("needs a CUDA device")
+    if args.warm:
+        warm_group(args)
+        return
 
     start = time.perf_counter()
     rows = run(args)

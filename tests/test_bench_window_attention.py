@@ -1,0 +1,55 @@
+"""bench/window_attention.py's bookkeeping (the timings themselves run only on a GPU)."""
+import pytest
+
+from bench.window_attention import add_speedups, targets
+
+
+def row(competitor, ms, graph_ms=None, mode="fwd+bwd", **extra):
+    r = dict(dtype="bf16", shape="s2l0", mode=mode, competitor=competitor, ms=ms, **extra)
+    if graph_ms is not None:
+        r["graph_ms"] = graph_ms
+    return r
+
+
+def test_speedups_use_the_fastest_other_competitor_of_the_same_group_by_each_timing():
+    rows = [row("triton", 1.4, 0.25), row("sdpa", 3.5, 3.0), row("eager", 4.2, 4.0),
+            row("compiled", 2.8),  # never captured: counts for do_bench only
+            row("triton", 0.07, 0.065, mode="fwd"), row("sdpa", 1.4, 1.35, mode="fwd"),
+            {**row("sdpa", 0.1, 0.05), "shape": "s3l0"}]  # another shape's group
+    add_speedups(rows)
+    assert rows[0]["speedup"] == pytest.approx(2.8 / 1.4)
+    assert rows[0]["graph_speedup"] == pytest.approx(3.0 / 0.25)
+    assert rows[4]["speedup"] == pytest.approx(1.4 / 0.07)
+    assert rows[4]["graph_speedup"] == pytest.approx(1.35 / 0.065)
+    assert all("speedup" not in r for r in rows if r["competitor"] != "triton")
+
+
+def test_targets_say_when_only_the_graph_replays_meet_them():
+    rows = [row("triton", 1.4, 0.25, speedup=2.5, graph_speedup=12.0, peak_mb=112.0),
+            row("triton", 0.075, 0.067, mode="fwd", pct_hbm=44.6, graph_pct_hbm=50.0)]
+    lines = targets(rows)
+    assert any("2.50x" in line and "12.00x in graphs" in line and "graph replay only" in line for line in lines)
+    assert any("44.6 %" in line and "50.0 % in graphs" in line and "graph replay only" in line for line in lines)
+    rows[1].update(pct_hbm=51.0)
+    rows[0].update(graph_speedup=2.9)
+    lines = targets(rows)
+    assert any(line.startswith("fwd s2l0") and line.endswith(": met") for line in lines)
+    assert any(line.startswith("fwd+bwd s2l0") and line.endswith("MISSED") for line in lines)
+
+
+def test_the_compiled_competitors_are_built_once_per_group_in_child_processes(monkeypatch):
+    import bench.window_attention as wa
+
+    commands = []
+    monkeypatch.setattr(wa.common, "build_in_parallel", lambda batch, workers: commands.extend(batch) or [0] * len(batch))
+    args = wa.build_parser().parse_args(["--shapes", "s2l0,s3l1", "--dtypes", "bf16,fp16", "--competitors",
+                                         "triton,compiled,sdpa", "--dynamic", "--compile-workers", "2"])
+    wa.warm_compiled(args)
+    assert sorted(c[c.index("--warm") + 1] for c in commands) == ["s2l0:bf16", "s2l0:fp16", "s3l1:bf16", "s3l1:fp16"]
+    for command in commands:
+        assert command[command.index("--competitors") + 1] == "compiled"  # only what Inductor builds
+        assert "--dynamic" in command and command[command.index("--modes") + 1] == "fwd,fwd+bwd"
+    commands.clear()
+    wa.warm_compiled(wa.build_parser().parse_args(["--competitors", "triton,sdpa"]))
+    wa.warm_compiled(wa.build_parser().parse_args(["--compile-workers", "0"]))
+    assert commands == []
