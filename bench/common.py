@@ -52,20 +52,36 @@ def patched(module, **values):
             setattr(module, name, value)
 
 
-def build_in_parallel(commands: list[list[str]], workers: int) -> list[int]:
+def build_in_parallel(commands: list[list[str]], workers: int, budget_s: float) -> list[Optional[int]]:
     """Run each command in a child process, ``workers`` at a time, from the repository's root
-    (output discarded); their exit codes. The benchmarks build their torch.compile competitors
-    this way before timing anything: Inductor's on-disk caches then serve the timed process
-    (on the CPU backend, 2026-12-23: a static graph's first call 35 s cold, 3 s warm)."""
+    (output discarded), all within ``budget_s`` seconds: their exit codes, None for a command
+    killed or never started when the budget ran out. The benchmarks build their torch.compile
+    competitors this way before timing anything, so that Inductor's on-disk caches serve the
+    timed process (measured on the CPU backend only, 2026-12-23: a static graph's first call
+    35 s cold, 3 s warm). Each child gets its share of the CPUs for Inductor's compile
+    workers and keeps no autotuning results: those chosen while the children share the GPU
+    would stand for the timed run."""
+    import os
     import subprocess
     from concurrent.futures import ThreadPoolExecutor
 
+    workers = max(1, workers)
     root = Path(__file__).resolve().parent.parent
+    env = dict(os.environ, TORCHINDUCTOR_AUTOTUNE_LOCAL_CACHE="0",
+               TORCHINDUCTOR_COMPILE_THREADS=str(max(1, len(os.sched_getaffinity(0)) // workers)))
+    deadline = time.monotonic() + budget_s
 
     def run(command):
-        return subprocess.run(command, cwd=root, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL).returncode
+        left = deadline - time.monotonic()
+        if left <= 0:
+            return None
+        try:
+            return subprocess.run(command, cwd=root, env=env, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL,
+                                  timeout=left).returncode
+        except subprocess.TimeoutExpired:
+            return None
 
-    with ThreadPoolExecutor(max(1, workers)) as pool:
+    with ThreadPoolExecutor(workers) as pool:
         return list(pool.map(run, commands))
 
 

@@ -31,8 +31,9 @@ pairs j ≤ i. Recomputation in the backward is not counted. ``rel_err``: the fo
 largest error over the first rows against the float64 reference, relative to its largest value
 (sdpa against the reference with zero tables); ``first_s``: that first call (JIT, compile).
 Before any timing, ``--compile-workers`` child processes build the compile and flex
-competitors in parallel (one per shape and implementation), so that the timed process finds
-them in Inductor's on-disk caches.
+competitors in parallel (one per shape and implementation, within ``--compile-budget-s``), so
+that the timed process finds them in Inductor's on-disk caches (``first_s`` is then a load
+time); each of their timed specs starts from a reset Dynamo cache (the recompile limit).
 """
 from __future__ import annotations
 
@@ -192,9 +193,10 @@ def warm_spec(spec: dict) -> None:
     torch.cuda.synchronize()
 
 
-def warm_compiled(specs: list[dict], workers: int) -> None:
+def warm_compiled(specs: list[dict], workers: int, budget_s: float) -> None:
     """Build every torch.compile competitor of ``specs`` in ``workers`` parallel child processes
-    first, one per (op, stride, level, impl), with its backward where a fwdbwd spec needs it."""
+    first, within ``budget_s`` seconds, one per (op, stride, level, impl), with its backward
+    where a fwdbwd spec needs it."""
     jobs = {}
     for spec in specs:
         if spec["impl"] in ("compile", "flex"):
@@ -205,12 +207,14 @@ def warm_compiled(specs: list[dict], workers: int) -> None:
         return
     started = time.perf_counter()
     codes = build_in_parallel([[sys.executable, "-m", "bench.row_attention", "--warm", json.dumps(spec)]
-                               for spec in jobs.values()], workers)
+                               for spec in jobs.values()], workers, budget_s)
     print(f"built {len(jobs)} compiled competitors in {workers} processes: {time.perf_counter() - started:.0f} s "
-          f"({sum(c != 0 for c in codes)} exited with an error)", flush=True)
+          f"({sum(c != 0 for c in codes)} with an error or out of time)", flush=True)
 
 
 def _measure_spec(spec: dict) -> dict:
+    if spec["impl"] in ("compile", "flex"):
+        torch._dynamo.reset()  # static graphs of many shapes would pass Dynamo's recompile limit
     fn, inputs, tensors = _spec_inputs(spec)
     started = time.perf_counter()
     try:  # the first call (Triton JIT, torch.compile) happens here, outside the timings
@@ -248,8 +252,10 @@ def main(argv=None) -> None:
     parser.add_argument("--ops", default="attention,logits")
     parser.add_argument("--competitor-shapes", default="2:0,1:0",
                         help="stride:level pairs where compile and flex run (compile skips stride 1)")
-    parser.add_argument("--compile-workers", type=int, default=max(1, (os.cpu_count() or 2) // 2),
+    parser.add_argument("--compile-workers", type=int, default=max(1, len(os.sched_getaffinity(0)) // 2),
                         help="child processes that build the compile and flex competitors first (0: none)")
+    parser.add_argument("--compile-budget-s", type=float, default=300,
+                        help="seconds for that build; children still running then are killed")
     parser.add_argument("--child", default=None, help=argparse.SUPPRESS)
     parser.add_argument("--warm", default=None, help=argparse.SUPPRESS)
     args = parser.parse_args(argv)
@@ -283,7 +289,7 @@ def main(argv=None) -> None:
     if "attention" not in args.ops.split(","):
         specs = [s for s in specs if s["op"] != "row_attention"]
 
-    warm_compiled(specs, args.compile_workers)
+    warm_compiled(specs, args.compile_workers, args.compile_budget_s)
     rows = []
     for spec in specs:
         isolate = spec["impl"] == "flex" and spec["stride"] == 1

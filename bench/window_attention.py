@@ -16,15 +16,18 @@ launch path, see host_ms), graph_ms (CUDA-graph replays: the GPU's time alone), 
 one call (outputs and gradients included), achieved GB/s and % of the copy rate at the bytes
 floor (from ms, and from graph_ms), the first call's seconds (compilation, not in the timings),
 the relative error against the float32 reference (of the output for fwd, of the four
-gradients for fwd+bwd), and for ours the speedup over the fastest competitor (by ms and by
-graph_ms). Bytes floor: q, k, v read once and out written once (fwd); plus dO read and dq,
+gradients for fwd+bwd), and for ours the speedup over the fastest competitor (by ms; by
+graph_ms only where every competitor was captured). Bytes floor: q, k, v read once and out written once (fwd); plus dO read and dq,
 dk, dv written (fwd+bwd). Inputs are views of one packed qkv tensor (the
 model's layout, ``--layout packed``) or three contiguous tensors; gradients are taken with
 respect to q, k, v and the table.
 
 The compiled competitors (compiled, flex) are first built for every (shape, dtype) by
-``--compile-workers`` child processes in parallel, untimed, so that the timed process's first
-calls find the builds in Inductor's on-disk caches.
+``--compile-workers`` child processes in parallel, untimed, within ``--compile-budget-s``, so
+that the timed process's first calls find the builds in Inductor's on-disk caches (their
+``first_s`` is then the cache's load time, not a build time). Each (shape, dtype) group starts
+from a reset Dynamo cache: static graphs would otherwise pass its recompile limit, after which
+Dynamo runs the function uncompiled without an error.
 
     python bench/window_attention.py   # everything; no new shape is started after --budget-s 120
     python bench/window_attention.py --shapes s2l0 --dtypes bf16 --competitors sdpa,triton
@@ -198,7 +201,8 @@ def calls(fns, args, q, k, v, table, grad):
 
 def add_speedups(rows: list[dict]) -> None:
     """Ours against the fastest other competitor of the same (dtype, shape, mode): ``speedup``
-    by the do_bench medians, ``graph_speedup`` by the graph replays."""
+    by the do_bench medians; ``graph_speedup`` by the graph replays, only where every competitor
+    timed by do_bench was also captured (else the fastest might be the one left out)."""
     groups = {}
     for row in rows:
         groups.setdefault((row.get("dtype"), row.get("shape"), row.get("mode")), []).append(row)
@@ -206,15 +210,17 @@ def add_speedups(rows: list[dict]) -> None:
         ours = next((r for r in group if r.get("competitor") == "triton"), None)
         if ours is None:
             continue
-        for key, out in (("ms", "speedup"), ("graph_ms", "graph_speedup")):
-            others = [r[key] for r in group if r.get("competitor") != "triton" and key in r]
-            if others and key in ours:
-                ours[out] = min(others) / ours[key]
+        timed = [r for r in group if r.get("competitor") != "triton" and "ms" in r]
+        if timed and "ms" in ours:
+            ours["speedup"] = min(r["ms"] for r in timed) / ours["ms"]
+        if timed and "graph_ms" in ours and all("graph_ms" in r for r in timed):
+            ours["graph_speedup"] = min(r["graph_ms"] for r in timed) / ours["graph_ms"]
 
 
 def measure_group(fns, args, shape_name, dtype_name, gen, hbm, save) -> list[dict]:
     """Every competitor and mode at one (shape, dtype); ``save(rows)`` after each, so that a run
     stopped by its time limit keeps what it measured."""
+    torch._dynamo.reset()  # a fresh recompile count for this group's static graphs
     q, k, v, table, grad = make_inputs(SHAPES[shape_name], DTYPES[dtype_name], args.layout, gen)
     kwargs = dict(window=WINDOW, shift=args.shift, scale=HEAD_DIM**-0.5)
     by_key = calls(fns, args, q, k, v, table, grad)
@@ -250,12 +256,14 @@ def measure_group(fns, args, shape_name, dtype_name, gen, hbm, save) -> list[dic
         print(_line(row), flush=True)
         save(rows)
     add_speedups(rows)
+    save(rows)
     return rows
 
 
 def warm_compiled(args) -> None:
     """Build the compiled competitors of every (shape, dtype) in ``args.compile_workers``
-    parallel child processes, untimed (errors are left for the timed run to record)."""
+    parallel child processes, untimed, within ``args.compile_budget_s`` (errors are left for
+    the timed run to record)."""
     compiled = [c for c in args.competitors if c in COMPILED]
     if not compiled or args.compile_workers < 1:
         return
@@ -264,21 +272,26 @@ def warm_compiled(args) -> None:
     command += ["--dynamic"] if args.dynamic else []
     jobs = [f"{shape}:{dtype}" for shape in args.shapes for dtype in args.dtypes]
     start = time.perf_counter()
-    codes = common.build_in_parallel([command + ["--warm", job] for job in jobs], args.compile_workers)
+    codes = common.build_in_parallel([command + ["--warm", job] for job in jobs], args.compile_workers,
+                                     args.compile_budget_s)
     print(f"built {','.join(compiled)} for {len(jobs)} (shape, dtype) groups in {args.compile_workers} processes: "
-          f"{time.perf_counter() - start:.0f} s ({sum(c != 0 for c in codes)} exited with an error)", flush=True)
+          f"{time.perf_counter() - start:.0f} s ({sum(c != 0 for c in codes)} with an error or out of time)", flush=True)
 
 
-def warm_group(args) -> None:
-    """One --warm child: every compiled competitor and mode at one (shape, dtype), called once."""
+def warm_group(args) -> int:
+    """One --warm child: every compiled competitor and mode at one (shape, dtype), called once;
+    exit status 1 if any of them failed."""
     shape_name, dtype_name = args.warm.split(":")
     gen = torch.Generator(device="cuda").manual_seed(0)
     q, k, v, table, grad = make_inputs(SHAPES[shape_name], DTYPES[dtype_name], args.layout, gen)
+    failed = 0
     for call in calls(competitor_fns(dynamic=args.dynamic), args, q, k, v, table, grad).values():
         try:
             call()
         except Exception as err:  # noqa: BLE001 - the timed run records it
             print(common.error_text(err), file=sys.stderr)
+            failed = 1
+    return failed
 
 
 def run(args) -> list[dict]:
@@ -290,7 +303,8 @@ def run(args) -> list[dict]:
     if "fwd+bwd" in args.modes:
         # The first forward+backward shape of a process has never captured (every competitor,
         # retry included; later shapes do): a throwaway one at the smallest shape goes first.
-        primer = argparse.Namespace(**{**vars(args), "modes": ["fwd+bwd"], "competitors": args.competitors[:1]})
+        first = [c for c in args.competitors if c not in COMPILED][:1] or args.competitors[:1]  # no cold build
+        primer = argparse.Namespace(**{**vars(args), "modes": ["fwd+bwd"], "competitors": first})
         print("priming the forward+backward graph capture (not a result):", flush=True)
         measure_group(fns, primer, min(SHAPES, key=lambda name: math.prod(SHAPES[name])), args.dtypes[0], gen, hbm,
                       lambda group: None)
@@ -331,7 +345,7 @@ def targets(rows: list[dict]) -> list[str]:
         """Met by both timings, by the graph replays only, or missed."""
         if eager >= goal:
             return "met"
-        return "met in graph replay only (the do_bench median is above it)" if graph is not None and graph >= goal else "MISSED"
+        return "met in graph replay only (not by the do_bench median)" if graph is not None and graph >= goal else "MISSED"
 
     lines = []
     both = get("fwd+bwd", "triton")
@@ -373,8 +387,10 @@ def build_parser() -> argparse.ArgumentParser:
     parser.add_argument("--layout", choices=("packed", "separate"), default="packed")
     parser.add_argument("--dynamic", action="store_true",
                         help="torch.compile with dynamic shapes (one graph; Inductor builds it about 5x more slowly)")
-    parser.add_argument("--compile-workers", type=int, default=max(1, (os.cpu_count() or 2) // 2),
+    parser.add_argument("--compile-workers", type=int, default=max(1, len(os.sched_getaffinity(0)) // 2),
                         help="child processes that build the compiled competitors first (0: none)")
+    parser.add_argument("--compile-budget-s", type=float, default=300,
+                        help="seconds for that build; children still running then are killed")
     parser.add_argument("--warm", help=argparse.SUPPRESS)
     parser.add_argument("--warmup-ms", type=int, default=10)
     parser.add_argument("--rep-ms", type=int, default=40)
@@ -390,8 +406,7 @@ def main(argv=None):
     if not torch.cuda.is_available():
         parser.error("needs a CUDA device")
     if args.warm:
-        warm_group(args)
-        return
+        sys.exit(warm_group(args))
 
     start = time.perf_counter()
     rows = run(args)

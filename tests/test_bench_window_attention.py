@@ -1,4 +1,6 @@
 """bench/window_attention.py's bookkeeping (the timings themselves run only on a GPU)."""
+import sys
+
 import pytest
 
 from bench.window_attention import add_speedups, targets
@@ -13,14 +15,14 @@ def row(competitor, ms, graph_ms=None, mode="fwd+bwd", **extra):
 
 def test_speedups_use_the_fastest_other_competitor_of_the_same_group_by_each_timing():
     rows = [row("triton", 1.4, 0.25), row("sdpa", 3.5, 3.0), row("eager", 4.2, 4.0),
-            row("compiled", 2.8),  # never captured: counts for do_bench only
             row("triton", 0.07, 0.065, mode="fwd"), row("sdpa", 1.4, 1.35, mode="fwd"),
+            row("compiled", 0.5, mode="fwd"),  # never captured: no graph speed-up for this group
             {**row("sdpa", 0.1, 0.05), "shape": "s3l0"}]  # another shape's group
     add_speedups(rows)
-    assert rows[0]["speedup"] == pytest.approx(2.8 / 1.4)
+    assert rows[0]["speedup"] == pytest.approx(3.5 / 1.4)
     assert rows[0]["graph_speedup"] == pytest.approx(3.0 / 0.25)
-    assert rows[4]["speedup"] == pytest.approx(1.4 / 0.07)
-    assert rows[4]["graph_speedup"] == pytest.approx(1.35 / 0.065)
+    assert rows[3]["speedup"] == pytest.approx(0.5 / 0.07)
+    assert "graph_speedup" not in rows[3]
     assert all("speedup" not in r for r in rows if r["competitor"] != "triton")
 
 
@@ -37,19 +39,26 @@ def test_targets_say_when_only_the_graph_replays_meet_them():
     assert any(line.startswith("fwd+bwd s2l0") and line.endswith("MISSED") for line in lines)
 
 
-def test_the_compiled_competitors_are_built_once_per_group_in_child_processes(monkeypatch):
+@pytest.mark.parametrize("options", [["--dynamic"], ["--shift", "0", "--layout", "separate", "--modes", "fwd"]])
+def test_the_compiled_competitors_are_built_once_per_group_as_the_timed_run_calls_them(monkeypatch, options):
     import bench.window_attention as wa
 
-    commands = []
-    monkeypatch.setattr(wa.common, "build_in_parallel", lambda batch, workers: commands.extend(batch) or [0] * len(batch))
+    batches = []
+    monkeypatch.setattr(wa.common, "build_in_parallel",
+                        lambda batch, workers, budget_s: batches.append((batch, workers, budget_s)) or [0] * len(batch))
     args = wa.build_parser().parse_args(["--shapes", "s2l0,s3l1", "--dtypes", "bf16,fp16", "--competitors",
-                                         "triton,compiled,sdpa", "--dynamic", "--compile-workers", "2"])
+                                         "triton,compiled,sdpa", "--compile-workers", "2", "--compile-budget-s", "50",
+                                         *options])
     wa.warm_compiled(args)
+    (commands, workers, budget_s), = batches
+    assert (workers, budget_s) == (2, 50)
     assert sorted(c[c.index("--warm") + 1] for c in commands) == ["s2l0:bf16", "s2l0:fp16", "s3l1:bf16", "s3l1:fp16"]
     for command in commands:
-        assert command[command.index("--competitors") + 1] == "compiled"  # only what Inductor builds
-        assert "--dynamic" in command and command[command.index("--modes") + 1] == "fwd,fwd+bwd"
-    commands.clear()
+        assert command[:3] == [sys.executable, "-m", "bench.window_attention"]
+        child = wa.build_parser().parse_args(command[3:])
+        assert child.competitors == ["compiled"]  # only what Inductor builds
+        assert (child.modes, child.shift, child.layout, child.dynamic) == (args.modes, args.shift, args.layout, args.dynamic)
+    batches.clear()
     wa.warm_compiled(wa.build_parser().parse_args(["--competitors", "triton,sdpa"]))
     wa.warm_compiled(wa.build_parser().parse_args(["--compile-workers", "0"]))
-    assert commands == []
+    assert batches == []
