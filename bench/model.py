@@ -10,6 +10,11 @@ in a CUDA graph and replayed (what an application that reuses one input size can
 removes the host's launch path). bf16 inference runs the model as ``aauformer infer`` does,
 with its convolution and linear weights cast once (``autocast_weights``: the same outputs).
 
+Before any timing, ``--compile-workers`` child processes build every torch.compile variant
+(inference per backend, stride and precision; the stride-3 training step per backend) in
+parallel, untimed, within ``--compile-budget-s``, so that the timed process finds them in
+Inductor's on-disk caches (its compiled rows' first calls then load rather than build).
+
     python bench/model.py --out DIR                    # everything
     python bench/model.py --strides 2 3 --no-train     # a subset
 """
@@ -18,6 +23,7 @@ from __future__ import annotations
 import argparse
 import gc
 import json
+import os
 import sys
 import time
 from pathlib import Path
@@ -28,7 +34,7 @@ sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
 import aauformer  # noqa: E402
 from aauformer.inference import autocast_weights  # noqa: E402
-from bench.common import ResultFile, environment, error_text, try_measure, write_results  # noqa: E402
+from bench.common import ResultFile, build_in_parallel, environment, error_text, try_measure, write_results  # noqa: E402
 
 HEIGHT, WIDTH = 540, 960
 BUDGET_GB = 24
@@ -75,6 +81,43 @@ def graphed(model, left, right, stride, precision):
     replay()
     torch.cuda.synchronize()
     return replay, (torch.cuda.max_memory_allocated() - base) / 2**20
+
+
+def compile_jobs(args) -> list[dict]:
+    """The torch.compile variants the timed run will build: inference per (backend, stride,
+    precision) at the compile strides, and the stride-3 training step per backend."""
+    if not args.compile:
+        return []
+    jobs = []
+    if args.inference:
+        jobs += [dict(kind="inference", backend=b, stride=s, precision=p)
+                 for b in args.backends for s in args.strides if s in args.compile_strides for p in args.precisions]
+    if args.train and 3 in args.train_strides:
+        jobs += [dict(kind="train", backend=b) for b in args.backends]
+    return jobs
+
+
+def warm_job(job: dict) -> None:
+    """One --warm child: build one compiled variant by calling it once, untimed."""
+    if job["kind"] == "train":
+        training_step_fn(torch.compile(build(job["backend"]).train()), 3, 384, 768, "bf16")()
+    else:
+        runner = torch.compile(for_inference(build(job["backend"]).eval(), job["precision"]))
+        left, right = inputs(HEIGHT, WIDTH)
+        with torch.no_grad(), torch.autocast("cuda", torch.bfloat16, enabled=job["precision"] == "bf16"):
+            runner(left, right, job["stride"])
+    torch.cuda.synchronize()
+
+
+def warm_compiled(args) -> None:
+    jobs = compile_jobs(args)
+    if not jobs or args.compile_workers < 1:
+        return
+    start = time.perf_counter()
+    codes = build_in_parallel([[sys.executable, "bench/model.py", "--warm", json.dumps(job)] for job in jobs],
+                              args.compile_workers, args.compile_budget_s)
+    print(f"built {len(jobs)} compiled variants in {args.compile_workers} processes: {time.perf_counter() - start:.0f} s "
+          f"({sum(c != 0 for c in codes)} with an error or out of time)", flush=True)
 
 
 def measure_inference(args, left, right, results: ResultFile):
@@ -261,7 +304,7 @@ def profile_rows(work, warmup=3):
     return share(by_kernel, "kernel"), share(by_op, "op")
 
 
-def main():
+def main(argv=None):
     parser = argparse.ArgumentParser()
     parser.add_argument("--out", default=None)
     parser.add_argument("--strides", type=int, nargs="+", default=[1, 2, 3, 4])
@@ -277,11 +320,21 @@ def main():
                         help="strides of the training rows (3: the 384×768 crop, its cudnn.benchmark and CUDA-graph rows)")
     parser.add_argument("--no-profile", dest="profile", action="store_false")
     parser.add_argument("--no-resolutions", dest="resolutions", action="store_false")
-    args = parser.parse_args()
+    parser.add_argument("--compile-workers", type=int, default=min(4, max(1, len(os.sched_getaffinity(0)) // 2)),
+                        help="child processes that build the compiled variants first (0: none; each holds a model "
+                        "and its activations on the GPU)")
+    parser.add_argument("--compile-budget-s", type=float, default=400,
+                        help="seconds for that build; children still running then are killed")
+    parser.add_argument("--warm", default=None, help=argparse.SUPPRESS)
+    args = parser.parse_args(argv)
     torch.backends.cuda.matmul.allow_tf32 = False
+    if args.warm:
+        warm_job(json.loads(args.warm))
+        return
 
     out = Path(args.out) if args.out else Path(__file__).resolve().parent / "results"
     out.mkdir(parents=True, exist_ok=True)
+    warm_compiled(args)
     left, right = inputs(HEIGHT, WIDTH)
     info = {"parameters": sum(p.numel() for p in build("torch").parameters())}
     info["gflops"] = {s: count_flops(build("torch").eval(), left, right, s) / 1e9 for s in args.strides}

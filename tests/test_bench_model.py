@@ -1,0 +1,36 @@
+"""bench/model.py's bookkeeping (the timings themselves run only on a GPU)."""
+import argparse
+import json
+
+import bench.model as bm
+
+
+def options(**changes):
+    base = dict(compile=True, inference=True, train=True, backends=["torch", "triton"], strides=[1, 2, 3, 4],
+                compile_strides=[2, 3], precisions=["fp32", "bf16"], train_strides=[3, 2, 1],
+                compile_workers=4, compile_budget_s=400)
+    return argparse.Namespace(**{**base, **changes})
+
+
+def test_the_build_covers_exactly_the_compiled_variants_the_timed_run_makes():
+    jobs = bm.compile_jobs(options())
+    inference = sorted((j["backend"], j["stride"], j["precision"]) for j in jobs if j["kind"] == "inference")
+    assert inference == sorted((b, s, p) for b in ("torch", "triton") for s in (2, 3) for p in ("fp32", "bf16"))
+    assert sorted(j["backend"] for j in jobs if j["kind"] == "train") == ["torch", "triton"]
+    assert [j["kind"] for j in bm.compile_jobs(options(train_strides=[2]))].count("train") == 0
+    assert bm.compile_jobs(options(train=False, inference=False)) == []
+    assert bm.compile_jobs(options(compile=False)) == []
+
+
+def test_the_children_get_one_job_each_within_the_budget(monkeypatch):
+    batches = []
+    monkeypatch.setattr(bm, "build_in_parallel", lambda commands, workers, budget_s:
+                        batches.append((commands, workers, budget_s)) or [0] * len(commands))
+    bm.warm_compiled(options(backends=["triton"], strides=[2], precisions=["bf16"], compile_workers=2))
+    (commands, workers, budget_s), = batches
+    assert (workers, budget_s) == (2, 400)
+    assert [json.loads(c[c.index("--warm") + 1]) for c in commands] == [
+        dict(kind="inference", backend="triton", stride=2, precision="bf16"), dict(kind="train", backend="triton")]
+    batches.clear()
+    bm.warm_compiled(options(compile_workers=0))
+    assert batches == []
