@@ -52,6 +52,21 @@ def patched(module, **values):
             setattr(module, name, value)
 
 
+def add_build_options(parser, what: str, budget_s: float, max_workers: Optional[int] = None) -> None:
+    """A benchmark's options for :func:`build_in_parallel`: ``--compile-workers`` (half the
+    CPUs by default, at most ``max_workers``), ``--compile-budget-s`` and the hidden
+    ``--warm`` that makes a process one of the children."""
+    import argparse
+    import os
+
+    workers = max(1, len(os.sched_getaffinity(0)) // 2)
+    parser.add_argument("--compile-workers", type=int, default=min(workers, max_workers or workers),
+                        help=f"child processes that build {what} first (0: none)")
+    parser.add_argument("--compile-budget-s", type=float, default=budget_s,
+                        help="seconds for that build; children still running then are killed")
+    parser.add_argument("--warm", default=None, help=argparse.SUPPRESS)
+
+
 def build_in_parallel(commands: list[list[str]], workers: int, budget_s: float) -> list[Optional[int]]:
     """Run each command in a child process, ``workers`` at a time, from the repository's root
     (output discarded), all within ``budget_s`` seconds: their exit codes, None for a command

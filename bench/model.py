@@ -23,7 +23,6 @@ from __future__ import annotations
 import argparse
 import gc
 import json
-import os
 import sys
 import time
 from pathlib import Path
@@ -34,7 +33,7 @@ sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
 import aauformer  # noqa: E402
 from aauformer.inference import autocast_weights  # noqa: E402
-from bench.common import ResultFile, build_in_parallel, environment, error_text, try_measure, write_results  # noqa: E402
+from bench.common import ResultFile, add_build_options, build_in_parallel, environment, error_text, try_measure, write_results  # noqa: E402
 
 HEIGHT, WIDTH = 540, 960
 BUDGET_GB = 24
@@ -320,12 +319,7 @@ def main(argv=None):
                         help="strides of the training rows (3: the 384×768 crop, its cudnn.benchmark and CUDA-graph rows)")
     parser.add_argument("--no-profile", dest="profile", action="store_false")
     parser.add_argument("--no-resolutions", dest="resolutions", action="store_false")
-    parser.add_argument("--compile-workers", type=int, default=min(4, max(1, len(os.sched_getaffinity(0)) // 2)),
-                        help="child processes that build the compiled variants first (0: none; each holds a model "
-                        "and its activations on the GPU)")
-    parser.add_argument("--compile-budget-s", type=float, default=400,
-                        help="seconds for that build; children still running then are killed")
-    parser.add_argument("--warm", default=None, help=argparse.SUPPRESS)
+    add_build_options(parser, "the compiled variants (each holds a model on the GPU)", budget_s=400, max_workers=4)
     args = parser.parse_args(argv)
     torch.backends.cuda.matmul.allow_tf32 = False
     if args.warm:

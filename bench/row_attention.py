@@ -40,7 +40,6 @@ from __future__ import annotations
 import argparse
 import contextlib
 import json
-import os
 import subprocess
 import sys
 import time
@@ -50,7 +49,7 @@ import torch.nn.functional as F
 
 import aau_kernels as ak
 from aau_kernels.row_attention import reference, triton as row_triton
-from bench.common import build_in_parallel, error_text, patched, try_measure, write_results
+from bench.common import add_build_options, build_in_parallel, error_text, patched, try_measure, write_results
 
 D = 16
 HEIGHT, WIDTH = 540, 960
@@ -252,12 +251,8 @@ def main(argv=None) -> None:
     parser.add_argument("--ops", default="attention,logits")
     parser.add_argument("--competitor-shapes", default="2:0,1:0",
                         help="stride:level pairs where compile and flex run (compile skips stride 1)")
-    parser.add_argument("--compile-workers", type=int, default=max(1, len(os.sched_getaffinity(0)) // 2),
-                        help="child processes that build the compile and flex competitors first (0: none)")
-    parser.add_argument("--compile-budget-s", type=float, default=300,
-                        help="seconds for that build; children still running then are killed")
+    add_build_options(parser, "the compile and flex competitors", budget_s=300)
     parser.add_argument("--child", default=None, help=argparse.SUPPRESS)
-    parser.add_argument("--warm", default=None, help=argparse.SUPPRESS)
     args = parser.parse_args(argv)
     if args.child:
         print(json.dumps(run_one(json.loads(args.child))))

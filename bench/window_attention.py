@@ -36,7 +36,6 @@ from __future__ import annotations
 
 import argparse
 import math
-import os
 import sys
 import time
 from pathlib import Path
@@ -387,11 +386,7 @@ def build_parser() -> argparse.ArgumentParser:
     parser.add_argument("--layout", choices=("packed", "separate"), default="packed")
     parser.add_argument("--dynamic", action="store_true",
                         help="torch.compile with dynamic shapes (one graph; Inductor builds it about 5x more slowly)")
-    parser.add_argument("--compile-workers", type=int, default=max(1, len(os.sched_getaffinity(0)) // 2),
-                        help="child processes that build the compiled competitors first (0: none)")
-    parser.add_argument("--compile-budget-s", type=float, default=300,
-                        help="seconds for that build; children still running then are killed")
-    parser.add_argument("--warm", help=argparse.SUPPRESS)
+    common.add_build_options(parser, "the compiled competitors", budget_s=300)
     parser.add_argument("--warmup-ms", type=int, default=10)
     parser.add_argument("--rep-ms", type=int, default=40)
     parser.add_argument("--budget-s", type=float, default=120,
