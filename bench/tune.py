@@ -71,7 +71,7 @@ def window_case(kernel: str):
 
     name = "FORWARD" if kernel == "window_fwd" else "BACKWARD"
     shipped = dataclasses.asdict(getattr(window_triton, name))
-    choices = {"maxnreg": [None, 128, 96], "programs_per_sm": [1, 2, 4, 8, 16, 32, 64, 4096],
+    choices = {"maxnreg": [None, 168, 144, 128, 112, 96], "programs_per_sm": [1, 2, 4, 8, 16, 32, 64, 4096],
                "num_warps": [1, 2, 4, 8], "num_stages": [1, 2, 3, 4]}
 
     def setting(config):
