@@ -6,11 +6,15 @@ included, inputs excluded).
 """
 from __future__ import annotations
 
+import argparse
 import contextlib
 import datetime
 import json
+import os
 import platform
+import subprocess
 import time
+from concurrent.futures import ThreadPoolExecutor
 from pathlib import Path
 from typing import Callable, Optional
 
@@ -56,9 +60,6 @@ def add_build_options(parser, what: str, budget_s: float, max_workers: Optional[
     """A benchmark's options for :func:`build_in_parallel`: ``--compile-workers`` (half the
     CPUs by default, at most ``max_workers``), ``--compile-budget-s`` and the hidden
     ``--warm`` that makes a process one of the children."""
-    import argparse
-    import os
-
     workers = max(1, len(os.sched_getaffinity(0)) // 2)
     parser.add_argument("--compile-workers", type=int, default=min(workers, max_workers or workers),
                         help=f"child processes that build {what} first (0: none)")
@@ -67,24 +68,21 @@ def add_build_options(parser, what: str, budget_s: float, max_workers: Optional[
     parser.add_argument("--warm", default=None, help=argparse.SUPPRESS)
 
 
-def build_in_parallel(commands: list[list[str]], workers: int, budget_s: float) -> list[Optional[int]]:
+def build_in_parallel(commands: list[list[str]], workers: int, budget_s: float, what: str) -> list[Optional[int]]:
     """Run each command in a child process, ``workers`` at a time, from the repository's root
-    (output discarded), all within ``budget_s`` seconds: their exit codes, None for a command
-    killed or never started when the budget ran out. The benchmarks build their torch.compile
-    competitors this way before timing anything, so that Inductor's on-disk caches serve the
-    timed process (measured on the CPU backend only, 2026-12-23: a static graph's first call
-    35 s cold, 3 s warm). Each child gets its share of the CPUs for Inductor's compile
-    workers and keeps no autotuning results: those chosen while the children share the GPU
-    would stand for the timed run."""
-    import os
-    import subprocess
-    from concurrent.futures import ThreadPoolExecutor
-
+    (output discarded), all within ``budget_s`` seconds, and print how long building ``what``
+    took: the exit codes, None for a command killed or never started when the budget ran out.
+    The benchmarks build their torch.compile competitors this way before timing anything, so
+    that Inductor's on-disk caches serve the timed process (measured on the CPU backend only,
+    2026-12-23: a static graph's first call 35 s cold, 3 s warm). Each child gets its share of
+    the CPUs for Inductor's compile workers and keeps no autotuning results: those chosen while
+    the children share the GPU would stand for the timed run."""
     workers = max(1, workers)
     root = Path(__file__).resolve().parent.parent
     env = dict(os.environ, TORCHINDUCTOR_AUTOTUNE_LOCAL_CACHE="0",
                TORCHINDUCTOR_COMPILE_THREADS=str(max(1, len(os.sched_getaffinity(0)) // workers)))
-    deadline = time.monotonic() + budget_s
+    start = time.monotonic()
+    deadline = start + budget_s
 
     def run(command):
         left = deadline - time.monotonic()
@@ -97,7 +95,10 @@ def build_in_parallel(commands: list[list[str]], workers: int, budget_s: float) 
             return None
 
     with ThreadPoolExecutor(workers) as pool:
-        return list(pool.map(run, commands))
+        codes = list(pool.map(run, commands))
+    print(f"built {what}: {len(commands)} in {workers} processes, {time.monotonic() - start:.0f} s "
+          f"({sum(c != 0 for c in codes)} with an error or out of time)", flush=True)
+    return codes
 
 
 def measure_cuda(fn: Callable[[], object], warmup_ms: int = 50, rep_ms: int = 200, host_calls: int = 10,

@@ -112,11 +112,8 @@ def warm_compiled(args) -> None:
     jobs = compile_jobs(args)
     if not jobs or args.compile_workers < 1:
         return
-    start = time.perf_counter()
-    codes = build_in_parallel([[sys.executable, "bench/model.py", "--warm", json.dumps(job)] for job in jobs],
-                              args.compile_workers, args.compile_budget_s)
-    print(f"built {len(jobs)} compiled variants in {args.compile_workers} processes: {time.perf_counter() - start:.0f} s "
-          f"({sum(c != 0 for c in codes)} with an error or out of time)", flush=True)
+    build_in_parallel([[sys.executable, "bench/model.py", "--warm", json.dumps(job)] for job in jobs],
+                      args.compile_workers, args.compile_budget_s, "the compiled variants")
 
 
 def measure_inference(args, left, right, results: ResultFile):

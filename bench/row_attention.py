@@ -204,11 +204,8 @@ def warm_compiled(specs: list[dict], workers: int, budget_s: float) -> None:
                 jobs[key] = spec
     if not jobs or workers < 1:
         return
-    started = time.perf_counter()
-    codes = build_in_parallel([[sys.executable, "-m", "bench.row_attention", "--warm", json.dumps(spec)]
-                               for spec in jobs.values()], workers, budget_s)
-    print(f"built {len(jobs)} compiled competitors in {workers} processes: {time.perf_counter() - started:.0f} s "
-          f"({sum(c != 0 for c in codes)} with an error or out of time)", flush=True)
+    build_in_parallel([[sys.executable, "-m", "bench.row_attention", "--warm", json.dumps(spec)] for spec in jobs.values()],
+                      workers, budget_s, "the compile and flex competitors")
 
 
 def _measure_spec(spec: dict) -> dict:

@@ -270,11 +270,8 @@ def warm_compiled(args) -> None:
                "--modes", ",".join(args.modes), "--shift", str(args.shift), "--layout", args.layout]
     command += ["--dynamic"] if args.dynamic else []
     jobs = [f"{shape}:{dtype}" for shape in args.shapes for dtype in args.dtypes]
-    start = time.perf_counter()
-    codes = common.build_in_parallel([command + ["--warm", job] for job in jobs], args.compile_workers,
-                                     args.compile_budget_s)
-    print(f"built {','.join(compiled)} for {len(jobs)} (shape, dtype) groups in {args.compile_workers} processes: "
-          f"{time.perf_counter() - start:.0f} s ({sum(c != 0 for c in codes)} with an error or out of time)", flush=True)
+    common.build_in_parallel([command + ["--warm", job] for job in jobs], args.compile_workers, args.compile_budget_s,
+                             f"{','.join(compiled)} for each (shape, dtype)")
 
 
 def warm_group(args) -> int:

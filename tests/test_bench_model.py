@@ -24,7 +24,7 @@ def test_the_build_covers_exactly_the_compiled_variants_the_timed_run_makes():
 
 def test_the_children_get_one_job_each_within_the_budget(monkeypatch):
     batches = []
-    monkeypatch.setattr(bm, "build_in_parallel", lambda commands, workers, budget_s:
+    monkeypatch.setattr(bm, "build_in_parallel", lambda commands, workers, budget_s, what:
                         batches.append((commands, workers, budget_s)) or [0] * len(commands))
     bm.warm_compiled(options(backends=["triton"], strides=[2], precisions=["bf16"], compile_workers=2))
     (commands, workers, budget_s), = batches

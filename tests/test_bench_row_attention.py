@@ -10,7 +10,7 @@ def spec(impl, stride=2, level=0, passes="fwd", op="row_attention"):
 
 def test_each_compiled_competitor_is_built_once_with_its_backward_where_timed(monkeypatch):
     batches = []
-    monkeypatch.setattr(ra, "build_in_parallel", lambda commands, workers, budget_s:
+    monkeypatch.setattr(ra, "build_in_parallel", lambda commands, workers, budget_s, what:
                         batches.append((commands, workers)) or [0] * len(commands))
     specs = [spec("ours"), spec("ours", passes="fwdbwd"), spec("compile"), spec("compile", passes="fwdbwd"),
              spec("flex", level=1), spec("flex", stride=1), spec("eager", passes="fwdbwd")]

@@ -45,7 +45,7 @@ def test_the_compiled_competitors_are_built_once_per_group_as_the_timed_run_call
 
     batches = []
     monkeypatch.setattr(wa.common, "build_in_parallel",
-                        lambda batch, workers, budget_s: batches.append((batch, workers, budget_s)) or [0] * len(batch))
+                        lambda batch, workers, budget_s, what: batches.append((batch, workers, budget_s)) or [0] * len(batch))
     args = wa.build_parser().parse_args(["--shapes", "s2l0,s3l1", "--dtypes", "bf16,fp16", "--competitors",
                                          "triton,compiled,sdpa", "--compile-workers", "2", "--compile-budget-s", "50",
                                          *options])
