@@ -359,12 +359,18 @@ def _bwd_kernel(
                     lse_ptr + (r64 * heads + h) * wq, delta_ptr + (r64 * heads + h) * wq, dl_ptr + r64 * sdl_r,
                     pk_lo, pk_hi, pq_lo, pq_hi, i0, j0, sv_w, sv_d, sdo_w, sdo_d, sdl_i, sdl_j, wq, wk, kv_len,
                     qk_scale, LOGITS, MASK, BLOCK, D, DT, PREC)
-                ds_k_lo, ds_k_hi = _unskew_rows(ds, BLOCK)  # by offset j − i: the pk band
-                ds_q_lo, ds_q_hi = _unskew_cols(ds, BLOCK)  # by offset i − j: the pq band
-                ds_k_lo, ds_k_hi, ds_q_lo, ds_q_hi = ds_k_lo.to(DT), ds_k_hi.to(DT), ds_q_lo.to(DT), ds_q_hi.to(DT)
-                ds_t = ds.to(DT)
-                i_ok = (i < wq)[:, None]
                 j_ok = (j < wk)[:, None]
+                if not LOGITS:  # first, so that P and dO are dead before dS is re-indexed
+                    dv_ptrs = dv_row + j0 * D + tile
+                    dv = tl.load(dv_ptrs, mask=j_ok, other=0.0)
+                    dv = tl.dot(tl.trans(probs.to(DT)), do, dv, input_precision=PREC)
+                    tl.store(dv_ptrs, dv, mask=j_ok)
+                # The re-indexing gathers move dS in the dtype the dots take (the same values as
+                # gathering float32 and casting after: a gather and a zero select are exact).
+                ds_t = ds.to(DT)
+                ds_k_lo, ds_k_hi = _unskew_rows(ds_t, BLOCK)  # by offset j − i: the pk band
+                ds_q_lo, ds_q_hi = _unskew_cols(ds_t, BLOCK)  # by offset i − j: the pq band
+                i_ok = (i < wq)[:, None]
                 dq_ptrs = dq_row + i0 * D + tile
                 dq = tl.load(dq_ptrs, mask=i_ok, other=0.0)
                 dq = tl.dot(ds_t, k, dq, input_precision=PREC)
@@ -377,11 +383,6 @@ def _bwd_kernel(
                 dk = tl.dot(tl.trans(ds_q_lo), pq_lo, dk, input_precision=PREC)
                 dk = tl.dot(tl.trans(ds_q_hi), pq_hi, dk, input_precision=PREC)
                 tl.store(dk_ptrs, dk, mask=j_ok)
-                if not LOGITS:
-                    dv_ptrs = dv_row + j0 * D + tile
-                    dv = tl.load(dv_ptrs, mask=j_ok, other=0.0)
-                    dv = tl.dot(tl.trans(probs.to(DT)), do, dv, input_precision=PREC)
-                    tl.store(dv_ptrs, dv, mask=j_ok)
                 dpk_lo = tl.dot(tl.trans(ds_k_lo), q, dpk_lo, input_precision=PREC)
                 dpk_hi = tl.dot(tl.trans(ds_k_hi), q, dpk_hi, input_precision=PREC)
                 dpq_lo = tl.dot(ds_q_lo, k, dpq_lo, input_precision=PREC)
