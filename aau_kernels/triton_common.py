@@ -1,8 +1,9 @@
-"""What the Triton backends share: the interpreter switch, the launch device, the eager launch rule."""
+"""What the Triton backends share: the interpreter switch, the launch device, the eager entry."""
 from __future__ import annotations
 
 import contextlib
 import os
+from typing import Callable
 
 import torch
 
@@ -21,13 +22,55 @@ def on_device_of(t: torch.Tensor):
 PLAIN_TENSORS = (torch.Tensor, torch.nn.Parameter)
 
 
-def direct_launch(*tensors: torch.Tensor) -> bool:
-    """Whether a call may launch its kernels directly rather than through its torch.library op:
-    eager, on plain tensors, with no gradient to record. The op's dispatch wrapper costs about
-    as much host time as the launch itself, and the model makes ~85 such calls per forward;
-    torch.compile and export, autograd and tensor subclasses (tracing's fake tensors) need it."""
+def eager(*tensors: torch.Tensor) -> bool:
+    """Whether a call may bypass its torch.library op: not traced (torch.compile, export) and on
+    plain tensors (tracing's fake tensors and other subclasses need the op's dispatch). The op's
+    dispatch wrapper costs more host time than the kernel launch behind it."""
     if torch.compiler.is_compiling():
         return False
-    if torch.is_grad_enabled() and any(t.requires_grad for t in tensors):
-        return False
     return all(type(t) in PLAIN_TENSORS for t in tensors)
+
+
+def records_grad(*tensors: torch.Tensor) -> bool:
+    return torch.is_grad_enabled() and any(t.requires_grad for t in tensors)
+
+
+def direct_launch(*tensors: torch.Tensor) -> bool:
+    """Whether a call may launch its kernels with nothing around them: eager, on plain tensors,
+    with no gradient to record."""
+    return eager(*tensors) and not records_grad(*tensors)
+
+
+class FusedOp:
+    """A kernel launcher with its torch.library op and the op's autograd formula.
+
+    A call takes the cheapest entry that serves it: the launcher itself (eager, no gradient to
+    record), an ``autograd.Function`` over the launcher with the same ``setup_context`` and
+    ``backward`` (eager, recording), or the op (traced, or tensor subclasses), which torch.compile
+    sees as one node. The launcher takes the op's arguments in the op's order, without defaults
+    (``autograd.Function`` would add them to ``setup_context``'s inputs). ``backward`` should
+    reach its kernels through :func:`backward_entry`.
+    """
+
+    def __init__(self, name: str, op, launcher: Callable, setup_context: Callable, backward: Callable):
+        op.register_autograd(backward, setup_context=setup_context)
+        self.op, self.launcher = op, launcher
+        self.function = type(name, (torch.autograd.Function,), {
+            "forward": staticmethod(launcher),
+            "setup_context": staticmethod(setup_context),
+            "backward": staticmethod(backward),
+        })
+
+    def __call__(self, *args):
+        tensors = [a for a in args if isinstance(a, torch.Tensor)]
+        if not eager(*tensors):
+            return self.op(*args)
+        if records_grad(*tensors):
+            return self.function.apply(*args)
+        return self.launcher(*args)
+
+
+def backward_entry(op, launcher: Callable, *tensors: torch.Tensor) -> Callable:
+    """What an autograd formula calls for its backward kernels: the launcher in eager mode,
+    the backward op where the backward is being traced."""
+    return launcher if eager(*tensors) else op

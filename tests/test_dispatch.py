@@ -128,3 +128,84 @@ def test_direct_launch_only_eagerly_on_plain_tensors_without_autograd():
             assert not direct_launch(mode.from_tensor(x))
     compiled = torch.compile(lambda t: t + 1 if direct_launch(t) else t - 1, backend="eager", fullgraph=True)
     torch.testing.assert_close(compiled(x), x - 1)
+
+
+def _doubling_op(calls):
+    """A FusedOp that doubles its input, each entry recording itself in ``calls``."""
+    from aau_kernels.triton_common import FusedOp, backward_entry
+
+    def launcher(x: torch.Tensor) -> torch.Tensor:
+        calls.append("launcher")
+        return x * 2
+
+    def backward_launcher(grad: torch.Tensor) -> torch.Tensor:
+        calls.append("backward launcher")
+        return grad * 2
+
+    def through_op(x: torch.Tensor) -> torch.Tensor:
+        calls.append("op")
+        return x * 2
+
+    def backward_through_op(grad: torch.Tensor) -> torch.Tensor:
+        calls.append("backward op")
+        return grad * 2
+
+    name = f"double_{len(_doubling_ops)}"  # a fresh op per call: the library keeps them
+    op = torch.library.custom_op(f"aau_tests::{name}", mutates_args=())(through_op)
+    op.register_fake(lambda x: torch.empty_like(x))
+    backward_op = torch.library.custom_op(f"aau_tests::{name}_bwd", mutates_args=())(backward_through_op)
+    backward_op.register_fake(lambda grad: torch.empty_like(grad))
+
+    def backward(ctx, grad):
+        return backward_entry(backward_op, backward_launcher, grad)(grad)
+
+    fused = FusedOp("Double", op, launcher, lambda ctx, inputs, output: None, backward)
+    _doubling_ops.append(fused)
+    return fused, getattr(torch.ops.aau_tests, name).default
+
+
+_doubling_ops = []
+
+
+def test_fused_op_entries():
+    """Eager without autograd: the launcher alone; eager with autograd: an autograd.Function
+    over it whose backward launches directly; traced: the op and its backward op."""
+    pytest.importorskip("triton")
+    from torch._subclasses.fake_tensor import FakeTensorMode
+
+    calls = []
+    fused, op = _doubling_op(calls)
+    x = torch.randn(5)
+    with torch.no_grad():
+        torch.testing.assert_close(fused(x.requires_grad_()), 2 * x)
+    assert calls == ["launcher"]
+
+    calls.clear()
+    y = fused(x)
+    assert type(y.grad_fn).__name__ == "DoubleBackward"
+    g = torch.randn(5)
+    (dx,) = torch.autograd.grad(y, x, g)
+    torch.testing.assert_close(dx, 2 * g)
+    assert calls == ["launcher", "backward launcher"]
+
+    calls.clear()
+    with FakeTensorMode() as mode:
+        fused(mode.from_tensor(x))
+    assert "launcher" not in calls
+
+    calls.clear()
+    graphs = []
+
+    def record(gm, example_inputs):
+        graphs.append(gm)
+        return gm.forward
+
+    # Dynamo's graph holds the op, run eagerly by `record` (its backward then launches
+    # directly); AOT autograd traces the backward too, with the backward op in it.
+    for backend, expected in ((record, ["op", "backward launcher"]), ("aot_eager", ["op", "backward op"])):
+        calls.clear()
+        compiled = torch.compile(lambda t: fused(t).sin(), backend=backend, fullgraph=True)
+        (dx,) = torch.autograd.grad(compiled(x), x, g)
+        torch.testing.assert_close(dx, 2 * g * torch.cos(2 * x.detach()))
+        assert calls == expected
+    assert op in [n.target for n in graphs[0].graph.nodes]

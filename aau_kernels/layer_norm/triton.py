@@ -21,7 +21,7 @@ import triton
 import triton.language as tl
 
 from .. import dispatch
-from ..triton_common import direct_launch, interpreting, on_device_of
+from ..triton_common import FusedOp, backward_entry, interpreting, on_device_of
 
 INTERPRETING = interpreting()
 # Elements of one tile (rows × padded channels): 4096 is 16 float32 values a thread at 8 warps;
@@ -180,12 +180,14 @@ def _(x, residual, weight, bias, eps, out_dtype):
     return total, x.new_empty(x.shape, dtype=out_dtype), _stats_like(x), _stats_like(x)
 
 
-@torch.library.custom_op("aau_kernels::layer_norm_triton_bwd", mutates_args=())
-def layer_norm_bwd_op(grad_y: torch.Tensor, x: torch.Tensor, weight: torch.Tensor, mean: torch.Tensor,
-                      rstd: torch.Tensor, grad_total: Optional[torch.Tensor] = None
-                      ) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+def _backward_on_device(grad_y: torch.Tensor, x: torch.Tensor, weight: torch.Tensor, mean: torch.Tensor,
+                        rstd: torch.Tensor, grad_total: Optional[torch.Tensor] = None
+                        ) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
     with on_device_of(x):
         return _backward(grad_y, x, weight, mean, rstd, grad_total)
+
+
+layer_norm_bwd_op = torch.library.custom_op("aau_kernels::layer_norm_triton_bwd", mutates_args=())(_backward_on_device)
 
 
 @layer_norm_bwd_op.register_fake
@@ -201,11 +203,9 @@ def _setup_context(ctx, inputs, output):
 
 def _autograd_backward(ctx, grad_y, _grad_mean, _grad_rstd):
     x, weight, mean, rstd = ctx.saved_tensors
-    dx, dweight, dbias = layer_norm_bwd_op(grad_y, x, weight, mean, rstd)
+    backward = backward_entry(layer_norm_bwd_op, _backward_on_device, grad_y, x)
+    dx, dweight, dbias = backward(grad_y, x, weight, mean, rstd)
     return dx, dweight, dbias, None, None
-
-
-layer_norm_op.register_autograd(_autograd_backward, setup_context=_setup_context)
 
 
 def _add_setup_context(ctx, inputs, output):
@@ -217,23 +217,23 @@ def _add_setup_context(ctx, inputs, output):
 
 def _add_autograd_backward(ctx, grad_total, grad_y, _grad_mean, _grad_rstd):
     total, weight, mean, rstd = ctx.saved_tensors
-    d_total, dweight, dbias = layer_norm_bwd_op(grad_y, total, weight, mean, rstd, grad_total)
+    backward = backward_entry(layer_norm_bwd_op, _backward_on_device, grad_y, total)
+    d_total, dweight, dbias = backward(grad_y, total, weight, mean, rstd, grad_total)
     x_dtype, residual_dtype = ctx.input_dtypes
     return d_total.to(x_dtype), d_total.to(residual_dtype), dweight, dbias, None, None
 
 
-add_layer_norm_op.register_autograd(_add_autograd_backward, setup_context=_add_setup_context)
+_layer_norm = FusedOp("LayerNormTriton", layer_norm_op, _forward, _setup_context, _autograd_backward)
+_add_layer_norm = FusedOp("AddLayerNormTriton", add_layer_norm_op, _add_forward, _add_setup_context,
+                          _add_autograd_backward)
 
 
 def layer_norm(x, weight, bias, *, eps: float, out_dtype: torch.dtype) -> torch.Tensor:
-    if direct_launch(x, weight, bias):
-        return _forward(x, weight, bias, eps, out_dtype)[0]
-    return layer_norm_op(x, weight, bias, eps, out_dtype)[0]
+    return _layer_norm(x, weight, bias, eps, out_dtype)[0]
 
 
 def add_layer_norm(x, residual, weight, bias, *, eps: float, out_dtype: torch.dtype):
-    launch = _add_forward if direct_launch(x, residual, weight, bias) else add_layer_norm_op
-    total, y, _, _ = launch(x, residual, weight, bias, eps, out_dtype)
+    total, y, _, _ = _add_layer_norm(x, residual, weight, bias, eps, out_dtype)
     return total, y
 
 

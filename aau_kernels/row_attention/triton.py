@@ -38,7 +38,7 @@ import triton
 import triton.language as tl
 
 from .. import dispatch
-from ..triton_common import direct_launch, interpreting, on_device_of
+from ..triton_common import FusedOp, backward_entry, direct_launch, interpreting, on_device_of
 
 LOG2E = 1.4426950408889634
 MASK_CODES = {None: 0, "lower": 1, "upper": 2}
@@ -687,12 +687,15 @@ def _(q, k, v, pq, pk, scale, kv_len, mask):
     return q.new_empty(r, wq, heads, d).transpose(1, 2), q.new_empty(r, heads, wq, dtype=torch.float32)
 
 
-@torch.library.custom_op("aau_kernels::row_attention_triton_bwd", mutates_args=())
-def _row_attention_bwd_op(do: Tensor, q: Tensor, k: Tensor, v: Tensor, pq: Tensor, pk: Tensor, out: Tensor,
-                          lse: Tensor, scale: float, kv_len: int,
-                          mask: Optional[str]) -> tuple[Tensor, Tensor, Tensor, Tensor, Tensor]:
+def _attention_backward(do: Tensor, q: Tensor, k: Tensor, v: Tensor, pq: Tensor, pk: Tensor, out: Tensor,
+                        lse: Tensor, scale: float, kv_len: int,
+                        mask: Optional[str]) -> tuple[Tensor, Tensor, Tensor, Tensor, Tensor]:
     with on_device_of(q):
         return _backward(q, k, v, pq, pk, do, out, lse, None, scale, kv_len, mask)
+
+
+_row_attention_bwd_op = torch.library.custom_op("aau_kernels::row_attention_triton_bwd", mutates_args=())(
+    _attention_backward)
 
 
 @_row_attention_bwd_op.register_fake
@@ -710,16 +713,19 @@ def _row_attention_setup(ctx, inputs, output):
 
 def _row_attention_grad(ctx, d_out, d_lse):
     q, k, v, pq, pk, out, lse = ctx.saved_tensors
-    return (*_row_attention_bwd_op(d_out, q, k, v, pq, pk, out, lse, *ctx.options), None, None, None)
+    backward = backward_entry(_row_attention_bwd_op, _attention_backward, d_out, q)
+    return (*backward(d_out, q, k, v, pq, pk, out, lse, *ctx.options), None, None, None)
 
 
-_row_attention_op.register_autograd(_row_attention_grad, setup_context=_row_attention_setup)
+_row_attention = FusedOp("RowAttentionTriton", _row_attention_op, _attention_forward, _row_attention_setup,
+                         _row_attention_grad)
 
 
-@torch.library.custom_op("aau_kernels::row_logits_triton", mutates_args=())
-def _row_logits_op(q: Tensor, k: Tensor, pq: Tensor, pk: Tensor, scale: float, kv_len: int,
-                   mask: Optional[str]) -> Tensor:
+def _logits(q: Tensor, k: Tensor, pq: Tensor, pk: Tensor, scale: float, kv_len: int, mask: Optional[str]) -> Tensor:
     return _logits_forward(q, k, pq, pk, scale, kv_len, mask)
+
+
+_row_logits_op = torch.library.custom_op("aau_kernels::row_logits_triton", mutates_args=())(_logits)
 
 
 @_row_logits_op.register_fake
@@ -740,12 +746,14 @@ def _(q, k, pq, pk, out, scale, kv_len, mask):
     return None
 
 
-@torch.library.custom_op("aau_kernels::row_logits_triton_bwd", mutates_args=())
-def _row_logits_bwd_op(dl: Tensor, q: Tensor, k: Tensor, pq: Tensor, pk: Tensor, scale: float, kv_len: int,
-                       mask: Optional[str]) -> tuple[Tensor, Tensor, Tensor, Tensor]:
+def _logits_backward(dl: Tensor, q: Tensor, k: Tensor, pq: Tensor, pk: Tensor, scale: float, kv_len: int,
+                     mask: Optional[str]) -> tuple[Tensor, Tensor, Tensor, Tensor]:
     with on_device_of(q):
         dq, dk, _, dpq, dpk = _backward(q, k, None, pq, pk, None, None, None, dl, scale, kv_len, mask)
     return dq, dk, dpq, dpk
+
+
+_row_logits_bwd_op = torch.library.custom_op("aau_kernels::row_logits_triton_bwd", mutates_args=())(_logits_backward)
 
 
 @_row_logits_bwd_op.register_fake
@@ -762,10 +770,11 @@ def _row_logits_setup(ctx, inputs, output):
 
 def _row_logits_grad(ctx, d_logits):
     q, k, pq, pk = ctx.saved_tensors
-    return (*_row_logits_bwd_op(d_logits, q, k, pq, pk, *ctx.options), None, None, None)
+    backward = backward_entry(_row_logits_bwd_op, _logits_backward, d_logits, q)
+    return (*backward(d_logits, q, k, pq, pk, *ctx.options), None, None, None)
 
 
-_row_logits_op.register_autograd(_row_logits_grad, setup_context=_row_logits_setup)
+_row_logits = FusedOp("RowLogitsTriton", _row_logits_op, _logits, _row_logits_setup, _row_logits_grad)
 
 
 # ----------------------------------------------------------------------------------------------
@@ -781,16 +790,12 @@ def row_attention(q, k, v, pq, pk, *, scale: float, kv_len: Optional[int], mask:
     elif scale == 0:
         q, pq, scale = q * 0, pq * 0, 1.0
     kv_len = k.shape[2] if kv_len is None else kv_len
-    if direct_launch(q, k, v, pq, pk):
-        return _attention_forward(q, k, v, pq, pk, scale, kv_len, mask)[0]
-    return _row_attention_op(q, k, v, pq, pk, scale, kv_len, mask)[0]
+    return _row_attention(q, k, v, pq, pk, scale, kv_len, mask)[0]
 
 
 def row_logits(q, k, pq, pk, *, scale: float, kv_len: Optional[int], mask: Optional[str]) -> Tensor:
     kv_len = k.shape[2] if kv_len is None else kv_len
-    if direct_launch(q, k, pq, pk):
-        return _logits_forward(q, k, pq, pk, scale, kv_len, mask)
-    return _row_logits_op(q, k, pq, pk, scale, kv_len, mask)
+    return _row_logits(q, k, pq, pk, scale, kv_len, mask)
 
 
 def row_logits_out(q, k, pq, pk, out, *, scale: float, kv_len: Optional[int], mask: Optional[str]) -> Tensor:

@@ -45,7 +45,7 @@ import triton.language as tl
 from triton.language.extra import libdevice
 
 from .. import dispatch
-from ..triton_common import direct_launch, interpreting, on_device_of
+from ..triton_common import FusedOp, backward_entry, direct_launch, interpreting, on_device_of
 
 LOG2E = tl.constexpr(1.4426950408889634)
 LN2 = tl.constexpr(0.6931471805599453)
@@ -397,9 +397,9 @@ def _(scores, phi, iters):
             scores.new_empty((r, iters + 1, m + 1), **f32), scores.new_empty((r, n, 2), dtype=torch.int32))
 
 
-@torch.library.custom_op("aau_kernels::sinkhorn_triton_bwd", mutates_args=())
-def sinkhorn_bwd(grad: torch.Tensor, log_plan: torch.Tensor, phi: torch.Tensor, u: torch.Tensor, v: torch.Tensor,
-                 live: torch.Tensor, iters: int, scores_dtype: torch.dtype) -> tuple[torch.Tensor, torch.Tensor]:
+def _backward_on_device(grad: torch.Tensor, log_plan: torch.Tensor, phi: torch.Tensor, u: torch.Tensor,
+                        v: torch.Tensor, live: torch.Tensor, iters: int,
+                        scores_dtype: torch.dtype) -> tuple[torch.Tensor, torch.Tensor]:
     """Gradients w.r.t. the scores (``scores_dtype``) and phi (shape and dtype of phi), from the
     forward's log T (the scores are rebuilt from it and the potentials)."""
     r, n, m = log_plan.shape[0], log_plan.shape[1] - 1, log_plan.shape[2] - 1
@@ -426,6 +426,9 @@ def sinkhorn_bwd(grad: torch.Tensor, log_plan: torch.Tensor, phi: torch.Tensor, 
         return d_scores, d_phi_parts.sum().to(phi.dtype).reshape(phi.shape)
 
 
+sinkhorn_bwd = torch.library.custom_op("aau_kernels::sinkhorn_triton_bwd", mutates_args=())(_backward_on_device)
+
+
 @sinkhorn_bwd.register_fake
 def _(grad, log_plan, phi, u, v, live, iters, scores_dtype):
     r, n1, m1 = log_plan.shape
@@ -440,19 +443,18 @@ def _setup_context(ctx, inputs, output):
     ctx.iters, ctx.scores_dtype = iters, scores.dtype
 
 
-def _backward(ctx, grad, _grad_u, _grad_v, _grad_live):
+def _autograd_backward(ctx, grad, _grad_u, _grad_v, _grad_live):
     log_plan, phi, u, v, live = ctx.saved_tensors
-    d_scores, d_phi = sinkhorn_bwd(grad, log_plan, phi, u, v, live, ctx.iters, ctx.scores_dtype)
+    backward = backward_entry(sinkhorn_bwd, _backward_on_device, grad, log_plan)
+    d_scores, d_phi = backward(grad, log_plan, phi, u, v, live, ctx.iters, ctx.scores_dtype)
     return d_scores, d_phi, None
 
 
-torch.library.register_autograd("aau_kernels::sinkhorn_triton_fwd", _backward, setup_context=_setup_context)
+_sinkhorn = FusedOp("SinkhornTriton", sinkhorn_fwd, _forward, _setup_context, _autograd_backward)
 
 
 def sinkhorn(scores: torch.Tensor, phi: torch.Tensor, *, iters: int) -> torch.Tensor:
-    if direct_launch(scores, phi):
-        return _forward(scores, phi, iters)[0]
-    return sinkhorn_fwd(scores, phi, iters)[0]
+    return _sinkhorn(scores, phi, iters)[0]
 
 
 def sinkhorn_(plan: torch.Tensor, phi: torch.Tensor, *, iters: int) -> torch.Tensor:

@@ -43,7 +43,7 @@ import triton
 import triton.language as tl
 
 from .. import dispatch
-from ..triton_common import direct_launch, interpreting, on_device_of
+from ..triton_common import FusedOp, backward_entry, interpreting, on_device_of
 
 LOG2E = 1.4426950408889634
 LOG2E_CONSTEXPR = tl.constexpr(LOG2E)
@@ -73,8 +73,8 @@ class Launch:
 # a host-bound sweep had picked. Under the cap the backward spills ≈ 276 B a thread and the
 # forward 24 B (ptxas for sm_90, Triton 3.9); both were still the fastest. The backward's
 # programs each write a BLOCK² float32 partial table gradient, so few programs keep those
-# ≈ 17 MB.
-FORWARD = Launch(programs_per_sm=16, num_warps=4, num_stages=2, maxnreg=128)
+# ≈ 17 MB. The forward's third stage: bench/tune.py on an H100, 2026-12-23, 0.0662 → 0.0602 ms.
+FORWARD = Launch(programs_per_sm=16, num_warps=4, num_stages=3, maxnreg=128)
 BACKWARD = Launch(programs_per_sm=8, num_warps=4, num_stages=2, maxnreg=128)
 # float32 tiles keep the earlier uncapped 8-warp launches: at 4 warps the float32 backward
 # spills ≈ 270 B a thread where 8 warps spill none, and neither width was timed in float32.
@@ -415,13 +415,16 @@ def _(q, k, v, table, window, shift, scale):
     return q.new_empty(q.shape)
 
 
-@torch.library.custom_op("aau_kernels::window_attention_triton_bwd", mutates_args=())
-def window_attention_bwd_op(
+def _backward_on_device(
     grad_out: torch.Tensor, q: torch.Tensor, k: torch.Tensor, v: torch.Tensor, table: torch.Tensor,
     window: int, shift: int, scale: float,
 ) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor, torch.Tensor]:
     with on_device_of(q):
         return _backward(grad_out, q, k, v, table, window, shift, scale)
+
+
+window_attention_bwd_op = torch.library.custom_op(
+    "aau_kernels::window_attention_triton_bwd", mutates_args=())(_backward_on_device)
 
 
 @window_attention_bwd_op.register_fake
@@ -437,17 +440,16 @@ def _setup_context(ctx, inputs, output):
 
 def _autograd_backward(ctx, grad_out):
     q, k, v, table = ctx.saved_tensors
-    dq, dk, dv, dtable = window_attention_bwd_op(grad_out, q, k, v, table, ctx.window, ctx.shift, ctx.scale)
+    backward = backward_entry(window_attention_bwd_op, _backward_on_device, grad_out, q)
+    dq, dk, dv, dtable = backward(grad_out, q, k, v, table, ctx.window, ctx.shift, ctx.scale)
     return dq, dk, dv, dtable, None, None, None
 
 
-window_attention_op.register_autograd(_autograd_backward, setup_context=_setup_context)
+_window_attention = FusedOp("WindowAttentionTriton", window_attention_op, _forward, _setup_context, _autograd_backward)
 
 
 def window_attention(q, k, v, table, *, window: int, shift: int, scale: float) -> torch.Tensor:
-    if direct_launch(q, k, v, table):
-        return _forward(q, k, v, table, window, shift, scale)
-    return window_attention_op(q, k, v, table, window, shift, scale)
+    return _window_attention(q, k, v, table, window, shift, scale)
 
 
 def unsupported(q, k, v, table, *, window: int, shift: int, scale: float) -> Optional[str]:

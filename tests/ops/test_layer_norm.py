@@ -271,16 +271,15 @@ def test_add_compiles_to_one_node_with_eager_gradients(device, rng):
 
 
 @pytest.mark.parametrize("device", DEVICES)
-def test_add_launches_directly_only_without_autograd(device, rng, monkeypatch):
+def test_add_bypasses_its_op_in_eager_mode(device, rng, monkeypatch):
     x, weight, bias = inputs(rng, (3, 16), torch.float32, device)
     weight.requires_grad_(True)
-    op, calls = tri.add_layer_norm_op, []
-    monkeypatch.setattr(tri, "add_layer_norm_op", lambda *a: calls.append(a) or op(*a))
+    monkeypatch.setattr(tri._add_layer_norm, "op", lambda *a: pytest.fail("eager calls skip the op"))
     with torch.no_grad():
-        ak.add_layer_norm(x, x, weight, bias, backend="triton")
-    assert not calls
-    ak.add_layer_norm(x, x, weight, bias, backend="triton")  # a gradient to record: through the op
-    assert len(calls) == 1
+        _, normed = ak.add_layer_norm(x, x, weight, bias, backend="triton")
+    assert normed.grad_fn is None
+    _, normed = ak.add_layer_norm(x, x, weight, bias, backend="triton")  # a gradient to record
+    assert type(normed.grad_fn).__name__ == "AddLayerNormTritonBackward"
 
 
 def test_add_falls_back_for_float64(rng, monkeypatch):
