@@ -20,7 +20,9 @@ gradients for fwd+bwd), and for ours the speedup over the fastest competitor (by
 graph_ms only where every competitor was captured). Bytes floor: q, k, v read once and out written once (fwd); plus dO read and dq,
 dk, dv written (fwd+bwd). Inputs are views of one packed qkv tensor (the
 model's layout, ``--layout packed``) or three contiguous tensors; gradients are taken with
-respect to q, k, v and the table.
+respect to q, k, v and the table. On the device hosts the autograd engine's hand-off to its CUDA
+thread and back costs ≈ 0.5 ms a forward+backward for every competitor (bench/NOTES.md, eighth
+run); ``--autograd-caller-thread`` times every competitor's backward on the calling thread.
 
 The compiled competitors (compiled, flex) are first built for every (shape, dtype) by
 ``--compile-workers`` child processes in parallel, untimed, within ``--compile-budget-s``, so
@@ -193,7 +195,8 @@ def calls(fns, args, q, k, v, table, grad):
                         return (fn(q, k, v, table, **kwargs),)
             else:
                 def call(fn=fn):
-                    return torch.autograd.grad(fn(q, k, v, table, **kwargs), (q, k, v, table), grad)
+                    with torch.autograd.set_multithreading_enabled(not args.autograd_caller_thread):
+                        return torch.autograd.grad(fn(q, k, v, table, **kwargs), (q, k, v, table), grad)
             out[mode, name] = call
     return out
 
@@ -384,6 +387,10 @@ def build_parser() -> argparse.ArgumentParser:
     parser.add_argument("--dynamic", action="store_true",
                         help="torch.compile with dynamic shapes (one graph; Inductor builds it about 5x more slowly)")
     common.add_build_options(parser, "the compiled competitors", budget_s=300)
+    parser.add_argument("--autograd-caller-thread", action="store_true",
+                        help="run every competitor's backward on the calling thread "
+                             "(torch.autograd.set_multithreading_enabled(False)), not the engine's CUDA thread: "
+                             "no hand-off between threads in the eager timings")
     parser.add_argument("--warmup-ms", type=int, default=10)
     parser.add_argument("--rep-ms", type=int, default=40)
     parser.add_argument("--budget-s", type=float, default=120,

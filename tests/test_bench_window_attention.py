@@ -2,6 +2,7 @@
 import sys
 
 import pytest
+import torch
 
 from bench.window_attention import add_speedups, targets
 
@@ -62,3 +63,29 @@ def test_the_compiled_competitors_are_built_once_per_group_as_the_timed_run_call
     wa.warm_compiled(wa.build_parser().parse_args(["--competitors", "triton,sdpa"]))
     wa.warm_compiled(wa.build_parser().parse_args(["--compile-workers", "0"]))
     assert batches == []
+
+
+@pytest.mark.parametrize("caller_thread", [False, True])
+def test_forward_backward_calls_pick_the_autograd_thread_mode(caller_thread):
+    import bench.window_attention as wa
+
+    seen = []
+
+    class Probe(torch.autograd.Function):
+        @staticmethod
+        def forward(ctx, q, k, v, table):
+            return q * 1
+
+        @staticmethod
+        def backward(ctx, grad):
+            seen.append(torch._C._is_multithreading_enabled())
+            return grad, grad, grad, torch.zeros(169, 1)
+
+    args = wa.build_parser().parse_args(["--modes", "fwd+bwd", "--competitors", "triton"]
+                                        + (["--autograd-caller-thread"] if caller_thread else []))
+    q, k, v = (torch.randn(1, 2, 2, 1, 16, requires_grad=True) for _ in range(3))
+    table = torch.randn(169, 1, requires_grad=True)
+    fns = {"triton": lambda q, k, v, table, **kwargs: Probe.apply(q, k, v, table)}
+    (call,) = wa.calls(fns, args, q, k, v, table, torch.ones_like(q)).values()
+    call()
+    assert seen == [not caller_thread] and torch._C._is_multithreading_enabled()
