@@ -6,6 +6,7 @@ import os
 from typing import Callable
 
 import torch
+from torch.autograd.function import once_differentiable
 
 
 def interpreting() -> bool:
@@ -47,18 +48,25 @@ class FusedOp:
     A call takes the cheapest entry that serves it: the launcher itself (eager, no gradient to
     record), an ``autograd.Function`` over the launcher with the same ``setup_context`` and
     ``backward`` (eager, recording), or the op (traced, or tensor subclasses), which torch.compile
-    sees as one node. The launcher takes the op's arguments in the op's order, without defaults
-    (``autograd.Function`` would add them to ``setup_context``'s inputs). ``backward`` should
-    reach its kernels through :func:`backward_entry`.
+    sees as one node. The launcher takes the op's arguments in the op's order. ``backward``
+    should launch its kernels through :func:`call_backward`; it is once-differentiable on every
+    entry (the backward ops have no autograd of their own).
     """
 
     def __init__(self, name: str, op, launcher: Callable, setup_context: Callable, backward: Callable):
         op.register_autograd(backward, setup_context=setup_context)
         self.op, self.launcher = op, launcher
+
+        # Old-style forward (ctx first): with a separate setup_context, Function.apply would
+        # bind the arguments through inspect.signature on every call.
+        def forward(ctx, *args):
+            output = launcher(*args)
+            setup_context(ctx, args, output)
+            return output
+
         self.function = type(name, (torch.autograd.Function,), {
-            "forward": staticmethod(launcher),
-            "setup_context": staticmethod(setup_context),
-            "backward": staticmethod(backward),
+            "forward": staticmethod(forward),
+            "backward": staticmethod(once_differentiable(backward)),
         })
 
     def __call__(self, *args):
@@ -70,7 +78,8 @@ class FusedOp:
         return self.launcher(*args)
 
 
-def backward_entry(op, launcher: Callable, *tensors: torch.Tensor) -> Callable:
-    """What an autograd formula calls for its backward kernels: the launcher in eager mode,
-    the backward op where the backward is being traced."""
-    return launcher if eager(*tensors) else op
+def call_backward(op, launcher: Callable, *args):
+    """An autograd formula's backward kernels: the launcher in eager mode, the backward op
+    where the backward is being traced."""
+    tensors = [a for a in args if isinstance(a, torch.Tensor)]
+    return (launcher if eager(*tensors) else op)(*args)

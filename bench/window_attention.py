@@ -410,8 +410,10 @@ def main(argv=None):
     start = time.perf_counter()
     rows = run(args)
     lines = targets(rows)
+    backward_thread = "the calling thread" if args.autograd_caller_thread else "the autograd engine's CUDA thread"
     notes = (f"shift {args.shift}, layout {args.layout}, window {WINDOW}, d {HEAD_DIM}; SDPA backend "
-             f"EFFICIENT_ATTENTION; bytes floor 4 (fwd) / 8 (fwd+bwd) tensors of q's size; "
+             f"EFFICIENT_ATTENTION; backward on {backward_thread}; "
+             f"bytes floor 4 (fwd) / 8 (fwd+bwd) tensors of q's size; "
              f"total {time.perf_counter() - start:.0f} s\n\n" + "\n".join(f"- {line}" for line in lines))
     path = common.write_results("window_attention", rows, COLUMNS, args.out, notes)
     print()

@@ -1,4 +1,5 @@
 """Backend selection and the fall-back-with-one-warning rule (SPEC §1)."""
+import itertools
 import warnings
 
 import pytest
@@ -113,7 +114,7 @@ def test_other_import_errors_of_a_backend_propagate(tmp_path, monkeypatch):
 
 
 def test_direct_launch_only_eagerly_on_plain_tensors_without_autograd():
-    """The Triton backends skip their torch.library op only where nothing needs it."""
+    """The in-place Triton entries skip their torch.library op only where nothing needs it."""
     pytest.importorskip("triton")
     from torch._subclasses.fake_tensor import FakeTensorMode
 
@@ -130,9 +131,12 @@ def test_direct_launch_only_eagerly_on_plain_tensors_without_autograd():
     torch.testing.assert_close(compiled(x), x - 1)
 
 
+_op_names = itertools.count()
+
+
 def _doubling_op(calls):
     """A FusedOp that doubles its input, each entry recording itself in ``calls``."""
-    from aau_kernels.triton_common import FusedOp, backward_entry
+    from aau_kernels.triton_common import FusedOp, call_backward
 
     def launcher(x: torch.Tensor) -> torch.Tensor:
         calls.append("launcher")
@@ -150,26 +154,20 @@ def _doubling_op(calls):
         calls.append("backward op")
         return grad * 2
 
-    name = f"double_{len(_doubling_ops)}"  # a fresh op per call: the library keeps them
+    name = f"double_{next(_op_names)}"  # a fresh op per call: the library keeps registered ops
     op = torch.library.custom_op(f"aau_tests::{name}", mutates_args=())(through_op)
     op.register_fake(lambda x: torch.empty_like(x))
     backward_op = torch.library.custom_op(f"aau_tests::{name}_bwd", mutates_args=())(backward_through_op)
     backward_op.register_fake(lambda grad: torch.empty_like(grad))
-
-    def backward(ctx, grad):
-        return backward_entry(backward_op, backward_launcher, grad)(grad)
-
-    fused = FusedOp("Double", op, launcher, lambda ctx, inputs, output: None, backward)
-    _doubling_ops.append(fused)
+    fused = FusedOp("Double", op, launcher, lambda ctx, inputs, output: calls.append("setup_context"),
+                    lambda ctx, grad: call_backward(backward_op, backward_launcher, grad))
     return fused, getattr(torch.ops.aau_tests, name).default
-
-
-_doubling_ops = []
 
 
 def test_fused_op_entries():
     """Eager without autograd: the launcher alone; eager with autograd: an autograd.Function
-    over it whose backward launches directly; traced: the op and its backward op."""
+    over it whose backward launches directly and cannot be differentiated again; traced: the
+    op and its backward op."""
     pytest.importorskip("triton")
     from torch._subclasses.fake_tensor import FakeTensorMode
 
@@ -186,14 +184,15 @@ def test_fused_op_entries():
     g = torch.randn(5)
     (dx,) = torch.autograd.grad(y, x, g)
     torch.testing.assert_close(dx, 2 * g)
-    assert calls == ["launcher", "backward launcher"]
+    assert calls == ["launcher", "setup_context", "backward launcher"]
+    (dx,) = torch.autograd.grad(fused(x), x, g.requires_grad_(), create_graph=True)
+    with pytest.raises(RuntimeError, match="marked with @once_differentiable"):
+        dx.sum().backward()
 
     calls.clear()
     with FakeTensorMode() as mode:
         fused(mode.from_tensor(x))
-    assert "launcher" not in calls
-
-    calls.clear()
+    assert calls == ["setup_context"]  # the op with its fake and its autograd: no launcher
     graphs = []
 
     def record(gm, example_inputs):
@@ -205,7 +204,7 @@ def test_fused_op_entries():
     for backend, expected in ((record, ["op", "backward launcher"]), ("aot_eager", ["op", "backward op"])):
         calls.clear()
         compiled = torch.compile(lambda t: fused(t).sin(), backend=backend, fullgraph=True)
-        (dx,) = torch.autograd.grad(compiled(x), x, g)
-        torch.testing.assert_close(dx, 2 * g * torch.cos(2 * x.detach()))
-        assert calls == expected
+        (dx,) = torch.autograd.grad(compiled(x), x, g.detach())
+        torch.testing.assert_close(dx, 2 * g.detach() * torch.cos(2 * x.detach()))
+        assert [c for c in calls if c != "setup_context"] == expected  # (tracing runs setup_context on fakes)
     assert op in [n.target for n in graphs[0].graph.nodes]

@@ -21,7 +21,7 @@ import triton
 import triton.language as tl
 
 from .. import dispatch
-from ..triton_common import FusedOp, backward_entry, interpreting, on_device_of
+from ..triton_common import FusedOp, call_backward, interpreting, on_device_of
 
 INTERPRETING = interpreting()
 # Elements of one tile (rows × padded channels): 4096 is 16 float32 values a thread at 8 warps;
@@ -203,8 +203,7 @@ def _setup_context(ctx, inputs, output):
 
 def _autograd_backward(ctx, grad_y, _grad_mean, _grad_rstd):
     x, weight, mean, rstd = ctx.saved_tensors
-    backward = backward_entry(layer_norm_bwd_op, _backward_on_device, grad_y, x)
-    dx, dweight, dbias = backward(grad_y, x, weight, mean, rstd)
+    dx, dweight, dbias = call_backward(layer_norm_bwd_op, _backward_on_device, grad_y, x, weight, mean, rstd)
     return dx, dweight, dbias, None, None
 
 
@@ -217,8 +216,8 @@ def _add_setup_context(ctx, inputs, output):
 
 def _add_autograd_backward(ctx, grad_total, grad_y, _grad_mean, _grad_rstd):
     total, weight, mean, rstd = ctx.saved_tensors
-    backward = backward_entry(layer_norm_bwd_op, _backward_on_device, grad_y, total)
-    d_total, dweight, dbias = backward(grad_y, total, weight, mean, rstd, grad_total)
+    d_total, dweight, dbias = call_backward(layer_norm_bwd_op, _backward_on_device,
+                                            grad_y, total, weight, mean, rstd, grad_total)
     x_dtype, residual_dtype = ctx.input_dtypes
     return d_total.to(x_dtype), d_total.to(residual_dtype), dweight, dbias, None, None
 

@@ -38,7 +38,7 @@ import triton
 import triton.language as tl
 
 from .. import dispatch
-from ..triton_common import FusedOp, backward_entry, direct_launch, interpreting, on_device_of
+from ..triton_common import FusedOp, call_backward, direct_launch, interpreting, on_device_of
 
 LOG2E = 1.4426950408889634
 MASK_CODES = {None: 0, "lower": 1, "upper": 2}
@@ -668,7 +668,7 @@ def _logits_forward(q, k, pq, pk, scale: float, kv_len: int, mask: Optional[str]
 
 
 # ----------------------------------------------------------------------------------------------
-# torch.library registration: one graph node each for torch.compile, autograd through _bwd ops
+# torch.library registration: one graph node each for torch.compile; eager calls bypass them (FusedOp)
 # ----------------------------------------------------------------------------------------------
 
 Tensor = torch.Tensor
@@ -713,8 +713,8 @@ def _row_attention_setup(ctx, inputs, output):
 
 def _row_attention_grad(ctx, d_out, d_lse):
     q, k, v, pq, pk, out, lse = ctx.saved_tensors
-    backward = backward_entry(_row_attention_bwd_op, _attention_backward, d_out, q)
-    return (*backward(d_out, q, k, v, pq, pk, out, lse, *ctx.options), None, None, None)
+    grads = call_backward(_row_attention_bwd_op, _attention_backward, d_out, q, k, v, pq, pk, out, lse, *ctx.options)
+    return (*grads, None, None, None)
 
 
 _row_attention = FusedOp("RowAttentionTriton", _row_attention_op, _attention_forward, _row_attention_setup,
@@ -722,6 +722,7 @@ _row_attention = FusedOp("RowAttentionTriton", _row_attention_op, _attention_for
 
 
 def _logits(q: Tensor, k: Tensor, pq: Tensor, pk: Tensor, scale: float, kv_len: int, mask: Optional[str]) -> Tensor:
+    """_logits_forward without its ``out``: the op's schema."""
     return _logits_forward(q, k, pq, pk, scale, kv_len, mask)
 
 
@@ -770,8 +771,8 @@ def _row_logits_setup(ctx, inputs, output):
 
 def _row_logits_grad(ctx, d_logits):
     q, k, pq, pk = ctx.saved_tensors
-    backward = backward_entry(_row_logits_bwd_op, _logits_backward, d_logits, q)
-    return (*backward(d_logits, q, k, pq, pk, *ctx.options), None, None, None)
+    grads = call_backward(_row_logits_bwd_op, _logits_backward, d_logits, q, k, pq, pk, *ctx.options)
+    return (*grads, None, None, None)
 
 
 _row_logits = FusedOp("RowLogitsTriton", _row_logits_op, _logits, _row_logits_setup, _row_logits_grad)

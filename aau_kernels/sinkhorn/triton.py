@@ -45,7 +45,7 @@ import triton.language as tl
 from triton.language.extra import libdevice
 
 from .. import dispatch
-from ..triton_common import FusedOp, backward_entry, direct_launch, interpreting, on_device_of
+from ..triton_common import FusedOp, call_backward, direct_launch, interpreting, on_device_of
 
 LOG2E = tl.constexpr(1.4426950408889634)
 LN2 = tl.constexpr(0.6931471805599453)
@@ -397,9 +397,8 @@ def _(scores, phi, iters):
             scores.new_empty((r, iters + 1, m + 1), **f32), scores.new_empty((r, n, 2), dtype=torch.int32))
 
 
-def _backward_on_device(grad: torch.Tensor, log_plan: torch.Tensor, phi: torch.Tensor, u: torch.Tensor,
-                        v: torch.Tensor, live: torch.Tensor, iters: int,
-                        scores_dtype: torch.dtype) -> tuple[torch.Tensor, torch.Tensor]:
+def _backward(grad: torch.Tensor, log_plan: torch.Tensor, phi: torch.Tensor, u: torch.Tensor, v: torch.Tensor,
+              live: torch.Tensor, iters: int, scores_dtype: torch.dtype) -> tuple[torch.Tensor, torch.Tensor]:
     """Gradients w.r.t. the scores (``scores_dtype``) and phi (shape and dtype of phi), from the
     forward's log T (the scores are rebuilt from it and the potentials)."""
     r, n, m = log_plan.shape[0], log_plan.shape[1] - 1, log_plan.shape[2] - 1
@@ -426,7 +425,7 @@ def _backward_on_device(grad: torch.Tensor, log_plan: torch.Tensor, phi: torch.T
         return d_scores, d_phi_parts.sum().to(phi.dtype).reshape(phi.shape)
 
 
-sinkhorn_bwd = torch.library.custom_op("aau_kernels::sinkhorn_triton_bwd", mutates_args=())(_backward_on_device)
+sinkhorn_bwd = torch.library.custom_op("aau_kernels::sinkhorn_triton_bwd", mutates_args=())(_backward)
 
 
 @sinkhorn_bwd.register_fake
@@ -445,8 +444,8 @@ def _setup_context(ctx, inputs, output):
 
 def _autograd_backward(ctx, grad, _grad_u, _grad_v, _grad_live):
     log_plan, phi, u, v, live = ctx.saved_tensors
-    backward = backward_entry(sinkhorn_bwd, _backward_on_device, grad, log_plan)
-    d_scores, d_phi = backward(grad, log_plan, phi, u, v, live, ctx.iters, ctx.scores_dtype)
+    d_scores, d_phi = call_backward(sinkhorn_bwd, _backward, grad, log_plan, phi, u, v, live, ctx.iters,
+                                    ctx.scores_dtype)
     return d_scores, d_phi, None
 
 

@@ -43,7 +43,7 @@ import triton
 import triton.language as tl
 
 from .. import dispatch
-from ..triton_common import FusedOp, backward_entry, interpreting, on_device_of
+from ..triton_common import FusedOp, call_backward, interpreting, on_device_of
 
 LOG2E = 1.4426950408889634
 LOG2E_CONSTEXPR = tl.constexpr(LOG2E)
@@ -70,10 +70,11 @@ class Launch:
 # 16-bit tiles: chosen by a sweep timed in CUDA graphs (GPU time alone) on an H200, 2026-12-23,
 # s2 L0 bf16, d = 16, M = 7 (bench/NOTES.md): 4 warps, 2 stages, 128 registers a thread —
 # forward 0.134 → 0.065 ms, backward 0.385 → 0.169 ms against the earlier 8-warp choices, which
-# a host-bound sweep had picked. Under the cap the backward spills ≈ 276 B a thread and the
-# forward 24 B (ptxas for sm_90, Triton 3.9); both were still the fastest. The backward's
-# programs each write a BLOCK² float32 partial table gradient, so few programs keep those
-# ≈ 17 MB. The forward's third stage: bench/tune.py on an H100, 2026-12-23, 0.0662 → 0.0602 ms.
+# a host-bound sweep had picked; then a third forward stage (bench/tune.py on an H100, the same
+# day: 0.0695 → 0.0619 ms with L2 flushed). Under the cap the backward spills ≈ 276 B a thread
+# and the forward 44 B (ptxas for sm_90, Triton 3.9); both are still the fastest. The
+# backward's programs each write a BLOCK² float32 partial table gradient, so few programs keep
+# those ≈ 17 MB.
 FORWARD = Launch(programs_per_sm=16, num_warps=4, num_stages=3, maxnreg=128)
 BACKWARD = Launch(programs_per_sm=8, num_warps=4, num_stages=2, maxnreg=128)
 # float32 tiles keep the earlier uncapped 8-warp launches: at 4 warps the float32 backward
@@ -440,8 +441,8 @@ def _setup_context(ctx, inputs, output):
 
 def _autograd_backward(ctx, grad_out):
     q, k, v, table = ctx.saved_tensors
-    backward = backward_entry(window_attention_bwd_op, _backward_on_device, grad_out, q)
-    dq, dk, dv, dtable = backward(grad_out, q, k, v, table, ctx.window, ctx.shift, ctx.scale)
+    dq, dk, dv, dtable = call_backward(window_attention_bwd_op, _backward_on_device,
+                                       grad_out, q, k, v, table, ctx.window, ctx.shift, ctx.scale)
     return dq, dk, dv, dtable, None, None, None
 
 

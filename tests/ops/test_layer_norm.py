@@ -271,15 +271,26 @@ def test_add_compiles_to_one_node_with_eager_gradients(device, rng):
 
 
 @pytest.mark.parametrize("device", DEVICES)
-def test_add_bypasses_its_op_in_eager_mode(device, rng, monkeypatch):
+def test_add_bypasses_its_ops_in_eager_mode(device, rng, monkeypatch):
+    """Eager calls launch the kernels without the torch.library ops: directly without autograd,
+    through an autograd.Function with it, the backward included."""
     x, weight, bias = inputs(rng, (3, 16), torch.float32, device)
     weight.requires_grad_(True)
-    monkeypatch.setattr(tri._add_layer_norm, "op", lambda *a: pytest.fail("eager calls skip the op"))
-    with torch.no_grad():
-        _, normed = ak.add_layer_norm(x, x, weight, bias, backend="triton")
-    assert normed.grad_fn is None
-    _, normed = ak.add_layer_norm(x, x, weight, bias, backend="triton")  # a gradient to record
+    fused = tri._add_layer_norm
+
+    def fail(*args):
+        pytest.fail("an eager call reached a torch.library op")
+
+    monkeypatch.setattr(fused, "op", fail)
+    monkeypatch.setattr(tri, "layer_norm_bwd_op", fail)
+    with torch.no_grad(), monkeypatch.context() as no_function:
+        no_function.setattr(fused, "function", None)
+        ak.add_layer_norm(x, x, weight, bias, backend="triton")
+    _, normed = ak.add_layer_norm(x, x, weight, bias, backend="triton")
     assert type(normed.grad_fn).__name__ == "AddLayerNormTritonBackward"
+    normed.square().sum().backward()
+    expected = torch.autograd.grad(ak.add_layer_norm(x, x, weight, bias, backend="torch")[1].square().sum(), weight)[0]
+    torch.testing.assert_close(weight.grad, expected)
 
 
 def test_add_falls_back_for_float64(rng, monkeypatch):

@@ -46,10 +46,11 @@ def random_inputs(rng, b, h, w, heads, d, m, dtype, device, table_dtype=torch.fl
     return [t.to(device) for t in (q, k, v, table)]
 
 
-def check_against_reference(q, k, v, table, grad, window, shift, scale=None):
-    """Forward and the four gradients of the triton backend vs the float64 reference."""
+def check_against_reference(q, k, v, table, grad, window, shift, scale=None, op=ak.window_attention):
+    """Forward and the four gradients of the triton backend (through ``op``) vs the float64
+    reference."""
     ours = [t.detach().clone().requires_grad_() for t in (q, k, v, table)]
-    out = ak.window_attention(*ours, window=window, shift=shift, scale=scale, backend="triton")
+    out = op(*ours, window=window, shift=shift, scale=scale, backend="triton")
     assert out.dtype == q.dtype and out.shape == q.shape
     out.backward(grad)
 
@@ -156,11 +157,8 @@ def test_custom_op_registration(rng, device):
     grad = torch.randn(q.shape, generator=rng).to(device)
     torch.library.opcheck(wt.window_attention_bwd_op, (grad,) + args, test_utils=("test_schema", "test_faketensor"))
 
-    leaves = [t.clone().requires_grad_() for t in (q, k, v, table)]
-    fn = torch.compile(lambda *a: ak.window_attention(*a, window=7, shift=3, backend="triton"),
-                       backend="aot_eager", fullgraph=True)
-    fn(*leaves).backward(grad)
-    check_against_reference(q, k, v, table, grad, 7, 3)
+    compiled = torch.compile(ak.window_attention, backend="aot_eager", fullgraph=True)  # the ops' autograd
+    check_against_reference(q, k, v, table, grad, 7, 3, op=compiled)
 
 
 @pytest.mark.parametrize("device", DEVICES)
