@@ -138,29 +138,19 @@ def _doubling_op(calls):
     """A FusedOp that doubles its input, each entry recording itself in ``calls``."""
     from aau_kernels.triton_common import FusedOp, call_backward
 
-    def launcher(x: torch.Tensor) -> torch.Tensor:
-        calls.append("launcher")
-        return x * 2
-
-    def backward_launcher(grad: torch.Tensor) -> torch.Tensor:
-        calls.append("backward launcher")
-        return grad * 2
-
-    def through_op(x: torch.Tensor) -> torch.Tensor:
-        calls.append("op")
-        return x * 2
-
-    def backward_through_op(grad: torch.Tensor) -> torch.Tensor:
-        calls.append("backward op")
-        return grad * 2
+    def doubling(entry):
+        def double(x: torch.Tensor) -> torch.Tensor:
+            calls.append(entry)
+            return x * 2
+        return double
 
     name = f"double_{next(_op_names)}"  # a fresh op per call: the library keeps registered ops
-    op = torch.library.custom_op(f"aau_tests::{name}", mutates_args=())(through_op)
+    op = torch.library.custom_op(f"aau_tests::{name}", mutates_args=())(doubling("op"))
     op.register_fake(lambda x: torch.empty_like(x))
-    backward_op = torch.library.custom_op(f"aau_tests::{name}_bwd", mutates_args=())(backward_through_op)
+    backward_op = torch.library.custom_op(f"aau_tests::{name}_bwd", mutates_args=())(doubling("backward op"))
     backward_op.register_fake(lambda grad: torch.empty_like(grad))
-    fused = FusedOp("Double", op, launcher, lambda ctx, inputs, output: calls.append("setup_context"),
-                    lambda ctx, grad: call_backward(backward_op, backward_launcher, grad))
+    fused = FusedOp("Double", op, doubling("launcher"), lambda ctx, inputs, output: calls.append("setup_context"),
+                    lambda ctx, grad: call_backward(backward_op, doubling("backward launcher"), grad))
     return fused, getattr(torch.ops.aau_tests, name).default
 
 
