@@ -72,7 +72,8 @@ class Launch:
 # forward 0.134 → 0.065 ms, backward 0.385 → 0.169 ms against the earlier 8-warp choices, which
 # a host-bound sweep had picked; then a third forward stage (bench/tune.py on an H100, the same
 # day: 0.0695 → 0.0619 ms with L2 flushed). Under the cap the backward spills ≈ 276 B a thread
-# and the forward 44 B (ptxas for sm_90, Triton 3.9); both are still the fastest. The
+# and the forward 44 B (ptxas for sm_90, Triton 3.9); both are still the fastest (timed at
+# d = 16 only: at d = 64 the 3-stage forward spills 172 B and takes 80 KB of shared memory). The
 # backward's programs each write a BLOCK² float32 partial table gradient, so few programs keep
 # those ≈ 17 MB.
 FORWARD = Launch(programs_per_sm=16, num_warps=4, num_stages=3, maxnreg=128)
