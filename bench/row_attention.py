@@ -22,8 +22,9 @@ row_attention implementations:
 row_logits (mask "lower", level 0 only, as the model calls it): ``ours`` and ``eager``.
 
 "fwd" is the forward with inputs that require grad (what training runs); "fwdbwd" adds the
-gradients of every input. Times are medians of ``do_bench``; peak extra memory is over the
-inputs. TFLOP/s counts useful multiply-adds ×2 over the N = R·heads·Wq·Wk query–key pairs
+gradients of every input (``--autograd-caller-thread``: every backward on the calling thread,
+without the autograd engine's hand-off to its CUDA thread). Times are medians of ``do_bench``;
+peak extra memory is over the inputs. TFLOP/s counts useful multiply-adds ×2 over the N = R·heads·Wq·Wk query–key pairs
 that are kept: with the position terms the forward has four length-d dot products per pair
 (q·k, q·pk, pq·k, p·v: 8d·N) and the backward eight (dP, dV, dQ ×2, dK ×2, dpk, dpq: 16d·N);
 plain attention (sdpa) 4d·N and 8d·N; row_logits three (6d·N) and six (12d·N) with N the
@@ -114,8 +115,9 @@ def logits_fns(impl: str):
     return lambda q, k, pq, pk: reference.row_logits(q, k, pq, pk, scale=D**-0.5, kv_len=None, mask="lower")
 
 
-def measure(fn, inputs, passes: str) -> dict:
-    """fwd: the forward on grad-requiring inputs; fwdbwd: forward + gradients of all inputs."""
+def measure(fn, inputs, passes: str, caller_thread: bool = False) -> dict:
+    """fwd: the forward on grad-requiring inputs; fwdbwd: forward + gradients of all inputs, the
+    backward on the autograd engine's CUDA thread or (``caller_thread``) on the calling one."""
     if passes == "fwd":
         return try_measure(lambda: fn(*inputs), graph=True)
     grad = []  # made on the first call, inside try_measure: a failing forward is a result too
@@ -124,7 +126,8 @@ def measure(fn, inputs, passes: str) -> dict:
         out = fn(*inputs)
         if not grad:
             grad.append(torch.randn_like(out))
-        return torch.autograd.grad(out, inputs, grad[0])
+        with torch.autograd.set_multithreading_enabled(not caller_thread):
+            return torch.autograd.grad(out, inputs, grad[0])
 
     return try_measure(step, graph=True)
 
@@ -219,7 +222,7 @@ def _measure_spec(spec: dict) -> dict:
         torch.cuda.empty_cache()
         return {"error": error_text(err), "wall_s": time.perf_counter() - started}
     check["first_s"] = time.perf_counter() - started
-    result = measure(fn, inputs, spec["pass"])
+    result = measure(fn, inputs, spec["pass"], spec.get("caller_thread", False))
     result.update(check, wall_s=time.perf_counter() - started)
     return result
 
@@ -246,6 +249,9 @@ def main(argv=None) -> None:
     parser.add_argument("--impls", default=",".join(IMPLS))
     parser.add_argument("--passes", default="fwd,fwdbwd")
     parser.add_argument("--ops", default="attention,logits")
+    parser.add_argument("--autograd-caller-thread", action="store_true",
+                        help="fwdbwd: run every backward on the calling thread, without the autograd engine's "
+                             "hand-off to its CUDA thread (≈ 0.5 ms a call on the device hosts, bench/NOTES.md)")
     parser.add_argument("--competitor-shapes", default="2:0,1:0",
                         help="stride:level pairs where compile and flex run (compile skips stride 1)")
     add_build_options(parser, "the compile and flex competitors", budget_s=300)
@@ -280,6 +286,8 @@ def main(argv=None) -> None:
                         specs += [dict(op="row_logits", stride=stride, level=0, impl=impl, **{"pass": p}) for p in passes]
     if "attention" not in args.ops.split(","):
         specs = [s for s in specs if s["op"] != "row_attention"]
+    if args.autograd_caller_thread:
+        specs = [dict(s, caller_thread=True) for s in specs]
 
     warm_compiled(specs, args.compile_workers, args.compile_budget_s)
     rows = []

@@ -1,6 +1,9 @@
 """bench/row_attention.py's bookkeeping (the timings themselves run only on a GPU)."""
 import json
 
+import pytest
+import torch
+
 import bench.row_attention as ra
 
 
@@ -24,3 +27,24 @@ def test_each_compiled_competitor_is_built_once_with_its_backward_where_timed(mo
     ra.warm_compiled([spec("ours"), spec("sdpa")], workers=3, budget_s=100)
     ra.warm_compiled(specs, workers=0, budget_s=100)
     assert batches == []
+
+
+@pytest.mark.parametrize("caller_thread", [False, True])
+def test_fwdbwd_runs_the_backward_on_the_chosen_thread(monkeypatch, caller_thread):
+    seen = []
+
+    class Probe(torch.autograd.Function):
+        @staticmethod
+        def forward(ctx, x):
+            return x * 2
+
+        @staticmethod
+        def backward(ctx, grad):
+            seen.append(torch._C._is_multithreading_enabled())
+            return grad * 2
+
+    monkeypatch.setattr(ra, "try_measure", lambda fn, graph: {"grads": fn()})
+    x = torch.randn(3, requires_grad=True)
+    (dx,) = ra.measure(Probe.apply, [x], "fwdbwd", caller_thread)["grads"]
+    assert seen == [not caller_thread] and torch._C._is_multithreading_enabled()
+    assert dx.shape == x.shape
