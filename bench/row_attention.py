@@ -24,9 +24,10 @@ row_logits (mask "lower", level 0 only, as the model calls it): ``ours`` and ``e
 "fwd" is the forward with inputs that require grad (what training runs); "fwdbwd" adds the
 gradients of every input (``--autograd-caller-thread``: every backward on the calling thread,
 without the autograd engine's hand-off to its CUDA thread). Times are medians of ``do_bench``;
-peak extra memory is over the inputs. TFLOP/s counts useful multiply-adds ×2 over the N = R·heads·Wq·Wk query–key pairs
-that are kept: with the position terms the forward has four length-d dot products per pair
-(q·k, q·pk, pq·k, p·v: 8d·N) and the backward eight (dP, dV, dQ ×2, dK ×2, dpk, dpq: 16d·N);
+peak extra memory is over the inputs. TFLOP/s counts useful multiply-adds ×2 over the
+N = R·heads·Wq·Wk query–key pairs that are kept: with the position terms the forward has four
+length-d dot products per pair (q·k, q·pk, pq·k, p·v: 8d·N) and the backward eight (dP, dV,
+dQ ×2, dK ×2, dpk, dpq: 16d·N);
 plain attention (sdpa) 4d·N and 8d·N; row_logits three (6d·N) and six (12d·N) with N the
 pairs j ≤ i. Recomputation in the backward is not counted. ``rel_err``: the forward output's
 largest error over the first rows against the float64 reference, relative to its largest value

@@ -17,12 +17,13 @@ one call (outputs and gradients included), achieved GB/s and % of the copy rate 
 floor (from ms, and from graph_ms), the first call's seconds (compilation, not in the timings),
 the relative error against the float32 reference (of the output for fwd, of the four
 gradients for fwd+bwd), and for ours the speedup over the fastest competitor (by ms; by
-graph_ms only where every competitor was captured). Bytes floor: q, k, v read once and out written once (fwd); plus dO read and dq,
-dk, dv written (fwd+bwd). Inputs are views of one packed qkv tensor (the
-model's layout, ``--layout packed``) or three contiguous tensors; gradients are taken with
-respect to q, k, v and the table. On the device hosts the autograd engine's hand-off to its CUDA
-thread and back costs ≈ 0.5 ms a forward+backward for every competitor (bench/NOTES.md, eighth
-run); ``--autograd-caller-thread`` times every competitor's backward on the calling thread.
+graph_ms only where every competitor was captured). Bytes floor: q, k, v read once and out
+written once (fwd); plus dO read and dq, dk, dv written (fwd+bwd). Inputs are views of one
+packed qkv tensor (the model's layout, ``--layout packed``) or three contiguous tensors;
+gradients are taken with respect to q, k, v and the table. On the device hosts the autograd
+engine's hand-off to its CUDA thread and back costs ≈ 0.5 ms a forward+backward for every
+competitor (bench/NOTES.md, eighth run); ``--autograd-caller-thread`` times every
+competitor's backward on the calling thread.
 
 The compiled competitors (compiled, flex) are first built for every (shape, dtype) by
 ``--compile-workers`` child processes in parallel, untimed, within ``--compile-budget-s``, so
