@@ -157,11 +157,13 @@ def _scores(q, k, pk_lo, pk_hi, pq_lo, pq_hi, BLOCK: tl.constexpr, PREC: tl.cons
     """Unscaled logits q_i·k_j + q_i·pk[j−i] + pq[i−j]·k_j of one tile, float32 [B, B]: the
     position terms from band GEMMs G = Q·pk_bandᵀ and Hᵀ = pq_band·Kᵀ, skewed, as the
     accumulator of Q·Kᵀ."""
-    c2p = _skew_rows(tl.dot(q, tl.trans(pk_lo), input_precision=PREC),
-                     tl.dot(q, tl.trans(pk_hi), input_precision=PREC), BLOCK)
-    p2c = _skew_cols(tl.dot(pq_lo, tl.trans(k), input_precision=PREC),
-                     tl.dot(pq_hi, tl.trans(k), input_precision=PREC), BLOCK)
-    return tl.dot(q, tl.trans(k), c2p + p2c, input_precision=PREC)
+    # The position terms are skewed in q's dtype (16-bit tiles: half the shared-memory traffic of
+    # the layout conversions around the gathers; the reference rounds its einsums there too).
+    c2p = _skew_rows(tl.dot(q, tl.trans(pk_lo), input_precision=PREC).to(q.dtype),
+                     tl.dot(q, tl.trans(pk_hi), input_precision=PREC).to(q.dtype), BLOCK)
+    p2c = _skew_cols(tl.dot(pq_lo, tl.trans(k), input_precision=PREC).to(q.dtype),
+                     tl.dot(pq_hi, tl.trans(k), input_precision=PREC).to(q.dtype), BLOCK)
+    return tl.dot(q, tl.trans(k), c2p.to(tl.float32) + p2c.to(tl.float32), input_precision=PREC)
 
 
 # ----------------------------------------------------------------------------------------------
