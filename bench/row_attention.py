@@ -254,7 +254,7 @@ def main(argv=None) -> None:
                         help="fwdbwd: run every backward on the calling thread, without the autograd engine's "
                              "hand-off to its CUDA thread (≈ 0.5 ms a call on the device hosts, bench/NOTES.md)")
     parser.add_argument("--competitor-shapes", default="2:0,1:0",
-                        help="stride:level pairs where compile and flex run (compile skips stride 1)")
+                        help="stride:level pairs where compile and flex run")
     add_build_options(parser, "the compile and flex competitors", budget_s=300)
     parser.add_argument("--child", default=None, help=argparse.SUPPRESS)
     args = parser.parse_args(argv)
@@ -277,8 +277,6 @@ def main(argv=None) -> None:
             for impl in impls:
                 if impl in COMPETITOR_ONLY and (stride, level) not in competitors:
                     continue
-                if impl == "compile" and stride == 1:
-                    continue  # the reference's [R, heads, W, W] intermediates, compiled: minutes, no insight
                 for p in passes:
                     specs.append(dict(op="row_attention", stride=stride, level=level, impl=impl, **{"pass": p}))
             if "logits" in args.ops.split(",") and level == 0:
