@@ -242,6 +242,25 @@ def run_isolated(spec: dict, timeout: float = 240.0) -> dict:
     return {"error": f"child exited {done.returncode}: {tail[:200]}"}
 
 
+def build_specs(strides, levels, impls, passes, ops, competitors, caller_thread=False) -> list[dict]:
+    """One spec per timed (op, stride, level, impl, pass): the COMPETITOR_ONLY implementations
+    only at the (stride, level) pairs in ``competitors``, row_logits at level 0 only."""
+    specs = []
+    for stride in strides:
+        for level in levels:
+            if "attention" in ops:
+                for impl in impls:
+                    if impl in COMPETITOR_ONLY and (stride, level) not in competitors:
+                        continue
+                    specs += [dict(op="row_attention", stride=stride, level=level, impl=impl, **{"pass": p})
+                              for p in passes]
+            if "logits" in ops and level == 0:
+                for impl in ("ours", "eager"):
+                    if impl in impls:
+                        specs += [dict(op="row_logits", stride=stride, level=0, impl=impl, **{"pass": p}) for p in passes]
+    return [dict(s, caller_thread=True) for s in specs] if caller_thread else specs
+
+
 def main(argv=None) -> None:
     parser = argparse.ArgumentParser(description=__doc__.split("\n")[0])
     parser.add_argument("--out", default=None, help="result directory (default bench/results)")
@@ -271,22 +290,7 @@ def main(argv=None) -> None:
     impls = args.impls.split(",")
     passes = args.passes.split(",")
     competitors = {tuple(int(x) for x in s.split(":")) for s in args.competitor_shapes.split(",") if s}
-    specs = []
-    for stride in strides:
-        for level in levels:
-            for impl in impls:
-                if impl in COMPETITOR_ONLY and (stride, level) not in competitors:
-                    continue
-                for p in passes:
-                    specs.append(dict(op="row_attention", stride=stride, level=level, impl=impl, **{"pass": p}))
-            if "logits" in args.ops.split(",") and level == 0:
-                for impl in ("ours", "eager"):
-                    if impl in impls:
-                        specs += [dict(op="row_logits", stride=stride, level=0, impl=impl, **{"pass": p}) for p in passes]
-    if "attention" not in args.ops.split(","):
-        specs = [s for s in specs if s["op"] != "row_attention"]
-    if args.autograd_caller_thread:
-        specs = [dict(s, caller_thread=True) for s in specs]
+    specs = build_specs(strides, levels, impls, passes, args.ops.split(","), competitors, args.autograd_caller_thread)
 
     warm_compiled(specs, args.compile_workers, args.compile_budget_s)
     rows = []

@@ -48,3 +48,17 @@ def test_fwdbwd_runs_the_backward_on_the_chosen_thread(monkeypatch, caller_threa
     (dx,) = ra.measure(Probe.apply, [x], "fwdbwd", caller_thread)["grads"]
     assert seen == [not caller_thread] and torch._C._is_multithreading_enabled()
     assert dx.shape == x.shape
+
+
+def test_competitors_run_only_at_their_shapes_stride_1_included():
+    specs = ra.build_specs([1, 2], [0, 1], ["ours", "compile", "flex"], ["fwd", "fwdbwd"], ["attention", "logits"],
+                           competitors={(1, 0), (2, 1)})
+    timed = {(s["op"], s["stride"], s["level"], s["impl"]) for s in specs}
+    assert {t for t in timed if t[3] != "ours"} == {
+        ("row_attention", 1, 0, "compile"), ("row_attention", 1, 0, "flex"),
+        ("row_attention", 2, 1, "compile"), ("row_attention", 2, 1, "flex")}
+    assert {(t[1], t[2]) for t in timed if t[0] == "row_logits"} == {(1, 0), (2, 0)}
+    assert len(specs) == 2 * len(timed) and not any("caller_thread" in s for s in specs)
+    only_logits = ra.build_specs([2], [0, 1], ["ours", "eager"], ["fwd"], ["logits"], set(), caller_thread=True)
+    assert [(s["op"], s["impl"], s["caller_thread"]) for s in only_logits] == [("row_logits", "ours", True),
+                                                                               ("row_logits", "eager", True)]
