@@ -22,6 +22,7 @@ would otherwise hide a 0.07 ms kernel); the ``do_bench`` median (``ms``) is kept
 Results: ``tune.json`` and ``tune.md`` in ``--out``.
 
     python -m bench.tune --out DIR [--kernels window_fwd,row] [--budget-s 60] [--rounds 1]
+                         [--objective fwd]   # minimise the forward's time (row, sinkhorn)
 """
 from __future__ import annotations
 
@@ -31,6 +32,7 @@ import math
 import sys
 import time
 from pathlib import Path
+from typing import Optional
 
 if __package__ in (None, ""):
     sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
@@ -191,13 +193,24 @@ def coordinate_search(shipped: dict, choices: dict, cost, rounds: int, out_of_ti
     return best
 
 
-def search(kernel: str, rounds: int, budget_s: float, results: common.ResultFile) -> None:
+def objective_first(passes: dict, name: Optional[str]) -> dict:
+    """``passes`` with the pass to minimise first (``name``; None keeps the kernel's own)."""
+    if name is None:
+        return passes
+    if name not in passes:
+        raise ValueError(f"no pass {name!r} to minimise here (passes: {', '.join(passes)})")
+    return {name: passes[name], **passes}
+
+
+def search(kernel: str, rounds: int, budget_s: float, results: common.ResultFile,
+           objective_pass: Optional[str] = None) -> None:
     if kernel.startswith("window"):
         passes, shipped, choices, setting = window_case(kernel)
     elif kernel == "row":
         passes, shipped, choices, setting = row_case()
     else:
         passes, shipped, choices, setting = sinkhorn_case()
+    passes = objective_first(passes, objective_pass)
     target = next(iter(passes))
     expected = flat(passes[target]())
     start = time.perf_counter()
@@ -225,6 +238,8 @@ def main(argv=None) -> None:
     parser.add_argument("--kernels", default=",".join(KERNELS), help=",".join(KERNELS))
     parser.add_argument("--rounds", type=int, default=1)
     parser.add_argument("--budget-s", type=float, default=90, help="per kernel; no new config after it")
+    parser.add_argument("--objective", default=None,
+                        help="the pass whose graph time is minimised (row, sinkhorn: fwd or fwd+bwd; default fwd+bwd)")
     args = parser.parse_args(argv)
     kernels = args.kernels.split(",")
     unknown = set(kernels) - set(KERNELS)
@@ -234,7 +249,7 @@ def main(argv=None) -> None:
         sys.exit("bench.tune needs a CUDA GPU")
     results = common.ResultFile("tune", COLUMNS, args.out, notes="\n\n".join(__doc__.split("\n\n")[1:4]))
     for kernel in kernels:
-        search(kernel, args.rounds, args.budget_s, results)
+        search(kernel, args.rounds, args.budget_s, results, args.objective)
 
 
 if __name__ == "__main__":

@@ -1,7 +1,9 @@
 """bench/tune.py's coordinate search (the GPU timing itself runs only on a GPU)."""
 import math
 
-from bench.tune import coordinate_search, objective
+import pytest
+
+from bench.tune import coordinate_search, objective, objective_first
 
 CHOICES = {"a": [0, 1, 2, 3, 4], "b": [0, 1, 2, 3, 4]}
 
@@ -68,3 +70,11 @@ def test_the_objective_is_the_graph_time_of_a_config_with_matching_outputs():
                      {"fwd graph_ms": 0.07},  # an error row: outputs never compared
                      {"fwd+bwd graph_ms": 0.07, "rel_diff": 0.0}):  # another pass's time
         assert objective(unusable, "fwd") == math.inf
+
+
+def test_objective_pass_goes_first_and_an_unknown_one_is_refused():
+    passes = {"fwd+bwd": 1, "fwd": 2}
+    assert list(objective_first(passes, "fwd").items()) == [("fwd", 2), ("fwd+bwd", 1)]
+    assert objective_first(passes, None) is passes
+    with pytest.raises(ValueError, match="no pass 'bwd'"):
+        objective_first(passes, "bwd")
