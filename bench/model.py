@@ -5,7 +5,9 @@ mode and precision; parameters and FLOPs (torch.utils.flop_counter on the refere
 one training step (forward, loss, backward, AdamW) at stride 3 on a 384×768 crop (also with
 cudnn.benchmark, captured in a CUDA graph, and under torch.compile) and the largest crop that
 fits a 24 GB budget at strides 2 and 1; profiles of the fused model (share of GPU time per
-kernel and per op) at stride 2 and of its training step at stride 3; the fused model captured
+kernel, per op and per kernel category) at stride 2 and of its training step at stride 3, and
+with ``--profile-compiled`` of both backends' compiled bf16 inference at stride 2 (what
+Inductor leaves to each: the shared layers' time against the attention's); the fused model captured
 in a CUDA graph and replayed (what an application that reuses one input size can do: it
 removes the host's launch path). bf16 inference runs the model as ``aauformer infer`` does,
 with its convolution and linear weights cast once (``autocast_weights``: the same outputs).
@@ -17,6 +19,8 @@ Inductor's on-disk caches (its compiled rows' first calls then load rather than 
 
     python bench/model.py --out DIR                    # everything
     python bench/model.py --strides 2 3 --no-train     # a subset
+    python bench/model.py --strides 2 --compile-strides 2 --precisions bf16 --no-train \
+        --no-resolutions --profile-compiled             # stride 2 and its compiled profiles
 """
 from __future__ import annotations
 
@@ -84,13 +88,17 @@ def graphed(model, left, right, stride, precision):
 
 def compile_jobs(args) -> list[dict]:
     """The torch.compile variants the timed run will build: inference per (backend, stride,
-    precision) at the compile strides, and the stride-3 training step per backend."""
+    precision) at the compile strides (and bf16 at stride 2 per backend for
+    ``--profile-compiled``), and the stride-3 training step per backend."""
     if not args.compile:
         return []
     jobs = []
     if args.inference:
         jobs += [dict(kind="inference", backend=b, stride=s, precision=p)
                  for b in args.backends for s in args.strides if s in args.compile_strides for p in args.precisions]
+    if args.profile_compiled:
+        jobs += [job for job in (dict(kind="inference", backend=b, stride=2, precision="bf16") for b in args.backends)
+                 if job not in jobs]
     if args.train and 3 in args.train_strides:
         jobs += [dict(kind="train", backend=b) for b in args.backends]
     return jobs
@@ -273,9 +281,31 @@ def measure_training(args, results: ResultFile):
         torch.cuda.empty_cache()
 
 
+# Kernel-name patterns of the categories a profile is summed into (first match wins).
+KERNEL_CATEGORIES = (
+    ("window attention", ("_window_attention", "_table_grad_kernel")),
+    ("sinkhorn", ("_sinkhorn",)),
+    ("layer norm", ("_layer_norm",)),
+    ("row attention", ("_attention_fwd_kernel", "_logits_fwd_kernel", "_bwd_kernel", "_bwd_delta_kernel",
+                       "_bwd_finish_kernel")),
+    ("convolution", ("fprop", "dgrad", "wgrad", "conv", "implicit_gemm")),
+    ("matmul", ("nvjet", "gemm", "cutlass")),
+    ("Inductor's fused kernels", ("triton_",)),
+)
+
+
+def kernel_category(name: str) -> str:
+    """The category of a CUDA kernel by its name (``other``: PyTorch's elementwise, copies,
+    reductions and the rest)."""
+    for category, patterns in KERNEL_CATEGORIES:
+        if any(p in name for p in patterns):
+            return category
+    return "other"
+
+
 def profile_rows(work, warmup=3):
-    """Share of CUDA time of one call of ``work``: per kernel, and per launching op and input
-    shapes (which layer a kernel such as a strided copy belongs to)."""
+    """Share of CUDA time of one call of ``work``: per kernel, per launching op and input shapes
+    (which layer a kernel such as a strided copy belongs to), and per kernel category."""
     from torch.profiler import ProfilerActivity, profile
 
     for _ in range(warmup):
@@ -297,7 +327,20 @@ def profile_rows(work, warmup=3):
            if e.device_type.name == "CPU" and e.self_device_time_total > 0]
     by_op = [{"op": f"{e.key} {str(e.input_shapes)[:110]}", "calls": e.count, "ms": e.self_device_time_total / 1000,
               "share_%": 100 * e.self_device_time_total / total} for e in ops]
-    return share(by_kernel, "kernel"), share(by_op, "op")
+    by_category = {}
+    for e in kernels:
+        row = by_category.setdefault(kernel_category(e.key), {"calls": 0, "ms": 0.0})
+        row["calls"] += e.count
+        row["ms"] += e.self_device_time_total / 1000
+    categories = [{"category": c, **r, "share_%": 100 * r["ms"] * 1000 / total} for c, r in by_category.items()]
+    return share(by_kernel, "kernel"), share(by_op, "op"), share(categories, "category")
+
+
+def write_profile(name: str, work, out) -> None:
+    """``model_profile_<name>``, ``model_profile_ops_<name>`` and ``model_profile_categories_<name>``."""
+    for kind, rows in zip(("", "ops_", "categories_"), profile_rows(work)):
+        key = {"": "kernel", "ops_": "op", "categories_": "category"}[kind]
+        write_results(f"model_profile_{kind}{name}", rows, [key, "calls", "ms", "share_%"], out)
 
 
 def main(argv=None):
@@ -315,6 +358,8 @@ def main(argv=None):
     parser.add_argument("--train-strides", type=int, nargs="+", default=[3, 2, 1],
                         help="strides of the training rows (3: the 384×768 crop, its cudnn.benchmark and CUDA-graph rows)")
     parser.add_argument("--no-profile", dest="profile", action="store_false")
+    parser.add_argument("--profile-compiled", action="store_true",
+                        help="also profile each backend's compiled bf16 inference at stride 2")
     parser.add_argument("--no-resolutions", dest="resolutions", action="store_false")
     add_build_options(parser, "the compiled variants (each holds a model on the GPU)", budget_s=400, max_workers=4)
     args = parser.parse_args(argv)
@@ -350,10 +395,21 @@ def main(argv=None):
             train_step()
 
         for name, work in (("s2", inference), ("train_s3", training)):
-            by_kernel, by_op = profile_rows(work)
-            write_results(f"model_profile_{name}", by_kernel, ["kernel", "calls", "ms", "share_%"], out)
-            write_results(f"model_profile_ops_{name}", by_op, ["op", "calls", "ms", "share_%"], out)
+            write_profile(name, work, out)
         del model, net, train_step
+    if args.profile_compiled:  # what Inductor leaves of each backend's bf16 inference at stride 2
+        for backend in args.backends:
+            torch._dynamo.reset()
+            compiled = torch.compile(for_inference(build(backend), "bf16"))
+
+            def compiled_inference():
+                with torch.no_grad(), torch.autocast("cuda", torch.bfloat16):
+                    compiled(left, right, 2)
+
+            write_profile(f"compiled_{backend}_s2", compiled_inference, out)
+            del compiled
+            gc.collect()
+            torch.cuda.empty_cache()
     if args.resolutions:
         measure_resolutions(args, ResultFile("model_resolution", ["resolution", "stride", "backend", "ms", "host_ms", "peak_mb", "error"], out))
     if args.train:

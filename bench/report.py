@@ -138,6 +138,21 @@ def target_rows(inference, training) -> list[dict]:
     return rows
 
 
+CATEGORY_PROFILES = (("s2", "fused"), ("compiled_triton_s2", "fused + compile"), ("compiled_torch_s2", "reference + compile"))
+
+
+def category_section(results: Path) -> list[str]:
+    """GPU ms per kernel category of the stride-2 bf16 inference profiles present, side by side."""
+    profiles = [(title, load(results, f"model_profile_categories_{name}")) for name, title in CATEGORY_PROFILES]
+    profiles = [(title, {r["category"]: r["ms"] for r in data["rows"]}) for title, data in profiles if data]
+    if not profiles:
+        return []
+    categories = list(dict.fromkeys(c for _, ms in profiles for c in ms))
+    rows = [{"category": c, **{title: ms[c] for title, ms in profiles if c in ms}} for c in categories]
+    return ["## Where the time goes by kernel category: stride 2, bf16 inference, GPU ms", "",
+            markdown_table(rows, ["category"] + [title for title, _ in profiles]), ""]
+
+
 def kernel_sections(results: Path) -> list[str]:
     """The kernel benchmarks' own tables, where they were run."""
     lines = []
@@ -206,6 +221,7 @@ def main(argv=None):
     if profile:
         lines += ["## Where the time goes: fused model, stride 2, bf16 inference", "",
                   markdown_table(profile["rows"], ["kernel", "calls", "ms", "share_%"]), ""]
+    lines += category_section(results)
     lines += kernel_sections(results)
     lines += ["## Reproduce", "", "From the repository root:", "", "```sh",
               "bash bench/gpu_all.sh bench/results   # on one GPU: extension, GPU tests, kernel and model benchmarks",

@@ -8,7 +8,7 @@ import bench.model as bm
 def options(**changes):
     base = dict(compile=True, inference=True, train=True, backends=["torch", "triton"], strides=[1, 2, 3, 4],
                 compile_strides=[2, 3], precisions=["fp32", "bf16"], train_strides=[3, 2, 1],
-                compile_workers=4, compile_budget_s=400)
+                compile_workers=4, compile_budget_s=400, profile_compiled=False)
     return argparse.Namespace(**{**base, **changes})
 
 
@@ -34,3 +34,24 @@ def test_the_children_get_one_job_each_within_the_budget(monkeypatch):
     batches.clear()
     bm.warm_compiled(options(compile_workers=0))
     assert batches == []
+
+
+def test_the_profiled_compiled_variants_are_built_once():
+    jobs = bm.compile_jobs(options(profile_compiled=True, compile_strides=[3], train=False))
+    profiled = [(j["backend"], j["stride"], j["precision"]) for j in jobs if j["stride"] == 2]
+    assert profiled == [("torch", 2, "bf16"), ("triton", 2, "bf16")]
+    assert len(bm.compile_jobs(options(profile_compiled=True, train=False))) == len(bm.compile_jobs(options(train=False)))
+
+
+def test_kernel_categories():
+    names = {
+        "_window_attention_fwd_kernel": "window attention", "_window_attention_bwd_kernel": "window attention",
+        "_table_grad_kernel": "window attention", "_sinkhorn_bwd_scores_kernel": "sinkhorn",
+        "_layer_norm_bwd_kernel": "layer norm", "_attention_fwd_kernel": "row attention", "_bwd_kernel": "row attention",
+        "_logits_fwd_kernel": "row attention",
+        "sm90_xmma_fprop_implicit_gemm_bf16bf16_bf16f32_f32_nhwckrsc_nhwc": "convolution",
+        "cutlass__5x_cudnn::Kernel<cutlass_tensorop_bf16_s16816fprop_optimized_bf16_64x64_32x10_nhwc_align8>": "convolution",
+        "nvjet_sm90_tst_144x128_64x6_1x2_h_bz_coopA_bias_TNN": "matmul", "triton_poi_fused_add_gelu_3": "Inductor's fused kernels",
+        "vectorized_elementwise_kernel<8, at::native::CUDAFunctor_add<c10::BFloat16>>": "other",
+    }
+    assert {name: bm.kernel_category(name) for name in names} == names

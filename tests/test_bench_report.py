@@ -74,3 +74,16 @@ def test_training_memory_rows_without_their_gradients_say_so():
     assert targets["training step s3 peak memory, reference / fused (gradients not counted)"] == "6.00×"
     # a variant not measured has no ratio, hence nothing to say about its gradients
     assert targets["training step s3 peak memory, reference eager / fused in a CUDA graph"] == ""
+
+
+def test_category_profiles_side_by_side(tmp_path):
+    write(tmp_path, "model_profile_categories_s2", [
+        {"category": "(all kernels)", "calls": 9, "ms": 15.0}, {"category": "sinkhorn", "calls": 1, "ms": 1.9}])
+    write(tmp_path, "model_profile_categories_compiled_torch_s2", [
+        {"category": "(all kernels)", "calls": 5, "ms": 30.0}, {"category": "convolution", "calls": 4, "ms": 3.0}])
+    lines = report.category_section(tmp_path)
+    table = [line for line in "\n".join(lines).splitlines() if line.startswith("|")]
+    assert table[0].replace(" ", "") == "|category|fused|reference+compile|"
+    assert [row.replace(" ", "") for row in table[2:]] == ["|(allkernels)|15|30|", "|sinkhorn|1.9||", "|convolution||3|"]
+    (tmp_path / "empty").mkdir()
+    assert report.category_section(tmp_path / "empty") == []
