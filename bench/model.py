@@ -281,13 +281,16 @@ def measure_training(args, results: ResultFile):
         torch.cuda.empty_cache()
 
 
-# Kernel-name patterns of the categories a profile is summed into (first match wins).
-KERNEL_CATEGORIES = (
-    ("window attention", ("_window_attention", "_table_grad_kernel")),
-    ("sinkhorn", ("_sinkhorn",)),
-    ("layer norm", ("_layer_norm",)),
-    ("row attention", ("_attention_fwd_kernel", "_logits_fwd_kernel", "_bwd_kernel", "_bwd_delta_kernel",
-                       "_bwd_finish_kernel")),
+# Our Triton kernels by name, then the categories of library kernels by name pattern (first
+# match wins).
+OUR_KERNELS = {
+    "window attention": ("_window_attention_fwd_kernel", "_window_attention_bwd_kernel", "_table_grad_kernel"),
+    "row attention": ("_attention_fwd_kernel", "_logits_fwd_kernel", "_bwd_delta_kernel", "_bwd_kernel",
+                      "_bwd_finish_kernel", "_band_table_grad_kernel"),
+    "sinkhorn": ("_sinkhorn_fwd_kernel", "_sinkhorn_bwd_replay_kernel", "_sinkhorn_bwd_scores_kernel"),
+    "layer norm": ("_layer_norm_fwd_kernel", "_layer_norm_bwd_kernel"),
+}
+LIBRARY_PATTERNS = (
     ("convolution", ("fprop", "dgrad", "wgrad", "conv", "implicit_gemm")),
     ("matmul", ("nvjet", "gemm", "cutlass")),
     ("Inductor's fused kernels", ("triton_",)),
@@ -297,7 +300,10 @@ KERNEL_CATEGORIES = (
 def kernel_category(name: str) -> str:
     """The category of a CUDA kernel by its name (``other``: PyTorch's elementwise, copies,
     reductions and the rest)."""
-    for category, patterns in KERNEL_CATEGORIES:
+    for category, names in OUR_KERNELS.items():
+        if name in names:
+            return category
+    for category, patterns in LIBRARY_PATTERNS:
         if any(p in name for p in patterns):
             return category
     return "other"

@@ -1,6 +1,8 @@
 """bench/model.py's bookkeeping (the timings themselves run only on a GPU)."""
 import argparse
 import json
+import re
+from pathlib import Path
 
 import bench.model as bm
 
@@ -48,10 +50,17 @@ def test_kernel_categories():
         "_window_attention_fwd_kernel": "window attention", "_window_attention_bwd_kernel": "window attention",
         "_table_grad_kernel": "window attention", "_sinkhorn_bwd_scores_kernel": "sinkhorn",
         "_layer_norm_bwd_kernel": "layer norm", "_attention_fwd_kernel": "row attention", "_bwd_kernel": "row attention",
-        "_logits_fwd_kernel": "row attention",
+        "_logits_fwd_kernel": "row attention", "_band_table_grad_kernel": "row attention",
         "sm90_xmma_fprop_implicit_gemm_bf16bf16_bf16f32_f32_nhwckrsc_nhwc": "convolution",
         "cutlass__5x_cudnn::Kernel<cutlass_tensorop_bf16_s16816fprop_optimized_bf16_64x64_32x10_nhwc_align8>": "convolution",
         "nvjet_sm90_tst_144x128_64x6_1x2_h_bz_coopA_bias_TNN": "matmul", "triton_poi_fused_add_gelu_3": "Inductor's fused kernels",
         "vectorized_elementwise_kernel<8, at::native::CUDAFunctor_add<c10::BFloat16>>": "other",
     }
     assert {name: bm.kernel_category(name) for name in names} == names
+
+
+def test_every_kernel_of_ours_has_a_category():
+    sources = (Path(bm.__file__).parents[1] / "aau_kernels").rglob("*.py")
+    kernels = {name for path in sources for name in re.findall(r"@triton\.jit(?:\(.*\))?\ndef (\w+_kernel)\(", path.read_text())}
+    assert len(kernels) >= 14
+    assert {name: bm.kernel_category(name) for name in kernels if bm.kernel_category(name) == "other"} == {}

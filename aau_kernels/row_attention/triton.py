@@ -20,8 +20,8 @@ tile = δ fixed): all pairs of a diagonal read the same band rows, so the band p
 table gradients are summed in registers over the diagonal and the chunk's rows and written once
 per (chunk, head, δ); dq, dk and dv are accumulated in float32 scratch that the program owns
 (the pairs of one diagonal touch distinct tiles), and a last kernel sums a row's groups, scales
-and casts. A deterministic torch reduction turns the per-diagonal bands into ``dpk``/``dpq``:
-no atomics, two runs give identical bits.
+and casts. A torch sum over the row chunks and one kernel that overlap-adds each diagonal's
+band halves turn the partials into ``dpk``/``dpq``: no atomics, two runs give identical bits.
 The gradient of a band term needs dS re-indexed by offset (``tl.gather`` of dS with the band
 index), then a GEMM with the band rows.
 
@@ -421,6 +421,29 @@ def _bwd_finish_kernel(
     tl.store(out_ptrs, (total * scale).to(out_ptr.dtype.element_ty), mask=ok)
 
 
+@triton.jit
+def _band_table_grad_kernel(
+    band_ptr, grad_ptr, n_diag, table_rows, first, scale,
+    BLOCK: tl.constexpr, D: tl.constexpr, ROWS: tl.constexpr,
+):
+    """grad[h, t] = scale · (half 0 of diagonal k + half 1 of diagonal k − 1)[b] for ROWS table
+    rows t of head h, with (k, b) = divmod(t − first, BLOCK): the band sums [heads, n_diag,
+    2·BLOCK, D] overlap-added into offset blocks, zero outside them, cast to the table's dtype."""
+    t = tl.program_id(0) * ROWS + tl.arange(0, ROWS)
+    h = tl.program_id(1)
+    d = tl.arange(0, D)
+    rel = t - first
+    k = rel // BLOCK
+    b = rel - k * BLOCK
+    covered = (rel >= 0) & (t < table_rows)
+    lo = ((h * n_diag + k) * 2 * BLOCK + b).to(tl.int64) * D
+    hi = ((h * n_diag + k - 1) * 2 * BLOCK + BLOCK + b).to(tl.int64) * D
+    total = tl.load(band_ptr + lo[:, None] + d[None, :], mask=(covered & (k < n_diag))[:, None], other=0.0)
+    total += tl.load(band_ptr + hi[:, None] + d[None, :], mask=(covered & (k >= 1) & (k <= n_diag))[:, None], other=0.0)
+    out = grad_ptr + (h * table_rows + t).to(tl.int64)[:, None] * D + d[None, :]
+    tl.store(out, (total * scale).to(grad_ptr.dtype.element_ty), mask=(t < table_rows)[:, None])
+
+
 # ----------------------------------------------------------------------------------------------
 # row_logits forward
 # ----------------------------------------------------------------------------------------------
@@ -561,24 +584,24 @@ def _finish(scratch: torch.Tensor, grad: torch.Tensor, scale: float, num_warps: 
         num_warps=num_warps)
 
 
+TABLE_GRAD_ROWS = 32  # table rows per program of _band_table_grad_kernel
+
+
 def _table_grad(parts: torch.Tensor, table: torch.Tensor, tiles_before: int, block: int,
                 scale: float) -> torch.Tensor:
     """Sum the band partials [chunks, heads, n_diag, 2·block, d] into the table gradient,
-    deterministically. Diagonal u's band starts at table row p + (u − tiles_before)·block
-    (p − 1 = the zero offset; tiles_before = the query tiles for pk, the key tiles for pq):
-    its halves are the offset blocks u and u + 1 of a run starting at p − tiles_before·block."""
-    heads, rows, d = table.shape
-    p = (rows + 1) // 2
-    x = parts.sum(0).view(heads, parts.shape[2], 2, block, d)
-    blocks = x.new_zeros(heads, x.shape[1] + 1, block, d)
-    blocks[:, :-1] += x[:, :, 0]
-    blocks[:, 1:] += x[:, :, 1]
-    flat = blocks.flatten(1, 2)
-    first = p - tiles_before * block
-    grad = torch.zeros(heads, rows, d, dtype=torch.float32, device=table.device)
-    lo, hi = max(first, 0), min(first + flat.shape[1], rows)
-    grad[:, lo:hi] = flat[:, lo - first : hi - first]
-    return (grad * scale).to(table.dtype)
+    deterministically (a torch sum over the chunks, then one kernel). Diagonal u's band starts
+    at table row p + (u − tiles_before)·block (p − 1 = the zero offset; tiles_before = the query
+    tiles for pk, the key tiles for pq): its halves are the offset blocks u and u + 1 of a run
+    starting at p − tiles_before·block."""
+    _, heads, n_diag, _, d = parts.shape
+    rows = table.shape[1]
+    bands = parts.sum(0)
+    grad = _alloc((heads, rows, d), table.dtype, table.device)
+    first = (rows + 1) // 2 - tiles_before * block
+    _band_table_grad_kernel[(triton.cdiv(rows, TABLE_GRAD_ROWS), heads)](
+        bands, grad, n_diag, rows, first, scale, BLOCK=block, D=d, ROWS=TABLE_GRAD_ROWS, num_warps=4)
+    return grad
 
 
 def _tables_like(q, pq, pk):
