@@ -70,7 +70,7 @@ def aligned_cat(tensors: list[torch.Tensor], multiple: int, ones: bool = False) 
     dtype = functools.reduce(torch.promote_types, [t.dtype for t in tensors])
     n, _, h, w = tensors[0].shape
     channels = sum(t.shape[1] for t in tensors)
-    out = torch.empty(n, round_up(channels + ones, multiple), h, w, dtype=dtype, device=tensors[0].device,
+    out = torch.empty(n, round_up(channels + int(ones), multiple), h, w, dtype=dtype, device=tensors[0].device,
                       memory_format=torch.channels_last)
     at = 0
     for t in tensors:

@@ -145,6 +145,25 @@ def test_context_adjustment_convolutions_are_channel_aligned(rng):
         assert cin % 8 == 0 and cout % 8 == 0 and channels_last, mode.seen
 
 
+@pytest.mark.filterwarnings("ignore::torch.jit.TracerWarning")
+def test_context_adjustment_traces_and_the_trace_fits_other_sizes(rng):
+    """torch.jit.trace of the context adjustment (the ones channel's count once reached
+    TorchScript as Tensor + bool, which its alias analysis rejects); the trace, run at another
+    size, gives the module's own outputs."""
+    from aauformer.head import ContextAdjustmentLayer
+
+    cal = ContextAdjustmentLayer(blocks=2).eval()
+
+    def inputs(h, w):
+        return torch.rand(1, 1, h, w) * 10, torch.rand(1, 1, h, w), torch.randn(1, 3, h, w)
+
+    with torch.no_grad():
+        traced = torch.jit.trace(cal, inputs(12, 20))
+        other = inputs(17, 9)
+        for got, want in zip(traced(*other), cal(*other)):
+            torch.testing.assert_close(got, want, rtol=0, atol=0)
+
+
 @pytest.mark.parametrize("channel_multiple", [1, 8])
 def test_rstb_bottleneck_with_padded_channels_matches_the_plain_convolutions(rng, channel_multiple, monkeypatch):
     """The RSTB bottleneck on C/4 channels padded to a multiple of 8 (C = 36: 9 → 16) equals the
