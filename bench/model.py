@@ -344,9 +344,8 @@ def profile_rows(work, warmup=3):
 
 def write_profile(name: str, work, out) -> None:
     """``model_profile_<name>``, ``model_profile_ops_<name>`` and ``model_profile_categories_<name>``."""
-    for kind, rows in zip(("", "ops_", "categories_"), profile_rows(work)):
-        key = {"": "kernel", "ops_": "op", "categories_": "category"}[kind]
-        write_results(f"model_profile_{kind}{name}", rows, [key, "calls", "ms", "share_%"], out)
+    for prefix, key, rows in zip(("", "ops_", "categories_"), ("kernel", "op", "category"), profile_rows(work)):
+        write_results(f"model_profile_{prefix}{name}", rows, [key, "calls", "ms", "share_%"], out)
 
 
 def main(argv=None):
