@@ -105,13 +105,25 @@ def _load_z_of_plan(plan_row, stride_i, stride_j, rows, cols, n, m, lo, hi, phi,
 
 
 @triton.jit
+def _live_ranges(live_row, rows, n, m):
+    """The rows' live column ranges [lo, hi) as two vectors ([m, 0) for rows past the scores)."""
+    return (tl.load(live_row + rows * 2, mask=rows < n, other=m),
+            tl.load(live_row + rows * 2 + 1, mask=rows < n, other=0))
+
+
+@triton.jit
+def _live_union(lo_rows, hi_rows):
+    """The union of live column ranges, widened to multiples of 16 columns so that the masked
+    loads stay 16-byte vectors (the extra columns are −inf in the scores); empty when every row
+    is dead."""
+    return (tl.min(lo_rows, 0) // 16) * 16, ((tl.max(hi_rows, 0) + 15) // 16) * 16
+
+
+@triton.jit
 def _live_columns(live_row, rows, n, m):
-    """The union of the rows' live column ranges, widened to multiples of 16 columns so that
-    the masked loads stay 16-byte vectors (the extra columns are −inf in the scores); empty
-    when every row is dead."""
-    lo = tl.min(tl.load(live_row + rows * 2, mask=rows < n, other=m), 0)
-    hi = tl.max(tl.load(live_row + rows * 2 + 1, mask=rows < n, other=0), 0)
-    return (lo // 16) * 16, ((hi + 15) // 16) * 16
+    """The union of the rows' live column ranges (``_live_union`` of ``_live_ranges``)."""
+    lo_rows, hi_rows = _live_ranges(live_row, rows, n, m)
+    return _live_union(lo_rows, hi_rows)
 
 
 @triton.jit
@@ -175,11 +187,15 @@ def _sinkhorn_fwd_kernel(
         tl.debug_barrier()  # u_{t−1} and the live ranges were stored by other threads
         col_acc = tl.zeros([BLOCK_I, BLOCK_J], tl.float32)
         v2 = v * LOG2E
+        lo_rows, hi_rows = _live_ranges(live_row, strip, n, m)
         for s in tl.range(0, num_strips, num_stages=STAGES):
             rows = s * BLOCK_I + strip
             row_ok = rows <= n
-            lo, hi = _live_columns(live_row, rows, n, m)
+            lo, hi = _live_union(lo_rows, hi_rows)
             z = _load_z(s_row, stride_si, stride_sj, rows, cols, n, m, lo, hi, phi)
+            # The next strip's live ranges load while this one is reduced: the masked score load
+            # at the top of each strip then waits for one memory latency, not two.
+            lo_rows, hi_rows = _live_ranges(live_row, rows + BLOCK_I, n, m)
             log_mu = _log_marginal(rows, n, log_m, log_nm)
             u_prev = tl.load(u_row + (t - 1) * (n + 1) + rows, mask=row_ok, other=0.0)
             e = tl.exp2(z * LOG2E + (u_prev * LOG2E)[:, None] + v2[None, :])
