@@ -187,15 +187,17 @@ def _sinkhorn_fwd_kernel(
         tl.debug_barrier()  # u_{t−1} and the live ranges were stored by other threads
         col_acc = tl.zeros([BLOCK_I, BLOCK_J], tl.float32)
         v2 = v * LOG2E
-        lo_rows, hi_rows = _live_ranges(live_row, strip, n, m)
+        # Strip s + 1's scores and strip s + 2's live ranges load while strip s is reduced.
+        lo, hi = _live_columns(live_row, strip, n, m)
+        z_next = _load_z(s_row, stride_si, stride_sj, strip, cols, n, m, lo, hi, phi)
+        lo_rows, hi_rows = _live_ranges(live_row, strip + BLOCK_I, n, m)
         for s in tl.range(0, num_strips, num_stages=STAGES):
             rows = s * BLOCK_I + strip
             row_ok = rows <= n
+            z = z_next
             lo, hi = _live_union(lo_rows, hi_rows)
-            z = _load_z(s_row, stride_si, stride_sj, rows, cols, n, m, lo, hi, phi)
-            # The next strip's live ranges load while this one is reduced: the masked score load
-            # at the top of each strip then waits for one memory latency, not two.
-            lo_rows, hi_rows = _live_ranges(live_row, rows + BLOCK_I, n, m)
+            z_next = _load_z(s_row, stride_si, stride_sj, rows + BLOCK_I, cols, n, m, lo, hi, phi)
+            lo_rows, hi_rows = _live_ranges(live_row, rows + 2 * BLOCK_I, n, m)
             log_mu = _log_marginal(rows, n, log_m, log_nm)
             u_prev = tl.load(u_row + (t - 1) * (n + 1) + rows, mask=row_ok, other=0.0)
             e = tl.exp2(z * LOG2E + (u_prev * LOG2E)[:, None] + v2[None, :])
