@@ -136,7 +136,18 @@ def flat(result):
 
 
 def rel_diff(got, want) -> float:
-    return max(((g - w).abs().max() / w.abs().max().clamp_min(1e-30)).item() for g, w in zip(got, want))
+    """max |got − want| / max |want| over want's finite entries; inf unless the infinite entries
+    (a masked Sinkhorn's log-plan) agree exactly."""
+    worst = 0.0
+    for g, w in zip(got, want):
+        finite = torch.isfinite(w)
+        if not torch.equal(g[~finite], w[~finite]):
+            return math.inf
+        g, w = g[finite], w[finite]
+        if w.numel():
+            diff = ((g - w).abs().max() / w.abs().max().clamp_min(1e-30)).item()
+            worst = math.inf if math.isnan(diff) else max(worst, diff)
+    return worst
 
 
 def evaluate(passes: dict, setting, config: dict, expected) -> dict:

@@ -2,8 +2,9 @@
 import math
 
 import pytest
+import torch
 
-from bench.tune import coordinate_search, objective, objective_first
+from bench.tune import coordinate_search, objective, objective_first, rel_diff
 
 CHOICES = {"a": [0, 1, 2, 3, 4], "b": [0, 1, 2, 3, 4]}
 
@@ -78,3 +79,22 @@ def test_objective_pass_goes_first_and_an_unknown_one_is_refused():
     assert objective_first(passes, None) is passes
     with pytest.raises(ValueError, match="no pass 'bwd'"):
         objective_first(passes, "bwd")
+
+
+def test_rel_diff_compares_finite_entries_and_requires_the_masked_ones_to_agree():
+    # A masked Sinkhorn's log-plan is −inf under the mask: the shipped output must compare
+    # equal to itself (it was NaN, so no configuration could be timed).
+    torch.manual_seed(0)
+    want = torch.randn(3, 7, 5)
+    want[:, 2:, :3] = -math.inf
+    assert rel_diff([want.clone()], [want]) == 0.0
+    nudged = want.clone()
+    nudged[0, 0, 0] += 0.1 * want[torch.isfinite(want)].abs().max()
+    assert rel_diff([nudged], [want]) == pytest.approx(0.1, rel=1e-5)
+    unmasked = want.clone()
+    unmasked[1, 4, 1] = 0.0
+    assert rel_diff([unmasked], [want]) == math.inf
+    broken = want.clone()
+    broken[0, 0, 4] = math.nan
+    assert rel_diff([broken], [want]) == math.inf
+    assert rel_diff([want, nudged], [want, want]) == pytest.approx(0.1, rel=1e-5)
