@@ -49,17 +49,18 @@ from ..triton_common import FusedOp, call_backward, direct_launch, interpreting,
 
 LOG2E = tl.constexpr(1.4426950408889634)
 LN2 = tl.constexpr(0.6931471805599453)
-# Elements of one full-width strip of the row kernels and per thread (so 8 warps for 4096), and
-# the tile of the score-gradient kernel (narrow, so that tiles of −inf scores are skipped; 16
-# rows: 1.09× faster forward+backward than 32 in bench/tune.py's sweep on an H200, 2026-12-20).
-# bench/tune.py sweeps them.
-STRIP_ELEMS = 4096
-ELEMS_PER_THREAD = 16
-# Software-pipelining stages of the strip loops (1: none). 2 or 3 stage the next strips'
-# scores in shared memory with cp.async while the current one is reduced, at the cost of
-# registers: sm_90 (Triton 3.9) 124 -> 212 / 230 a thread, i.e. one program per SM instead of two.
-STRIP_STAGES = 1
-SCORE_TILE = (16, 128)
+# Elements of one full-width strip of the row kernels and per thread (so 2 warps for 2048), and
+# the tile of the score-gradient kernel. Small programs, many of them: each strip waits on its
+# score loads, so more programs an SM hide more of that latency. bench/tune.py sweeps them; on
+# an H200 (2026-12-23, s2 scores, graph replay) this setting ran the forward in 1.63 ms and
+# forward+backward in 4.10 against 1.77 and 4.79 for the earlier 4096 / 16 / 1 / (16, 128).
+STRIP_ELEMS = 2048
+ELEMS_PER_THREAD = 32
+# Software-pipelining stages of the strip loops (1: none): 2 or 3 stage the next strips' scores
+# in shared memory with cp.async while the current one is reduced (3: 13 % faster forward than
+# 1 at the setting above).
+STRIP_STAGES = 3
+SCORE_TILE = (64, 64)
 MAX_COLUMNS = 8192  # m + 1 beyond this would need a column-tiled row pass
 # Kernels are built for the interpreter when TRITON_INTERPRET=1 is set at import time.
 INTERPRETING = interpreting()
