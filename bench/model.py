@@ -309,6 +309,13 @@ def kernel_category(name: str) -> str:
     return "other"
 
 
+def is_kernel(event) -> bool:
+    """A profiler event that is GPU work: not a user annotation such as Inductor's "## Call
+    CompiledFxGraph ... ##" range, whose device time spans the kernels it encloses."""
+    return (event.device_type.name == "CUDA" and event.self_device_time_total > 0
+            and not event.is_user_annotation)
+
+
 def profile_rows(work, warmup=3):
     """Share of CUDA time of one call of ``work``: per kernel, per launching op and input shapes
     (which layer a kernel such as a strided copy belongs to), and per kernel category."""
@@ -320,7 +327,7 @@ def profile_rows(work, warmup=3):
     with profile(activities=[ProfilerActivity.CPU, ProfilerActivity.CUDA], record_shapes=True) as prof:
         work()
         torch.cuda.synchronize()
-    kernels = [e for e in prof.key_averages() if e.device_type.name == "CUDA" and e.self_device_time_total > 0]
+    kernels = [e for e in prof.key_averages() if is_kernel(e)]
     total = sum(e.self_device_time_total for e in kernels)
 
     def share(rows, key):

@@ -3,6 +3,7 @@ import argparse
 import json
 import re
 from pathlib import Path
+from types import SimpleNamespace
 
 import bench.model as bm
 
@@ -57,6 +58,19 @@ def test_kernel_categories():
         "vectorized_elementwise_kernel<8, at::native::CUDAFunctor_add<c10::BFloat16>>": "other",
     }
     assert {name: bm.kernel_category(name) for name in names} == names
+
+
+def test_profiles_count_kernels_not_the_annotations_around_them():
+    def event(device, us, annotation=False):
+        return SimpleNamespace(device_type=SimpleNamespace(name=device), self_device_time_total=us,
+                               is_user_annotation=annotation)
+
+    assert bm.is_kernel(event("CUDA", 12.0))
+    # Inductor's "## Call CompiledFxGraph ... ##" range on the GPU timeline: 70 % of a compiled
+    # profile's total when it was counted as a kernel (tenth run).
+    assert not bm.is_kernel(event("CUDA", 28000.0, annotation=True))
+    assert not bm.is_kernel(event("CPU", 12.0))
+    assert not bm.is_kernel(event("CUDA", 0.0))
 
 
 def test_every_kernel_of_ours_has_a_category():
