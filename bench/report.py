@@ -101,13 +101,16 @@ def target_rows(inference, training) -> list[dict]:
     compiled = find(inference, stride=2, backend="torch", compiled=True, precision="bf16")
     graphed = find(inference, stride=2, backend="triton", compiled=False, precision="bf16", graphed=True)
     both = find(inference, stride=2, backend="triton", compiled=True, precision="bf16", graphed=True)
+    compiled_graphed = find(inference, stride=2, backend="torch", compiled=True, precision="bf16", graphed=True)
     for name, fused, base, goal in (("s2 bf16 speed-up vs reference eager", ours, eager, 8),
                                     ("s2 bf16 speed-up vs reference eager, fused in a CUDA graph", graphed, eager, 8),
                                     ("s2 bf16 speed-up vs reference eager, fused + compile in a CUDA graph", both, eager, 8),
                                     ("s2 bf16 speed-up vs reference + compile", ours, compiled, 3),
                                     ("s2 bf16 speed-up vs reference + compile, fused in a CUDA graph", graphed, compiled, 3),
                                     ("s2 bf16 speed-up vs reference + compile, fused + compile in a CUDA graph",
-                                     both, compiled, 3)):
+                                     both, compiled, 3),
+                                    ("s2 bf16 speed-up vs reference + compile in a CUDA graph, fused + compile in a CUDA graph",
+                                     both, compiled_graphed, 3)):
         value = base["ms"] / fused["ms"] if fused and base else None
         rows.append(ratio_row(name, f"{value:.2f}×" if value else "", f"≥ {goal}×", None if value is None else value >= goal))
     value = eager["peak_mb"] / ours["peak_mb"] if ours and eager else None

@@ -24,6 +24,7 @@ def test_report_judges_targets_and_links_plots(tmp_path):
     write(tmp_path, "model_inference", [
         inference_row(2, "triton", False, "bf16", 5.0, 950.0, graphed=True),  # listed first: must not pass for eager
         inference_row(2, "torch", False, "bf16", 100.0, 4000.0),
+        inference_row(2, "torch", True, "bf16", 16.0, 3100.0, graphed=True),  # before the ungraphed one
         inference_row(2, "torch", True, "bf16", 20.0, 3000.0),
         inference_row(2, "triton", False, "bf16", 10.0, 900.0),
         inference_row(2, "triton", True, "bf16", 4.0, 800.0, graphed=True),
@@ -52,6 +53,8 @@ def test_report_judges_targets_and_links_plots(tmp_path):
     assert verdicts["s2 bf16 speed-up vs reference + compile, fused in a CUDA graph"] == ("4.00×", "yes")
     assert verdicts["s2 bf16 speed-up vs reference eager, fused + compile in a CUDA graph"] == ("25.00×", "yes")
     assert verdicts["s2 bf16 speed-up vs reference + compile, fused + compile in a CUDA graph"] == ("5.00×", "yes")
+    assert verdicts["s2 bf16 speed-up vs reference + compile in a CUDA graph, fused + compile in a CUDA graph"] == (
+        "4.00×", "yes")
     assert verdicts["s2 bf16 peak memory, reference eager / fused"] == ("4.44×", "yes")
     assert verdicts["s1 bf16 peak memory, fused"] == ("8.79 GB", "NO")
     assert verdicts["s1 fp32 peak memory, fused"] == ("", "not measured")
