@@ -1,0 +1,16 @@
+"""The definition of ``conv3x3``: torch's convolution in x's dtype, then the ReLU or the residual add."""
+from __future__ import annotations
+
+from typing import Optional
+
+import torch
+import torch.nn.functional as F
+
+
+def conv3x3(x: torch.Tensor, weight: torch.Tensor, bias: Optional[torch.Tensor], residual: Optional[torch.Tensor], *,
+            relu: bool) -> torch.Tensor:
+    with torch.autocast(x.device.type, enabled=False):
+        out = F.conv2d(x, weight.to(x.dtype), None if bias is None else bias.to(x.dtype), padding=1)
+    if relu:
+        out = out.relu() if out.requires_grad else out.relu_()
+    return out if residual is None else residual + out

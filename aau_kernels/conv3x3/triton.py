@@ -1,0 +1,161 @@
+"""Triton backend of ``conv3x3``: implicit GEMM on channels-last rows, the epilogue fused.
+
+Forward (``_conv3x3_fwd_kernel``): a program computes ``BLOCK_P`` consecutive pixels (flat over
+N·H·W, so a tile may span image rows) × all output channels. For each of the nine taps it loads
+the neighbours' channel rows (``[BLOCK_P, C]``, contiguous in channels-last memory, zero where
+the neighbour falls outside its image) and accumulates their product with that tap's ``[C, O]``
+weights in float32; the taps of one program read mostly the same lines, so the nine loads cost
+about three reads of the input from L2 and one from memory. Bias, then the ReLU or the residual,
+then one store. Channels are padded to powers of two ≥ 16 in registers only (masked loads).
+Backward: the ReLU's or the residual's share is elementwise, the convolution's is ATen's
+``convolution_backward`` (cuDNN), so gradients match the reference's formula.
+"""
+from __future__ import annotations
+
+from typing import Optional
+
+import torch
+import triton
+import triton.language as tl
+
+from .. import dispatch
+from ..triton_common import FusedOp, call_backward, interpreting, on_device_of
+
+INTERPRETING = interpreting()
+# Pixels a program (128 pixels × 64 channels of float32 accumulator: 64 a thread at 4 warps).
+BLOCK_PIXELS = 128
+NUM_WARPS = 4
+MAX_CHANNELS = 256  # the nine [C, O] weight tiles a program streams; the model's widest is 64
+
+
+@triton.jit
+def _conv3x3_fwd_kernel(X, W, B, RESIDUAL, Y, P, H, Wd, C, O,
+                        HAS_BIAS: tl.constexpr, RELU: tl.constexpr, HAS_RESIDUAL: tl.constexpr,
+                        PRECISION: tl.constexpr, UPCAST: tl.constexpr,
+                        BLOCK_P: tl.constexpr, BLOCK_C: tl.constexpr, BLOCK_O: tl.constexpr):
+    pix = tl.program_id(0) * BLOCK_P + tl.arange(0, BLOCK_P)
+    pix_ok = pix < P
+    col = pix % Wd
+    row = (pix // Wd) % H
+    cin = tl.arange(0, BLOCK_C)
+    cout = tl.arange(0, BLOCK_O)
+    cin_ok, cout_ok = cin < C, cout < O
+    acc = tl.zeros([BLOCK_P, BLOCK_O], tl.float32)
+    for tap in tl.static_range(9):
+        dy = tap // 3 - 1
+        dx = tap % 3 - 1
+        # The neighbour (row + dy, col + dx) of the same image, or zero padding.
+        inside = pix_ok & (row + dy >= 0) & (row + dy < H) & (col + dx >= 0) & (col + dx < Wd)
+        src = (pix + dy * Wd + dx).to(tl.int64)
+        x = tl.load(X + src[:, None] * C + cin[None, :], mask=inside[:, None] & cin_ok[None, :], other=0.0)
+        w = tl.load(W + (tap * C + cin[:, None]) * O + cout[None, :], mask=cin_ok[:, None] & cout_ok[None, :],
+                    other=0.0)
+        if UPCAST:  # the interpreter's dot takes float32 tiles
+            x, w = x.to(tl.float32), w.to(tl.float32)
+        acc = tl.dot(x, w, acc, input_precision=PRECISION)
+    if HAS_BIAS:
+        acc += tl.load(B + cout, mask=cout_ok, other=0.0).to(tl.float32)[None, :]
+    out_offsets = pix.to(tl.int64)[:, None] * O + cout[None, :]
+    out_mask = pix_ok[:, None] & cout_ok[None, :]
+    if RELU:
+        acc = tl.maximum(acc, 0.0)
+    if HAS_RESIDUAL:
+        acc += tl.load(RESIDUAL + out_offsets, mask=out_mask, other=0.0).to(tl.float32)
+    tl.store(Y + out_offsets, acc.to(Y.dtype.element_ty), mask=out_mask)
+
+
+def _empty(shape, dtype, device) -> torch.Tensor:
+    """The output buffer (tests replace this to poison it with NaN)."""
+    return torch.empty(shape, dtype=dtype, device=device, memory_format=torch.channels_last)
+
+
+def _block(channels: int) -> int:
+    return max(16, triton.next_power_of_2(channels))
+
+
+def _forward(x, weight, bias, residual, relu: bool):
+    n, c, h, w = x.shape
+    o = weight.shape[0]
+    x = x.contiguous(memory_format=torch.channels_last)
+    taps = weight.to(x.dtype).permute(2, 3, 1, 0).contiguous()  # [3, 3, C, O]: tap-major rows of the GEMM's B
+    if bias is not None:
+        bias = bias.to(x.dtype).contiguous()
+    if residual is not None:
+        residual = residual.contiguous(memory_format=torch.channels_last)
+    y = _empty((n, o, h, w), x.dtype, x.device)
+    p = n * h * w
+    tf32 = x.dtype == torch.float32 and torch.backends.cudnn.allow_tf32 and not INTERPRETING
+    with on_device_of(x):
+        _conv3x3_fwd_kernel[(triton.cdiv(p, BLOCK_PIXELS),)](
+            x, taps, bias, residual, y, p, h, w, c, o,
+            HAS_BIAS=bias is not None, RELU=relu, HAS_RESIDUAL=residual is not None,
+            PRECISION="tf32" if tf32 else "ieee", UPCAST=INTERPRETING,
+            BLOCK_P=BLOCK_PIXELS, BLOCK_C=_block(c), BLOCK_O=_block(o), num_warps=NUM_WARPS)
+    return y
+
+
+@torch.library.custom_op("aau_kernels::conv3x3_triton", mutates_args=())
+def conv3x3_op(x: torch.Tensor, weight: torch.Tensor, bias: Optional[torch.Tensor], residual: Optional[torch.Tensor],
+               relu: bool) -> torch.Tensor:
+    return _forward(x, weight, bias, residual, relu)
+
+
+@conv3x3_op.register_fake
+def _(x, weight, bias, residual, relu):
+    n, _, h, w = x.shape
+    return x.new_empty((n, weight.shape[0], h, w)).contiguous(memory_format=torch.channels_last)
+
+
+def _conv_backward(grad: torch.Tensor, x: torch.Tensor, weight: torch.Tensor
+                   ) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+    """(dx, dweight, dbias) of the convolution in x's dtype, the weight's (and the bias's) in
+    the weight's dtype."""
+    dx, dweight, dbias = torch.ops.aten.convolution_backward(
+        grad, x, weight.to(x.dtype), [weight.shape[0]], [1, 1], [1, 1], [1, 1], False, [0, 0], 1, [True, True, True])
+    return dx, dweight.to(weight.dtype), dbias.to(weight.dtype)
+
+
+conv3x3_bwd_op = torch.library.custom_op("aau_kernels::conv3x3_triton_bwd", mutates_args=())(_conv_backward)
+
+
+@conv3x3_bwd_op.register_fake
+def _(grad, x, weight):
+    return torch.empty_like(x), torch.empty_like(weight), weight.new_empty((weight.shape[0],))
+
+
+def _setup_context(ctx, inputs, output):
+    x, weight, bias, residual, relu = inputs
+    ctx.save_for_backward(x, weight, output if relu else None)
+    ctx.bias_dtype = None if bias is None else bias.dtype
+    ctx.has_residual = residual is not None
+
+
+def _autograd_backward(ctx, grad):
+    x, weight, rectified = ctx.saved_tensors
+    if rectified is not None:
+        grad = grad.masked_fill(rectified <= 0, 0)
+    dx, dweight, dbias = call_backward(conv3x3_bwd_op, _conv_backward, grad, x, weight)
+    dbias = None if ctx.bias_dtype is None else dbias.to(ctx.bias_dtype)
+    return dx, dweight, dbias, grad if ctx.has_residual else None, None
+
+
+_conv3x3 = FusedOp("Conv3x3Triton", conv3x3_op, _forward, _setup_context, _autograd_backward)
+
+
+def conv3x3(x, weight, bias, residual, *, relu: bool) -> torch.Tensor:
+    return _conv3x3(x, weight, bias, residual, relu)
+
+
+def unsupported(x, weight, bias, residual, *, relu: bool) -> Optional[str]:
+    if x.device.type != "cuda" and not INTERPRETING:
+        return f"{x.device.type} tensors need TRITON_INTERPRET=1"
+    if x.dtype == torch.float64:
+        return "float64 (float32, float16, bfloat16 only)"
+    if max(x.shape[1], weight.shape[0]) > MAX_CHANNELS:
+        return f"{max(x.shape[1], weight.shape[0])} channels > {MAX_CHANNELS}"
+    if x.numel() >= 2 ** 31 or x.shape[0] * weight.shape[0] * x.shape[2] * x.shape[3] >= 2 ** 31:
+        return "tensors of 2**31 elements or more"
+    return None
+
+
+dispatch.register("conv3x3", "triton", conv3x3, unsupported)

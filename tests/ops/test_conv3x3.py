@@ -1,0 +1,144 @@
+"""conv3x3: every backend against a float64 convolution written out tap by tap, forward and
+gradients; argument errors; the custom op under torch.compile; the model's context adjustment.
+
+The triton cases run in the interpreter on CPU-only machines and on CUDA (marked gpu) on GPU
+machines; its output is allocated NaN-poisoned so an unwritten element fails.
+"""
+import pytest
+import torch
+import torch.nn.functional as F
+
+import aau_kernels as ak
+
+tri = pytest.importorskip("aau_kernels.conv3x3.triton")
+
+DEVICES = [
+    pytest.param("cpu", marks=pytest.mark.skipif(not tri.INTERPRETING, reason="interpreter runs on CPU-only machines")),
+    pytest.param("cuda", marks=pytest.mark.gpu),
+]
+
+
+@pytest.fixture
+def poisoned(monkeypatch):
+    monkeypatch.setattr(tri, "_empty", lambda shape, dtype, device: torch.full(
+        shape, float("nan"), dtype=dtype, device=device).contiguous(memory_format=torch.channels_last))
+
+
+def formula(x, weight, bias, relu=False, residual=None):
+    """The definition in float64: nine shifted copies of the zero-padded input, each times its
+    tap's weights (not torch's convolution)."""
+    x, weight = x.double(), weight.double()
+    h, w = x.shape[-2:]
+    padded = F.pad(x, (1, 1, 1, 1))
+    out = sum(torch.einsum("nchw,oc->nohw", padded[:, :, dy:dy + h, dx:dx + w], weight[:, :, dy, dx])
+              for dy in range(3) for dx in range(3))
+    if bias is not None:
+        out = out + bias.double()[:, None, None]
+    if relu:
+        out = out.clamp_min(0)
+    return out if residual is None else out + residual.double()
+
+
+def inputs(rng, n, c, o, h, w, dtype, device, bias=True, channels_last=True):
+    x = torch.randn(n, c, h, w, generator=rng).to(dtype)
+    if channels_last:
+        x = x.contiguous(memory_format=torch.channels_last)
+    weight = torch.randn(o, c, 3, 3, generator=rng) / (3 * c ** 0.5)
+    b = 0.3 * torch.randn(o, generator=rng) if bias else None
+    return x.to(device), weight.to(device), None if b is None else b.to(device)
+
+
+def grads_of(fn, tensors, grad):
+    leaves = [None if t is None else t.detach().requires_grad_(True) for t in tensors]
+    out = fn(*leaves)
+    wanted = [t for t in leaves if t is not None]
+    return [out.detach(), *torch.autograd.grad(out, wanted, grad.to(out.dtype))]
+
+
+# The model's channel counts (24 → 64 with a ReLU, 64 → 16 with the residual, 8 → 16) and odd
+# ones (masked lanes), images narrower than a tile and several images a tile.
+CASES = [(2, 24, 64, 5, 7, "relu"), (1, 64, 16, 9, 13, "residual"), (2, 8, 16, 4, 3, None),
+         (3, 5, 20, 6, 11, "relu"), (1, 17, 9, 15, 10, "residual")]
+
+
+@pytest.mark.parametrize("device", DEVICES)
+@pytest.mark.parametrize("n, c, o, h, w, epilogue", CASES)
+@pytest.mark.parametrize("bias", [True, False])
+def test_triton_matches_float64_formula(device, n, c, o, h, w, epilogue, bias, rng, poisoned):
+    x, weight, b = inputs(rng, n, c, o, h, w, torch.float32, device, bias)
+    residual = torch.randn(n, o, h, w, generator=rng).to(device) if epilogue == "residual" else None
+    grad = torch.randn(n, o, h, w, generator=rng).to(device)
+    relu = epilogue == "relu"
+    ours = grads_of(lambda *t: ak.conv3x3(t[0], t[1], t[2], relu=relu, residual=t[3], backend="triton"),
+                    (x, weight, b, residual), grad)
+    ref = grads_of(lambda *t: formula(t[0], t[1], t[2], relu, t[3]),
+                   (x.double(), weight.double(), None if b is None else b.double(),
+                    None if residual is None else residual.double()), grad.double())
+    assert ours[0].dtype == torch.float32 and ours[0].is_contiguous(memory_format=torch.channels_last)
+    for a, e in zip(ours, ref):
+        torch.testing.assert_close(a.double(), e, rtol=1e-5, atol=1e-5 * max(1.0, e.abs().max().item()))
+
+
+@pytest.mark.parametrize("device", DEVICES)
+@pytest.mark.parametrize("dtype", [torch.bfloat16, torch.float16])
+def test_triton_half_precision_rounds_once(device, dtype, rng, poisoned):
+    x, weight, b = inputs(rng, 1, 24, 64, 6, 9, dtype, device, channels_last=False)  # NCHW input: copied
+    residual = torch.randn(1, 64, 6, 9, generator=rng).to(dtype).to(device)
+    ours = ak.conv3x3(x, weight, b, residual=residual, backend="triton")
+    assert ours.dtype == dtype
+    # Against the formula on the inputs as rounded to x's dtype: only the output's one rounding
+    # differs, within an ulp (the interpreter's casts truncate; the GPU's round to nearest).
+    exact = formula(x, weight.to(dtype), b.to(dtype), residual=residual)
+    ulp = {torch.bfloat16: 2 ** -7, torch.float16: 2 ** -10}[dtype]
+    assert ((ours.double() - exact).abs() <= ulp * exact.abs() + 1e-3).all()
+
+
+def test_backends_agree_with_the_formula_and_each_other(rng):
+    x, weight, b = inputs(rng, 2, 16, 16, 5, 6, torch.float32, "cpu")
+    residual = torch.randn(2, 16, 5, 6, generator=rng)
+    expected = formula(x, weight, b, residual=residual)
+    for backend in ak.available_backends():
+        got = ak.conv3x3(x, weight, b, residual=residual, backend=backend)
+        torch.testing.assert_close(got.double(), expected, rtol=1e-5, atol=1e-5)
+
+
+def test_the_reference_runs_in_x_dtype_under_autocast(rng):
+    x, weight, b = inputs(rng, 1, 8, 8, 4, 4, torch.bfloat16, "cpu")
+    with torch.autocast("cpu", dtype=torch.float16):
+        out = ak.conv3x3(x, weight, b, backend="torch")
+    assert out.dtype == torch.bfloat16
+
+
+@pytest.mark.parametrize("bad, message", [
+    (dict(x=torch.zeros(2, 3, 4)), r"x must have shape \[N, C, H, W\]"),
+    (dict(weight=torch.zeros(4, 3, 5, 5)), r"weight must have shape \[O, C, 3, 3\] = \[O, 2, 3, 3\]"),
+    (dict(bias=torch.zeros(5)), r"bias must have shape \[4\]"),
+    (dict(residual=torch.zeros(1, 4, 5, 5)), r"residual must have shape \[N, O, H, W\] = \[1, 4, 5, 6\]"),
+    (dict(residual=torch.zeros(1, 4, 5, 6, dtype=torch.float64)), "residual has dtype torch.float64"),
+    (dict(residual=torch.zeros(1, 4, 5, 6), relu=True), "relu and residual cannot be combined"),
+    (dict(relu=1), "relu must be a bool"),
+    (dict(x=torch.zeros(1, 2, 5, 6, dtype=torch.int32)), "x must have a floating dtype"),
+])
+def test_bad_arguments_are_refused(bad, message):
+    args = dict(x=torch.zeros(1, 2, 5, 6), weight=torch.zeros(4, 2, 3, 3), bias=torch.zeros(4))
+    args.update(bad)
+    x, weight, bias = args.pop("x"), args.pop("weight"), args.pop("bias")
+    with pytest.raises((ValueError, TypeError), match=message):
+        ak.conv3x3(x, weight, bias, **args)
+
+
+@pytest.mark.skipif(not tri.INTERPRETING, reason="compiles the interpreter's path on CPU")
+def test_compile_sees_one_node_and_matches_eager(rng):
+    x, weight, b = inputs(rng, 1, 16, 16, 5, 7, torch.float32, "cpu")
+    fn = torch.compile(lambda x: ak.conv3x3(x, weight, b, relu=True, backend="triton"), fullgraph=True)
+    torch.testing.assert_close(fn(x), ak.conv3x3(x, weight, b, relu=True, backend="triton"))
+
+
+@pytest.mark.gpu
+def test_gpu_model_shape_matches_the_formula_and_cudnn(rng):
+    x, weight, b = inputs(rng, 1, 24, 64, 135, 240, torch.bfloat16, "cuda")
+    ours = ak.conv3x3(x, weight, b, relu=True, backend="triton")
+    exact = formula(x, weight.bfloat16(), b.bfloat16(), relu=True)
+    assert ((ours.double() - exact).abs() <= 2 ** -7 * exact.abs() + 1e-3).all()
+    cudnn = ak.conv3x3(x, weight, b, relu=True, backend="torch")
+    assert ((ours.double() - cudnn.double()).abs() <= 2 ** -6 * exact.abs() + 1e-3).all()
