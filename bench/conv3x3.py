@@ -1,0 +1,89 @@
+"""Benchmark: the context adjustment layer's 3×3 convolutions at 960×540 (``aau_kernels.conv3x3``), one GPU.
+
+Each distinct convolution of the layer at full resolution, batch 1, in bf16 (as under the
+model's autocast), channels-last: disp_in (8 → 16 channels: disparity, image, ones, padding),
+a residual block's conv1 (24 → 64, ReLU) and conv2 (64 → 16, + the block's input), the
+occlusion branch's 16 → 16 (with and without a ReLU) and the 16 → 8 outputs. Competitors: the
+``torch`` backend (cuDNN's convolution, then the in-place ReLU or the add: what the model runs
+without the fused kernel) and ``triton``. Median ms (do_bench) and in a CUDA graph, peak extra
+memory; floors: bytes = one read of the input (and the residual) and one write of the output,
+FLOPs = 2·pixels·9·C·O; ``GB/s`` is floor bytes over graph time.
+
+Run from the repository root: ``python -m bench.conv3x3 --out DIR`` (under a minute).
+"""
+from __future__ import annotations
+
+import argparse
+import sys
+from pathlib import Path
+
+if __package__ in (None, ""):  # run as a script: make the repository importable
+    sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
+
+import torch
+
+import aau_kernels as ak
+from bench.common import try_measure, write_results
+
+HEIGHT, WIDTH = 540, 960
+# (name, input channels, output channels, epilogue, calls in one forward)
+LAYERS = [("disp_in", 8, 16, None, 1), ("block conv1", 24, 64, "relu", 8), ("block conv2", 64, 16, "residual", 8),
+          ("occ 8→16", 8, 16, None, 1), ("occ 16→16", 16, 16, None, 1), ("occ 16→16 relu", 16, 16, "relu", 2),
+          ("out 16→8", 16, 8, None, 2)]
+COLUMNS = ["layer", "C→O", "epilogue", "calls", "impl", "ms", "graph_ms", "host_ms", "peak_mb", "GB/s", "TFLOP/s",
+           "× torch", "max_rel_diff", "error"]
+
+
+def case(c, o, epilogue, dtype=torch.bfloat16, seed=0):
+    gen = torch.Generator(device="cuda").manual_seed(seed)
+    x = torch.randn(1, c, HEIGHT, WIDTH, generator=gen, device="cuda").to(dtype).contiguous(
+        memory_format=torch.channels_last)
+    weight = torch.randn(o, c, 3, 3, generator=gen, device="cuda") / (3 * c ** 0.5)
+    bias = 0.1 * torch.randn(o, generator=gen, device="cuda")
+    residual = None
+    if epilogue == "residual":
+        residual = torch.randn(1, o, HEIGHT, WIDTH, generator=gen, device="cuda").to(dtype).contiguous(
+            memory_format=torch.channels_last)
+    return x, weight, bias, residual
+
+
+def main(argv=None) -> None:
+    parser = argparse.ArgumentParser()
+    parser.add_argument("--out", default=None)
+    args = parser.parse_args(argv)
+    rows = []
+    for name, c, o, epilogue, calls in LAYERS:
+        x, weight, bias, residual = case(c, o, epilogue)
+        pixels = x.shape[0] * HEIGHT * WIDTH
+        floor_bytes = pixels * (c + o + (o if residual is not None else 0)) * x.element_size()
+        flops = 2 * pixels * 9 * c * o
+        outputs, times = {}, {}
+        for impl in ("torch", "triton"):
+            def run(impl=impl):
+                return ak.conv3x3(x, weight, bias, relu=epilogue == "relu", residual=residual, backend=impl)
+
+            with torch.no_grad():
+                outputs[impl] = run()
+                result = try_measure(run, graph=True)
+            row = dict(layer=name, **{"C→O": f"{c}→{o}"}, epilogue=epilogue or "", calls=calls, impl=impl, **result)
+            ms = result.get("graph_ms", result.get("ms"))
+            if ms:
+                times[impl] = ms
+                row["GB/s"] = floor_bytes / ms / 1e6
+                row["TFLOP/s"] = flops / ms / 1e9
+            rows.append(row)
+        if "torch" in times and "triton" in times:
+            rows[-1]["× torch"] = times["torch"] / times["triton"]
+            ref = outputs["torch"].float()
+            rows[-1]["max_rel_diff"] = ((outputs["triton"].float() - ref).abs().max() / ref.abs().max()).item()
+        print(rows[-2], rows[-1], flush=True)
+    total = {impl: sum(r["calls"] * r.get("graph_ms", 0.0) for r in rows if r["impl"] == impl) for impl in ("torch", "triton")}
+    notes = (f"{HEIGHT}×{WIDTH}, batch 1, bf16, channels-last. Per forward of the model (calls × graph time): "
+             f"torch {total['torch']:.3f} ms, triton {total['triton']:.3f} ms. × torch: the torch backend's "
+             "graph time over ours; max_rel_diff: ours against it (it rounds before the epilogue).")
+    print(notes)
+    write_results("conv3x3", rows, COLUMNS, Path(args.out) if args.out else None, notes)
+
+
+if __name__ == "__main__":
+    main()
