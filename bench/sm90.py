@@ -1,4 +1,4 @@
-"""Compile every Triton kernel launch of the three ops for an H100 (sm_90a), without a GPU.
+"""Compile every Triton kernel launch of the ops for an H100 (sm_90a), without a GPU.
 
     python -m bench.sm90 [--cases model|all] [--out DIR]   # -> sm90_<cases>_triton<version>.json/.md
 
@@ -38,11 +38,13 @@ from triton.backends.nvidia.compiler import get_ptxas  # noqa: E402
 from triton.compiler import ASTSource, make_backend  # noqa: E402
 from triton.runtime import jit  # noqa: E402
 
+from aau_kernels.conv3x3 import triton as conv3x3  # noqa: E402
 from aau_kernels.layer_norm import triton as layer_norm  # noqa: E402
 from aau_kernels.row_attention import triton as row  # noqa: E402
 from aau_kernels.sinkhorn import triton as sinkhorn  # noqa: E402
 from aau_kernels.window_attention import triton as window  # noqa: E402
 from bench import common  # noqa: E402
+from bench.conv3x3 import HEIGHT as CONV_HEIGHT, LAYERS as CONV_LAYERS, WIDTH as CONV_WIDTH  # noqa: E402
 from bench.row_attention import shape as row_shape  # noqa: E402
 from bench.sinkhorn import SHAPES as SINKHORN_SHAPES  # noqa: E402
 from bench.window_attention import SHAPES as WINDOW_SHAPES, WINDOW  # noqa: E402
@@ -195,6 +197,19 @@ def layer_norm_cases(dtypes) -> list[tuple[str, Callable]]:
     return cases
 
 
+def conv3x3_cases(dtypes) -> list[tuple[str, Callable]]:
+    """The context adjustment layer's convolutions at 960×540 (bench/conv3x3.py's layers)."""
+    cases = []
+    for name, c, o, epilogue, _ in CONV_LAYERS:
+        for dtype in dtypes:
+            x = torch.empty(1, c, CONV_HEIGHT, CONV_WIDTH, dtype=dtype).contiguous(memory_format=torch.channels_last)
+            w, b = torch.empty(o, c, 3, 3), torch.empty(o)
+            residual = x.new_empty(1, o, CONV_HEIGHT, CONV_WIDTH) if epilogue == "residual" else None
+            cases.append((f"conv3x3 {name} {_short(dtype)}", lambda x=x, w=w, b=b, r=residual, relu=epilogue == "relu":
+                          conv3x3._forward(x, w, b, r, relu)))
+    return cases
+
+
 def _short(dtype: torch.dtype) -> str:
     return {torch.bfloat16: "bf16", torch.float16: "fp16", torch.float32: "fp32"}[dtype]
 
@@ -205,7 +220,7 @@ def cases(which: str) -> list[tuple[str, Callable]]:
     else:
         dtypes, head_dims = (torch.bfloat16, torch.float16, torch.float32), (16, 32, 64)
     return (window_cases(dtypes, head_dims) + row_cases(dtypes, head_dims) + sinkhorn_cases()
-            + layer_norm_cases(dtypes))
+            + layer_norm_cases(dtypes) + conv3x3_cases(dtypes))
 
 
 def compile_all(which: str) -> list[dict]:

@@ -1,4 +1,4 @@
-"""Launch-parameter search for our three kernels at the model's stride-2 level-0 shapes (GPU).
+"""Launch-parameter search for our kernels at the model's stride-2 shapes (GPU).
 
 Each kernel's host code reads its launch parameters from one module-level setting; this
 script swaps the setting and times the op, one parameter at a time from the shipped choice
@@ -13,6 +13,9 @@ next parameter; ``--rounds`` passes). Settings searched:
                (forward timed too)
   sinkhorn     sinkhorn.triton.STRIP_STAGES, STRIP_ELEMS, ELEMS_PER_THREAD, SCORE_TILE:
                forward + backward at 270×480², lower mask, 10 iterations (forward timed too)
+  conv3x3      conv3x3.triton.BLOCK_PIXELS, NUM_WARPS, STAGES: the context adjustment
+               layer's residual block at 960×540 in bf16 (conv1 24 → 64 with its ReLU, then
+               conv2 64 → 16 with the residual), inference: its "fwd" pass only
 
 Every configuration's output (forward) and gradients are compared with those of the shipped
 one (``rel_diff``: max |difference| / max |shipped|); a configuration that fails to compile or
@@ -40,15 +43,17 @@ if __package__ in (None, ""):
 import torch
 
 import aau_kernels as ak
+from aau_kernels.conv3x3 import triton as conv_triton
 from aau_kernels.row_attention import triton as row_triton
 from aau_kernels.sinkhorn import triton as sinkhorn_triton
 from aau_kernels.window_attention import triton as window_triton
 from bench import common
+from bench import conv3x3 as conv_bench
 from bench import row_attention as row_bench
 from bench import sinkhorn as sinkhorn_bench
 from bench import window_attention as window_bench
 
-KERNELS = ("window_fwd", "window_bwd", "row", "sinkhorn")
+KERNELS = ("window_fwd", "window_bwd", "row", "sinkhorn", "conv3x3")
 COLUMNS = ["kernel", "config", "shipped", "fwd graph_ms", "fwd+bwd graph_ms", "× shipped", "fwd ms", "fwd+bwd ms",
            "rel_diff", "first_s", "fwd peak_mb", "fwd+bwd peak_mb", "error"]
 
@@ -125,6 +130,26 @@ def sinkhorn_case():
                        STRIP_STAGES=config["strip_stages"], SCORE_TILE=tuple(config["score_tile"]))
 
     return {"fwd+bwd": closures["fwd+bwd"], "fwd": closures["fwd"]}, shipped, choices, setting
+
+
+def conv3x3_case():
+    x, w1, b1, _ = conv_bench.case(24, 64, "relu")
+    _, w2, b2, residual = conv_bench.case(64, 16, "residual", seed=1)
+
+    @torch.no_grad()
+    def block():
+        hidden = ak.conv3x3(x, w1, b1, relu=True, backend="triton")
+        return ak.conv3x3(hidden, w2, b2, residual=residual, backend="triton")
+
+    shipped = {"block_pixels": conv_triton.BLOCK_PIXELS, "num_warps": conv_triton.NUM_WARPS,
+               "stages": conv_triton.STAGES}
+    choices = {"block_pixels": [32, 64, 128, 256], "num_warps": [2, 4, 8], "stages": [1, 2, 3, 4]}
+
+    def setting(config):
+        return common.patched(conv_triton, BLOCK_PIXELS=config["block_pixels"], NUM_WARPS=config["num_warps"],
+                              STAGES=config["stages"])
+
+    return {"fwd": block}, shipped, choices, setting
 
 
 # ---- search ----------------------------------------------------------------------------------
@@ -219,6 +244,8 @@ def search(kernel: str, rounds: int, budget_s: float, results: common.ResultFile
         passes, shipped, choices, setting = window_case(kernel)
     elif kernel == "row":
         passes, shipped, choices, setting = row_case()
+    elif kernel == "conv3x3":
+        passes, shipped, choices, setting = conv3x3_case()
     else:
         passes, shipped, choices, setting = sinkhorn_case()
     passes = objective_first(passes, objective_pass)

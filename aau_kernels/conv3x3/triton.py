@@ -3,7 +3,7 @@
 Forward (``_conv3x3_fwd_kernel``): a program computes ``BLOCK_P`` consecutive pixels (flat over
 N·H·W, so a tile may span image rows) × all output channels. For each of the nine taps it loads
 the neighbours' channel rows (``[BLOCK_P, C]``, contiguous in channels-last memory, zero where
-the neighbour falls outside its image) and accumulates their product with that tap's ``[C, O]``
+the neighbour falls outside its image; a pipelined loop, not unrolled) and accumulates their product with that tap's ``[C, O]``
 weights in float32; the taps of one program read mostly the same lines, so the nine loads cost
 about three reads of the input from L2 and one from memory. Bias, then the ReLU or the residual,
 then one store. Channels are padded to powers of two ≥ 16 in registers only (masked loads).
@@ -22,16 +22,20 @@ from .. import dispatch
 from ..triton_common import FusedOp, call_backward, interpreting, on_device_of
 
 INTERPRETING = interpreting()
-# Pixels a program (128 pixels × 64 channels of float32 accumulator: 64 a thread at 4 warps).
+# Pixels a program, its warps, and the software-pipelining stages of the tap loop (the next
+# tap's loads in flight during the current dot). Chosen by sm_90 register counts only (Triton
+# 3.9, untimed): conv1 (24 → 64) at 128 / 8 / 2 takes 127 registers without spills (two
+# programs an SM); the loop unrolled took 255 and spilled. bench/tune.py sweeps them.
 BLOCK_PIXELS = 128
-NUM_WARPS = 4
+NUM_WARPS = 8
+STAGES = 2
 MAX_CHANNELS = 256  # the nine [C, O] weight tiles a program streams; the model's widest is 64
 
 
 @triton.jit
 def _conv3x3_fwd_kernel(X, W, B, RESIDUAL, Y, P, H, Wd, C, O,
                         HAS_BIAS: tl.constexpr, RELU: tl.constexpr, HAS_RESIDUAL: tl.constexpr,
-                        PRECISION: tl.constexpr, UPCAST: tl.constexpr,
+                        PRECISION: tl.constexpr, UPCAST: tl.constexpr, STAGES: tl.constexpr,
                         BLOCK_P: tl.constexpr, BLOCK_C: tl.constexpr, BLOCK_O: tl.constexpr):
     pix = tl.program_id(0) * BLOCK_P + tl.arange(0, BLOCK_P)
     pix_ok = pix < P
@@ -41,7 +45,7 @@ def _conv3x3_fwd_kernel(X, W, B, RESIDUAL, Y, P, H, Wd, C, O,
     cout = tl.arange(0, BLOCK_O)
     cin_ok, cout_ok = cin < C, cout < O
     acc = tl.zeros([BLOCK_P, BLOCK_O], tl.float32)
-    for tap in tl.static_range(9):
+    for tap in tl.range(0, 9, num_stages=STAGES):
         dy = tap // 3 - 1
         dx = tap % 3 - 1
         # The neighbour (row + dy, col + dx) of the same image, or zero padding.
@@ -89,7 +93,7 @@ def _forward(x, weight, bias, residual, relu: bool):
         _conv3x3_fwd_kernel[(triton.cdiv(p, BLOCK_PIXELS),)](
             x, taps, bias, residual, y, p, h, w, c, o,
             HAS_BIAS=bias is not None, RELU=relu, HAS_RESIDUAL=residual is not None,
-            PRECISION="tf32" if tf32 else "ieee", UPCAST=INTERPRETING,
+            PRECISION="tf32" if tf32 else "ieee", UPCAST=INTERPRETING, STAGES=STAGES,
             BLOCK_P=BLOCK_PIXELS, BLOCK_C=_block(c), BLOCK_O=_block(o), num_warps=NUM_WARPS)
     return y
 
