@@ -9,9 +9,7 @@ writing exact zeros to it. A tensor may also carry a channel of ones (``aligned_
 ones=True)``) into which a convolution folds its bias (``fold_bias``): channels-last cuDNN
 convolutions leave the bias to a separate broadcast add, a full pass over the output that here
 costs as much as a fifth of the convolution. :class:`ReLUBeforeConv` rectifies a convolution's input in
-place and, in the backward, masks the incoming gradient in place too. :func:`fused_conv` is the
-context adjustment layer's convolution with its ReLU or residual add: one
-:func:`aau_kernels.conv3x3` call in inference.
+place and, in the backward, masks the incoming gradient in place too.
 """
 from __future__ import annotations
 
@@ -22,8 +20,6 @@ import torch
 import torch.nn as nn
 import torch.nn.functional as F
 from torch.autograd.function import once_differentiable
-
-import aau_kernels as ak
 
 
 def round_up(n: int, multiple: int) -> int:
@@ -104,13 +100,6 @@ class _ReLUInPlace(torch.autograd.Function):
         return torch.ops.aten.threshold_backward(grad, out, 0)  # expanded or overlapping: no writes
 
 
-def relu_before_conv(x: torch.Tensor) -> torch.Tensor:
-    """:class:`ReLUBeforeConv` as a function."""
-    if torch.is_grad_enabled() and x.requires_grad and not (torch.compiler.is_compiling() or torch.jit.is_tracing()):
-        return _ReLUInPlace.apply(x)
-    return x.relu_()
-
-
 class ReLUBeforeConv(nn.Module):
     """``nn.ReLU(inplace=True)`` for a tensor whose only consumer is a convolution, with a
     backward that works in place too: it zeroes the incoming gradient where the output is 0
@@ -123,29 +112,6 @@ class ReLUBeforeConv(nn.Module):
     Not twice differentiable; under ``torch.compile`` and tracing it is a plain ``relu_``."""
 
     def forward(self, x: torch.Tensor) -> torch.Tensor:
-        return relu_before_conv(x)
-
-
-def fused_conv(x: torch.Tensor, conv: nn.Conv2d, out_channels: int, *, fold_bias: bool = False, relu: bool = False,
-               residual: Optional[torch.Tensor] = None, backend: Optional[str] = None) -> torch.Tensor:
-    """:func:`aligned_conv` to ``out_channels``, then :func:`relu_before_conv` or ``residual +``.
-
-    Without autograd, a 3×3 'same' convolution is one :func:`aau_kernels.conv3x3` call on
-    ``backend`` in the ambient autocast dtype (the triton backend applies the ReLU or adds the
-    residual before its store; the torch and cpp ones run the same convolution as here). Under
-    autograd it is ``F.conv2d`` and the in-place ReLU, whose backward keeps no extra buffer.
-    """
-    weight, bias = placed_weights(conv, out_channels, x.shape[1], fold_bias=fold_bias)
-    plain_3x3 = (tuple(conv.kernel_size) == (3, 3) and tuple(conv.padding) == (1, 1) and tuple(conv.stride) == (1, 1)
-                 and tuple(conv.dilation) == (1, 1) and conv.groups == 1)
-    if torch.is_grad_enabled() or not plain_3x3 or torch.jit.is_tracing():
-        out = F.conv2d(x, weight, bias, stride=conv.stride, padding=conv.padding, dilation=conv.dilation,
-                       groups=conv.groups)
-        if relu:
-            out = relu_before_conv(out)
-        return out if residual is None else residual + out
-    if torch.is_autocast_enabled(x.device.type):
-        dtype = torch.get_autocast_dtype(x.device.type)
-        x = x.to(dtype)
-        residual = None if residual is None else residual.to(dtype)
-    return ak.conv3x3(x, weight, bias, relu=relu, residual=residual, backend=backend)
+        if torch.is_grad_enabled() and x.requires_grad and not (torch.compiler.is_compiling() or torch.jit.is_tracing()):
+            return _ReLUInPlace.apply(x)
+        return x.relu_()

@@ -9,7 +9,7 @@ from torch.nn.utils.parametrizations import weight_norm
 
 import aau_kernels as ak
 
-from .conv import ReLUBeforeConv, aligned_cat, alignment, fused_conv, round_up
+from .conv import ReLUBeforeConv, aligned_cat, aligned_conv, alignment, round_up
 from .recompute import recomputed
 
 MASS_EPS = 1e-6
@@ -65,21 +65,20 @@ def sparse_plan_gradient_ok(log_plan: torch.Tensor) -> bool:
 class ResBlock(nn.Module):
     """WDSR-style residual block that sees the normalised disparity at its input."""
 
-    def __init__(self, features: int, expansion: int, backend: Optional[str] = None):
+    def __init__(self, features: int, expansion: int):
         super().__init__()
         self.conv1 = weight_norm(nn.Conv2d(features + 1, features * expansion, 3, padding=1))
         self.conv2 = weight_norm(nn.Conv2d(features * expansion, features, 3, padding=1))
-        self.backend = backend
+        self.act = ReLUBeforeConv()
 
     def forward(self, x: torch.Tensor, d: torch.Tensor, multiple: int) -> torch.Tensor:
         """x [N, F', H, W]: the features, zero-padded to F' = a multiple of ``multiple``
         channels; d [N, 1, H, W]: the normalised disparity. conv1 reads [d, x, ones] built here
         and folds its bias into the ones, so that only x (not that wider tensor) is the
-        residual stream: recomputation keeps one x per block, not one of its conv1 inputs. conv1
-        applies the ReLU, conv2 adds x (:func:`aauformer.conv.fused_conv`)."""
-        hidden = fused_conv(aligned_cat([d, x[:, : self.conv2.out_channels]], multiple, ones=True), self.conv1,
-                            self.conv1.out_channels, fold_bias=True, relu=True, backend=self.backend)
-        return fused_conv(hidden, self.conv2, x.shape[1], residual=x, backend=self.backend)
+        residual stream: recomputation keeps one x per block, not one of its conv1 inputs."""
+        hidden = self.act(aligned_conv(aligned_cat([d, x[:, : self.conv2.out_channels]], multiple, ones=True),
+                                       self.conv1, self.conv1.out_channels, fold_bias=True))
+        return x + aligned_conv(hidden, self.conv2, x.shape[1])
 
 
 class ContextAdjustmentLayer(nn.Module):
@@ -91,12 +90,11 @@ class ContextAdjustmentLayer(nn.Module):
     training step's memory: 8 blocks × 64 channels).
     """
 
-    def __init__(self, blocks: int = 8, features: int = 16, expansion: int = 4, recompute: bool = False,
-                 backend: Optional[str] = None):
+    def __init__(self, blocks: int = 8, features: int = 16, expansion: int = 4, recompute: bool = False):
         super().__init__()
-        self.features, self.recompute, self.backend = features, recompute, backend
+        self.features, self.recompute = features, recompute
         self.disp_in = nn.Conv2d(4, features, 3, padding=1)
-        self.disp_blocks = nn.ModuleList(ResBlock(features, expansion, backend) for _ in range(blocks))
+        self.disp_blocks = nn.ModuleList(ResBlock(features, expansion) for _ in range(blocks))
         self.disp_out = nn.Conv2d(features, 1, 3, padding=1)
 
         def wn(cin, cout):
@@ -124,12 +122,12 @@ class ContextAdjustmentLayer(nn.Module):
         std = disparity.std(dim=(1, 2, 3), keepdim=True, correction=0)
         d = (disparity - mean) / (std + 1e-6)
         image = image.to(d.dtype)
-        x = fused_conv(aligned_cat([d, image], multiple, ones=True), self.disp_in, round_up(self.features, multiple),
-                       fold_bias=True, backend=self.backend)
+        x = aligned_conv(aligned_cat([d, image], multiple, ones=True), self.disp_in,
+                         round_up(self.features, multiple), fold_bias=True)
         d_x = d.to(x.dtype)
         for block in self.disp_blocks:
             x = recomputed(block, x, d_x, multiple, recompute=self.recompute)
-        residual = fused_conv(x, self.disp_out, round_up(1, multiple), backend=self.backend)[:, :1]
+        residual = aligned_conv(x, self.disp_out, round_up(1, multiple))[:, :1]
         refined = (d + residual.to(d.dtype)) * std + mean
         y = aligned_cat([(occlusion - 0.5) / 0.5, image], multiple, ones=True)
         y = recomputed(self._occlusion_logits, y, multiple, recompute=self.recompute)
@@ -138,14 +136,10 @@ class ContextAdjustmentLayer(nn.Module):
 
     def _occlusion_logits(self, y: torch.Tensor, multiple: int) -> torch.Tensor:
         """The occlusion branch on [occlusion, image, ones, zeros]; the first convolution folds
-        its bias into the ones, and each ReLU runs in the convolution before it."""
-        layers = list(self.occ)
-        for index, layer in enumerate(layers):
-            if isinstance(layer, ReLUBeforeConv):
-                continue
-            relu = index + 1 < len(layers) and isinstance(layers[index + 1], ReLUBeforeConv)
-            y = fused_conv(y, layer, round_up(layer.out_channels, multiple), fold_bias=index == 0, relu=relu,
-                           backend=self.backend)
+        its bias into the ones."""
+        for index, layer in enumerate(self.occ):
+            y = layer(y) if isinstance(layer, ReLUBeforeConv) else aligned_conv(
+                y, layer, round_up(layer.out_channels, multiple), fold_bias=index == 0)
         return y
 
 
@@ -155,7 +149,7 @@ class RegressionHead(nn.Module):
         super().__init__()
         self.iters, self.backend = iters, backend
         self.phi = nn.Parameter(torch.zeros(()))
-        self.cal = ContextAdjustmentLayer(cal_blocks, cal_features, cal_expansion, recompute, backend)
+        self.cal = ContextAdjustmentLayer(cal_blocks, cal_features, cal_expansion, recompute)
 
     def transport(self, scores: torch.Tensor) -> torch.Tensor:
         """Log transport plan [R, w+1, w+1] of matching scores [R, w, w], at the parameters'
