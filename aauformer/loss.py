@@ -1,6 +1,7 @@
 """Training loss (paper appendix A, SPEC §2) and occlusion ground truth from disparities."""
 from __future__ import annotations
 
+import warnings
 from dataclasses import dataclass
 from typing import Optional
 
@@ -85,7 +86,19 @@ class _SparseGradGather(torch.autograd.Function):
                   torch.arange(size, device=index.device).view([-1 if i == k else 1 for i in range(index.dim())])
                   .expand_as(index) for k, size in enumerate(index.shape)]
         indices = torch.stack(coords).flatten(1)
-        return torch.sparse_coo_tensor(indices, grad.reshape(-1), ctx.shape, check_invariants=False), None, None
+        return _sparse_coo(indices, grad.reshape(-1), ctx.shape), None, None
+
+
+# torch 2.11 (CUDA) warns that the invariant checks are "implicitly disabled" even with
+# check_invariants=False passed: a training step printed it, with its talk of memory errors.
+# The indices here are valid by construction.
+SPARSE_CHECKS_WARNING = "Sparse invariant checks are implicitly disabled"
+
+
+def _sparse_coo(indices: torch.Tensor, values: torch.Tensor, shape) -> torch.Tensor:
+    with warnings.catch_warnings():
+        warnings.filterwarnings("ignore", message=SPARSE_CHECKS_WARNING)
+        return torch.sparse_coo_tensor(indices, values, shape, check_invariants=False)
 
 
 class AAUformerLoss(nn.Module):

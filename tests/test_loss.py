@@ -275,6 +275,35 @@ def test_the_loss_gives_the_head_plan_a_sparse_gradient():
     torch.testing.assert_close(at_plan.to_dense(), dense, rtol=1e-12, atol=1e-12)
 
 
+def test_the_sparse_plan_gradient_says_nothing_about_invariant_checks(monkeypatch):
+    """torch 2.11 warns on every sparse construction without checks, explicit opt-out or not;
+    the loss's backward keeps that to itself (the indices are valid by construction)."""
+    import warnings
+
+    import aauformer.loss as loss_module
+    from aauformer.head import PlanGradients
+
+    real = torch.sparse_coo_tensor
+
+    def warning_constructor(*args, **kwargs):
+        warnings.warn(loss_module.SPARSE_CHECKS_WARNING + ". Memory errors (e.g. SEGFAULT) will occur ...", UserWarning)
+        return real(*args, **kwargs)
+
+    monkeypatch.setattr(torch, "sparse_coo_tensor", warning_constructor)
+    n, h, w, stride = 1, 2, 5, 2
+    plan = PlanGradients.apply(torch.randn(n, h, w + 1, w + 1, dtype=torch.float64, requires_grad=True))
+    outputs = {"log_plan": plan, "disp_low": torch.zeros(n, h, w, dtype=torch.float64),
+               "disp": torch.zeros(n, h * stride, w * stride, dtype=torch.float64),
+               "occ": torch.full((n, h * stride, w * stride), 0.5, dtype=torch.float64), "stride": stride}
+    disp = torch.rand(n, h * stride, w * stride, dtype=torch.float64) * 4 + 0.3
+    loss = a.AAUformerLoss(a.LossWeights(rr=1, l1_raw=0, l1=0, occ_bce=0))(outputs, disp)["rr"]
+    with warnings.catch_warnings(record=True) as caught:
+        warnings.simplefilter("always")
+        (grad,) = torch.autograd.grad(loss, plan)
+    assert grad.layout == torch.sparse_coo
+    assert not [w for w in caught if loss_module.SPARSE_CHECKS_WARNING in str(w.message)]
+
+
 def test_model_gradients_are_the_same_with_the_sparse_plan_gradient(monkeypatch):
     """The whole training step's parameter gradients do not depend on the loss's sparse plan
     gradient (only the order of a few additions does)."""
