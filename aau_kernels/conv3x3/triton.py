@@ -88,12 +88,13 @@ def _forward(x, weight, bias, residual, relu: bool):
         residual = residual.contiguous(memory_format=torch.channels_last)
     y = _empty((n, o, h, w), x.dtype, x.device)
     p = n * h * w
-    tf32 = x.dtype == torch.float32 and torch.backends.cudnn.allow_tf32 and not INTERPRETING
+    # float32 follows cuDNN's TF32 setting; for half inputs "tf32" is ignored (as in the row kernels).
+    ieee = INTERPRETING or (x.dtype == torch.float32 and not torch.backends.cudnn.allow_tf32)
     with on_device_of(x):
         _conv3x3_fwd_kernel[(triton.cdiv(p, BLOCK_PIXELS),)](
             x, taps, bias, residual, y, p, h, w, c, o,
             HAS_BIAS=bias is not None, RELU=relu, HAS_RESIDUAL=residual is not None,
-            PRECISION="tf32" if tf32 else "ieee", UPCAST=INTERPRETING, STAGES=STAGES,
+            PRECISION="ieee" if ieee else "tf32", UPCAST=INTERPRETING, STAGES=STAGES,
             BLOCK_P=BLOCK_PIXELS, BLOCK_C=_block(c), BLOCK_O=_block(o), num_warps=NUM_WARPS)
     return y
 

@@ -64,7 +64,8 @@ CASES = [(2, 24, 64, 5, 7, "relu"), (1, 64, 16, 9, 13, "residual"), (2, 8, 16, 4
 @pytest.mark.parametrize("device", DEVICES)
 @pytest.mark.parametrize("n, c, o, h, w, epilogue", CASES)
 @pytest.mark.parametrize("bias", [True, False])
-def test_triton_matches_float64_formula(device, n, c, o, h, w, epilogue, bias, rng, poisoned):
+def test_triton_matches_float64_formula(device, n, c, o, h, w, epilogue, bias, rng, poisoned, monkeypatch):
+    monkeypatch.setattr(torch.backends.cudnn, "allow_tf32", False)  # float32 products, ours and cuDNN's backward
     x, weight, b = inputs(rng, n, c, o, h, w, torch.float32, device, bias)
     residual = torch.randn(n, o, h, w, generator=rng).to(device) if epilogue == "residual" else None
     grad = torch.randn(n, o, h, w, generator=rng).to(device)
@@ -132,6 +133,19 @@ def test_compile_sees_one_node_and_matches_eager(rng):
     x, weight, b = inputs(rng, 1, 16, 16, 5, 7, torch.float32, "cpu")
     fn = torch.compile(lambda x: ak.conv3x3(x, weight, b, relu=True, backend="triton"), fullgraph=True)
     torch.testing.assert_close(fn(x), ak.conv3x3(x, weight, b, relu=True, backend="triton"))
+
+
+@pytest.mark.gpu
+def test_gpu_float32_follows_cudnn_tf32_setting(rng, monkeypatch):
+    """float32 runs TF32 products where cuDNN would (its default), IEEE ones where it is off."""
+    x, weight, b = inputs(rng, 1, 24, 64, 40, 56, torch.float32, "cuda")
+    exact = formula(x, weight, b)
+    errors = {}
+    for tf32 in (True, False):
+        monkeypatch.setattr(torch.backends.cudnn, "allow_tf32", tf32)
+        errors[tf32] = (ak.conv3x3(x, weight, b, backend="triton").double() - exact).abs().max().item()
+    scale = exact.abs().max().item()
+    assert errors[False] < 1e-5 * scale < errors[True] < 1e-2 * scale
 
 
 @pytest.mark.gpu
