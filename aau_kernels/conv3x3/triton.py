@@ -1,11 +1,12 @@
 """Triton backend of ``conv3x3``: implicit GEMM on channels-last rows, the epilogue fused.
 
 Forward (``_conv3x3_fwd_kernel``): a program computes ``BLOCK_P`` consecutive pixels (flat over
-N·H·W, so a tile may span image rows) × all output channels. For each of the nine taps it loads
-the neighbours' channel rows (``[BLOCK_P, C]``, contiguous in channels-last memory, zero where
-the neighbour falls outside its image; a pipelined loop, not unrolled) and accumulates their product with that tap's ``[C, O]``
-weights in float32; the taps of one program read mostly the same lines, so the nine loads cost
-about three reads of the input from L2 and one from memory. Bias, then the ReLU or the residual,
+N·H·W, so a tile may span image rows) × all output channels. For each of the nine taps (a
+pipelined loop, not unrolled) it loads the neighbours' channel rows (``[BLOCK_P, C]``,
+contiguous in channels-last memory, zero where the neighbour falls outside its image) and
+accumulates their product with that tap's ``[C, O]`` weights in float32; the taps of one
+program read mostly the same lines, so the nine loads cost about three reads of the input from
+L2 and one from memory. Bias, then the ReLU or the residual,
 then one store. Channels are padded to powers of two ≥ 16 in registers only (masked loads).
 Backward: the ReLU's or the residual's share is elementwise, the convolution's is ATen's
 ``convolution_backward`` (cuDNN), so gradients match the reference's formula.
