@@ -2,12 +2,13 @@
 
 Functional custom ops ``aau_kernels::sinkhorn_cpp_fwd`` / ``_bwd`` (fake implementations and
 autograd registered) around C++ kernels that read the scores through their strides. The
-forward saves only the potentials of every iteration (``[R, iters, n+1]`` and
-``[R, iters, m+1]``); the backward replays the unrolled loop from them, so its extra memory is
-O(R·(n+m)·iters). Float32 (float16/bfloat16 scores converted here), float64 natively.
+forward saves the potentials of every iteration (``[R, iters, n+1]`` and ``[R, iters, m+1]``)
+and its own output, log T, from which the backward rebuilds the scores; it replays the unrolled
+loop from them, so its extra memory is O(R·(n+m)·iters) beyond what the caller holds. Float32 (float16/bfloat16 scores converted here), float64 natively.
 """
 from __future__ import annotations
 
+import math
 from typing import Optional
 
 import torch
@@ -66,13 +67,25 @@ def _(grad_out, scores, phi, u_hist, v_hist, iters):
 
 def _setup_context(ctx, inputs, output):
     scores, phi, iters = inputs
-    ctx.save_for_backward(scores, phi, output[1], output[2])
-    ctx.iters = iters
+    ctx.save_for_backward(output[0], phi, output[1], output[2])  # log T, not the scores
+    ctx.iters, ctx.scores_dtype = iters, scores.dtype
+
+
+def _scores_of_plan(log_plan: torch.Tensor, u_hist: torch.Tensor, v_hist: torch.Tensor) -> torch.Tensor:
+    """The scores rebuilt from the forward's output: log T = Z + u_T + v_T + log(n+m) (rounding
+    of the potentials only; −inf stays −inf). The caller holds log T anyway (the loss reads it),
+    so the backward keeps no second tensor of the scores' size, as the triton backend."""
+    n, m = log_plan.shape[1] - 1, log_plan.shape[2] - 1
+    z = log_plan[:, :n, :m] - math.log(n + m)
+    if u_hist.shape[1]:
+        z = z - u_hist[:, -1, :n, None] - v_hist[:, -1, None, :m]
+    return z
 
 
 def _backward(ctx, grad_out, _grad_u, _grad_v):
-    scores, phi, u_hist, v_hist = ctx.saved_tensors
-    return (*_backward_op(grad_out, scores, phi, u_hist, v_hist, ctx.iters), None)
+    log_plan, phi, u_hist, v_hist = ctx.saved_tensors
+    d_scores, d_phi = _backward_op(grad_out, _scores_of_plan(log_plan, u_hist, v_hist), phi, u_hist, v_hist, ctx.iters)
+    return d_scores.to(ctx.scores_dtype), d_phi, None
 
 
 _forward.register_autograd(_backward, setup_context=_setup_context)

@@ -289,6 +289,23 @@ def test_sinkhorn_gradients(rng, r, n, m, iters, kind, dtype):
 
 
 @needs_ext
+def test_sinkhorn_backward_keeps_log_t_not_the_scores(rng):
+    """The scores may change after the forward (the backward rebuilds them from log T, as the
+    triton backend does): the gradient is that of the scores the forward saw."""
+    base = masked_scores(rng, 2, 6, 5, "triangular").requires_grad_(True)
+    phi = torch.tensor(0.3, dtype=torch.float64, requires_grad=True)
+    weight = torch.randn(2, 7, 6, generator=rng, dtype=torch.float64)
+    ref_in = [base.detach().clone().requires_grad_(True), phi.detach().clone().requires_grad_(True)]
+    ref = ak.sinkhorn(*ref_in, iters=6, backend="torch").exp()
+    scores = base * 1.0  # a non-leaf that a saved-tensor version check would guard
+    out = ak.sinkhorn(scores, phi, iters=6, backend="cpp").exp()
+    with torch.no_grad():
+        scores.add_(1.0)
+    for g, g_ref in zip(grads(out, [base, phi], weight), grads(ref, ref_in, weight)):
+        torch.testing.assert_close(g, g_ref, **F64)
+
+
+@needs_ext
 def test_sinkhorn_gradcheck(rng):
     scores = masked_scores(rng, 2, 4, 3, "triangular").requires_grad_(True)
     phi = torch.tensor(0.2, dtype=torch.float64, requires_grad=True)
