@@ -1,8 +1,8 @@
 """Benchmark: the context adjustment layer's 3×3 convolutions at 960×540 (``aau_kernels.conv3x3``), one GPU.
 
 Each distinct convolution of the layer at full resolution, batch 1, in bf16 (as under the
-model's autocast), channels-last: disp_in (8 → 16 channels: disparity, image, ones, padding),
-a residual block's conv1 (24 → 64, ReLU) and conv2 (64 → 16, + the block's input), the
+model's autocast), channels-last: disp_in and the occlusion branch's first (8 → 16 channels:
+disparity or occlusion, image, ones, padding), a residual block's conv1 (24 → 64, ReLU) and conv2 (64 → 16, + the block's input), the
 occlusion branch's 16 → 16 (with and without a ReLU) and the 16 → 8 outputs. Competitors: the
 ``torch`` backend (cuDNN's convolution, then the in-place ReLU or the add: what the model runs
 without the fused kernel) and ``triton``. Median ms (do_bench) and in a CUDA graph, peak extra
@@ -27,8 +27,8 @@ from bench.common import try_measure, write_results
 
 HEIGHT, WIDTH = 540, 960
 # (name, input channels, output channels, epilogue, calls in one forward)
-LAYERS = [("disp_in", 8, 16, None, 1), ("block conv1", 24, 64, "relu", 8), ("block conv2", 64, 16, "residual", 8),
-          ("occ 8→16", 8, 16, None, 1), ("occ 16→16", 16, 16, None, 1), ("occ 16→16 relu", 16, 16, "relu", 2),
+LAYERS = [("disp_in, occ 8→16", 8, 16, None, 2), ("block conv1", 24, 64, "relu", 8),
+          ("block conv2", 64, 16, "residual", 8), ("occ 16→16", 16, 16, None, 1), ("occ 16→16 relu", 16, 16, "relu", 2),
           ("out 16→8", 16, 8, None, 2)]
 COLUMNS = ["layer", "C→O", "epilogue", "calls", "impl", "ms", "graph_ms", "host_ms", "peak_mb", "GB/s", "TFLOP/s",
            "× torch", "max_rel_diff", "error"]

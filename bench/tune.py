@@ -171,7 +171,9 @@ def rel_diff(got, want) -> float:
         g, w = g[finite], w[finite]
         if w.numel():
             diff = ((g - w).abs().max() / w.abs().max().clamp_min(1e-30)).item()
-            worst = math.inf if math.isnan(diff) else max(worst, diff)
+            if math.isnan(diff):
+                return math.inf
+            worst = max(worst, diff)
     return worst
 
 

@@ -77,4 +77,5 @@ def test_every_kernel_of_ours_has_a_category():
     sources = (Path(bm.__file__).parents[1] / "aau_kernels").rglob("*.py")
     kernels = {name for path in sources for name in re.findall(r"@triton\.jit(?:\(.*\))?\ndef (\w+_kernel)\(", path.read_text())}
     assert len(kernels) >= 14
-    assert {name: bm.kernel_category(name) for name in kernels if bm.kernel_category(name) == "other"} == {}
+    ours = {name for names in bm.OUR_KERNELS.values() for name in names}
+    assert kernels - ours == set()  # by exact name: "_conv3x3_fwd_kernel" would match cuDNN's "conv" pattern

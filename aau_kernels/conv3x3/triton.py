@@ -6,8 +6,8 @@ pipelined loop, not unrolled) it loads the neighbours' channel rows (``[BLOCK_P,
 contiguous in channels-last memory, zero where the neighbour falls outside its image) and
 accumulates their product with that tap's ``[C, O]`` weights in float32; the taps of one
 program read mostly the same lines, so the nine loads cost about three reads of the input from
-L2 and one from memory. Bias, then the ReLU or the residual,
-then one store. Channels are padded to powers of two ≥ 16 in registers only (masked loads).
+L2 and one from memory. Bias, then the ReLU or the residual, then one store. Channels are
+padded to powers of two ≥ 16 in registers only (masked loads).
 Backward: the ReLU's or the residual's share is elementwise, the convolution's is ATen's
 ``convolution_backward`` (cuDNN), so gradients match the reference's formula.
 """

@@ -4,7 +4,8 @@ Functional custom ops ``aau_kernels::sinkhorn_cpp_fwd`` / ``_bwd`` (fake impleme
 autograd registered) around C++ kernels that read the scores through their strides. The
 forward saves the potentials of every iteration (``[R, iters, n+1]`` and ``[R, iters, m+1]``)
 and its own output, log T, from which the backward rebuilds the scores; it replays the unrolled
-loop from them, so its extra memory is O(R·(n+m)·iters) beyond what the caller holds. Float32 (float16/bfloat16 scores converted here), float64 natively.
+loop from them, so its extra memory is O(R·(n+m)·iters) beyond what the caller holds. Float32
+(float16/bfloat16 scores converted here), float64 natively.
 """
 from __future__ import annotations
 

@@ -129,7 +129,7 @@ def test_bad_arguments_are_refused(bad, message):
 
 
 @pytest.mark.skipif(not tri.INTERPRETING, reason="compiles the interpreter's path on CPU")
-def test_compile_sees_one_node_and_matches_eager(rng):
+def test_compiles_without_graph_breaks_and_matches_eager(rng):
     x, weight, b = inputs(rng, 1, 16, 16, 5, 7, torch.float32, "cpu")
     fn = torch.compile(lambda x: ak.conv3x3(x, weight, b, relu=True, backend="triton"), fullgraph=True)
     torch.testing.assert_close(fn(x), ak.conv3x3(x, weight, b, relu=True, backend="triton"))
