@@ -2,8 +2,9 @@
 
 Each distinct convolution of the layer at full resolution, batch 1, in bf16 (as under the
 model's autocast), channels-last: disp_in and the occlusion branch's first (8 → 16 channels:
-disparity or occlusion, image, ones, padding), a residual block's conv1 (24 → 64, ReLU) and conv2 (64 → 16, + the block's input), the
-occlusion branch's 16 → 16 (with and without a ReLU) and the 16 → 8 outputs. Competitors: the
+disparity or occlusion, image, ones, padding), a residual block's conv1 (24 → 64, ReLU) and
+conv2 (64 → 16, + the block's input), the occlusion branch's 16 → 16 (with and without a ReLU)
+and the 16 → 8 outputs. Competitors: the
 ``torch`` backend (cuDNN's convolution, then the in-place ReLU or the add: what the model runs
 without the fused kernel) and ``triton``. Median ms (do_bench) and in a CUDA graph, peak extra
 memory; floors: bytes = one read of the input (and the residual) and one write of the output,

@@ -1,5 +1,6 @@
 """Loss terms and occlusion derivation."""
 import math
+import warnings
 
 import pytest
 import torch
@@ -278,8 +279,6 @@ def test_the_loss_gives_the_head_plan_a_sparse_gradient():
 def test_the_sparse_plan_gradient_says_nothing_about_invariant_checks(monkeypatch):
     """torch 2.11 warns on every sparse construction without checks, explicit opt-out or not;
     the loss's backward keeps that to itself (the indices are valid by construction)."""
-    import warnings
-
     import aauformer.loss as loss_module
     from aauformer.head import PlanGradients
 
@@ -301,7 +300,7 @@ def test_the_sparse_plan_gradient_says_nothing_about_invariant_checks(monkeypatc
         warnings.simplefilter("always")
         (grad,) = torch.autograd.grad(loss, plan)
     assert grad.layout == torch.sparse_coo
-    assert not [w for w in caught if loss_module.SPARSE_CHECKS_WARNING in str(w.message)]
+    assert not [c for c in caught if loss_module.SPARSE_CHECKS_WARNING in str(c.message)]
 
 
 def test_model_gradients_are_the_same_with_the_sparse_plan_gradient(monkeypatch):
