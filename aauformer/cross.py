@@ -9,7 +9,7 @@ import torch.nn.functional as F
 
 import aau_kernels as ak
 
-from .norm import LayerNorm
+from .norm import LayerNorm, fused_linear
 
 
 def sinusoidal_table(
@@ -47,14 +47,20 @@ class CrossAttention(nn.Module):
     def __init__(self, dim: int, heads: int, rpe: bool = True, temperature: float = 10000.0, backend=None):
         super().__init__()
         self.dim, self.heads, self.rpe, self.temperature, self.backend = dim, heads, rpe, temperature, backend
-        self.norm = LayerNorm(dim, backend, to_autocast=True)
+        self.norm = LayerNorm(dim, backend)
         self.qkv = nn.Linear(dim, 3 * dim)
         self.proj = nn.Linear(dim, dim)
 
-    def _project(self, x: torch.Tensor, part: slice) -> torch.Tensor:
+    def _project(self, x: torch.Tensor, part: slice, normed: bool = False) -> torch.Tensor:
+        """The q, k, v parts ``part`` of the qkv Linear on x; ``normed``: on the norm of x, in
+        the product's prologue."""
         c = self.dim
         bias = None if self.qkv.bias is None else self.qkv.bias[part.start * c : part.stop * c]
-        return F.linear(x, self.qkv.weight[part.start * c : part.stop * c], bias)
+        weight = self.qkv.weight[part.start * c : part.stop * c]
+        if not normed:
+            return F.linear(x, weight, bias)
+        return ak.linear(x, weight, bias, norm_weight=self.norm.weight, norm_bias=self.norm.bias, eps=self.norm.eps,
+                         backend=self.backend)
 
     def position_tables(self, width: int, pixels_per_step: int, like: torch.Tensor):
         """pq, pk: [heads, 2·width−1, d]; row t is the low-res offset t − (width−1)."""
@@ -73,10 +79,9 @@ class CrossAttention(nn.Module):
         """The right half's update r̂ (right queries on left keys), with the left half's qkv
         projection and the position tables, which the left pass reuses."""
         n, w = x.shape[0] // 2, x.shape[2]
-        normed = self.norm(x)
-        left_qkv = self.qkv(normed[:n])
+        left_qkv = self._project(x[:n], slice(0, 3), normed=True)
         _, k_l, v_l = _rows(left_qkv, 3, self.heads)
-        (q_r,) = _rows(self._project(normed[n:], slice(0, 1)), 1, self.heads)
+        (q_r,) = _rows(self._project(x[n:], slice(0, 1), normed=True), 1, self.heads)
         pq, pk = self.position_tables(w, pixels_per_step, k_l)
         r_hat = ak.row_attention(q_r, k_l, v_l, pq.flip(1), pk.flip(1), kv_len=kv_len, backend=self.backend)
         return left_qkv, self.proj(_unrows(r_hat, n)), pq, pk
@@ -88,8 +93,8 @@ class CrossAttention(nn.Module):
         (q_l,) = _rows(left_qkv[..., : self.dim], 1, self.heads)
         k_r, v_r = _rows(self._project(r_hat, slice(1, 3)), 2, self.heads)
         l_hat = ak.row_attention(q_l, k_r, v_r, pq, pk, kv_len=kv_len, backend=self.backend)
-        l_hat = self.proj(_unrows(l_hat, n))
-        return torch.cat([x[:n] + l_hat, x[n:] + r_hat], dim=0)
+        left = fused_linear(self.proj, _unrows(l_hat, n), residual=x[:n], backend=self.backend)
+        return torch.cat([left, x[n:] + r_hat], dim=0)
 
     def matching_scores(self, x: torch.Tensor, pixels_per_step: int, rows: int, cols: int,
                         out: Optional[torch.Tensor] = None) -> torch.Tensor:

@@ -1,5 +1,6 @@
-"""LayerNorm through ``aau_kernels.layer_norm`` and ``add_layer_norm`` (one fused kernel per call on
-the triton backend)."""
+"""LayerNorm through ``aau_kernels.layer_norm`` (one kernel per call on the triton backend), and
+:func:`fused_linear`: a Linear with the norm before it and the residual add after it in one
+``aau_kernels.linear`` call."""
 from __future__ import annotations
 
 from typing import Optional
@@ -27,11 +28,15 @@ class LayerNorm(nn.LayerNorm):
         return ak.layer_norm(x, self.weight, self.bias, eps=self.eps, out_dtype=self._out_dtype(x),
                              backend=self.backend)
 
-    def add(self, x: torch.Tensor, residual: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
-        """``(x + residual, self(x + residual))`` in one fused kernel on the triton backend."""
-        return ak.add_layer_norm(x, residual, self.weight, self.bias, eps=self.eps, out_dtype=self._out_dtype(x),
-                                 backend=self.backend)
-
     def _out_dtype(self, x: torch.Tensor) -> Optional[torch.dtype]:
         device = x.device.type
         return torch.get_autocast_dtype(device) if self.to_autocast and torch.is_autocast_enabled(device) else None
+
+
+def fused_linear(layer: nn.Linear, x: torch.Tensor, norm: Optional[LayerNorm] = None,
+                 residual: Optional[torch.Tensor] = None, backend: Optional[str] = None) -> torch.Tensor:
+    """``residual + layer(norm(x))`` (without ``norm``: of x; without ``residual``: no add), the
+    norm's output in the autocast dtype as ``LayerNorm(to_autocast=True)`` gives it."""
+    norm_weight, norm_bias, eps = (None, None, 1e-5) if norm is None else (norm.weight, norm.bias, norm.eps)
+    return ak.linear(x, layer.weight, layer.bias, norm_weight=norm_weight, norm_bias=norm_bias, eps=eps,
+                     residual=residual, backend=backend)

@@ -16,7 +16,7 @@ import aau_kernels as ak
 from .recompute import recomputed
 from .config import STRIDES
 from .conv import aligned_conv, alignment, round_up
-from .norm import LayerNorm
+from .norm import LayerNorm, fused_linear
 
 
 def _resize_matrix(source: int, target: int) -> torch.Tensor:
@@ -63,12 +63,14 @@ class WindowAttention(nn.Module):
         self.table = nn.Parameter(torch.empty((2 * window - 1) ** 2, heads))
         nn.init.trunc_normal_(self.table, std=0.02)
 
-    def forward(self, x: torch.Tensor, shift: int) -> torch.Tensor:
+    def forward(self, x: torch.Tensor, shift: int, norm: LayerNorm) -> torch.Tensor:
+        """``x + WSA(norm(x))``: the norm runs in the qkv product's prologue, the residual add in
+        the projection's epilogue (``aau_kernels.linear``)."""
         b, h, w, c = x.shape
-        qkv = self.qkv(x).view(b, h, w, 3, self.heads, c // self.heads)
+        qkv = fused_linear(self.qkv, x, norm=norm, backend=self.backend).view(b, h, w, 3, self.heads, c // self.heads)
         q, k, v = qkv.unbind(dim=3)
         out = ak.window_attention(q, k, v, self.table, window=self.window, shift=shift, backend=self.backend)
-        return self.proj(out.reshape(b, h, w, c))
+        return fused_linear(self.proj, out.reshape(b, h, w, c), residual=x, backend=self.backend)
 
 
 class Mlp(nn.Sequential):
@@ -94,7 +96,7 @@ class SwinBlock(nn.Module):
                  recompute: bool = False):
         super().__init__()
         self.shift, self.recompute = shift, recompute
-        self.norm1 = LayerNorm(dim, backend, to_autocast=True)
+        self.norm1 = LayerNorm(dim, backend)
         self.attn = WindowAttention(dim, heads, window, backend)
         self.norm2 = LayerNorm(dim, backend, to_autocast=True)
         self.mlp = Mlp(dim, int(round(dim * mlp_ratio)), recompute)
@@ -104,8 +106,9 @@ class SwinBlock(nn.Module):
         return x + self.mlp(normed)
 
     def _attention(self, x: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
-        """(x + WSA(LN(x)), the second norm of that sum): the residual add fused into the norm."""
-        return self.norm2.add(x, self.attn(self.norm1(x), self.shift))
+        """(x + WSA(LN(x)), the second norm of that sum)."""
+        x = self.attn(x, self.shift, self.norm1)
+        return x, self.norm2(x)
 
 
 class ConvBottleneck(nn.Sequential):
@@ -160,12 +163,13 @@ class PatchMerging(nn.Module):
 
     def __init__(self, dim: int, backend: Optional[str] = None):
         super().__init__()
-        self.norm = LayerNorm(4 * dim, backend, to_autocast=True)
+        self.backend = backend
+        self.norm = LayerNorm(4 * dim, backend)
         self.reduction = nn.Linear(4 * dim, 2 * dim, bias=False)
 
     def forward(self, x: torch.Tensor) -> torch.Tensor:
         x = torch.cat([x[:, 0::2, 0::2], x[:, 1::2, 0::2], x[:, 0::2, 1::2], x[:, 1::2, 1::2]], dim=-1)
-        return self.reduction(self.norm(x))
+        return fused_linear(self.reduction, x, norm=self.norm, backend=self.backend)
 
 
 class PatchExpand(nn.Module):

@@ -39,12 +39,14 @@ from triton.compiler import ASTSource, make_backend  # noqa: E402
 from triton.runtime import jit  # noqa: E402
 
 from aau_kernels.conv3x3 import triton as conv3x3  # noqa: E402
+from aau_kernels.linear import triton as linear  # noqa: E402
 from aau_kernels.layer_norm import triton as layer_norm  # noqa: E402
 from aau_kernels.row_attention import triton as row  # noqa: E402
 from aau_kernels.sinkhorn import triton as sinkhorn  # noqa: E402
 from aau_kernels.window_attention import triton as window  # noqa: E402
 from bench import common  # noqa: E402
 from bench.conv3x3 import HEIGHT as CONV_HEIGHT, LAYERS as CONV_LAYERS, WIDTH as CONV_WIDTH  # noqa: E402
+from bench.linear import LAYERS as LINEAR_LAYERS, LEVEL0_TOKENS  # noqa: E402
 from bench.row_attention import shape as row_shape  # noqa: E402
 from bench.sinkhorn import SHAPES as SINKHORN_SHAPES  # noqa: E402
 from bench.window_attention import SHAPES as WINDOW_SHAPES, WINDOW  # noqa: E402
@@ -210,6 +212,22 @@ def conv3x3_cases(dtypes) -> list[tuple[str, Callable]]:
     return cases
 
 
+def linear_cases(dtypes) -> list[tuple[str, Callable]]:
+    """The model's linears with their norms and residuals at 960×540, stride 2 (bench/linear.py's
+    layers), with the products in each dtype (a norm's input, the stream, float32)."""
+    cases = []
+    for name, level, k, n, norm, bias, residual, _ in LINEAR_LAYERS:
+        tokens = LEVEL0_TOKENS // 4 ** level
+        for dtype in dtypes:
+            x = torch.empty(tokens, k, dtype=torch.float32 if norm else dtype)
+            w, b = torch.empty(n, k, dtype=dtype), torch.empty(n, dtype=dtype) if bias else None
+            nw, nb = (torch.empty(k), torch.empty(k)) if norm else (None, None)
+            r = torch.empty(tokens, n) if residual else None
+            cases.append((f"linear {name} {_short(dtype)}", lambda x=x, w=w, b=b, nw=nw, nb=nb, r=r:
+                          linear._forward(x, w, b, nw, nb, r, 1e-5)))
+    return cases
+
+
 def _short(dtype: torch.dtype) -> str:
     return {torch.bfloat16: "bf16", torch.float16: "fp16", torch.float32: "fp32"}[dtype]
 
@@ -220,7 +238,7 @@ def cases(which: str) -> list[tuple[str, Callable]]:
     else:
         dtypes, head_dims = (torch.bfloat16, torch.float16, torch.float32), (16, 32, 64)
     return (window_cases(dtypes, head_dims) + row_cases(dtypes, head_dims) + sinkhorn_cases()
-            + layer_norm_cases(dtypes) + conv3x3_cases(dtypes))
+            + layer_norm_cases(dtypes) + conv3x3_cases(dtypes) + linear_cases(dtypes))
 
 
 def compile_all(which: str) -> list[dict]:

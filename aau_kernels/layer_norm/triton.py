@@ -35,6 +35,19 @@ INTERPRETER_PROGRAMS = 2
 
 
 @triton.jit
+def normalise_rows(x, cols, C, W, B, eps):
+    """The layer norm of a float32 tile of rows ``x`` [rows, BLOCK_C] whose columns ``cols`` ≥ C
+    are padding, with each row's mean and 1/std. Also the prologue of the fused linears."""
+    col_ok = cols < C
+    mean = tl.sum(x, 1) / C
+    centred = tl.where(col_ok[None, :], x - mean[:, None], 0.0)
+    rstd = 1.0 / tl.sqrt(tl.sum(centred * centred, 1) / C + eps)
+    w = tl.load(W + cols, mask=col_ok, other=0.0).to(tl.float32)
+    b = tl.load(B + cols, mask=col_ok, other=0.0).to(tl.float32)
+    return centred * rstd[:, None] * w[None, :] + b[None, :], mean, rstd
+
+
+@triton.jit
 def _layer_norm_fwd_kernel(X, RESIDUAL, TOTAL, W, B, Y, MEAN, RSTD, M, C, eps,
                            HAS_RESIDUAL: tl.constexpr, BLOCK_M: tl.constexpr, BLOCK_C: tl.constexpr):
     rows = tl.program_id(0) * BLOCK_M + tl.arange(0, BLOCK_M)
@@ -48,12 +61,7 @@ def _layer_norm_fwd_kernel(X, RESIDUAL, TOTAL, W, B, Y, MEAN, RSTD, M, C, eps,
         total = (x + tl.load(RESIDUAL + offsets, mask=mask, other=0.0).to(tl.float32)).to(TOTAL.dtype.element_ty)
         tl.store(TOTAL + offsets, total, mask=mask)
         x = total.to(tl.float32)
-    mean = tl.sum(x, 1) / C
-    centred = tl.where(mask, x - mean[:, None], 0.0)
-    rstd = 1.0 / tl.sqrt(tl.sum(centred * centred, 1) / C + eps)
-    w = tl.load(W + cols, mask=col_ok, other=0.0).to(tl.float32)
-    b = tl.load(B + cols, mask=col_ok, other=0.0).to(tl.float32)
-    y = centred * rstd[:, None] * w[None, :] + b[None, :]
+    y, mean, rstd = normalise_rows(x, cols, C, W, B, eps)
     tl.store(Y + offsets, y.to(Y.dtype.element_ty), mask=mask)
     tl.store(MEAN + rows, mean, mask=row_ok)
     tl.store(RSTD + rows, rstd, mask=row_ok)

@@ -21,15 +21,19 @@ import triton
 import triton.language as tl
 
 from .. import dispatch
+from ..layer_norm.triton import normalise_rows
 from ..triton_common import FusedOp, call_backward, interpreting, on_device_of
 
 INTERPRETING = interpreting()
-# Elements of a program's x tile (rows × padded input channels): 128 rows at K ≤ 64, fewer for
-# wider rows, at least 16 (tl.dot's smallest M). Output columns a product step, and warps.
-# Chosen by sm_90 registers (bench/sm90.py), untimed; bench/tune.py sweeps them.
+# Half-precision elements of a program's x tile and of a weight slice (padded input channels ×
+# rows or output columns; float32 products take half as many): 128 rows and 64 columns at K ≤
+# 64, fewer for wider rows, at least 16 (tl.dot's smallest tile), so that both operands fit
+# shared memory at every width. Chosen by sm_90 registers and shared memory (bench/sm90.py),
+# untimed; bench/tune.py sweeps them.
 TILE_ELEMS = 8192
+BLOCK_ROWS = 128
 BLOCK_COLUMNS = 64
-NUM_WARPS = 4
+NUM_WARPS = 8
 MAX_INPUT_FEATURES = 4096  # a wider row would not fit a program's registers
 
 
@@ -44,13 +48,7 @@ def _linear_fwd_kernel(X, NORM_W, NORM_B, W, B, RESIDUAL, Y, M, K, N, eps,
     rows64 = rows.to(tl.int64)
     x = tl.load(X + rows64[:, None] * K + ks[None, :], mask=row_ok[:, None] & k_ok[None, :], other=0.0)
     if NORM:  # float32 statistics of each row; the normalised row rounded once to the product's dtype
-        xf = x.to(tl.float32)
-        mean = tl.sum(xf, 1) / K
-        centred = tl.where(k_ok[None, :], xf - mean[:, None], 0.0)
-        rstd = 1.0 / tl.sqrt(tl.sum(centred * centred, 1) / K + eps)
-        norm_w = tl.load(NORM_W + ks, mask=k_ok, other=0.0).to(tl.float32)
-        norm_b = tl.load(NORM_B + ks, mask=k_ok, other=0.0).to(tl.float32)
-        x = centred * rstd[:, None] * norm_w[None, :] + norm_b[None, :]
+        x, _, _ = normalise_rows(x.to(tl.float32), ks, K, NORM_W, NORM_B, eps)
     x = x.to(W.dtype.element_ty)
     if UPCAST:  # the interpreter's dot takes float32 tiles
         x = x.to(tl.float32)
@@ -75,11 +73,12 @@ def _empty(shape, dtype, device) -> torch.Tensor:
     return torch.empty(shape, dtype=dtype, device=device)
 
 
-def _blocks(k: int, n: int) -> tuple[int, int, int]:
-    """(BLOCK_M, BLOCK_K, BLOCK_N)."""
+def _blocks(k: int, n: int, dtype: torch.dtype) -> tuple[int, int, int]:
+    """(BLOCK_M, BLOCK_K, BLOCK_N) for products in ``dtype``."""
     block_k = max(16, triton.next_power_of_2(k))
-    block_m = max(16, min(128, TILE_ELEMS // block_k))
-    return block_m, block_k, max(16, min(BLOCK_COLUMNS, triton.next_power_of_2(n)))
+    fits = TILE_ELEMS * 2 // (block_k * dtype.itemsize)
+    block_m = max(16, min(BLOCK_ROWS, fits))
+    return block_m, block_k, max(16, min(BLOCK_COLUMNS, fits, triton.next_power_of_2(n)))
 
 
 def _output_dtype(weight: torch.Tensor, residual: Optional[torch.Tensor]) -> torch.dtype:
@@ -93,7 +92,7 @@ def _forward(x, weight, bias, norm_weight, norm_bias, residual, eps: float):
     y = _empty((m, n), _output_dtype(weight, residual), x.device)
     if residual is not None:
         residual = residual.reshape(m, n).contiguous()
-    block_m, block_k, block_n = _blocks(k, n)
+    block_m, block_k, block_n = _blocks(k, n, weight.dtype)
     # float32 follows cuBLAS's TF32 setting; for half inputs "tf32" is ignored.
     ieee = INTERPRETING or (weight.dtype == torch.float32 and not torch.backends.cuda.matmul.allow_tf32)
     with on_device_of(x):

@@ -314,27 +314,16 @@ def test_gpu_add_bf16_at_model_shapes(shape, x_dtype, rng, poisoned):
     check_add_layer_norm(rng, shape, x_dtype, torch.bfloat16, torch.bfloat16, "cuda", "triton")
 
 
-def test_module_add_is_the_add_then_the_norm(rng):
-    from aauformer.norm import LayerNorm
-
-    feeds_linear = LayerNorm(24, to_autocast=True)
-    with torch.no_grad():
-        feeds_linear.weight.copy_(torch.randn(24, generator=rng))
-    x, residual = torch.randn(5, 24, generator=rng), torch.randn(5, 24, generator=rng).bfloat16()
-    total, normed = feeds_linear.add(x, residual)
-    assert torch.equal(total, x + residual) and torch.equal(normed, feeds_linear(x + residual))
-    with torch.autocast("cpu", torch.bfloat16):
-        total, normed = feeds_linear.add(x, residual)
-        assert total.dtype == torch.float32 and torch.equal(normed, feeds_linear(x + residual))
-
-
 def test_swin_block_keeps_its_math():
     from aauformer.swin import SwinBlock
 
     torch.manual_seed(0)
     block = SwinBlock(24, 3, 7, 3, 2.0, backend="torch")
     x = torch.randn(2, 9, 11, 24)
-    stream = x + block.attn(block.norm1(x), block.shift)
+    attn, (b, h, w, c) = block.attn, x.shape
+    q, k, v = attn.qkv(block.norm1(x)).view(b, h, w, 3, attn.heads, c // attn.heads).unbind(dim=3)
+    out = ak.window_attention(q, k, v, attn.table, window=attn.window, shift=block.shift, backend="torch")
+    stream = x + attn.proj(out.reshape(b, h, w, c))
     assert torch.equal(block(x), stream + block.mlp(block.norm2(stream)))
 
 
