@@ -9,7 +9,9 @@ writing exact zeros to it. A tensor may also carry a channel of ones (``aligned_
 ones=True)``) into which a convolution folds its bias (``fold_bias``): channels-last cuDNN
 convolutions leave the bias to a separate broadcast add, a full pass over the output that here
 costs as much as a fifth of the convolution. :class:`ReLUBeforeConv` rectifies a convolution's input in
-place and, in the backward, masks the incoming gradient in place too.
+place and, in the backward, masks the incoming gradient in place too. :func:`fused_conv3x3` runs
+the same placed weights through ``aau_kernels.conv3x3``, whose triton backend applies a ReLU or
+adds a residual before its one store.
 """
 from __future__ import annotations
 
@@ -20,6 +22,8 @@ import torch
 import torch.nn as nn
 import torch.nn.functional as F
 from torch.autograd.function import once_differentiable
+
+import aau_kernels as ak
 
 
 def round_up(n: int, multiple: int) -> int:
@@ -62,12 +66,23 @@ def aligned_conv(x: torch.Tensor, conv: nn.Conv2d, out_channels: int, out_at: in
     return F.conv2d(x, weight, bias, padding=conv.padding)
 
 
-def aligned_cat(tensors: list[torch.Tensor], multiple: int, ones: bool = False) -> torch.Tensor:
+def fused_conv3x3(x: torch.Tensor, conv: nn.Conv2d, out_channels: int, fold_bias: bool = False, relu: bool = False,
+                  residual: Optional[torch.Tensor] = None, backend: Optional[str] = None) -> torch.Tensor:
+    """:func:`aligned_conv` of a 3×3 ``conv`` on all of ``x``'s channels through
+    ``aau_kernels.conv3x3``, then ``relu`` or ``residual + ·`` in the same kernel; in x's dtype
+    (autocast does not apply to the op: the caller casts)."""
+    weight, bias = placed_weights(conv, out_channels, x.shape[1], fold_bias=fold_bias)
+    return ak.conv3x3(x, weight, bias, relu=relu, residual=residual, backend=backend)
+
+
+def aligned_cat(tensors: list[torch.Tensor], multiple: int, ones: bool = False,
+                dtype: Optional[torch.dtype] = None) -> torch.Tensor:
     """Channels-last concatenation [N, C, H, W], zero-padded to a multiple of ``multiple``
     channels, with ``ones``: a channel of ones right after the inputs (for a bias to fold
     into). Each input is copied once into its channels (``torch.cat`` would keep NCHW when the
-    first input has one channel, and the padding and the relayout would be passes of their own)."""
-    dtype = functools.reduce(torch.promote_types, [t.dtype for t in tensors])
+    first input has one channel, and the padding and the relayout would be passes of their own).
+    ``dtype``: the result's (default: the inputs' promoted dtype), converted in those copies."""
+    dtype = dtype or functools.reduce(torch.promote_types, [t.dtype for t in tensors])
     n, _, h, w = tensors[0].shape
     channels = sum(t.shape[1] for t in tensors)
     out = torch.empty(n, round_up(channels + int(ones), multiple), h, w, dtype=dtype, device=tensors[0].device,

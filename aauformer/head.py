@@ -9,7 +9,7 @@ from torch.nn.utils.parametrizations import weight_norm
 
 import aau_kernels as ak
 
-from .conv import ReLUBeforeConv, aligned_cat, aligned_conv, alignment, round_up
+from .conv import ReLUBeforeConv, aligned_cat, aligned_conv, alignment, fused_conv3x3, round_up
 from .recompute import recomputed
 
 MASS_EPS = 1e-6
@@ -65,19 +65,26 @@ def sparse_plan_gradient_ok(log_plan: torch.Tensor) -> bool:
 class ResBlock(nn.Module):
     """WDSR-style residual block that sees the normalised disparity at its input."""
 
-    def __init__(self, features: int, expansion: int):
+    def __init__(self, features: int, expansion: int, backend: Optional[str] = None):
         super().__init__()
+        self.backend = backend
         self.conv1 = weight_norm(nn.Conv2d(features + 1, features * expansion, 3, padding=1))
         self.conv2 = weight_norm(nn.Conv2d(features * expansion, features, 3, padding=1))
         self.act = ReLUBeforeConv()
 
-    def forward(self, x: torch.Tensor, d: torch.Tensor, multiple: int) -> torch.Tensor:
+    def forward(self, x: torch.Tensor, d: torch.Tensor, multiple: int, fused: bool = False) -> torch.Tensor:
         """x [N, F', H, W]: the features, zero-padded to F' = a multiple of ``multiple``
         channels; d [N, 1, H, W]: the normalised disparity. conv1 reads [d, x, ones] built here
         and folds its bias into the ones, so that only x (not that wider tensor) is the
-        residual stream: recomputation keeps one x per block, not one of its conv1 inputs."""
-        hidden = self.act(aligned_conv(aligned_cat([d, x[:, : self.conv2.out_channels]], multiple, ones=True),
-                                       self.conv1, self.conv1.out_channels, fold_bias=True))
+        residual stream: recomputation keeps one x per block, not one of its conv1 inputs.
+        ``fused``: the ReLU and the residual add run in the convolutions' own kernels
+        (``aau_kernels.conv3x3``; d and x in the convolutions' dtype)."""
+        inputs = aligned_cat([d, x[:, : self.conv2.out_channels]], multiple, ones=True)
+        if fused:
+            hidden = fused_conv3x3(inputs, self.conv1, self.conv1.out_channels, fold_bias=True, relu=True,
+                                   backend=self.backend)
+            return fused_conv3x3(hidden, self.conv2, x.shape[1], residual=x, backend=self.backend)
+        hidden = self.act(aligned_conv(inputs, self.conv1, self.conv1.out_channels, fold_bias=True))
         return x + aligned_conv(hidden, self.conv2, x.shape[1])
 
 
@@ -88,13 +95,18 @@ class ContextAdjustmentLayer(nn.Module):
     ``recompute``: under autograd, the residual blocks and the occlusion branch keep only their
     inputs and run again in the backward pass (their full-resolution activations are most of a
     training step's memory: 8 blocks × 64 channels).
+    Without autograd, on the triton backend, every convolution runs through
+    ``aau_kernels.conv3x3`` with the ReLUs and the blocks' residual adds in its epilogue (cuDNN
+    reaches about a fifth of these layers' bytes floor, and leaves those to passes of their
+    own); training keeps cuDNN and the in-place ReLU backward (:class:`ReLUBeforeConv`).
     """
 
-    def __init__(self, blocks: int = 8, features: int = 16, expansion: int = 4, recompute: bool = False):
+    def __init__(self, blocks: int = 8, features: int = 16, expansion: int = 4, recompute: bool = False,
+                 backend: Optional[str] = None):
         super().__init__()
-        self.features, self.recompute = features, recompute
+        self.features, self.recompute, self.backend = features, recompute, backend
         self.disp_in = nn.Conv2d(4, features, 3, padding=1)
-        self.disp_blocks = nn.ModuleList(ResBlock(features, expansion) for _ in range(blocks))
+        self.disp_blocks = nn.ModuleList(ResBlock(features, expansion, backend) for _ in range(blocks))
         self.disp_out = nn.Conv2d(features, 1, 3, padding=1)
 
         def wn(cin, cout):
@@ -118,28 +130,44 @@ class ContextAdjustmentLayer(nn.Module):
         of the occlusion branch carry a channel of ones into which those convolutions fold
         their biases (aauformer.conv)."""
         multiple = alignment(image, channel_multiple)
+        fused = not torch.is_grad_enabled() and ak.dispatch.backend_for(image.device, self.backend) == "triton"
         mean = disparity.mean(dim=(1, 2, 3), keepdim=True)
         std = disparity.std(dim=(1, 2, 3), keepdim=True, correction=0)
         d = (disparity - mean) / (std + 1e-6)
         image = image.to(d.dtype)
-        x = aligned_conv(aligned_cat([d, image], multiple, ones=True), self.disp_in,
-                         round_up(self.features, multiple), fold_bias=True)
+        device = image.device.type
+        # The fused convolutions run in their input's dtype: give them autocast's.
+        conv_dtype = torch.get_autocast_dtype(device) if fused and torch.is_autocast_enabled(device) else None
+        x = self._conv(aligned_cat([d, image], multiple, ones=True, dtype=conv_dtype), self.disp_in,
+                       round_up(self.features, multiple), fused, fold_bias=True)
         d_x = d.to(x.dtype)
         for block in self.disp_blocks:
-            x = recomputed(block, x, d_x, multiple, recompute=self.recompute)
-        residual = aligned_conv(x, self.disp_out, round_up(1, multiple))[:, :1]
+            x = recomputed(block, x, d_x, multiple, fused, recompute=self.recompute)
+        residual = self._conv(x, self.disp_out, round_up(1, multiple), fused)[:, :1]
         refined = (d + residual.to(d.dtype)) * std + mean
-        y = aligned_cat([(occlusion - 0.5) / 0.5, image], multiple, ones=True)
-        y = recomputed(self._occlusion_logits, y, multiple, recompute=self.recompute)
+        y = aligned_cat([(occlusion - 0.5) / 0.5, image], multiple, ones=True, dtype=conv_dtype)
+        y = recomputed(self._occlusion_logits, y, multiple, fused, recompute=self.recompute)
         occ = torch.sigmoid(y[:, :1].to(d.dtype))
         return refined.contiguous(), occ.contiguous()
 
-    def _occlusion_logits(self, y: torch.Tensor, multiple: int) -> torch.Tensor:
+    def _conv(self, x: torch.Tensor, conv: nn.Conv2d, out_channels: int, fused: bool, fold_bias: bool = False,
+              relu: bool = False) -> torch.Tensor:
+        """``conv`` on x (aauformer.conv's placed weights), then ``relu`` when ``fused`` (the
+        unfused path rectifies with its :class:`ReLUBeforeConv` layers)."""
+        if fused:
+            return fused_conv3x3(x, conv, out_channels, fold_bias=fold_bias, relu=relu, backend=self.backend)
+        return aligned_conv(x, conv, out_channels, fold_bias=fold_bias)
+
+    def _occlusion_logits(self, y: torch.Tensor, multiple: int, fused: bool = False) -> torch.Tensor:
         """The occlusion branch on [occlusion, image, ones, zeros]; the first convolution folds
-        its bias into the ones."""
-        for index, layer in enumerate(self.occ):
-            y = layer(y) if isinstance(layer, ReLUBeforeConv) else aligned_conv(
-                y, layer, round_up(layer.out_channels, multiple), fold_bias=index == 0)
+        its bias into the ones. ``fused``: each ReLU runs in the convolution before it."""
+        layers = list(self.occ)
+        for index, layer in enumerate(layers):
+            if isinstance(layer, ReLUBeforeConv):
+                y = y if fused else layer(y)
+                continue
+            relu = index + 1 < len(layers) and isinstance(layers[index + 1], ReLUBeforeConv)
+            y = self._conv(y, layer, round_up(layer.out_channels, multiple), fused, fold_bias=index == 0, relu=relu)
         return y
 
 
@@ -149,7 +177,7 @@ class RegressionHead(nn.Module):
         super().__init__()
         self.iters, self.backend = iters, backend
         self.phi = nn.Parameter(torch.zeros(()))
-        self.cal = ContextAdjustmentLayer(cal_blocks, cal_features, cal_expansion, recompute)
+        self.cal = ContextAdjustmentLayer(cal_blocks, cal_features, cal_expansion, recompute, backend)
 
     def transport(self, scores: torch.Tensor) -> torch.Tensor:
         """Log transport plan [R, w+1, w+1] of matching scores [R, w, w], at the parameters'

@@ -145,6 +145,52 @@ def test_context_adjustment_convolutions_are_channel_aligned(rng):
         assert cin % 8 == 0 and cout % 8 == 0 and channels_last, mode.seen
 
 
+@pytest.mark.parametrize("channel_multiple", [1, 8])
+def test_context_adjustment_fused_inference_matches_the_unfused_layer(rng, channel_multiple, monkeypatch):
+    """On the triton backend without autograd every convolution of the context adjustment is one
+    ``conv3x3`` call with its ReLU or residual add fused, and the outputs are the unfused
+    layer's (float32 within rounding, bf16 autocast within bf16 rounding); under autograd the
+    layer keeps the unfused path."""
+    pytest.importorskip("aau_kernels.conv3x3.triton")
+    from aauformer import conv as conv_module
+    from aauformer.head import ContextAdjustmentLayer
+
+    torch.manual_seed(0)
+    unfused = ContextAdjustmentLayer(blocks=2, backend="torch")
+    for p in unfused.parameters():
+        p.data.normal_(0, 0.3)
+    fused = ContextAdjustmentLayer(blocks=2, backend="triton")
+    fused.load_state_dict(unfused.state_dict())
+    epilogues, conv3x3 = [], ak.conv3x3
+
+    def counted(x, weight, bias, *, relu, residual, backend):
+        epilogues.append("relu" if relu else "residual" if residual is not None else None)
+        assert backend == "triton"
+        return conv3x3(x, weight, bias, relu=relu, residual=residual, backend=backend)
+
+    monkeypatch.setattr(conv_module.ak, "conv3x3", counted)
+    disparity = torch.rand(1, 1, 11, 17, generator=rng) * 20
+    occlusion = torch.rand(1, 1, 11, 17, generator=rng)
+    image = torch.randn(1, 3, 11, 17, generator=rng)
+    with torch.no_grad():
+        expected = unfused(disparity, occlusion, image, channel_multiple=channel_multiple)
+        assert epilogues == []
+        got = fused(disparity, occlusion, image, channel_multiple=channel_multiple)
+        # disp_in, each block's conv1 (ReLU) and conv2 (residual), disp_out, the occlusion branch
+        assert epilogues == [None] + ["relu", "residual"] * 2 + [None, None, "relu", None, "relu", None]
+        for g, e in zip(got, expected):
+            torch.testing.assert_close(g, e, rtol=1e-4, atol=1e-4 * e.abs().max().item())
+        with torch.autocast("cpu", dtype=torch.bfloat16):
+            got_bf16 = fused(disparity, occlusion, image, channel_multiple=channel_multiple)
+            expected_bf16 = unfused(disparity, occlusion, image, channel_multiple=channel_multiple)
+    for g, e, tolerance in zip(got_bf16, expected_bf16, (0.05 * expected[0].std().item(), 0.03)):
+        assert g.dtype == torch.float32
+        torch.testing.assert_close(g, e, rtol=0, atol=tolerance)
+    epilogues.clear()
+    fused(disparity.requires_grad_(), occlusion, image, channel_multiple=channel_multiple)[0].sum().backward()
+    assert epilogues == []
+
+
 @pytest.mark.filterwarnings("ignore::torch.jit.TracerWarning")
 def test_context_adjustment_traces_and_the_trace_fits_other_sizes(rng):
     """torch.jit.trace of the context adjustment (the ones channel's count once reached

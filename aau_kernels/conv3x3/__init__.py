@@ -5,8 +5,8 @@ full resolution, 24 → 64 and 64 → 16 channels, where cuDNN's kernels reach a
 bytes floor and leave the ReLU and the residual add to passes of their own over 64- and
 16-channel tensors (bench/results/h200/model_profile_compiled_triton_s2.md). The triton backend
 computes a tile of pixels × all output channels per program, as nine tap GEMMs on channels-last
-rows, and applies the ReLU or adds the residual before its one store. (The model calls it
-from branch ``cal-fused-conv`` only, until it is timed on a GPU.)
+rows, and applies the ReLU or adds the residual before its one store. The model's context
+adjustment layer calls it in inference on the triton backend.
 """
 from __future__ import annotations
 
