@@ -61,6 +61,9 @@ ELEMS_PER_THREAD = 32
 # 1 at the setting above).
 STRIP_STAGES = 3
 SCORE_TILE = (64, 64)
+# Forward programs an SM, spread over the problems (each takes a contiguous run of strips): one
+# program per problem left 270 two-warp programs for 132 SMs at stride 2, latency-bound.
+FORWARD_PROGRAMS_PER_SM = 8
 MAX_COLUMNS = 8192  # m + 1 beyond this would need a column-tiled row pass
 # Kernels are built for the interpreter when TRITON_INTERPRET=1 is set at import time.
 INTERPRETING = interpreting()
@@ -135,13 +138,24 @@ def _store_log_plan(out_row, stride_oi, stride_oj, z, u, v, rows, cols, n, m, lo
 
 
 @triton.jit
-def _sinkhorn_fwd_kernel(
-    s_ptr, phi_ptr, out_ptr, u_ptr, v_ptr, live_ptr,
-    n, m, iters, log_n, log_m, log_nm,
+def _problem_partials(part_ptr, slot, r, m):
+    """Problem r's column partials in ``slot`` (a pass's parity) of the [2, R, P, 2, m+1]
+    scratch: program q's k-th vector at ``+ (2q + k)·(m+1)``."""
+    return part_ptr + (slot * tl.num_programs(0) + r) * tl.num_programs(1) * 2 * (m + 1)
+
+
+@triton.jit
+def _sinkhorn_fwd_first_kernel(
+    s_ptr, phi_ptr, out_ptr, u_ptr, v_ptr, live_ptr, part_ptr,
+    n, m, iters, strips_per_program, log_nm,
     stride_sr, stride_si, stride_sj, stride_or, stride_oi, stride_oj,
     BLOCK_I: tl.constexpr, BLOCK_J: tl.constexpr, STAGES: tl.constexpr,
 ):
+    """Pass 0 (u_0 = v_0 = 0) on program p's strips of problem r: the live column range of
+    each score row, u_0 and the partial column LSE of Z (running max, rescaled sum) into
+    slot 0 of the scratch; log T itself when T = 0."""
     r = tl.program_id(0).to(tl.int64)
+    p = tl.program_id(1)
     s_row = s_ptr + r * stride_sr
     out_row = out_ptr + r * stride_or
     u_row = u_ptr + r * (iters + 1) * (n + 1)  # u_t at u_row + t * (n + 1)
@@ -151,17 +165,17 @@ def _sinkhorn_fwd_kernel(
     strip = tl.arange(0, BLOCK_I)
     cols = tl.arange(0, BLOCK_J)
     col_ok = cols <= m
-    log_nu = _log_marginal(cols, m, log_n, log_nm)
-    num_strips = (n + BLOCK_I) // BLOCK_I  # ⌈(n + 1) / BLOCK_I⌉
+    first = p * strips_per_program
+    last = tl.minimum(first + strips_per_program, (n + BLOCK_I) // BLOCK_I)  # ⌈(n + 1) / BLOCK_I⌉ strips
 
-    # Pass 0 (u_0 = v_0 = 0): live column range of every score row, and the column LSE of Z
-    # as a running max / rescaled sum. The dustbin row puts phi in every column, so phi is a
-    # finite starting max (no −inf − −inf).
     v = tl.zeros([BLOCK_J], tl.float32)
-    tl.store(v_row + cols, v, mask=col_ok)
+    if p == 0:
+        tl.store(v_row + cols, v, mask=col_ok)
+    # The dustbin row puts phi in every column, so phi bounds every program's column max from
+    # below: a finite starting max (no −inf − −inf), also for programs without that row.
     col_max = tl.zeros([BLOCK_J], tl.float32) + phi
     col_sum = tl.zeros([BLOCK_J], tl.float32)
-    for s in tl.range(0, num_strips, num_stages=STAGES):
+    for s in tl.range(first, last, num_stages=STAGES):
         rows = s * BLOCK_I + strip
         z = _load_z(s_row, stride_si, stride_sj, rows, cols, n, m, 0, m, phi)
         live = (z != float("-inf")) & (rows[:, None] < n) & (cols[None, :] < m)
@@ -177,43 +191,95 @@ def _sinkhorn_fwd_kernel(
                        + tl.sum(tl.exp2((z - new_max[None, :]) * LOG2E), 0))
             col_max = new_max
     if iters > 0:
-        v = tl.where(col_ok, log_nu - col_max - _log2(tl.where(col_ok, col_sum, 1.0)) * LN2, 0.0)
-        tl.store(v_row + (m + 1) + cols, v, mask=col_ok)
+        mine = _problem_partials(part_ptr, 0, r, m) + p * 2 * (m + 1)
+        tl.store(mine + cols, col_max, mask=col_ok)
+        tl.store(mine + (m + 1) + cols, col_sum, mask=col_ok)
 
-    # Passes t = 1..T: row update u_t = u_{t−1} + b − log(row mass of exp(Z + u_{t−1} + v_t));
-    # then the column mass of the new plan exp(Z + u_t + v_t) = e · μ_i / row_mass → v_{t+1},
-    # or, in the last pass, log T (bounds in the module docstring: no running max needed).
-    # The column sums accumulate per element and reduce once per pass.
-    for t in range(1, iters + 1):
-        tl.debug_barrier()  # u_{t−1} and the live ranges were stored by other threads
-        col_acc = tl.zeros([BLOCK_I, BLOCK_J], tl.float32)
-        v2 = v * LOG2E
-        # Strip s + 1's scores and strip s + 2's live ranges load while strip s is reduced.
-        lo, hi = _live_columns(live_row, strip, n, m)
-        z_next = _load_z(s_row, stride_si, stride_sj, strip, cols, n, m, lo, hi, phi)
-        lo_rows, hi_rows = _live_ranges(live_row, strip + BLOCK_I, n, m)
-        for s in tl.range(0, num_strips, num_stages=STAGES):
-            rows = s * BLOCK_I + strip
-            row_ok = rows <= n
-            z = z_next
-            lo, hi = _live_union(lo_rows, hi_rows)
-            z_next = _load_z(s_row, stride_si, stride_sj, rows + BLOCK_I, cols, n, m, lo, hi, phi)
-            lo_rows, hi_rows = _live_ranges(live_row, rows + 2 * BLOCK_I, n, m)
-            log_mu = _log_marginal(rows, n, log_m, log_nm)
-            u_prev = tl.load(u_row + (t - 1) * (n + 1) + rows, mask=row_ok, other=0.0)
-            e = tl.exp2(z * LOG2E + (u_prev * LOG2E)[:, None] + v2[None, :])
-            row_mass = tl.where(row_ok, tl.sum(e, 1), 1.0)
-            step2 = log_mu * LOG2E - _log2(row_mass)  # (u_t − u_{t−1}) · log2(e)
-            u = u_prev + step2 * LN2
-            tl.store(u_row + t * (n + 1) + rows, u, mask=row_ok)
-            if t < iters:
-                col_acc += e * tl.where(row_ok, tl.exp2(step2), 0.0)[:, None]  # e · μ_i / row_mass
-            else:
-                _store_log_plan(out_row, stride_oi, stride_oj, z, u, v, rows, cols, n, m, log_nm)
-        if t < iters:
-            col_mass = tl.where(col_ok, tl.sum(col_acc, 0), 1.0)
-            v = tl.where(col_ok, v + log_nu - _log2(col_mass) * LN2, 0.0)
-            tl.store(v_row + (t + 1) * (m + 1) + cols, v, mask=col_ok)
+
+@triton.jit
+def _sinkhorn_fwd_pass_kernel(
+    s_ptr, phi_ptr, out_ptr, u_ptr, v_ptr, live_ptr, part_ptr,
+    n, m, iters, t, strips_per_program, log_n, log_m, log_nm,
+    stride_sr, stride_si, stride_sj, stride_or, stride_oi, stride_oj,
+    BLOCK_I: tl.constexpr, BLOCK_J: tl.constexpr, STAGES: tl.constexpr, LAST: tl.constexpr,
+):
+    """Pass t ≥ 1 on program p's strips of problem r: v_t from the last pass's column partials
+    of all the problem's programs, then per strip the row update u_t and either the partial
+    column mass of the new plan (into slot t mod 2) or, in the last pass (t = T), log T."""
+    r = tl.program_id(0).to(tl.int64)
+    p = tl.program_id(1)
+    programs = tl.num_programs(1)
+    s_row = s_ptr + r * stride_sr
+    out_row = out_ptr + r * stride_or
+    u_row = u_ptr + r * (iters + 1) * (n + 1)  # u_t at u_row + t * (n + 1)
+    v_row = v_ptr + r * (iters + 1) * (m + 1)
+    live_row = live_ptr + r * n * 2
+    phi = tl.load(phi_ptr).to(tl.float32)
+    strip = tl.arange(0, BLOCK_I)
+    cols = tl.arange(0, BLOCK_J)
+    col_ok = cols <= m
+    log_nu = _log_marginal(cols, m, log_n, log_nm)
+    first = p * strips_per_program
+    last = tl.minimum(first + strips_per_program, (n + BLOCK_I) // BLOCK_I)  # ⌈(n + 1) / BLOCK_I⌉ strips
+
+    # v_t, the same in every program of the problem (program 0 saves it). t = 1: the column
+    # LSE of Z from pass 0's running maxima and rescaled sums; t > 1: the column mass of the
+    # last plan, v_t = v_{t−1} + a − log(column mass).
+    parts = _problem_partials(part_ptr, (t - 1) % 2, r, m)
+    if t == 1:
+        col_max = tl.zeros([BLOCK_J], tl.float32) + phi
+        col_sum = tl.zeros([BLOCK_J], tl.float32)
+        for q in range(programs):
+            part_max = tl.load(parts + q * 2 * (m + 1) + cols, mask=col_ok, other=phi)
+            part_sum = tl.load(parts + (q * 2 + 1) * (m + 1) + cols, mask=col_ok, other=0.0)
+            new_max = tl.maximum(col_max, part_max)
+            col_sum = (col_sum * tl.exp2((col_max - new_max) * LOG2E)
+                       + part_sum * tl.exp2((part_max - new_max) * LOG2E))
+            col_max = new_max
+        v = tl.where(col_ok, log_nu - col_max - _log2(tl.where(col_ok, col_sum, 1.0)) * LN2, 0.0)
+    else:
+        col_mass = tl.zeros([BLOCK_J], tl.float32)
+        for q in range(programs):
+            col_mass += tl.load(parts + q * 2 * (m + 1) + cols, mask=col_ok, other=0.0)
+        v_prev = tl.load(v_row + (t - 1) * (m + 1) + cols, mask=col_ok, other=0.0)
+        v = tl.where(col_ok, v_prev + log_nu - _log2(tl.where(col_ok, col_mass, 1.0)) * LN2, 0.0)
+    if p == 0:
+        tl.store(v_row + t * (m + 1) + cols, v, mask=col_ok)
+
+    # Row update u_t = u_{t−1} + b − log(row mass of exp(Z + u_{t−1} + v_t)); the new plan
+    # exp(Z + u_t + v_t) = e · μ_i / row_mass (bounds in the module docstring: no running max
+    # needed), whose column sums accumulate per element and reduce once per program.
+    # Strip s + 1's scores and strip s + 2's live ranges load while strip s is reduced; rows
+    # past this program's strips read as dead, so no score of another program's strips is
+    # loaded (in place, that program may have overwritten them with log T).
+    end = tl.minimum(n, last * BLOCK_I)
+    col_acc = tl.zeros([BLOCK_I, BLOCK_J], tl.float32)
+    v2 = v * LOG2E
+    rows = first * BLOCK_I + strip
+    lo, hi = _live_columns(live_row, rows, end, m)
+    z_next = _load_z(s_row, stride_si, stride_sj, rows, cols, n, m, lo, hi, phi)
+    lo_rows, hi_rows = _live_ranges(live_row, rows + BLOCK_I, end, m)
+    for s in tl.range(first, last, num_stages=STAGES):
+        rows = s * BLOCK_I + strip
+        row_ok = rows <= n
+        z = z_next
+        lo, hi = _live_union(lo_rows, hi_rows)
+        z_next = _load_z(s_row, stride_si, stride_sj, rows + BLOCK_I, cols, n, m, lo, hi, phi)
+        lo_rows, hi_rows = _live_ranges(live_row, rows + 2 * BLOCK_I, end, m)
+        log_mu = _log_marginal(rows, n, log_m, log_nm)
+        u_prev = tl.load(u_row + (t - 1) * (n + 1) + rows, mask=row_ok, other=0.0)
+        e = tl.exp2(z * LOG2E + (u_prev * LOG2E)[:, None] + v2[None, :])
+        row_mass = tl.where(row_ok, tl.sum(e, 1), 1.0)
+        step2 = log_mu * LOG2E - _log2(row_mass)  # (u_t − u_{t−1}) · log2(e)
+        u = u_prev + step2 * LN2
+        tl.store(u_row + t * (n + 1) + rows, u, mask=row_ok)
+        if LAST:
+            _store_log_plan(out_row, stride_oi, stride_oj, z, u, v, rows, cols, n, m, log_nm)
+        else:
+            col_acc += e * tl.where(row_ok, tl.exp2(step2), 0.0)[:, None]  # e · μ_i / row_mass
+    if not LAST:
+        mine = _problem_partials(part_ptr, t % 2, r, m) + p * 2 * (m + 1)
+        tl.store(mine + cols, tl.sum(col_acc, 0), mask=col_ok)
 
 
 @triton.jit
@@ -359,6 +425,14 @@ def _blocks(n: int, m: int) -> tuple[int, int, int]:
     return block_i, block_j, _num_warps(block_i * block_j)
 
 
+def _strips_per_program(r: int, num_strips: int, device: torch.device) -> int:
+    """Strips of one forward program: FORWARD_PROGRAMS_PER_SM programs an SM (132 SMs off
+    CUDA) over the r problems, at least one and at most one a strip per problem."""
+    sms = torch.cuda.get_device_properties(device).multi_processor_count if device.type == "cuda" else 132
+    programs = max(1, min(num_strips, triton.cdiv(FORWARD_PROGRAMS_PER_SM * sms, max(r, 1))))
+    return triton.cdiv(num_strips, programs)
+
+
 def _logs(n: int, m: int) -> tuple[float, float, float]:
     return math.log(n), math.log(m), math.log(n + m)
 
@@ -374,10 +448,17 @@ def _forward_into(scores: torch.Tensor, phi: torch.Tensor, log_plan: torch.Tenso
         v = _empty((r, iters + 1, m + 1), torch.float32, device)
         live = _empty((r, n, 2), torch.int32, device)
         block_i, block_j, num_warps = _blocks(n, m)
-        _sinkhorn_fwd_kernel[(r,)](
-            scores, phi, log_plan, u, v, live, n, m, iters, *_logs(n, m), *scores.stride(), *log_plan.stride(),
-            BLOCK_I=block_i, BLOCK_J=block_j, STAGES=STRIP_STAGES, num_warps=num_warps,
-        )
+        num_strips = triton.cdiv(n + 1, block_i)
+        strips = _strips_per_program(r, num_strips, device)
+        grid = (r, triton.cdiv(num_strips, strips))  # no program without strips
+        partials = _empty((2, *grid, 2, m + 1), torch.float32, device)
+        tensors = (scores, phi, log_plan, u, v, live, partials)
+        strides = (*scores.stride(), *log_plan.stride())
+        blocks = dict(BLOCK_I=block_i, BLOCK_J=block_j, STAGES=STRIP_STAGES, num_warps=num_warps)
+        _sinkhorn_fwd_first_kernel[grid](*tensors, n, m, iters, strips, math.log(n + m), *strides, **blocks)
+        for t in range(1, iters + 1):  # a launch a pass: each reads the column partials of all the last's programs
+            _sinkhorn_fwd_pass_kernel[grid](*tensors, n, m, iters, t, strips, *_logs(n, m), *strides,
+                                            LAST=t == iters, **blocks)
     return u, v, live
 
 
