@@ -240,6 +240,54 @@ def test_in_place_matches_reference(rng, poisoned, monkeypatch, device, r, n, m,
     assert torch.isnan(big[:, 0]).all() and torch.isnan(big[:, :, :2]).all() and torch.isnan(big[:, :, -1]).all()
 
 
+# r, n, m, iters, mask, phi: at 64-element strips 6, 5 and 4 strips of 4 rows a problem.
+SPLIT_CASES = [
+    (2, 23, 9, 4, "lower", 0.3),
+    (1, 17, 11, 3, "upper", -0.7),
+    (2, 13, 9, 2, "holes", 1.5),
+]
+
+
+@pytest.mark.parametrize("device", DEVICES)
+@pytest.mark.parametrize("r,n,m,iters,mask,phi", SPLIT_CASES)
+def test_forward_split_over_programs(rng, poisoned, monkeypatch, device, r, n, m, iters, mask, phi):
+    """One program a problem, a few (2 strips each, the last program's run shorter when the
+    count is odd) and one a strip, out of place and in place: log T against the float64
+    formula, the saved potentials against the unsplit run's (float32 rounding: the column sums
+    add in another order) and the live ranges equal."""
+    monkeypatch.setattr(tri, "STRIP_ELEMS", 64)
+    scores = masked_scores(rng, r, n, m, mask)
+    expected = naive_sinkhorn(scores, phi, iters)
+    phi = torch.tensor(phi, device=device)
+    num_strips = -(-(n + 1) // tri._blocks(n, m)[0])
+    assert num_strips >= 4
+    saved = {}
+    for strips in (num_strips, 2, 1):
+        monkeypatch.setattr(tri, "_strips_per_program", lambda r, num_strips, device: strips)
+        log_plan, *saved[strips] = tri.sinkhorn_fwd(scores.float().to(device), phi, iters)
+        plan = torch.full((r, n + 1, m + 1), float("nan"), device=device)
+        plan[:, :n, :m] = scores.float().to(device)
+        with torch.no_grad():
+            ak.sinkhorn_(plan, phi, iters=iters, backend="triton")
+        for out in (log_plan, plan):
+            torch.testing.assert_close(out.cpu().double(), expected, rtol=1e-5, atol=1e-4)
+    u, v, live = saved[num_strips]
+    for split_u, split_v, split_live in saved.values():
+        torch.testing.assert_close(split_u, u, rtol=1e-6, atol=1e-5)
+        torch.testing.assert_close(split_v, v, rtol=1e-6, atol=1e-5)
+        assert torch.equal(split_live, live)
+
+
+def test_forward_programs_fill_the_gpu_with_at_most_one_a_strip(monkeypatch):
+    cpu = torch.device("cpu")  # counted as 132 SMs
+    assert tri.FORWARD_PROGRAMS_PER_SM == 8
+    assert tri._strips_per_program(270, 121, cpu) == 31  # stride 2: 4 programs a problem
+    assert tri._strips_per_program(2, 121, cpu) == 1  # few problems: one program a strip
+    assert tri._strips_per_program(4000, 121, cpu) == 121  # many: one program a problem
+    monkeypatch.setattr(tri, "FORWARD_PROGRAMS_PER_SM", 16)
+    assert tri._strips_per_program(270, 121, cpu) == 16  # ⌈121 / 8⌉
+
+
 @pytest.mark.parametrize("device", DEVICES)
 def test_in_place_opcheck_and_compile(rng, device):
     scores = masked_scores(rng, 2, 4, 5, "lower").float().to(device)
