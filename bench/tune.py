@@ -11,8 +11,9 @@ next parameter; ``--rounds`` passes). Settings searched:
   row          row_attention.triton.launch_config (tile width, warps, stages),
                BACKWARD_PROGRAMS_PER_SM and DIAGONAL_GROUPS: forward + backward, bf16
                (forward timed too)
-  sinkhorn     sinkhorn.triton.STRIP_STAGES, STRIP_ELEMS, ELEMS_PER_THREAD, SCORE_TILE:
-               forward + backward at 270×480², lower mask, 10 iterations (forward timed too)
+  sinkhorn     sinkhorn.triton.STRIP_STAGES, STRIP_ELEMS, ELEMS_PER_THREAD, SCORE_TILE,
+               FORWARD_PROGRAMS_PER_SM: forward + backward at 270×480², lower mask, 10
+               iterations (forward timed too)
   conv3x3      conv3x3.triton.BLOCK_PIXELS, NUM_WARPS, STAGES: the context adjustment
                layer's residual block at 960×540 in bf16 (conv1 24 → 64 with its ReLU, then
                conv2 64 → 16 with the residual), inference: its "fwd" pass only
@@ -121,13 +122,16 @@ def sinkhorn_case():
     scores, phi, grad = sinkhorn_bench.inputs(r, n, m, "lower")
     closures = sinkhorn_bench.passes(lambda s, p: ak.sinkhorn(s, p, iters=10, backend="triton"), scores, phi, grad)
     shipped = {"strip_elems": sinkhorn_triton.STRIP_ELEMS, "elems_per_thread": sinkhorn_triton.ELEMS_PER_THREAD,
-               "strip_stages": sinkhorn_triton.STRIP_STAGES, "score_tile": list(sinkhorn_triton.SCORE_TILE)}
+               "strip_stages": sinkhorn_triton.STRIP_STAGES, "score_tile": list(sinkhorn_triton.SCORE_TILE),
+               "forward_programs_per_sm": sinkhorn_triton.FORWARD_PROGRAMS_PER_SM}
     choices = {"strip_stages": [1, 2, 3], "strip_elems": [2048, 4096, 8192, 16384], "elems_per_thread": [4, 8, 16, 32],
-               "score_tile": [[16, 128], [32, 128], [64, 64], [32, 256], [64, 128]]}
+               "score_tile": [[16, 128], [32, 128], [64, 64], [32, 256], [64, 128]],
+               "forward_programs_per_sm": [1, 2, 4, 8, 16]}
 
     def setting(config):
         return common.patched(sinkhorn_triton, STRIP_ELEMS=config["strip_elems"], ELEMS_PER_THREAD=config["elems_per_thread"],
-                       STRIP_STAGES=config["strip_stages"], SCORE_TILE=tuple(config["score_tile"]))
+                       STRIP_STAGES=config["strip_stages"], SCORE_TILE=tuple(config["score_tile"]),
+                       FORWARD_PROGRAMS_PER_SM=config["forward_programs_per_sm"])
 
     return {"fwd+bwd": closures["fwd+bwd"], "fwd": closures["fwd"]}, shipped, choices, setting
 

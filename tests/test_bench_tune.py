@@ -4,7 +4,9 @@ import math
 import pytest
 import torch
 
-from bench.tune import coordinate_search, objective, objective_first, rel_diff
+from aau_kernels.sinkhorn import triton as sinkhorn_triton
+from bench import sinkhorn as sinkhorn_bench
+from bench.tune import coordinate_search, objective, objective_first, rel_diff, sinkhorn_case
 
 CHOICES = {"a": [0, 1, 2, 3, 4], "b": [0, 1, 2, 3, 4]}
 
@@ -98,3 +100,13 @@ def test_rel_diff_compares_finite_entries_and_requires_the_masked_ones_to_agree(
     broken[0, 0, 4] = math.nan
     assert rel_diff([broken], [want]) == math.inf
     assert rel_diff([want, nudged], [want, want]) == pytest.approx(0.1, rel=1e-5)
+
+
+def test_the_sinkhorn_search_sweeps_every_shipped_setting(monkeypatch):
+    monkeypatch.setattr(sinkhorn_bench, "inputs", lambda *args: (None, None, None))  # no GPU tensors
+    _, shipped, choices, setting = sinkhorn_case()
+    assert set(shipped) == set(choices) and all(shipped[name] in choices[name] for name in choices)
+    assert choices["forward_programs_per_sm"] == [1, 2, 4, 8, 16]
+    with setting(dict(shipped, forward_programs_per_sm=2)):
+        assert sinkhorn_triton.FORWARD_PROGRAMS_PER_SM == 2
+    assert sinkhorn_triton.FORWARD_PROGRAMS_PER_SM == shipped["forward_programs_per_sm"]
