@@ -1,15 +1,23 @@
-"""Triton backend of ``sinkhorn`` (SPEC §1.3): all iterations in one launch, replay backward.
+"""Triton backend of ``sinkhorn`` (SPEC §1.3): a launch a pass forward, replay backward.
 
 Notation (per problem r): Z ``[n+1, m+1]`` is the scores with the dustbin row and column
 (phi), ``a = log ν`` (columns), ``b = log μ`` (rows), ``u_0 = v_0 = 0`` and for t = 1..T:
 ``v_t = a − LSE_i(Z + u_{t−1})``, ``u_t = b − LSE_j(Z + v_t)``; ``log T = Z + u_T + v_T + log(n+m)``.
 
-Forward (``_sinkhorn_fwd_kernel``, one program per problem). The program walks Z in strips of
+Forward: T + 1 launches, one a pass, each of ``(R, P)`` programs. Z is walked in strips of
 ``BLOCK_I`` full-width rows (``BLOCK_J`` ≥ m+1 columns, so v and the column sums are register
-vectors). Pass 0 computes the column LSE of Z (u = 0) with an online max and records each score
-row's live column range: columns outside ``[lo, hi)`` are −inf, so later passes never load them
-(the model's lower-triangular mask halves the traffic). Passes t = 1..T read Z once each, in the
-linear domain: per strip, ``e = exp(Z + u_{t−1} + v_t)`` gives the row masses, so
+vectors); program p of problem r takes a contiguous run of strips. One program a problem gave
+only 270 two-warp programs for 132 SMs at stride 2, latency-bound: P is chosen so that all
+problems together have about ``FORWARD_PROGRAMS_PER_SM`` programs an SM, at most one a strip.
+A pass's column sums need every strip of the problem, so each program writes its partial
+column vector to a small float32 scratch ``[2, R, P, 2, m+1]`` (slot t mod 2 for pass t), and
+every program of the next launch first reduces the P partials of its problem to the same v
+(program 0 saves it): the launch boundary is the barrier. Pass 0
+(``_sinkhorn_fwd_first_kernel``) records each score row's live column range — columns outside
+``[lo, hi)`` are −inf, so later passes never load them (the model's lower-triangular mask halves
+the traffic) — and the partial column LSE of Z (u = 0) as a running max and rescaled sum.
+Passes t = 1..T (``_sinkhorn_fwd_pass_kernel``) read Z once each, in the linear domain: per
+strip, ``e = exp(Z + u_{t−1} + v_t)`` gives the row masses, so
 ``u_t = u_{t−1} + b − log(row mass)``, and the same registers ``e · μ_i / row mass`` are the new
 plan, whose column sums give ``v_{t+1} = v_t + a − log(column mass)``; the last pass writes
 log T. No running max is needed: after a column update every term is ≤ ν_j ≤ 1, a row mass is
@@ -52,8 +60,9 @@ LN2 = tl.constexpr(0.6931471805599453)
 # Elements of one full-width strip of the row kernels and per thread (so 2 warps for 2048), and
 # the tile of the score-gradient kernel. Small programs, many of them: each strip waits on its
 # score loads, so more programs an SM hide more of that latency. bench/tune.py sweeps them; on
-# an H200 (2026-12-23, s2 scores, graph replay) this setting ran the forward in 1.63 ms and
-# forward+backward in 4.10 against 1.77 and 4.79 for the earlier 4096 / 16 / 1 / (16, 128).
+# an H200 (2026-12-23, s2 scores, graph replay, one forward program a problem) this setting ran
+# the forward in 1.63 ms and forward+backward in 4.10 against 1.77 and 4.79 for the earlier
+# 4096 / 16 / 1 / (16, 128).
 STRIP_ELEMS = 2048
 ELEMS_PER_THREAD = 32
 # Software-pipelining stages of the strip loops (1: none): 2 or 3 stage the next strips' scores
@@ -62,7 +71,8 @@ ELEMS_PER_THREAD = 32
 STRIP_STAGES = 3
 SCORE_TILE = (64, 64)
 # Forward programs an SM, spread over the problems (each takes a contiguous run of strips): one
-# program per problem left 270 two-warp programs for 132 SMs at stride 2, latency-bound.
+# program per problem left 270 two-warp programs for 132 SMs at stride 2, latency-bound. 8
+# gives stride 2 four programs a problem (untimed; bench/tune.py sweeps it).
 FORWARD_PROGRAMS_PER_SM = 8
 MAX_COLUMNS = 8192  # m + 1 beyond this would need a column-tiled row pass
 # Kernels are built for the interpreter when TRITON_INTERPRET=1 is set at import time.
@@ -145,6 +155,13 @@ def _problem_partials(part_ptr, slot, r, m):
 
 
 @triton.jit
+def _program_strips(strips_per_program, n, BLOCK_I: tl.constexpr):
+    """The forward program's contiguous run [first, last) of its problem's ⌈(n+1)/BLOCK_I⌉ strips."""
+    first = tl.program_id(1) * strips_per_program
+    return first, tl.minimum(first + strips_per_program, (n + BLOCK_I) // BLOCK_I)
+
+
+@triton.jit
 def _sinkhorn_fwd_first_kernel(
     s_ptr, phi_ptr, out_ptr, u_ptr, v_ptr, live_ptr, part_ptr,
     n, m, iters, strips_per_program, log_nm,
@@ -165,8 +182,7 @@ def _sinkhorn_fwd_first_kernel(
     strip = tl.arange(0, BLOCK_I)
     cols = tl.arange(0, BLOCK_J)
     col_ok = cols <= m
-    first = p * strips_per_program
-    last = tl.minimum(first + strips_per_program, (n + BLOCK_I) // BLOCK_I)  # ⌈(n + 1) / BLOCK_I⌉ strips
+    first, last = _program_strips(strips_per_program, n, BLOCK_I)
 
     v = tl.zeros([BLOCK_J], tl.float32)
     if p == 0:
@@ -219,12 +235,11 @@ def _sinkhorn_fwd_pass_kernel(
     cols = tl.arange(0, BLOCK_J)
     col_ok = cols <= m
     log_nu = _log_marginal(cols, m, log_n, log_nm)
-    first = p * strips_per_program
-    last = tl.minimum(first + strips_per_program, (n + BLOCK_I) // BLOCK_I)  # ⌈(n + 1) / BLOCK_I⌉ strips
+    first, last = _program_strips(strips_per_program, n, BLOCK_I)
 
     # v_t, the same in every program of the problem (program 0 saves it). t = 1: the column
-    # LSE of Z from pass 0's running maxima and rescaled sums; t > 1: the column mass of the
-    # last plan, v_t = v_{t−1} + a − log(column mass).
+    # LSE of Z from pass 0's running maxima and rescaled sums; t > 1: from the column masses
+    # of the last pass's plan, v_t = v_{t−1} + a − log(column mass).
     parts = _problem_partials(part_ptr, (t - 1) % 2, r, m)
     if t == 1:
         col_max = tl.zeros([BLOCK_J], tl.float32) + phi
@@ -249,9 +264,9 @@ def _sinkhorn_fwd_pass_kernel(
     # Row update u_t = u_{t−1} + b − log(row mass of exp(Z + u_{t−1} + v_t)); the new plan
     # exp(Z + u_t + v_t) = e · μ_i / row_mass (bounds in the module docstring: no running max
     # needed), whose column sums accumulate per element and reduce once per program.
-    # Strip s + 1's scores and strip s + 2's live ranges load while strip s is reduced; rows
+    # Strip s + 1's scores and strip s + 2's live ranges load while strip s is reduced. Rows
     # past this program's strips read as dead, so no score of another program's strips is
-    # loaded (in place, that program may have overwritten them with log T).
+    # loaded: no bytes spent on them, and in place that program may have overwritten them.
     end = tl.minimum(n, last * BLOCK_I)
     col_acc = tl.zeros([BLOCK_I, BLOCK_J], tl.float32)
     v2 = v * LOG2E
@@ -480,7 +495,7 @@ def sinkhorn_fwd(scores: torch.Tensor, phi: torch.Tensor,
 def sinkhorn_inplace(plan: torch.Tensor, phi: torch.Tensor, iters: int) -> None:
     """``plan`` [R, n+1, m+1] float32 holds the scores in ``plan[:, :n, :m]``; overwritten with
     log T. Safe in place: the forward's last pass reads each strip of scores once, then
-    writes that strip of log T, and no later read touches it."""
+    writes that strip of log T in the same program, and no other program reads the strip."""
     _forward_into(plan[:, :-1, :-1], phi, plan, iters)
 
 
