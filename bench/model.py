@@ -287,7 +287,8 @@ OUR_KERNELS = {
     "window attention": ("_window_attention_fwd_kernel", "_window_attention_bwd_kernel", "_table_grad_kernel"),
     "row attention": ("_attention_fwd_kernel", "_logits_fwd_kernel", "_bwd_delta_kernel", "_bwd_kernel",
                       "_bwd_finish_kernel", "_band_table_grad_kernel"),
-    "sinkhorn": ("_sinkhorn_fwd_kernel", "_sinkhorn_bwd_replay_kernel", "_sinkhorn_bwd_scores_kernel"),
+    "sinkhorn": ("_sinkhorn_fwd_first_kernel", "_sinkhorn_fwd_pass_kernel", "_sinkhorn_bwd_replay_kernel",
+                 "_sinkhorn_bwd_scores_kernel"),
     "layer norm": ("_layer_norm_fwd_kernel", "_layer_norm_bwd_kernel"),
     "conv3x3": ("_conv3x3_fwd_kernel",),
 }

@@ -441,8 +441,8 @@ def _blocks(n: int, m: int) -> tuple[int, int, int]:
 
 
 def _strips_per_program(r: int, num_strips: int, device: torch.device) -> int:
-    """Strips of one forward program: FORWARD_PROGRAMS_PER_SM programs an SM (132 SMs off
-    CUDA) over the r problems, at least one and at most one a strip per problem."""
+    """Strips of one forward program: about FORWARD_PROGRAMS_PER_SM programs an SM (132 SMs
+    off CUDA) over all r problems, from one program a problem to one a strip."""
     sms = torch.cuda.get_device_properties(device).multi_processor_count if device.type == "cuda" else 132
     programs = max(1, min(num_strips, triton.cdiv(FORWARD_PROGRAMS_PER_SM * sms, max(r, 1))))
     return triton.cdiv(num_strips, programs)
