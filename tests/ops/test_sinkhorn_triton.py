@@ -240,11 +240,12 @@ def test_in_place_matches_reference(rng, poisoned, monkeypatch, device, r, n, m,
     assert torch.isnan(big[:, 0]).all() and torch.isnan(big[:, :, :2]).all() and torch.isnan(big[:, :, -1]).all()
 
 
-# r, n, m, iters, mask, phi: at 64-element strips 6, 5 and 4 strips of 4 rows a problem.
+# r, n, m, iters, mask, phi: at 64-element strips 6, 5 and 4 strips of 4 rows a problem (the
+# last case's last strip holds the dustbin row alone).
 SPLIT_CASES = [
     (2, 23, 9, 4, "lower", 0.3),
     (1, 17, 11, 3, "upper", -0.7),
-    (2, 13, 9, 2, "holes", 1.5),
+    (2, 12, 9, 2, "holes", 1.5),
 ]
 
 
