@@ -29,7 +29,7 @@ INTERPRETING = interpreting()
 # rows or output columns; float32 products take half as many): 128 rows and 64 columns at K ≤
 # 64, fewer for wider rows, at least 16 (tl.dot's smallest tile), so that both operands fit
 # shared memory at every width. Chosen by sm_90 registers and shared memory (bench/sm90.py),
-# untimed; bench/tune.py sweeps them.
+# untimed.
 TILE_ELEMS = 8192
 BLOCK_ROWS = 128
 BLOCK_COLUMNS = 64
