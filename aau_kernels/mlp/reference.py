@@ -1,0 +1,32 @@
+"""The definition of ``mlp``: torch's Linear → GELU → Linear in the product dtype, then the residual add.
+
+The same operations, in the same order and dtypes, as ``residual + nn.Sequential(Linear, GELU,
+Linear)(x)`` under the caller's autocast (the model's Swin blocks before the op existed), so that
+the torch backend gives their numbers bit for bit.
+"""
+from __future__ import annotations
+
+from typing import Optional
+
+import torch
+import torch.nn.functional as F
+from torch.utils.checkpoint import checkpoint
+
+
+def _cast(t: Optional[torch.Tensor], dtype: torch.dtype) -> Optional[torch.Tensor]:
+    return None if t is None else t.to(dtype)
+
+
+def _products(x, w1, b1, w2, b2, dtype: torch.dtype) -> torch.Tensor:
+    # The casts are autocast's own (a no-op for it when dtype is the autocast dtype).
+    hidden = F.gelu(F.linear(x.to(dtype), w1.to(dtype), _cast(b1, dtype)))
+    return F.linear(hidden, w2.to(dtype), _cast(b2, dtype))
+
+
+def mlp(x: torch.Tensor, w1: torch.Tensor, b1: Optional[torch.Tensor], w2: torch.Tensor, b2: Optional[torch.Tensor],
+        residual: Optional[torch.Tensor], *, dtype: torch.dtype, recompute: bool) -> torch.Tensor:
+    if recompute and torch.is_grad_enabled():  # keep only the inputs; the hidden runs again in the backward
+        out = checkpoint(_products, x, w1, b1, w2, b2, dtype, use_reentrant=False, preserve_rng_state=False)
+    else:
+        out = _products(x, w1, b1, w2, b2, dtype)
+    return out if residual is None else residual + out
