@@ -40,11 +40,13 @@ from triton.runtime import jit  # noqa: E402
 
 from aau_kernels.conv3x3 import triton as conv3x3  # noqa: E402
 from aau_kernels.layer_norm import triton as layer_norm  # noqa: E402
+from aau_kernels.mlp import triton as mlp  # noqa: E402
 from aau_kernels.row_attention import triton as row  # noqa: E402
 from aau_kernels.sinkhorn import triton as sinkhorn  # noqa: E402
 from aau_kernels.window_attention import triton as window  # noqa: E402
 from bench import common  # noqa: E402
 from bench.conv3x3 import HEIGHT as CONV_HEIGHT, LAYERS as CONV_LAYERS, WIDTH as CONV_WIDTH  # noqa: E402
+from bench.mlp import specs as mlp_specs  # noqa: E402
 from bench.row_attention import shape as row_shape  # noqa: E402
 from bench.sinkhorn import SHAPES as SINKHORN_SHAPES  # noqa: E402
 from bench.window_attention import SHAPES as WINDOW_SHAPES, WINDOW  # noqa: E402
@@ -210,6 +212,20 @@ def conv3x3_cases(dtypes) -> list[tuple[str, Callable]]:
     return cases
 
 
+def mlp_cases(dtypes) -> list[tuple[str, Callable]]:
+    """The Swin blocks' MLPs at 960×540, stride 2 (bench/mlp.py's shapes: every level, the three
+    presets' hidden widths), with the float32 residual stream; x in the product dtype."""
+    cases = []
+    for spec in mlp_specs():
+        t, c, h = spec["tokens"], spec["c"], spec["hidden"]
+        w1, b1, w2, b2, residual = torch.empty(h, c), torch.empty(h), torch.empty(c, h), torch.empty(c), torch.empty(t, c)
+        for dtype in dtypes:
+            x = torch.empty(t, c, dtype=dtype)
+            cases.append((f"mlp {spec['preset']} l{spec['level']} {c}→{h} {_short(dtype)}",
+                          lambda x=x, w1=w1, b1=b1, w2=w2, b2=b2, r=residual, d=dtype: mlp._forward(x, w1, b1, w2, b2, r, d)))
+    return cases
+
+
 def _short(dtype: torch.dtype) -> str:
     return {torch.bfloat16: "bf16", torch.float16: "fp16", torch.float32: "fp32"}[dtype]
 
@@ -220,7 +236,7 @@ def cases(which: str) -> list[tuple[str, Callable]]:
     else:
         dtypes, head_dims = (torch.bfloat16, torch.float16, torch.float32), (16, 32, 64)
     return (window_cases(dtypes, head_dims) + row_cases(dtypes, head_dims) + sinkhorn_cases()
-            + layer_norm_cases(dtypes) + conv3x3_cases(dtypes))
+            + layer_norm_cases(dtypes) + conv3x3_cases(dtypes) + mlp_cases(dtypes))
 
 
 def compile_all(which: str) -> list[dict]:

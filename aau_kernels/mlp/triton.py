@@ -22,12 +22,17 @@ from .. import dispatch
 from ..triton_common import FusedOp, call_backward, interpreting, on_device_of
 
 INTERPRETING = interpreting()
-BLOCK_HIDDEN = 64
-# (widest padded channels, tokens a program, warps): the input tile and the output accumulator
-# a program holds grow with the channels. Chosen by sm_90 register counts only (Triton 3.9,
-# untimed; bench/sm90.py): TODO
-LAUNCH = ((128, 64, 4), (256, 64, 8), (512, 32, 8))
-MAX_CHANNELS = LAUNCH[-1][0]
+# (widest padded channels, tokens a program, hidden units a chunk, warps, pipeline stages) for
+# half and for float32 products: the input tile and the output accumulator a program holds grow
+# with the channels, and float32 tiles take twice the registers (and IEEE products run on the
+# FMA units). Chosen by sm_90 register counts and shared memory only (Triton 3.9, untimed;
+# bench/sm90.py): at the model's widths no spills, 102–206 registers for bf16, 80–200 for
+# IEEE float32 (≤ 166 with TF32). Level 3 (384 channels, padded to 512) gets 128 programs.
+LAUNCH = {
+    "half": ((64, 64, 64, 4, 2), (128, 64, 32, 8, 2), (256, 64, 32, 8, 2), (512, 32, 32, 8, 2)),
+    "float32": ((128, 32, 16, 4, 2), (256, 32, 16, 8, 2), (512, 32, 16, 16, 2)),
+}
+MAX_CHANNELS = 512
 
 
 @triton.jit
@@ -95,15 +100,16 @@ def _forward(x, w1, b1, w2, b2, residual, dtype: torch.dtype):
         residual = residual.reshape(m, o).contiguous()
     y = _empty((m, o), _out_dtype(residual, dtype), x.device)
     block_c, block_o = _block(c), _block(o)
-    block_m, warps = next((tokens, warps) for width, tokens, warps in LAUNCH if max(block_c, block_o) <= width)
     # float32 follows cuBLAS's TF32 setting (nn.Linear's); for half inputs "tf32" is ignored.
-    ieee = INTERPRETING or (dtype == torch.float32 and not torch.backends.cuda.matmul.allow_tf32)
+    ieee = dtype == torch.float32 and not torch.backends.cuda.matmul.allow_tf32
+    table = LAUNCH["float32" if dtype == torch.float32 else "half"]
+    block_m, block_h, warps, stages = next(settings for width, *settings in table if max(block_c, block_o) <= width)
     with on_device_of(x):
         _mlp_fwd_kernel[(triton.cdiv(m, block_m),)](
             rows, _cast(w1, dtype), _cast(b1, dtype), _cast(w2, dtype), _cast(b2, dtype), residual, y, m, c, h, o,
             HAS_B1=b1 is not None, HAS_B2=b2 is not None, HAS_RESIDUAL=residual is not None,
-            PRECISION="ieee" if ieee else "tf32", UPCAST=INTERPRETING,
-            BLOCK_M=block_m, BLOCK_C=block_c, BLOCK_H=BLOCK_HIDDEN, BLOCK_O=block_o, num_warps=warps)
+            PRECISION="ieee" if ieee or INTERPRETING else "tf32", UPCAST=INTERPRETING,
+            BLOCK_M=block_m, BLOCK_C=block_c, BLOCK_H=block_h, BLOCK_O=block_o, num_warps=warps, num_stages=stages)
     return y.view(*x.shape[:-1], o)
 
 
