@@ -72,17 +72,22 @@ class WindowAttention(nn.Module):
 
 
 class Mlp(nn.Sequential):
-    """Linear → GELU → Linear. ``recompute``: under autograd only the input is kept (the caller's
-    norm output, which the first Linear would keep anyway); the hidden activations (``hidden``
-    channels a token, twice the input's at the default ratio, in the autocast dtype) are
-    recomputed in the backward, the first Linear included."""
+    """Linear → GELU → Linear, and the residual add after it: one ``aau_kernels.mlp`` call on the
+    model's backend (the modules hold the parameters and give them their state-dict names; the
+    GELU is the op's exact one). ``recompute``: under autograd only the input is kept (the
+    caller's norm output, which the first Linear would keep anyway); the hidden activations
+    (``hidden`` channels a token, twice the input's at the default ratio, in the autocast dtype)
+    are recomputed in the backward, the first Linear included. The triton backend always works
+    that way; the torch and cpp backends checkpoint their Linears and GELU."""
 
-    def __init__(self, dim: int, hidden: int, recompute: bool = False):
+    def __init__(self, dim: int, hidden: int, backend: Optional[str] = None, recompute: bool = False):
         super().__init__(nn.Linear(dim, hidden), nn.GELU(), nn.Linear(hidden, dim))
-        self.recompute = recompute
+        self.backend, self.recompute = backend, recompute
 
-    def forward(self, x: torch.Tensor) -> torch.Tensor:
-        return recomputed(super().forward, x, recompute=self.recompute)
+    def forward(self, x: torch.Tensor, residual: Optional[torch.Tensor] = None) -> torch.Tensor:
+        fc1, _, fc2 = self
+        return ak.mlp(x, fc1.weight, fc1.bias, fc2.weight, fc2.bias, residual=residual, recompute=self.recompute,
+                      backend=self.backend)
 
 
 class SwinBlock(nn.Module):
@@ -97,11 +102,11 @@ class SwinBlock(nn.Module):
         self.norm1 = LayerNorm(dim, backend, to_autocast=True)
         self.attn = WindowAttention(dim, heads, window, backend)
         self.norm2 = LayerNorm(dim, backend, to_autocast=True)
-        self.mlp = Mlp(dim, int(round(dim * mlp_ratio)), recompute)
+        self.mlp = Mlp(dim, int(round(dim * mlp_ratio)), backend, recompute)
 
     def forward(self, x: torch.Tensor) -> torch.Tensor:
         x, normed = recomputed(self._attention, x, recompute=self.recompute)
-        return x + self.mlp(normed)
+        return self.mlp(normed, residual=x)  # x + MLP(normed), the add fused on the triton backend
 
     def _attention(self, x: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
         """(x + WSA(LN(x)), the second norm of that sum): the residual add fused into the norm."""
