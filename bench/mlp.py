@@ -83,7 +83,8 @@ def main(argv=None) -> None:
 
                 with torch.enable_grad() if mode == "fwd+bwd" else torch.no_grad():
                     result = run()
-                    outputs[impl] = torch.cat([t.float().flatten() for t in (result if mode == "fwd+bwd" else [result])])
+                    flat = result if mode == "fwd+bwd" else [result]
+                    outputs[impl] = torch.cat([t.float().flatten() for t in flat])
                     measured = try_measure(run, graph=True)
                 row = dict(preset=spec["preset"], level=spec["level"], tokens=spec["tokens"],
                            **{"C→H": f"{spec['c']}→{spec['hidden']}"}, mode=mode, impl=impl, **measured)

@@ -290,6 +290,7 @@ OUR_KERNELS = {
     "sinkhorn": ("_sinkhorn_fwd_kernel", "_sinkhorn_bwd_replay_kernel", "_sinkhorn_bwd_scores_kernel"),
     "layer norm": ("_layer_norm_fwd_kernel", "_layer_norm_bwd_kernel"),
     "conv3x3": ("_conv3x3_fwd_kernel",),
+    "mlp": ("_mlp_fwd_kernel",),
 }
 LIBRARY_PATTERNS = (
     ("convolution", ("fprop", "dgrad", "wgrad", "conv", "implicit_gemm")),

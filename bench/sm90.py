@@ -218,11 +218,12 @@ def mlp_cases(dtypes) -> list[tuple[str, Callable]]:
     cases = []
     for spec in mlp_specs():
         t, c, h = spec["tokens"], spec["c"], spec["hidden"]
-        w1, b1, w2, b2, residual = torch.empty(h, c), torch.empty(h), torch.empty(c, h), torch.empty(c), torch.empty(t, c)
+        params = torch.empty(h, c), torch.empty(h), torch.empty(c, h), torch.empty(c)
+        residual = torch.empty(t, c)
         for dtype in dtypes:
             x = torch.empty(t, c, dtype=dtype)
             cases.append((f"mlp {spec['preset']} l{spec['level']} {c}→{h} {_short(dtype)}",
-                          lambda x=x, w1=w1, b1=b1, w2=w2, b2=b2, r=residual, d=dtype: mlp._forward(x, w1, b1, w2, b2, r, d)))
+                          lambda x=x, p=params, r=residual, d=dtype: mlp._forward(x, *p, r, d)))
     return cases
 
 

@@ -51,7 +51,7 @@ def test_kernel_categories():
         "_window_attention_fwd_kernel": "window attention", "_window_attention_bwd_kernel": "window attention",
         "_table_grad_kernel": "window attention", "_sinkhorn_bwd_scores_kernel": "sinkhorn",
         "_layer_norm_bwd_kernel": "layer norm", "_attention_fwd_kernel": "row attention", "_bwd_kernel": "row attention",
-        "_logits_fwd_kernel": "row attention", "_band_table_grad_kernel": "row attention",
+        "_logits_fwd_kernel": "row attention", "_band_table_grad_kernel": "row attention", "_mlp_fwd_kernel": "mlp",
         "sm90_xmma_fprop_implicit_gemm_bf16bf16_bf16f32_f32_nhwckrsc_nhwc": "convolution",
         "cutlass__5x_cudnn::Kernel<cutlass_tensorop_bf16_s16816fprop_optimized_bf16_64x64_32x10_nhwc_align8>": "convolution",
         "nvjet_sm90_tst_144x128_64x6_1x2_h_bz_coopA_bias_TNN": "matmul", "triton_poi_fused_add_gelu_3": "Inductor's fused kernels",

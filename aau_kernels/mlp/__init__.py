@@ -36,15 +36,15 @@ def mlp(x: torch.Tensor, w1: torch.Tensor, b1: Optional[torch.Tensor], w2: torch
     """``residual + linear(gelu(linear(x, w1, b1)), w2, b2)`` (without ``residual +`` when None).
 
     x: ``[..., C]``; w1: ``[H, C]``; b1: ``[H]`` or None; w2: ``[O, H]``; b2: ``[O]`` or None,
-    the four in one dtype; residual: ``[..., O]`` or None; all on x's device, any floating dtypes. The products run in :func:`product_dtype`
-    (the weights and biases cast to it), accumulating in float32; the GELU is the exact (erf)
-    one. The result has the product dtype, promoted with the residual's. The torch backend
-    rounds the first Linear's output, the GELU's and the second Linear's to the product dtype,
-    as ``nn.Linear``s would; the fused one applies the GELU to the float32 accumulator, rounds
-    the hidden once for the second product and rounds the result once, after the residual add.
-    ``recompute``: under autograd keep only the inputs and recompute the hidden in the backward
-    (the torch and cpp backends checkpoint their Linears and GELU; the triton backend always
-    does it). Gradients reach every input, in its own dtype.
+    these four in one dtype; residual: ``[..., O]`` or None; all on x's device, any floating
+    dtypes. The products run in :func:`product_dtype` (the weights and biases cast to it),
+    accumulating in float32; the GELU is the exact (erf) one. The result has the product dtype,
+    promoted with the residual's. The torch backend rounds the first Linear's output, the GELU's
+    and the second Linear's to the product dtype, as ``nn.Linear``s would; the fused one applies
+    the GELU to the float32 accumulator, rounds the hidden once for the second product and the
+    result once, after the residual add. ``recompute``: under autograd keep only the inputs and
+    recompute the hidden in the backward (the torch and cpp backends checkpoint their Linears
+    and GELU; the triton backend always does it). Gradients reach every input, in its own dtype.
     """
     checks.tensor("x", x, max(x.dim(), 1), "[..., C]")  # any number of leading dims, at least one dim
     checks.tensor("w1", w1, 2, "[H, C]")

@@ -131,7 +131,7 @@ def _mlp_backward(grad: torch.Tensor, x: torch.Tensor, w1: torch.Tensor, b1: Opt
     the product dtype as the torch backend computes it: dx in x's dtype, the rest in the
     weights' (db1, db2 also where the biases are None)."""
     c, o = x.shape[-1], w2.shape[0]
-    with torch.autocast(x.device.type, enabled=False):  # the products' dtype is ``dtype``, whatever the caller's autocast
+    with torch.autocast(x.device.type, enabled=False):  # products in ``dtype``, whatever the caller's autocast
         rows, w1c, w2c = x.reshape(-1, c).to(dtype), w1.to(dtype), w2.to(dtype)
         g = grad.reshape(-1, o).to(dtype)
         pre = F.linear(rows, w1c, None if b1 is None else b1.to(dtype))
