@@ -15,6 +15,7 @@ import pytest
 pytest.importorskip("triton.backends.nvidia.compiler")
 
 from aau_kernels.layer_norm import triton as layer_norm  # noqa: E402
+from aau_kernels.mlp import triton as mlp  # noqa: E402
 from aau_kernels.row_attention import triton as row  # noqa: E402
 from aau_kernels.sinkhorn import triton as sinkhorn  # noqa: E402
 from aau_kernels.window_attention import triton as window  # noqa: E402
@@ -30,6 +31,9 @@ def test_every_kernel_compiles_for_sm90(tmp_path):
     rows = json.loads(result.read_text())["rows"]
     failed = [r for r in rows if r["status"] != "ok"]
     assert done.returncode == 0 and not failed, failed or done.stderr[-3000:]
-    kernels = {name for module in (window, row, sinkhorn, layer_norm) for name in vars(module) if name.endswith("_kernel")}
+    kernels = {name for module in (window, row, sinkhorn, layer_norm, mlp)
+               for name in vars(module) if name.endswith("_kernel")}
     assert kernels <= {r["kernel"] for r in rows}, "kernels never launched by the cases"
     assert all(r["regs"] > 0 for r in rows)
+    # The MLP's launch settings were chosen to keep its registers: no spills at any model width.
+    assert [r for r in rows if r["kernel"] == "_mlp_fwd_kernel" and r["spill_bytes"]] == []
