@@ -6,6 +6,7 @@ the torch backend gives their numbers bit for bit.
 """
 from __future__ import annotations
 
+from functools import partial
 from typing import Optional
 
 import torch
@@ -25,8 +26,12 @@ def _products(x, w1, b1, w2, b2, dtype: torch.dtype) -> torch.Tensor:
 
 def mlp(x: torch.Tensor, w1: torch.Tensor, b1: Optional[torch.Tensor], w2: torch.Tensor, b2: Optional[torch.Tensor],
         residual: Optional[torch.Tensor], *, dtype: torch.dtype, recompute: bool) -> torch.Tensor:
-    if recompute and torch.is_grad_enabled():  # keep only the inputs; the hidden runs again in the backward
-        out = checkpoint(_products, x, w1, b1, w2, b2, dtype, use_reentrant=False, preserve_rng_state=False)
+    if recompute and torch.is_grad_enabled():
+        # Keep only x; the hidden runs again in the backward. The parameters ride in the closure,
+        # not among the inputs the checkpoint saves: they live anyway, and saved they would count
+        # as kept activations (tests/test_model.py counts saved storages).
+        products = partial(_products, w1=w1, b1=b1, w2=w2, b2=b2, dtype=dtype)
+        out = checkpoint(products, x, use_reentrant=False, preserve_rng_state=False)
     else:
         out = _products(x, w1, b1, w2, b2, dtype)
     return out if residual is None else residual + out
