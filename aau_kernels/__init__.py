@@ -1,7 +1,8 @@
 """Fused kernels of AAUformer: window attention, row attention and Sinkhorn (SPEC §1), and the
-layer norm the model runs between them (alone or fused with the residual add before it), and
-the 3×3 convolution of the context adjustment layer with its ReLU or residual add, and the
-linear with its layer norm before it and residual add after it.
+layer norm the model runs between them (alone or fused with the residual add before it), the
+linear with its layer norm before it and residual add after it, the Swin blocks' MLP with its
+residual add, and the 3×3 convolution of the context adjustment layer with its ReLU or
+residual add.
 
 Each op has a pure-PyTorch ``torch`` backend (the definition) and fused backends
 registered in :mod:`aau_kernels.dispatch`.
@@ -10,6 +11,7 @@ from .conv3x3 import conv3x3
 from .dispatch import available_backends, get_backend, set_backend, use_backend
 from .layer_norm import add_layer_norm, layer_norm
 from .linear import linear
+from .mlp import mlp
 from .row_attention import row_attention, row_logits
 from .sinkhorn import sinkhorn, sinkhorn_
 from .window_attention import window_attention
@@ -24,6 +26,7 @@ __all__ = [
     "add_layer_norm",
     "conv3x3",
     "linear",
+    "mlp",
     "available_backends",
     "set_backend",
     "get_backend",

@@ -292,6 +292,7 @@ OUR_KERNELS = {
     "layer norm": ("_layer_norm_fwd_kernel", "_layer_norm_bwd_kernel"),
     "conv3x3": ("_conv3x3_fwd_kernel",),
     "linear": ("_linear_fwd_kernel",),
+    "mlp": ("_mlp_fwd_kernel",),
 }
 LIBRARY_PATTERNS = (
     ("convolution", ("fprop", "dgrad", "wgrad", "conv", "implicit_gemm")),
