@@ -21,6 +21,29 @@ def tensor(name: str, t, ndim: int, layout: str) -> torch.Tensor:
     return t
 
 
+def vector(name: str, t, size: int, source: str = "") -> torch.Tensor:
+    """``t`` as a ``[size]`` tensor; ``source`` says where the size comes from (for the message)."""
+    tensor(name, t, 1, f"[{size}]")
+    if t.shape[0] != size:
+        raise ValueError(f"{name} must have shape [{size}]{f' ({source})' if source else ''}, got {tuple(t.shape)}")
+    return t
+
+
+def exact_shape(name: str, t, shape: tuple, layout: str) -> torch.Tensor:
+    """``t`` with exactly ``shape`` (no broadcasting: a residual the output is added to)."""
+    tensor(name, t, len(shape), layout)
+    if tuple(t.shape) != tuple(shape):
+        raise ValueError(f"{name} must have shape {layout} = {list(shape)}, got {tuple(t.shape)}")
+    return t
+
+
+def on_device_of(x_name: str, x: torch.Tensor, named: dict) -> None:
+    """Every tensor of ``named`` (None entries skipped) on x's device."""
+    for name, t in named.items():
+        if t is not None and t.device != x.device:
+            raise ValueError(f"{name} is on {t.device} but {x_name} is on {x.device}")
+
+
 def same_shape(a_name: str, a: torch.Tensor, b_name: str, b: torch.Tensor) -> None:
     if a.shape != b.shape:
         raise ValueError(f"{a_name} and {b_name} must have the same shape, got {tuple(a.shape)} and {tuple(b.shape)}")

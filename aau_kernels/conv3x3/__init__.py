@@ -40,24 +40,15 @@ def conv3x3(x: torch.Tensor, weight: torch.Tensor, bias: Optional[torch.Tensor] 
     if tuple(weight.shape[1:]) != (c, 3, 3):
         raise ValueError(f"weight must have shape [O, C, 3, 3] = [O, {c}, 3, 3] for x of shape {tuple(x.shape)}, "
                          f"got {tuple(weight.shape)}")
-    named = {"weight": weight}
     if bias is not None:
-        checks.tensor("bias", bias, 1, f"[{o}]")
-        if bias.shape[0] != o:
-            raise ValueError(f"bias must have shape [{o}] (weight's output channels), got {tuple(bias.shape)}")
-        named["bias"] = bias
+        checks.vector("bias", bias, o, "weight's output channels")
     if residual is not None:
         if relu:
             raise ValueError("relu and residual cannot be combined (the ReLU would come before the add)")
-        checks.tensor("residual", residual, 4, f"[{n}, {o}, {h}, {w}]")
-        if tuple(residual.shape) != (n, o, h, w):
-            raise ValueError(f"residual must have shape [N, O, H, W] = {[n, o, h, w]}, got {tuple(residual.shape)}")
+        checks.exact_shape("residual", residual, (n, o, h, w), "[N, O, H, W]")
         if residual.dtype != x.dtype:
             raise TypeError(f"residual has dtype {residual.dtype} but x has dtype {x.dtype}")
-        named["residual"] = residual
-    for name, t in named.items():
-        if t.device != x.device:
-            raise ValueError(f"{name} is on {t.device} but x is on {x.device}")
+    checks.on_device_of("x", x, {"weight": weight, "bias": bias, "residual": residual})
     if not isinstance(relu, bool):
         raise TypeError(f"relu must be a bool, got {type(relu).__name__}")
     args, kwargs = (x, weight, bias, residual), dict(relu=relu)

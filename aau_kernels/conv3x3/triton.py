@@ -20,6 +20,7 @@ import triton
 import triton.language as tl
 
 from .. import dispatch
+from ..matmul_common import bias_relu_residual_store
 from ..triton_common import FusedOp, call_backward, interpreting, on_device_of
 
 INTERPRETING = interpreting()
@@ -58,15 +59,7 @@ def _conv3x3_fwd_kernel(X, W, B, RESIDUAL, Y, P, H, Wd, C, O,
         if UPCAST:  # the interpreter's dot takes float32 tiles
             x, w = x.to(tl.float32), w.to(tl.float32)
         acc = tl.dot(x, w, acc, input_precision=PRECISION)
-    if HAS_BIAS:
-        acc += tl.load(B + cout, mask=cout_ok, other=0.0).to(tl.float32)[None, :]
-    out_offsets = pix.to(tl.int64)[:, None] * O + cout[None, :]
-    out_mask = pix_ok[:, None] & cout_ok[None, :]
-    if RELU:
-        acc = tl.maximum(acc, 0.0)
-    if HAS_RESIDUAL:
-        acc += tl.load(RESIDUAL + out_offsets, mask=out_mask, other=0.0).to(tl.float32)
-    tl.store(Y + out_offsets, acc.to(Y.dtype.element_ty), mask=out_mask)
+    bias_relu_residual_store(acc, Y, B, RESIDUAL, pix.to(tl.int64), cout, P, O, HAS_BIAS, RELU, HAS_RESIDUAL)
 
 
 def _empty(shape, dtype, device) -> torch.Tensor:

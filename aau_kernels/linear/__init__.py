@@ -35,38 +35,25 @@ def linear(x: torch.Tensor, weight: torch.Tensor, bias: Optional[torch.Tensor] =
     the promotion of both (the float32 residual stream stays float32 under autocast); the torch
     backend rounds the product before the add, the fused one rounds once.
     """
-    checks.tensor("x", x, x.dim() if isinstance(x, torch.Tensor) and x.dim() > 0 else 1, "[..., K]")
+    checks.tensor("x", x, max(x.dim(), 1), "[..., K]")  # any number of leading dims, at least one dim
     checks.tensor("weight", weight, 2, "[N, K]")
     n, k = weight.shape
     if x.shape[-1] != k:
         raise ValueError(f"x's last dimension ({x.shape[-1]}) must match weight's input features: weight has "
                          f"shape {tuple(weight.shape)}")
-    named = {"weight": weight}
     if bias is not None:
-        checks.tensor("bias", bias, 1, f"[{n}]")
-        if bias.shape[0] != n:
-            raise ValueError(f"bias must have shape [{n}] (weight's output features), got {tuple(bias.shape)}")
-        named["bias"] = bias
+        checks.vector("bias", bias, n, "weight's output features")
     if (norm_weight is None) != (norm_bias is None):
         raise ValueError("norm_weight and norm_bias go together: pass both or neither")
     if norm_weight is not None:
-        for name, t in (("norm_weight", norm_weight), ("norm_bias", norm_bias)):
-            checks.tensor(name, t, 1, f"[{k}]")
-            if t.shape[0] != k:
-                raise ValueError(f"{name} must have shape [{k}] (x's last dimension), got {tuple(t.shape)}")
-            named[name] = t
+        checks.vector("norm_weight", norm_weight, k, "x's last dimension")
+        checks.vector("norm_bias", norm_bias, k, "x's last dimension")
         if isinstance(eps, bool) or not isinstance(eps, (int, float)) or not eps > 0:
             raise ValueError(f"eps must be a positive float, got {eps!r}")
     if residual is not None:
-        expected = (*x.shape[:-1], n)
-        checks.tensor("residual", residual, len(expected), f"{list(expected)}")
-        if tuple(residual.shape) != expected:
-            raise ValueError(f"residual must have shape {list(expected)} (x's with weight's output features), "
-                             f"got {tuple(residual.shape)}")
-        named["residual"] = residual
-    for name, t in named.items():
-        if t.device != x.device:
-            raise ValueError(f"{name} is on {t.device} but x is on {x.device}")
+        checks.exact_shape("residual", residual, (*x.shape[:-1], n), "[..., N]")
+    checks.on_device_of("x", x, {"weight": weight, "bias": bias, "norm_weight": norm_weight, "norm_bias": norm_bias,
+                                 "residual": residual})
     device = x.device.type
     if torch.is_autocast_enabled(device):
         dtype = torch.get_autocast_dtype(device)

@@ -22,6 +22,7 @@ import triton.language as tl
 
 from .. import dispatch
 from ..layer_norm.triton import normalise_rows
+from ..matmul_common import bias_relu_residual_store
 from ..triton_common import FusedOp, call_backward, interpreting, on_device_of
 
 INTERPRETING = interpreting()
@@ -59,13 +60,7 @@ def _linear_fwd_kernel(X, NORM_W, NORM_B, W, B, RESIDUAL, Y, M, K, N, eps,
         if UPCAST:
             w = w.to(tl.float32)
         acc = tl.dot(x, w, input_precision=PRECISION)
-        if HAS_BIAS:
-            acc += tl.load(B + cols, mask=n_ok, other=0.0).to(tl.float32)[None, :]
-        offsets = rows64[:, None] * N + cols[None, :]
-        mask = row_ok[:, None] & n_ok[None, :]
-        if HAS_RESIDUAL:
-            acc += tl.load(RESIDUAL + offsets, mask=mask, other=0.0).to(tl.float32)
-        tl.store(Y + offsets, acc.to(Y.dtype.element_ty), mask=mask)
+        bias_relu_residual_store(acc, Y, B, RESIDUAL, rows64, cols, M, N, HAS_BIAS, False, HAS_RESIDUAL)
 
 
 def _empty(shape, dtype, device) -> torch.Tensor:

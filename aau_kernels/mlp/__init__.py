@@ -57,19 +57,11 @@ def mlp(x: torch.Tensor, w1: torch.Tensor, b1: Optional[torch.Tensor], w2: torch
     params = {"w1": w1, "w2": w2}
     for name, bias, size in (("b1", b1, h), ("b2", b2, o)):
         if bias is not None:
-            checks.tensor(name, bias, 1, f"[{size}]")
-            if bias.shape[0] != size:
-                raise ValueError(f"{name} must have shape [{size}], got {tuple(bias.shape)}")
-            params[name] = bias
+            params[name] = checks.vector(name, bias, size)
     checks.same_device_dtype(params)  # the parameters of two Linears: one device, one dtype
     if residual is not None:
-        shape = (*x.shape[:-1], o)
-        checks.tensor("residual", residual, len(shape), f"{list(shape)}")
-        if tuple(residual.shape) != shape:
-            raise ValueError(f"residual must have shape [..., O] = {list(shape)}, got {tuple(residual.shape)}")
-    for name, t in (("w1", w1), ("residual", residual)):
-        if t is not None and t.device != x.device:
-            raise ValueError(f"{name} is on {t.device} but x is on {x.device}")
+        checks.exact_shape("residual", residual, (*x.shape[:-1], o), "[..., O]")
+    checks.on_device_of("x", x, {"w1": w1, "residual": residual})
     if not isinstance(recompute, bool):
         raise TypeError(f"recompute must be a bool, got {type(recompute).__name__}")
     args, kwargs = (x, w1, b1, w2, b2, residual), dict(dtype=product_dtype(x), recompute=recompute)

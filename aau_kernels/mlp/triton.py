@@ -19,6 +19,7 @@ import triton
 import triton.language as tl
 
 from .. import dispatch
+from ..matmul_common import bias_relu_residual_store
 from ..triton_common import FusedOp, call_backward, interpreting, on_device_of
 
 INTERPRETING = interpreting()
@@ -66,13 +67,7 @@ def _mlp_fwd_kernel(X, W1, B1, W2, B2, RESIDUAL, Y, M, C, H, O,
         if UPCAST:
             hidden, w2 = hidden.to(tl.float32), w2.to(tl.float32)
         acc = tl.dot(hidden, w2, acc, input_precision=PRECISION)
-    if HAS_B2:
-        acc += tl.load(B2 + cout, mask=cout_ok, other=0.0).to(tl.float32)[None, :]
-    out_offsets = rows[:, None] * O + cout[None, :]
-    out_mask = row_ok[:, None] & cout_ok[None, :]
-    if HAS_RESIDUAL:
-        acc += tl.load(RESIDUAL + out_offsets, mask=out_mask, other=0.0).to(tl.float32)
-    tl.store(Y + out_offsets, acc.to(Y.dtype.element_ty), mask=out_mask)
+    bias_relu_residual_store(acc, Y, B2, RESIDUAL, rows, cout, M, O, HAS_B2, False, HAS_RESIDUAL)
 
 
 def _empty(shape, dtype, device) -> torch.Tensor:

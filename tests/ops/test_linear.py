@@ -135,7 +135,8 @@ def test_the_torch_backend_is_the_layer_norm_then_the_linear(rng):
     (dict(norm_weight=torch.ones(6)), "norm_weight and norm_bias go together"),
     (dict(norm_weight=torch.ones(5), norm_bias=torch.zeros(5)), r"norm_weight must have shape \[6\]"),
     (dict(norm_weight=torch.ones(6), norm_bias=torch.zeros(6), eps=0.0), "eps must be a positive float"),
-    (dict(residual=torch.zeros(3, 5)), r"residual must have shape \[3, 4\]"),
+    (dict(residual=torch.zeros(3, 5)), r"residual must have shape \[\.\.\., N\] = \[3, 4\]"),
+    (dict(residual=torch.zeros(3, 4, device="meta")), "residual is on meta but x is on cpu"),
     (dict(weight=torch.zeros(4, 6, dtype=torch.float64)), "must have one dtype"),
     (dict(x=torch.zeros(3, 6, dtype=torch.int32)), "x must have a floating dtype"),
 ])
