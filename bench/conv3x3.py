@@ -24,7 +24,7 @@ if __package__ in (None, ""):  # run as a script: make the repository importable
 import torch
 
 import aau_kernels as ak
-from bench.common import try_measure, write_results
+from bench.common import compare_impls, write_results
 
 HEIGHT, WIDTH = 540, 960
 # (name, input channels, output channels, epilogue, calls in one forward)
@@ -58,26 +58,10 @@ def main(argv=None) -> None:
         pixels = x.shape[0] * HEIGHT * WIDTH
         floor_bytes = pixels * (c + o + (o if residual is not None else 0)) * x.element_size()
         flops = 2 * pixels * 9 * c * o
-        outputs, times = {}, {}
-        for impl in ("torch", "triton"):
-            def run(impl=impl):
-                return ak.conv3x3(x, weight, bias, relu=epilogue == "relu", residual=residual, backend=impl)
-
-            with torch.no_grad():
-                outputs[impl] = run()
-                result = try_measure(run, graph=True)
-            row = dict(layer=name, **{"C→O": f"{c}→{o}"}, epilogue=epilogue or "", calls=calls, impl=impl, **result)
-            ms = result.get("graph_ms", result.get("ms"))
-            if ms:
-                times[impl] = ms
-                row["GB/s"] = floor_bytes / ms / 1e6
-                row["TFLOP/s"] = flops / ms / 1e9
-            rows.append(row)
-        if "torch" in times and "triton" in times:
-            rows[-1]["× torch"] = times["torch"] / times["triton"]
-            ref = outputs["torch"].float()
-            rows[-1]["max_rel_diff"] = ((outputs["triton"].float() - ref).abs().max() / ref.abs().max()).item()
-        print(rows[-2], rows[-1], flush=True)
+        rows += compare_impls(
+            lambda impl: ak.conv3x3(x, weight, bias, relu=epilogue == "relu", residual=residual, backend=impl),
+            ("torch", "triton"), {"layer": name, "C→O": f"{c}→{o}", "epilogue": epilogue or "", "calls": calls},
+            floor_bytes, flops)
     total = {impl: sum(r["calls"] * r.get("graph_ms", 0.0) for r in rows if r["impl"] == impl) for impl in ("torch", "triton")}
     notes = (f"{HEIGHT}×{WIDTH}, batch 1, bf16, channels-last. Per forward of the model (calls × graph time): "
              f"torch {total['torch']:.3f} ms, triton {total['triton']:.3f} ms. × torch: the torch backend's "

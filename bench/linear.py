@@ -23,7 +23,7 @@ import torch
 import torch.nn.functional as F
 
 import aau_kernels as ak
-from bench.common import try_measure, write_results
+from bench.common import compare_impls, write_results
 
 LEVEL0_TOKENS = 2 * 272 * 480
 EMBED = 48
@@ -36,7 +36,7 @@ LAYERS = [(f"{kind} l{level}", level, k * EMBED * 2 ** level, n * EMBED * 2 ** l
     for level in range(3)]
 COLUMNS = ["layer", "tokens", "K→N", "calls", "impl", "ms", "graph_ms", "host_ms", "peak_mb", "GB/s", "× norm+cuBLAS",
            "max_rel_diff", "error"]
-IMPLS = ("torch", "norm+cuBLAS", "triton")
+IMPLS = ("norm+cuBLAS", "torch", "triton")  # the first is the baseline of × and max_rel_diff
 
 
 def case(level, k, n, norm, bias, residual, seed=0):
@@ -71,24 +71,11 @@ def main(argv=None) -> None:
     rows = []
     for name, level, k, n, norm, bias, residual, calls in LAYERS:
         tensors = case(level, k, n, norm, bias, residual)
-        x, res = tensors[0], tensors[-1]
+        x = tensors[0]
         floor_bytes = x.numel() * x.element_size() + x.shape[0] * n * (8 if residual else 2)
-        outputs, times = {}, {}
-        for impl in IMPLS:
-            with torch.no_grad(), torch.autocast("cuda", dtype=torch.bfloat16):
-                outputs[impl] = run(impl, *tensors)
-                result = try_measure(lambda impl=impl: run(impl, *tensors), graph=True)
-            row = {"layer": name, "tokens": x.shape[0], "K→N": f"{k}→{n}", "calls": calls, "impl": impl, **result}
-            ms = result.get("graph_ms", result.get("ms"))
-            if ms:
-                times[impl] = ms
-                row["GB/s"] = floor_bytes / ms / 1e6
-            rows.append(row)
-        if "norm+cuBLAS" in times and "triton" in times:
-            rows[-1]["× norm+cuBLAS"] = times["norm+cuBLAS"] / times["triton"]
-            ref = outputs["norm+cuBLAS"].float()
-            rows[-1]["max_rel_diff"] = ((outputs["triton"].float() - ref).abs().max() / ref.abs().max()).item()
-        print(*rows[-len(IMPLS):], sep="\n", flush=True)
+        rows += compare_impls(lambda impl: run(impl, *tensors), IMPLS,
+                              {"layer": name, "tokens": x.shape[0], "K→N": f"{k}→{n}", "calls": calls}, floor_bytes,
+                              context=lambda: torch.autocast("cuda", dtype=torch.bfloat16))
     total = {impl: sum(r["calls"] * r.get("graph_ms", 0.0) for r in rows if r["impl"] == impl) for impl in IMPLS}
     notes = (f"960×540, stride 2, both views, bf16 products (autocast), float32 stream. Per forward of the model "
              f"(calls × graph time, the Swin blocks and PatchMerging): " + ", ".join(

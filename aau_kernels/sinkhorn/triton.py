@@ -155,6 +155,16 @@ def _problem_partials(part_ptr, slot, r, m):
 
 
 @triton.jit
+def _problem_state(u_ptr, v_ptr, live_ptr, phi_ptr, r, n, m, iters, BLOCK_I: tl.constexpr, BLOCK_J: tl.constexpr):
+    """Problem r's saved rows (u_t at ``u_row + t·(n+1)``, v_t at ``v_row + t·(m+1)``, [lo, hi)
+    per score row at ``live_row``, [m, 0) if dead), phi, and a strip's row and column offsets
+    with the columns' mask."""
+    cols = tl.arange(0, BLOCK_J)
+    return (u_ptr + r * (iters + 1) * (n + 1), v_ptr + r * (iters + 1) * (m + 1), live_ptr + r * n * 2,
+            tl.load(phi_ptr).to(tl.float32), tl.arange(0, BLOCK_I), cols, cols <= m)
+
+
+@triton.jit
 def _program_strips(strips_per_program, n, BLOCK_I: tl.constexpr):
     """The forward program's contiguous run [first, last) of its problem's ⌈(n+1)/BLOCK_I⌉ strips."""
     first = tl.program_id(1) * strips_per_program
@@ -175,13 +185,8 @@ def _sinkhorn_fwd_first_kernel(
     p = tl.program_id(1)
     s_row = s_ptr + r * stride_sr
     out_row = out_ptr + r * stride_or
-    u_row = u_ptr + r * (iters + 1) * (n + 1)  # u_t at u_row + t * (n + 1)
-    v_row = v_ptr + r * (iters + 1) * (m + 1)
-    live_row = live_ptr + r * n * 2  # [lo, hi) per score row, [m, 0) if dead
-    phi = tl.load(phi_ptr).to(tl.float32)
-    strip = tl.arange(0, BLOCK_I)
-    cols = tl.arange(0, BLOCK_J)
-    col_ok = cols <= m
+    u_row, v_row, live_row, phi, strip, cols, col_ok = _problem_state(u_ptr, v_ptr, live_ptr, phi_ptr, r, n, m, iters,
+                                                                      BLOCK_I, BLOCK_J)
     first, last = _program_strips(strips_per_program, n, BLOCK_I)
 
     v = tl.zeros([BLOCK_J], tl.float32)
@@ -227,13 +232,8 @@ def _sinkhorn_fwd_pass_kernel(
     programs = tl.num_programs(1)
     s_row = s_ptr + r * stride_sr
     out_row = out_ptr + r * stride_or
-    u_row = u_ptr + r * (iters + 1) * (n + 1)  # u_t at u_row + t * (n + 1)
-    v_row = v_ptr + r * (iters + 1) * (m + 1)
-    live_row = live_ptr + r * n * 2
-    phi = tl.load(phi_ptr).to(tl.float32)
-    strip = tl.arange(0, BLOCK_I)
-    cols = tl.arange(0, BLOCK_J)
-    col_ok = cols <= m
+    u_row, v_row, live_row, phi, strip, cols, col_ok = _problem_state(u_ptr, v_ptr, live_ptr, phi_ptr, r, n, m, iters,
+                                                                      BLOCK_I, BLOCK_J)
     log_nu = _log_marginal(cols, m, log_n, log_nm)
     first, last = _program_strips(strips_per_program, n, BLOCK_I)
 
@@ -308,15 +308,10 @@ def _sinkhorn_bwd_replay_kernel(
     r = tl.program_id(0).to(tl.int64)
     plan_row = plan_ptr + r * stride_pr
     g_row = g_ptr + r * stride_gr
-    u_row = u_ptr + r * (iters + 1) * (n + 1)
-    v_row = v_ptr + r * (iters + 1) * (m + 1)
+    u_row, v_row, live_row, phi, strip, cols, col_ok = _problem_state(u_ptr, v_ptr, live_ptr, phi_ptr, r, n, m, iters,
+                                                                      BLOCK_I, BLOCK_J)
     du_row = du_ptr + r * iters * (n + 1)
     dv_row = dv_ptr + r * iters * (m + 1)
-    live_row = live_ptr + r * n * 2
-    phi = tl.load(phi_ptr).to(tl.float32)
-    strip = tl.arange(0, BLOCK_I)
-    cols = tl.arange(0, BLOCK_J)
-    col_ok = cols <= m
     log_nu = _log_marginal(cols, m, log_n, log_nm)
     num_strips = (n + BLOCK_I) // BLOCK_I  # ⌈(n + 1) / BLOCK_I⌉
 

@@ -10,18 +10,16 @@ import torch.nn.functional as F
 
 import aau_kernels as ak
 
+from .triton_cases import devices, poison
+
 tri = pytest.importorskip("aau_kernels.conv3x3.triton")
 
-DEVICES = [
-    pytest.param("cpu", marks=pytest.mark.skipif(not tri.INTERPRETING, reason="interpreter runs on CPU-only machines")),
-    pytest.param("cuda", marks=pytest.mark.gpu),
-]
+DEVICES = devices(tri.INTERPRETING)
 
 
 @pytest.fixture
 def poisoned(monkeypatch):
-    monkeypatch.setattr(tri, "_empty", lambda shape, dtype, device: torch.full(
-        shape, float("nan"), dtype=dtype, device=device).contiguous(memory_format=torch.channels_last))
+    poison(monkeypatch, tri, torch.channels_last)
 
 
 def formula(x, weight, bias, relu=False, residual=None):

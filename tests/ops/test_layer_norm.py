@@ -9,18 +9,16 @@ import torch
 
 import aau_kernels as ak
 
+from .triton_cases import devices, poison
+
 tri = pytest.importorskip("aau_kernels.layer_norm.triton")
 
-DEVICES = [
-    pytest.param("cpu", marks=pytest.mark.skipif(not tri.INTERPRETING, reason="interpreter runs on CPU-only machines")),
-    pytest.param("cuda", marks=pytest.mark.gpu),
-]
+DEVICES = devices(tri.INTERPRETING)
 
 
 @pytest.fixture
 def poisoned(monkeypatch):
-    monkeypatch.setattr(tri, "_empty", lambda shape, dtype, device: torch.full(shape, float("nan"), dtype=dtype,
-                                                                                 device=device))
+    poison(monkeypatch, tri)
 
 
 def formula(x, weight, bias, eps):

@@ -9,12 +9,11 @@ import torch
 
 import aau_kernels as ak
 
+from .triton_cases import devices, poison
+
 tri = pytest.importorskip("aau_kernels.linear.triton")
 
-DEVICES = [
-    pytest.param("cpu", marks=pytest.mark.skipif(not tri.INTERPRETING, reason="interpreter runs on CPU-only machines")),
-    pytest.param("cuda", marks=pytest.mark.gpu),
-]
+DEVICES = devices(tri.INTERPRETING)
 
 
 @pytest.fixture
@@ -29,8 +28,7 @@ def ieee_float32():
 
 @pytest.fixture
 def poisoned(monkeypatch):
-    monkeypatch.setattr(tri, "_empty", lambda shape, dtype, device: torch.full(shape, float("nan"), dtype=dtype,
-                                                                                device=device))
+    poison(monkeypatch, tri)
 
 
 def formula(x, weight, bias, norm_weight, norm_bias, residual, eps=1e-5):

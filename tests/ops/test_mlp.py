@@ -13,6 +13,8 @@ import torch.nn as nn
 
 import aau_kernels as ak
 
+from .triton_cases import poison
+
 tri = pytest.importorskip("aau_kernels.mlp.triton")
 
 INTERPRETER = pytest.mark.skipif(not tri.INTERPRETING, reason="interpreter runs on CPU-only machines")
@@ -25,8 +27,7 @@ BACKENDS = [pytest.param("triton", "cpu", marks=INTERPRETER), pytest.param("trit
 
 @pytest.fixture
 def poisoned(monkeypatch):
-    monkeypatch.setattr(tri, "_empty", lambda shape, dtype, device: torch.full(shape, float("nan"), dtype=dtype,
-                                                                               device=device))
+    poison(monkeypatch, tri)
 
 
 @pytest.fixture
