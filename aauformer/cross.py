@@ -47,7 +47,7 @@ class CrossAttention(nn.Module):
     def __init__(self, dim: int, heads: int, rpe: bool = True, temperature: float = 10000.0, backend=None):
         super().__init__()
         self.dim, self.heads, self.rpe, self.temperature, self.backend = dim, heads, rpe, temperature, backend
-        self.norm = LayerNorm(dim, backend)
+        self.norm = LayerNorm(dim, backend)  # runs in the q/kv products' prologue (_project)
         self.qkv = nn.Linear(dim, 3 * dim)
         self.proj = nn.Linear(dim, dim)
 

@@ -101,7 +101,7 @@ class SwinBlock(nn.Module):
                  recompute: bool = False):
         super().__init__()
         self.shift, self.recompute = shift, recompute
-        self.norm1 = LayerNorm(dim, backend)
+        self.norm1 = LayerNorm(dim, backend)  # runs in the qkv product's prologue (WindowAttention)
         self.attn = WindowAttention(dim, heads, window, backend)
         self.norm2 = LayerNorm(dim, backend, to_autocast=True)
         self.mlp = Mlp(dim, int(round(dim * mlp_ratio)), backend, recompute)
@@ -169,7 +169,7 @@ class PatchMerging(nn.Module):
     def __init__(self, dim: int, backend: Optional[str] = None):
         super().__init__()
         self.backend = backend
-        self.norm = LayerNorm(4 * dim, backend)
+        self.norm = LayerNorm(4 * dim, backend)  # runs in the reduction's prologue
         self.reduction = nn.Linear(4 * dim, 2 * dim, bias=False)
 
     def forward(self, x: torch.Tensor) -> torch.Tensor:

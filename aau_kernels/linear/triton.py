@@ -28,14 +28,15 @@ from ..triton_common import FusedOp, call_backward, interpreting, on_device_of
 INTERPRETING = interpreting()
 # Half-precision elements of a program's x tile and of a weight slice (padded input channels ×
 # rows or output columns; float32 products take half as many): 128 rows and 64 columns at K ≤
-# 64, fewer for wider rows, at least 16 (tl.dot's smallest tile), so that both operands fit
-# shared memory at every width. Chosen by sm_90 registers and shared memory (bench/sm90.py),
-# untimed.
+# 64, fewer for wider rows, at least 16 (tl.dot's smallest tile). Chosen by sm_90 registers and
+# shared memory (bench/sm90.py), untimed. At the 16-row floor both operands fit a block's shared
+# memory up to 2048 padded input features in half precision (192.5 KB at 1536) and 1024 in
+# float32; wider rows would need a loop over K, and go to the next backend instead.
 TILE_ELEMS = 8192
 BLOCK_ROWS = 128
 BLOCK_COLUMNS = 64
 NUM_WARPS = 8
-MAX_INPUT_FEATURES = 4096  # a wider row would not fit a program's registers
+MAX_INPUT_FEATURES = {2: 2048, 4: 1024}  # by the products' element size
 
 
 @triton.jit
@@ -92,7 +93,8 @@ def _forward(x, weight, bias, norm_weight, norm_bias, residual, eps: float):
     ieee = INTERPRETING or (weight.dtype == torch.float32 and not torch.backends.cuda.matmul.allow_tf32)
     with on_device_of(x):
         _linear_fwd_kernel[(triton.cdiv(m, block_m),)](
-            rows, norm_weight, norm_bias, weight.contiguous(), bias, residual, y, m, k, n, eps,
+            rows, *(None if t is None else t.contiguous() for t in (norm_weight, norm_bias, weight, bias)), residual, y,
+            m, k, n, eps,
             NORM=norm_weight is not None, HAS_BIAS=bias is not None, HAS_RESIDUAL=residual is not None,
             PRECISION="ieee" if ieee else "tf32", UPCAST=INTERPRETING,
             BLOCK_M=block_m, BLOCK_K=block_k, BLOCK_N=block_n, num_warps=NUM_WARPS)
@@ -140,7 +142,7 @@ linear_bwd_op = torch.library.custom_op("aau_kernels::linear_triton_bwd", mutate
 
 @linear_bwd_op.register_fake
 def _(grad, x, weight, norm_weight, norm_bias, eps):
-    out = [torch.empty_like(x), torch.empty_like(weight), weight.new_empty((weight.shape[0],))]
+    out = [x.new_empty(x.shape), torch.empty_like(weight), weight.new_empty((weight.shape[0],))]
     if norm_weight is not None:
         out += [torch.empty_like(norm_weight), torch.empty_like(norm_bias)]
     return out
@@ -177,8 +179,9 @@ def unsupported(x, weight, bias, norm_weight, norm_bias, residual, *, eps: float
     tensors = [t for t in (x, weight, bias, norm_weight, norm_bias, residual) if t is not None]
     if any(t.dtype == torch.float64 for t in tensors):
         return "float64 (float32, float16, bfloat16 only)"
-    if x.shape[-1] > MAX_INPUT_FEATURES:
-        return f"{x.shape[-1]} input features > {MAX_INPUT_FEATURES}"
+    widest = MAX_INPUT_FEATURES[weight.dtype.itemsize]
+    if triton.next_power_of_2(x.shape[-1]) > widest:
+        return f"{x.shape[-1]} input features > {widest} in {weight.dtype}"
     if max(x.numel(), x.numel() // x.shape[-1] * weight.shape[0]) >= 2 ** 31:
         return "tensors of 2**31 elements or more"
     return None

@@ -141,7 +141,7 @@ mlp_bwd_op = torch.library.custom_op("aau_kernels::mlp_triton_bwd", mutates_args
 
 @mlp_bwd_op.register_fake
 def _(grad, x, w1, b1, w2, b2, dtype):
-    return (torch.empty_like(x), torch.empty_like(w1), w1.new_empty((w1.shape[0],)), torch.empty_like(w2),
+    return (x.new_empty(x.shape), torch.empty_like(w1), w1.new_empty((w1.shape[0],)), torch.empty_like(w2),
             w2.new_empty((w2.shape[0],)))
 
 

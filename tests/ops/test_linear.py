@@ -151,3 +151,16 @@ def test_compiles_without_graph_breaks_and_matches_eager(rng):
     t = inputs(rng, (2, 9), 16, 24, "cpu")
     fn = torch.compile(lambda x: call({**t, "x": x}, "triton"), fullgraph=True)
     torch.testing.assert_close(fn(t["x"]), call(t, "triton"))
+
+
+@pytest.mark.skipif(not tri.INTERPRETING, reason="the interpreter accepts CPU tensors")
+def test_rows_too_wide_for_shared_memory_go_to_the_next_backend():
+    """Both dot operands fit a block's shared memory up to 2048 padded input features in half
+    precision and 1024 in float32 (sm_90 compiles); wider rows are declined, not launched."""
+    def reason(k, dtype):
+        return tri.unsupported(torch.empty(3, k, dtype=dtype), torch.empty(4, k, dtype=dtype), None, None, None, None,
+                               eps=1e-5)
+
+    assert reason(1024, torch.float32) is None and reason(2048, torch.bfloat16) is None
+    assert "1025 input features > 1024" in reason(1025, torch.float32)
+    assert "2049 input features > 2048" in reason(2049, torch.bfloat16)
