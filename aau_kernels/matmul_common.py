@@ -1,6 +1,8 @@
-"""What the Triton matmul kernels (``linear``, ``mlp``, ``conv3x3``) share: the epilogue."""
+"""What the Triton matmul kernels (``linear``, ``mlp``, ``conv3x3``) share: the epilogue, and the
+backward's recomputed layer norm of a product's input."""
 from __future__ import annotations
 
+import torch
 import triton
 import triton.language as tl
 
@@ -21,3 +23,21 @@ def bias_relu_residual_store(acc, Y, B, RESIDUAL, rows, cols, M, N,
     if HAS_RESIDUAL:
         acc += tl.load(RESIDUAL + offsets, mask=mask, other=0.0).to(tl.float32)
     tl.store(Y + offsets, acc.to(Y.dtype.element_ty), mask=mask)
+
+
+def norm_forward(rows: torch.Tensor, weight: torch.Tensor, bias: torch.Tensor, eps: float):
+    """ATen's layer norm of ``[M, K]`` rows at float32, as the kernels' prologue computes it:
+    (the float32 rows, the normalised rows, mean, rstd) for :func:`norm_backward`."""
+    stats_input = rows.float()
+    normed, mean, rstd = torch.ops.aten.native_layer_norm(stats_input, [rows.shape[-1]], weight.float(),
+                                                          bias.float(), eps)
+    return stats_input, normed, mean, rstd
+
+
+def norm_backward(d_normed: torch.Tensor, stats_input: torch.Tensor, mean: torch.Tensor, rstd: torch.Tensor,
+                  weight: torch.Tensor, bias: torch.Tensor):
+    """(dx in float32, dweight, dbias in their dtypes) of :func:`norm_forward`."""
+    dx, d_weight, d_bias = torch.ops.aten.native_layer_norm_backward(
+        d_normed.float(), stats_input, [stats_input.shape[-1]], mean, rstd, weight.float(), bias.float(),
+        [True, True, True])
+    return dx, d_weight.to(weight.dtype), d_bias.to(bias.dtype)

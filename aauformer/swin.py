@@ -86,16 +86,20 @@ class Mlp(nn.Sequential):
         super().__init__(nn.Linear(dim, hidden), nn.GELU(), nn.Linear(hidden, dim))
         self.backend, self.recompute = backend, recompute
 
-    def forward(self, x: torch.Tensor, residual: Optional[torch.Tensor] = None) -> torch.Tensor:
+    def forward(self, x: torch.Tensor, norm: Optional[LayerNorm] = None,
+                residual: Optional[torch.Tensor] = None) -> torch.Tensor:
+        """``residual + MLP(norm(x))`` (without ``norm``: of x), the norm in the op's prologue."""
         fc1, _, fc2 = self
-        return ak.mlp(x, fc1.weight, fc1.bias, fc2.weight, fc2.bias, residual=residual, recompute=self.recompute,
-                      backend=self.backend)
+        norm_weight, norm_bias, eps = (None, None, 1e-5) if norm is None else (norm.weight, norm.bias, norm.eps)
+        return ak.mlp(x, fc1.weight, fc1.bias, fc2.weight, fc2.bias, norm_weight=norm_weight, norm_bias=norm_bias,
+                      eps=eps, residual=residual, recompute=self.recompute, backend=self.backend)
 
 
 class SwinBlock(nn.Module):
-    """Pre-LN Swin block: x + WSA(LN(x)), then x + MLP(LN(x)). ``recompute``: under autograd the
-    attention branch keeps only its input x (which its first norm keeps anyway) and runs again
-    in the backward; so does the MLP."""
+    """Pre-LN Swin block: x + WSA(LN(x)), then x + MLP(LN(x)), the first norm in the qkv
+    product's prologue and, without autograd, the second in the MLP's. ``recompute``: under
+    autograd the attention branch keeps only its input x (which its first norm keeps anyway) and
+    runs again in the backward; so does the MLP."""
 
     def __init__(self, dim: int, heads: int, window: int, shift: int, mlp_ratio: float, backend=None,
                  recompute: bool = False):
@@ -107,6 +111,11 @@ class SwinBlock(nn.Module):
         self.mlp = Mlp(dim, int(round(dim * mlp_ratio)), backend, recompute)
 
     def forward(self, x: torch.Tensor) -> torch.Tensor:
+        if not torch.is_grad_enabled():  # the second norm in the MLP's prologue: the stream read once
+            x = self.attn(x, self.shift, self.norm1)
+            return self.mlp(x, self.norm2, residual=x)
+        # Under autograd the norm runs alone, so that the MLP's checkpoint keeps its half-precision
+        # output rather than the float32 stream.
         x, normed = recomputed(self._attention, x, recompute=self.recompute)
         return self.mlp(normed, residual=x)  # x + MLP(normed), the add fused on the triton backend
 

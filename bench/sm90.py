@@ -232,16 +232,21 @@ def linear_cases(dtypes) -> list[tuple[str, Callable]]:
 
 def mlp_cases(dtypes) -> list[tuple[str, Callable]]:
     """The Swin blocks' MLPs at 960×540, stride 2 (bench/mlp.py's shapes: every level, the three
-    presets' hidden widths), with the float32 residual stream; x in the product dtype."""
+    presets' hidden widths), with the float32 residual stream; x in the product dtype, or the
+    stream itself with the norm in the prologue."""
     cases = []
     for spec in mlp_specs():
         t, c, h = spec["tokens"], spec["c"], spec["hidden"]
         params = torch.empty(h, c), torch.empty(h), torch.empty(c, h), torch.empty(c)
         residual = torch.empty(t, c)
+        norm = torch.empty(c), torch.empty(c)
         for dtype in dtypes:
             x = torch.empty(t, c, dtype=dtype)
-            cases.append((f"mlp {spec['preset']} l{spec['level']} {c}→{h} {_short(dtype)}",
-                          lambda x=x, p=params, r=residual, d=dtype: mlp._forward(x, *p, r, d)))
+            label = f"mlp {spec['preset']} l{spec['level']} {c}→{h} {_short(dtype)}"
+            cases.append((label, lambda x=x, p=params, r=residual, d=dtype: mlp._forward(x, *p, None, None, r, 1e-5, d)))
+            # Inference: the second norm in the prologue, on the float32 stream (also the residual).
+            cases.append((label + " +LN", lambda p=params, n=norm, r=residual, d=dtype:
+                          mlp._forward(r, *p, *n, r, 1e-5, d)))
     return cases
 
 

@@ -22,7 +22,7 @@ import triton.language as tl
 
 from .. import dispatch
 from ..layer_norm.triton import normalise_rows
-from ..matmul_common import bias_relu_residual_store
+from ..matmul_common import bias_relu_residual_store, norm_backward, norm_forward
 from ..triton_common import FusedOp, call_backward, interpreting, on_device_of
 
 INTERPRETING = interpreting()
@@ -120,9 +120,7 @@ def _backward(grad: torch.Tensor, x: torch.Tensor, weight: torch.Tensor, norm_we
     k = x.shape[-1]
     rows, grad = x.reshape(-1, k), grad.reshape(-1, weight.shape[0]).to(weight.dtype)
     if norm_weight is not None:
-        stats_input = rows.float()
-        normed, mean, rstd = torch.ops.aten.native_layer_norm(stats_input, [k], norm_weight.float(),
-                                                              norm_bias.float(), eps)
+        stats_input, normed, mean, rstd = norm_forward(rows, norm_weight, norm_bias, eps)
         product_input = normed.to(weight.dtype)
     else:
         product_input = rows
@@ -131,10 +129,8 @@ def _backward(grad: torch.Tensor, x: torch.Tensor, weight: torch.Tensor, norm_we
     d_bias = grad.float().sum(0).to(weight.dtype)
     if norm_weight is None:
         return [d_input.view(x.shape).to(x.dtype), d_weight, d_bias]
-    dx, d_norm_weight, d_norm_bias = torch.ops.aten.native_layer_norm_backward(
-        d_input.float(), stats_input, [k], mean, rstd, norm_weight.float(), norm_bias.float(), [True, True, True])
-    return [dx.view(x.shape).to(x.dtype), d_weight, d_bias, d_norm_weight.to(norm_weight.dtype),
-            d_norm_bias.to(norm_bias.dtype)]
+    dx, d_norm_weight, d_norm_bias = norm_backward(d_input, stats_input, mean, rstd, norm_weight, norm_bias)
+    return [dx.view(x.shape).to(x.dtype), d_weight, d_bias, d_norm_weight, d_norm_bias]
 
 
 linear_bwd_op = torch.library.custom_op("aau_kernels::linear_triton_bwd", mutates_args=())(_backward)

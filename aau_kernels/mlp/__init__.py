@@ -31,9 +31,14 @@ def product_dtype(x: torch.Tensor) -> torch.dtype:
 
 
 def mlp(x: torch.Tensor, w1: torch.Tensor, b1: Optional[torch.Tensor], w2: torch.Tensor, b2: Optional[torch.Tensor],
-        *, residual: Optional[torch.Tensor] = None, recompute: bool = False,
+        *, norm_weight: Optional[torch.Tensor] = None, norm_bias: Optional[torch.Tensor] = None, eps: float = 1e-5,
+        residual: Optional[torch.Tensor] = None, recompute: bool = False,
         backend: Optional[str] = None) -> torch.Tensor:
     """``residual + linear(gelu(linear(x, w1, b1)), w2, b2)`` (without ``residual +`` when None).
+
+    With ``norm_weight`` and ``norm_bias`` (``[C]``, both or neither) x is first layer-normalised
+    (``aau_kernels.layer_norm``, float32 statistics) into the product dtype, in the kernel's
+    prologue on the triton backend: x may then be the float32 stream itself, also the residual.
 
     x: ``[..., C]``; w1: ``[H, C]``; b1: ``[H]`` or None; w2: ``[O, H]``; b2: ``[O]`` or None,
     these four in one dtype; residual: ``[..., O]`` or None; all on x's device, any floating
@@ -59,10 +64,21 @@ def mlp(x: torch.Tensor, w1: torch.Tensor, b1: Optional[torch.Tensor], w2: torch
         if bias is not None:
             params[name] = checks.vector(name, bias, size)
     checks.same_device_dtype(params)  # the parameters of two Linears: one device, one dtype
+    if (norm_weight is None) != (norm_bias is None):
+        raise ValueError("norm_weight and norm_bias go together: pass both or neither")
+    dtype = product_dtype(x)
+    if norm_weight is not None:
+        checks.vector("norm_weight", norm_weight, c, "x's last dimension")
+        checks.vector("norm_bias", norm_bias, c, "x's last dimension")
+        if isinstance(eps, bool) or not isinstance(eps, (int, float)) or not eps > 0:
+            raise ValueError(f"eps must be a positive float, got {eps!r}")
+        if not torch.is_autocast_enabled(x.device.type):  # the norm's output dtype, as LayerNorm gives it
+            dtype = torch.promote_types(x.dtype, norm_weight.dtype)
     if residual is not None:
         checks.exact_shape("residual", residual, (*x.shape[:-1], o), "[..., O]")
-    checks.on_device_of("x", x, {"w1": w1, "residual": residual})
+    checks.on_device_of("x", x, {"w1": w1, "norm_weight": norm_weight, "norm_bias": norm_bias, "residual": residual})
     if not isinstance(recompute, bool):
         raise TypeError(f"recompute must be a bool, got {type(recompute).__name__}")
-    args, kwargs = (x, w1, b1, w2, b2, residual), dict(dtype=product_dtype(x), recompute=recompute)
+    args = (x, w1, b1, w2, b2, norm_weight, norm_bias, residual)
+    kwargs = dict(eps=float(eps), dtype=dtype, recompute=recompute)
     return dispatch.resolve(OP, backend, x.device, args, kwargs)(*args, **kwargs)

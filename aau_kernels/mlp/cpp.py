@@ -7,7 +7,7 @@ from .. import dispatch
 from . import reference
 
 
-def unsupported(x, *tensors, dtype, recompute):
+def unsupported(x, *tensors, eps, dtype, recompute):
     return None if x.device.type == "cpu" else f"the cpp backend runs on CPU tensors, got {x.device.type}"
 
 

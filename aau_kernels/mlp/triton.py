@@ -19,7 +19,8 @@ import triton
 import triton.language as tl
 
 from .. import dispatch
-from ..matmul_common import bias_relu_residual_store
+from ..layer_norm.triton import normalise_rows
+from ..matmul_common import bias_relu_residual_store, norm_backward, norm_forward
 from ..triton_common import FusedOp, call_backward, interpreting, on_device_of
 
 INTERPRETING = interpreting()
@@ -37,8 +38,8 @@ MAX_CHANNELS = 512
 
 
 @triton.jit
-def _mlp_fwd_kernel(X, W1, B1, W2, B2, RESIDUAL, Y, M, C, H, O,
-                    HAS_B1: tl.constexpr, HAS_B2: tl.constexpr, HAS_RESIDUAL: tl.constexpr,
+def _mlp_fwd_kernel(X, W1, B1, W2, B2, NORM_W, NORM_B, RESIDUAL, Y, M, C, H, O, eps,
+                    HAS_B1: tl.constexpr, HAS_B2: tl.constexpr, NORM: tl.constexpr, HAS_RESIDUAL: tl.constexpr,
                     PRECISION: tl.constexpr, UPCAST: tl.constexpr,
                     BLOCK_M: tl.constexpr, BLOCK_C: tl.constexpr, BLOCK_H: tl.constexpr, BLOCK_O: tl.constexpr):
     rows = (tl.program_id(0) * BLOCK_M + tl.arange(0, BLOCK_M)).to(tl.int64)
@@ -47,6 +48,9 @@ def _mlp_fwd_kernel(X, W1, B1, W2, B2, RESIDUAL, Y, M, C, H, O,
     cout = tl.arange(0, BLOCK_O)
     cin_ok, cout_ok = cin < C, cout < O
     x = tl.load(X + rows[:, None] * C + cin[None, :], mask=row_ok[:, None] & cin_ok[None, :], other=0.0)
+    if NORM:  # float32 statistics of each row, the normalised row rounded once to the product dtype
+        x, _, _ = normalise_rows(x.to(tl.float32), cin, C, NORM_W, NORM_B, eps)
+    x = x.to(W1.dtype.element_ty)
     if UPCAST:  # the interpreter's dot takes float32 tiles
         x = x.to(tl.float32)
     acc = tl.zeros([BLOCK_M, BLOCK_O], tl.float32)
@@ -61,7 +65,7 @@ def _mlp_fwd_kernel(X, W1, B1, W2, B2, RESIDUAL, Y, M, C, H, O,
         if HAS_B1:
             pre += tl.load(B1 + hid, mask=hid_ok, other=0.0).to(tl.float32)[None, :]
         # Exact GELU in float32; masked units are 0 and stay 0. Rounded as the second product's input.
-        hidden = (0.5 * pre * (1.0 + tl.math.erf(pre * 0.7071067811865476))).to(X.dtype.element_ty)
+        hidden = (0.5 * pre * (1.0 + tl.math.erf(pre * 0.7071067811865476))).to(W1.dtype.element_ty)
         # w2[:, hid]^T as [BLOCK_H, O].
         w2 = tl.load(W2 + cout[None, :] * H + hid[:, None], mask=hid_ok[:, None] & cout_ok[None, :], other=0.0)
         if UPCAST:
@@ -87,9 +91,10 @@ def _out_dtype(residual: Optional[torch.Tensor], dtype: torch.dtype) -> torch.dt
     return dtype if residual is None else torch.promote_types(residual.dtype, dtype)
 
 
-def _forward(x, w1, b1, w2, b2, residual, dtype: torch.dtype):
+def _forward(x, w1, b1, w2, b2, norm_weight, norm_bias, residual, eps: float, dtype: torch.dtype):
     c, h, o = x.shape[-1], w1.shape[0], w2.shape[0]
-    rows = x.reshape(-1, c).to(dtype).contiguous()
+    rows = x.reshape(-1, c)  # normalised in the kernel from x's own dtype, else read in the product dtype
+    rows = (rows if norm_weight is not None else rows.to(dtype)).contiguous()
     m = rows.shape[0]
     if residual is not None:
         residual = residual.reshape(m, o).contiguous()
@@ -101,8 +106,10 @@ def _forward(x, w1, b1, w2, b2, residual, dtype: torch.dtype):
     block_m, block_h, warps, stages = next(settings for width, *settings in table if max(block_c, block_o) <= width)
     with on_device_of(x):
         _mlp_fwd_kernel[(triton.cdiv(m, block_m),)](
-            rows, _cast(w1, dtype), _cast(b1, dtype), _cast(w2, dtype), _cast(b2, dtype), residual, y, m, c, h, o,
-            HAS_B1=b1 is not None, HAS_B2=b2 is not None, HAS_RESIDUAL=residual is not None,
+            rows, _cast(w1, dtype), _cast(b1, dtype), _cast(w2, dtype), _cast(b2, dtype),
+            *(None if t is None else t.contiguous() for t in (norm_weight, norm_bias)), residual, y, m, c, h, o, eps,
+            HAS_B1=b1 is not None, HAS_B2=b2 is not None, NORM=norm_weight is not None,
+            HAS_RESIDUAL=residual is not None,
             PRECISION="ieee" if ieee or INTERPRETING else "tf32", UPCAST=INTERPRETING,
             BLOCK_M=block_m, BLOCK_C=block_c, BLOCK_H=block_h, BLOCK_O=block_o, num_warps=warps, num_stages=stages)
     return y.view(*x.shape[:-1], o)
@@ -110,12 +117,13 @@ def _forward(x, w1, b1, w2, b2, residual, dtype: torch.dtype):
 
 @torch.library.custom_op("aau_kernels::mlp_triton", mutates_args=())
 def mlp_op(x: torch.Tensor, w1: torch.Tensor, b1: Optional[torch.Tensor], w2: torch.Tensor, b2: Optional[torch.Tensor],
-           residual: Optional[torch.Tensor], dtype: torch.dtype) -> torch.Tensor:
-    return _forward(x, w1, b1, w2, b2, residual, dtype)
+           norm_weight: Optional[torch.Tensor], norm_bias: Optional[torch.Tensor], residual: Optional[torch.Tensor],
+           eps: float, dtype: torch.dtype) -> torch.Tensor:
+    return _forward(x, w1, b1, w2, b2, norm_weight, norm_bias, residual, eps, dtype)
 
 
 @mlp_op.register_fake
-def _(x, w1, b1, w2, b2, residual, dtype):
+def _(x, w1, b1, w2, b2, norm_weight, norm_bias, residual, eps, dtype):
     return x.new_empty((*x.shape[:-1], w2.shape[0]), dtype=_out_dtype(residual, dtype))
 
 
@@ -136,37 +144,60 @@ def _mlp_backward(grad: torch.Tensor, x: torch.Tensor, w1: torch.Tensor, b1: Opt
     return dx.view(x.shape).to(x.dtype), dw1.to(w1.dtype), db1.to(w1.dtype), dw2.to(w2.dtype), db2.to(w2.dtype)
 
 
-mlp_bwd_op = torch.library.custom_op("aau_kernels::mlp_triton_bwd", mutates_args=())(_mlp_backward)
+def _backward(grad: torch.Tensor, x: torch.Tensor, w1: torch.Tensor, b1: Optional[torch.Tensor], w2: torch.Tensor,
+              b2: Optional[torch.Tensor], norm_weight: Optional[torch.Tensor], norm_bias: Optional[torch.Tensor],
+              eps: float, dtype: torch.dtype) -> list[torch.Tensor]:
+    """[dx, dw1, db1, dw2, db2] and, with the norm, [dnorm_weight, dnorm_bias]: the norm
+    recomputed from x in float32 (ATen's), the products' gradients from its output."""
+    if norm_weight is None:
+        return list(_mlp_backward(grad, x, w1, b1, w2, b2, dtype))
+    stats_input, normed, mean, rstd = norm_forward(x.reshape(-1, x.shape[-1]), norm_weight, norm_bias, eps)
+    d_normed, *d_params = _mlp_backward(grad, normed.to(dtype).view(x.shape), w1, b1, w2, b2, dtype)
+    dx, d_norm_weight, d_norm_bias = norm_backward(d_normed.reshape(stats_input.shape), stats_input, mean, rstd,
+                                                   norm_weight, norm_bias)
+    return [dx.view(x.shape).to(x.dtype), *d_params, d_norm_weight, d_norm_bias]
+
+
+mlp_bwd_op = torch.library.custom_op("aau_kernels::mlp_triton_bwd", mutates_args=())(_backward)
 
 
 @mlp_bwd_op.register_fake
-def _(grad, x, w1, b1, w2, b2, dtype):
-    return (x.new_empty(x.shape), torch.empty_like(w1), w1.new_empty((w1.shape[0],)), torch.empty_like(w2),
-            w2.new_empty((w2.shape[0],)))
+def _(grad, x, w1, b1, w2, b2, norm_weight, norm_bias, eps, dtype):
+    out = [x.new_empty(x.shape), torch.empty_like(w1), w1.new_empty((w1.shape[0],)), torch.empty_like(w2),
+           w2.new_empty((w2.shape[0],))]
+    if norm_weight is not None:
+        out += [torch.empty_like(norm_weight), torch.empty_like(norm_bias)]
+    return out
 
 
 def _setup_context(ctx, inputs, output):
-    x, w1, b1, w2, b2, residual, dtype = inputs
-    ctx.save_for_backward(x, w1, b1, w2, b2)
-    ctx.dtype = dtype
+    x, w1, b1, w2, b2, norm_weight, norm_bias, residual, eps, dtype = inputs
+    ctx.save_for_backward(x, w1, b1, w2, b2, norm_weight, norm_bias)
+    ctx.eps, ctx.dtype = eps, dtype
     ctx.residual_dtype = None if residual is None else residual.dtype
 
 
 def _autograd_backward(ctx, grad):
-    x, w1, b1, w2, b2 = ctx.saved_tensors
-    dx, dw1, db1, dw2, db2 = call_backward(mlp_bwd_op, _mlp_backward, grad, x, w1, b1, w2, b2, ctx.dtype)
+    x, w1, b1, w2, b2, norm_weight, norm_bias = ctx.saved_tensors
+    dx, dw1, db1, dw2, db2, *d_norm = call_backward(mlp_bwd_op, _backward, grad, x, w1, b1, w2, b2, norm_weight,
+                                                    norm_bias, ctx.eps, ctx.dtype)
+    d_norm_weight, d_norm_bias = d_norm or (None, None)
     dresidual = None if ctx.residual_dtype is None else grad.to(ctx.residual_dtype)
-    return dx, dw1, None if b1 is None else db1, dw2, None if b2 is None else db2, dresidual, None
+    return (dx, dw1, None if b1 is None else db1, dw2, None if b2 is None else db2, d_norm_weight, d_norm_bias,
+            dresidual, None, None)
 
 
 _mlp = FusedOp("MlpTriton", mlp_op, _forward, _setup_context, _autograd_backward)
 
 
-def mlp(x, w1, b1, w2, b2, residual, *, dtype: torch.dtype, recompute: bool) -> torch.Tensor:
-    return _mlp(x, w1, b1, w2, b2, residual, dtype)  # the backward recomputes the hidden in any case
+def mlp(x, w1, b1, w2, b2, norm_weight, norm_bias, residual, *, eps: float, dtype: torch.dtype,
+        recompute: bool) -> torch.Tensor:
+    # the backward recomputes the hidden (and the norm) in any case
+    return _mlp(x, w1, b1, w2, b2, norm_weight, norm_bias, residual, eps, dtype)
 
 
-def unsupported(x, w1, b1, w2, b2, residual, *, dtype: torch.dtype, recompute: bool) -> Optional[str]:
+def unsupported(x, w1, b1, w2, b2, norm_weight, norm_bias, residual, *, eps: float, dtype: torch.dtype,
+                recompute: bool) -> Optional[str]:
     if x.device.type != "cuda" and not INTERPRETING:
         return f"{x.device.type} tensors need TRITON_INTERPRET=1"
     if torch.float64 in (dtype, None if residual is None else residual.dtype):

@@ -13,7 +13,7 @@ import torch.nn as nn
 
 import aau_kernels as ak
 
-from .triton_cases import poison
+from .triton_cases import devices, poison
 
 tri = pytest.importorskip("aau_kernels.mlp.triton")
 
@@ -157,10 +157,11 @@ def test_recompute_keeps_only_the_inputs(rng):
 @pytest.mark.skipif(not tri.INTERPRETING, reason="runs the interpreter on CPU")
 def test_unsupported_calls_fall_back_to_the_next_backend(rng, monkeypatch):
     x, w1, b1, w2, b2, r = inputs(rng, (3,), 8, 16, 8, "cpu", dtype=torch.float64)
-    assert "float64" in tri.unsupported(x, w1, b1, w2, b2, r, dtype=torch.float64, recompute=False)
+    assert "float64" in tri.unsupported(x, w1, b1, w2, b2, None, None, r, eps=1e-5, dtype=torch.float64,
+                                        recompute=False)
     wide = torch.zeros(3, 520)
-    assert "520 channels" in tri.unsupported(wide, torch.zeros(16, 520), None, torch.zeros(520, 16), None, None,
-                                             dtype=torch.float32, recompute=False)
+    assert "520 channels" in tri.unsupported(wide, torch.zeros(16, 520), None, torch.zeros(520, 16), None, None, None,
+                                             None, eps=1e-5, dtype=torch.float32, recompute=False)
     monkeypatch.setattr(tri.dispatch, "_warned", set())  # each fallback warns once a process
     with pytest.warns(RuntimeWarning, match="backend 'triton' cannot serve this call"):
         out = ak.mlp(x, w1, b1, w2, b2, residual=r, backend="triton")
@@ -181,6 +182,9 @@ def test_unsupported_calls_fall_back_to_the_next_backend(rng, monkeypatch):
     (dict(x=torch.zeros(2, 5, 4, dtype=torch.int32)), "x must have a floating dtype"),
     (dict(w1=[[0.0] * 4] * 6), "w1 must be a torch.Tensor"),
     (dict(recompute=1), "recompute must be a bool"),
+    (dict(norm_weight=torch.ones(4)), "norm_weight and norm_bias go together"),
+    (dict(norm_weight=torch.ones(5), norm_bias=torch.zeros(5)), r"norm_weight must have shape \[4\]"),
+    (dict(norm_weight=torch.ones(4), norm_bias=torch.zeros(4), eps=-1.0), "eps must be a positive float"),
 ])
 def test_bad_arguments_are_refused(bad, message):
     args = dict(x=torch.zeros(2, 5, 4), w1=torch.zeros(6, 4), b1=torch.zeros(6), w2=torch.zeros(3, 6),
@@ -232,3 +236,46 @@ def test_gpu_model_shapes_match_the_formula_and_cublas(rng):
         exact = formula(x.bfloat16(), *(t.bfloat16() for t in (w1, b1, w2, b2)), r)
         assert ((ours.double() - exact).abs() <= 2 ** -6 * exact.abs() + 2e-2).all()
         assert ((ours.double() - cublas.double()).abs() <= 2 ** -5 * exact.abs() + 4e-2).all()
+
+
+
+def normed_formula(x, nw, nb, *params, eps=1e-5):
+    """The layer norm written out (float64 mean and variance of each row), then :func:`formula`."""
+    x = x.double()
+    mean = x.mean(-1, keepdim=True)
+    var = ((x - mean) ** 2).mean(-1, keepdim=True)
+    return formula((x - mean) / torch.sqrt(var + eps) * nw.double() + nb.double(), *params)
+
+
+@pytest.mark.parametrize("device", devices(tri.INTERPRETING))
+@pytest.mark.parametrize("tokens, c, h, o", [((2, 5, 7), 48, 96, 48), ((3, 11), 17, 45, 9)])
+def test_norm_prologue_matches_the_formula_with_every_gradient(device, tokens, c, h, o, rng, poisoned, ieee_float32):
+    """The layer norm in the kernel's prologue, x the residual too (the model's stream), against
+    the float64 formula, gradients of x, the parameters and the norm's."""
+    x, w1, b1, w2, b2, _ = inputs(rng, tokens, c, h, o, device, residual=False)
+    x = x * 3 + 1  # a mean and a scale for the norm to remove
+    nw, nb = (1 + 0.2 * torch.randn(c, generator=rng)).to(device), (0.2 * torch.randn(c, generator=rng)).to(device)
+    residual = torch.randn(*tokens, o, generator=rng).to(device)
+    grad = torch.randn(*tokens, o, generator=rng).to(device)
+    tensors = (x, w1, b1, w2, b2, nw, nb, residual)
+    ours = grads_of(lambda x, w1, b1, w2, b2, nw, nb, r: ak.mlp(x, w1, b1, w2, b2, norm_weight=nw, norm_bias=nb,
+                                                               residual=r, backend="triton"), tensors, grad)
+    ref = grads_of(lambda x, w1, b1, w2, b2, nw, nb, r: normed_formula(x, nw, nb, w1, b1, w2, b2, r),
+                   [t.double() for t in tensors], grad.double())
+    for name, a, e in zip(["out", "x", "w1", "b1", "w2", "b2", "nw", "nb", "r"], ours, ref):
+        torch.testing.assert_close(a.double(), e, rtol=2e-5, atol=2e-5 * max(1.0, e.abs().max().item()), msg=name)
+
+
+def test_norm_prologue_on_the_torch_backend_is_the_norm_then_the_mlp_bit_for_bit(rng):
+    """What the model computed before: LayerNorm(to_autocast=True), then the MLP, then the add."""
+    from aauformer.norm import LayerNorm
+
+    x, w1, b1, w2, b2, _ = inputs(rng, (4, 9), 24, 48, 24, "cpu", residual=False)
+    norm = LayerNorm(24, "torch", to_autocast=True)
+    with torch.no_grad():
+        norm.weight.normal_(1, 0.2, generator=rng)
+    for autocast in (False, True):
+        with torch.autocast("cpu", dtype=torch.bfloat16, enabled=autocast):
+            expected = x + ak.mlp(norm(x), w1, b1, w2, b2, backend="torch")
+            got = ak.mlp(x, w1, b1, w2, b2, norm_weight=norm.weight, norm_bias=norm.bias, residual=x, backend="torch")
+        assert got.dtype == torch.float32 and torch.equal(got, expected)
