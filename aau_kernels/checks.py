@@ -29,6 +29,23 @@ def vector(name: str, t, size: int, source: str = "") -> torch.Tensor:
     return t
 
 
+def positive_float(name: str, value) -> float:
+    if isinstance(value, bool) or not isinstance(value, (int, float)) or not value > 0:
+        raise ValueError(f"{name} must be a positive float, got {value!r}")
+    return float(value)
+
+
+def norm_prologue(norm_weight, norm_bias, size: int, eps) -> None:
+    """The optional layer norm a fused product applies to its input first: weight and bias
+    ``[size]`` (x's last dimension), both or neither, and a positive eps."""
+    if (norm_weight is None) != (norm_bias is None):
+        raise ValueError("norm_weight and norm_bias go together: pass both or neither")
+    if norm_weight is not None:
+        vector("norm_weight", norm_weight, size, "x's last dimension")
+        vector("norm_bias", norm_bias, size, "x's last dimension")
+        positive_float("eps", eps)
+
+
 def exact_shape(name: str, t, shape: tuple, layout: str) -> torch.Tensor:
     """``t`` with exactly ``shape`` (no broadcasting: a residual the output is added to)."""
     tensor(name, t, len(shape), layout)

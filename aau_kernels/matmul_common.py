@@ -1,10 +1,26 @@
-"""What the Triton matmul kernels (``linear``, ``mlp``, ``conv3x3``) share: the epilogue, and the
-backward's recomputed layer norm of a product's input."""
+"""What the Triton matmul kernels (``linear``, ``mlp``, ``conv3x3``) share: the input rows with
+their optional layer norm, the epilogue, and the backward's recomputed norm."""
 from __future__ import annotations
 
 import torch
 import triton
 import triton.language as tl
+
+from .layer_norm.triton import normalise_rows
+
+
+@triton.jit
+def product_rows(X, W, NORM_W, NORM_B, rows, cols, M, K, eps, NORM: tl.constexpr, UPCAST: tl.constexpr):
+    """The ``[rows, cols]`` tile of the row-major ``[M, K]`` input X (rows int64, padding 0),
+    layer-normalised with float32 statistics when ``NORM``, rounded once to W's dtype (the
+    product's); float32 for the interpreter's dot when ``UPCAST``."""
+    x = tl.load(X + rows[:, None] * K + cols[None, :], mask=(rows < M)[:, None] & (cols < K)[None, :], other=0.0)
+    if NORM:
+        x, _, _ = normalise_rows(x.to(tl.float32), cols, K, NORM_W, NORM_B, eps)
+    x = x.to(W.dtype.element_ty)
+    if UPCAST:
+        x = x.to(tl.float32)
+    return x
 
 
 @triton.jit

@@ -9,7 +9,7 @@ import torch.nn.functional as F
 
 import aau_kernels as ak
 
-from .norm import LayerNorm, fused_linear
+from .norm import LayerNorm, fused_linear, prologue
 
 
 def sinusoidal_table(
@@ -59,8 +59,7 @@ class CrossAttention(nn.Module):
         weight = self.qkv.weight[part.start * c : part.stop * c]
         if not normed:
             return F.linear(x, weight, bias)
-        return ak.linear(x, weight, bias, norm_weight=self.norm.weight, norm_bias=self.norm.bias, eps=self.norm.eps,
-                         backend=self.backend)
+        return ak.linear(x, weight, bias, **prologue(self.norm), backend=self.backend)
 
     def position_tables(self, width: int, pixels_per_step: int, like: torch.Tensor):
         """pq, pk: [heads, 2·width−1, d]; row t is the low-res offset t − (width−1)."""

@@ -33,10 +33,13 @@ class LayerNorm(nn.LayerNorm):
         return torch.get_autocast_dtype(device) if self.to_autocast and torch.is_autocast_enabled(device) else None
 
 
+def prologue(norm: Optional[LayerNorm]) -> dict:
+    """The keyword arguments that give ``norm`` to a fused product's prologue (``ak.linear``,
+    ``ak.mlp``): its output in the product's dtype, as ``LayerNorm(to_autocast=True)`` gives it."""
+    return {} if norm is None else dict(norm_weight=norm.weight, norm_bias=norm.bias, eps=norm.eps)
+
+
 def fused_linear(layer: nn.Linear, x: torch.Tensor, norm: Optional[LayerNorm] = None,
                  residual: Optional[torch.Tensor] = None, backend: Optional[str] = None) -> torch.Tensor:
-    """``residual + layer(norm(x))`` (without ``norm``: of x; without ``residual``: no add), the
-    norm's output in the autocast dtype as ``LayerNorm(to_autocast=True)`` gives it."""
-    norm_weight, norm_bias, eps = (None, None, 1e-5) if norm is None else (norm.weight, norm.bias, norm.eps)
-    return ak.linear(x, layer.weight, layer.bias, norm_weight=norm_weight, norm_bias=norm_bias, eps=eps,
-                     residual=residual, backend=backend)
+    """``residual + layer(norm(x))`` (without ``norm``: of x; without ``residual``: no add)."""
+    return ak.linear(x, layer.weight, layer.bias, **prologue(norm), residual=residual, backend=backend)

@@ -16,7 +16,7 @@ import aau_kernels as ak
 from .recompute import recomputed
 from .config import STRIDES
 from .conv import aligned_conv, alignment, round_up
-from .norm import LayerNorm, fused_linear
+from .norm import LayerNorm, fused_linear, prologue
 
 
 def _resize_matrix(source: int, target: int) -> torch.Tensor:
@@ -90,9 +90,8 @@ class Mlp(nn.Sequential):
                 residual: Optional[torch.Tensor] = None) -> torch.Tensor:
         """``residual + MLP(norm(x))`` (without ``norm``: of x), the norm in the op's prologue."""
         fc1, _, fc2 = self
-        norm_weight, norm_bias, eps = (None, None, 1e-5) if norm is None else (norm.weight, norm.bias, norm.eps)
-        return ak.mlp(x, fc1.weight, fc1.bias, fc2.weight, fc2.bias, norm_weight=norm_weight, norm_bias=norm_bias,
-                      eps=eps, residual=residual, recompute=self.recompute, backend=self.backend)
+        return ak.mlp(x, fc1.weight, fc1.bias, fc2.weight, fc2.bias, **prologue(norm), residual=residual,
+                      recompute=self.recompute, backend=self.backend)
 
 
 class SwinBlock(nn.Module):

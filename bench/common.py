@@ -204,31 +204,34 @@ def try_measure(fn: Callable[[], object], **kwargs) -> dict:
         return {"error": error_text(err)}
 
 
-def compare_impls(run: Callable[[str], torch.Tensor], impls: tuple, fields: dict, floor_bytes: float,
+def compare_impls(run: Callable[[str], object], impls: tuple, fields: dict, floor_bytes: Optional[float] = None,
                   flops: Optional[float] = None, context: Callable = contextlib.nullcontext) -> list[dict]:
     """One row per implementation of a layer: ``fields``, ``impl``, the timing of ``run(impl)``
-    (:func:`try_measure`, CUDA graph, under ``no_grad`` and ``context()``) and the floors'
-    rates (``GB/s``, ``TFLOP/s`` where ``flops``) at graph time. The last row (ours) also gets
-    ``× <first>`` (the first implementation's time over its own) and ``max_rel_diff`` (its
-    output against the first's)."""
+    (:func:`try_measure`, CUDA graph, under ``no_grad`` and then ``context()``, which may be
+    ``torch.enable_grad``) and the floors' rates (``GB/s`` where ``floor_bytes``, ``TFLOP/s``
+    where ``flops``) at graph time. The last row (ours) also gets ``× <first>`` (the first
+    implementation's time over its own) and ``max_rel_diff`` (its output against the first's;
+    a tuple of tensors, gradients say, counts as one flat vector)."""
     rows, outputs, times = [], {}, {}
     for impl in impls:
         with torch.no_grad(), context():
-            outputs[impl] = run(impl)
+            out = run(impl)
+            outputs[impl] = torch.cat([t.float().flatten() for t in (out if isinstance(out, (tuple, list)) else [out])])
             result = try_measure(lambda impl=impl: run(impl), graph=True)
         row = {**fields, "impl": impl, **result}
         ms = result.get("graph_ms", result.get("ms"))
         if ms:
             times[impl] = ms
-            row["GB/s"] = floor_bytes / ms / 1e6
+            if floor_bytes is not None:
+                row["GB/s"] = floor_bytes / ms / 1e6
             if flops is not None:
                 row["TFLOP/s"] = flops / ms / 1e9
         rows.append(row)
     base, ours = impls[0], impls[-1]
     if base in times and ours in times:
         rows[-1][f"× {base}"] = times[base] / times[ours]
-        ref = outputs[base].float()
-        rows[-1]["max_rel_diff"] = ((outputs[ours].float() - ref).abs().max() / ref.abs().max()).item()
+        ref = outputs[base]
+        rows[-1]["max_rel_diff"] = ((outputs[ours] - ref).abs().max() / ref.abs().max()).item()
     print(*rows, sep="\n", flush=True)
     return rows
 

@@ -15,6 +15,7 @@ Run from the repository root: ``python -m bench.mlp --out DIR`` (a minute or two
 from __future__ import annotations
 
 import argparse
+import contextlib
 import sys
 from pathlib import Path
 
@@ -26,7 +27,7 @@ import torch
 import aau_kernels as ak
 from aauformer.config import LEVELS, PRESETS, preset
 from aauformer.conv import round_up
-from bench.common import try_measure, write_results
+from bench.common import compare_impls, write_results
 
 HEIGHT, WIDTH, STRIDE = 540, 960, 2
 COLUMNS = ["preset", "level", "tokens", "C→H", "mode", "impl", "ms", "graph_ms", "host_ms", "peak_mb", "GB/s",
@@ -71,35 +72,19 @@ def main(argv=None) -> None:
         flops = 4 * spec["tokens"] * spec["c"] * spec["hidden"]
         grad = torch.randn_like(residual)
         for mode in ("fwd", "fwd+bwd"):
-            outputs, times = {}, {}
             leaves = [t.detach().requires_grad_(mode == "fwd+bwd") for t in tensors]
-            for impl in ("torch", "triton"):
-                def run(impl=impl):
-                    with torch.autocast("cuda", dtype=torch.bfloat16):
-                        out = ak.mlp(*leaves[:5], residual=leaves[5], backend=impl)
-                    if mode == "fwd":
-                        return out
-                    return torch.autograd.grad(out, leaves, grad)
 
-                with torch.enable_grad() if mode == "fwd+bwd" else torch.no_grad():
-                    result = run()
-                    flat = result if mode == "fwd+bwd" else [result]
-                    outputs[impl] = torch.cat([t.float().flatten() for t in flat])
-                    measured = try_measure(run, graph=True)
-                row = dict(preset=spec["preset"], level=spec["level"], tokens=spec["tokens"],
-                           **{"C→H": f"{spec['c']}→{spec['hidden']}"}, mode=mode, impl=impl, **measured)
-                ms = measured.get("graph_ms", measured.get("ms"))
-                if ms:
-                    times[impl] = ms
-                    if mode == "fwd":
-                        row["GB/s"] = floor_bytes / ms / 1e6
-                        row["TFLOP/s"] = flops / ms / 1e9
-                rows.append(row)
-            if "torch" in times and "triton" in times:
-                rows[-1]["× torch"] = times["torch"] / times["triton"]
-                ref = outputs["torch"]
-                rows[-1]["max_rel_diff"] = ((outputs["triton"] - ref).abs().max() / ref.abs().max()).item()
-            print(rows[-2], rows[-1], flush=True)
+            def run(impl, mode=mode, leaves=leaves):
+                with torch.autocast("cuda", dtype=torch.bfloat16):
+                    out = ak.mlp(*leaves[:5], residual=leaves[5], backend=impl)
+                return out if mode == "fwd" else torch.autograd.grad(out, leaves, grad)
+
+            forward = mode == "fwd"
+            rows += compare_impls(run, ("torch", "triton"),
+                                  {"preset": spec["preset"], "level": spec["level"], "tokens": spec["tokens"],
+                                   "C→H": f"{spec['c']}→{spec['hidden']}", "mode": mode},
+                                  floor_bytes if forward else None, flops if forward else None,
+                                  context=contextlib.nullcontext if forward else torch.enable_grad)
     notes = (f"{HEIGHT}×{WIDTH}, stride {STRIDE}, both views, bf16 autocast, float32 residual and parameters. "
              "× torch: the torch backend's graph time over ours; max_rel_diff: ours against it (output, or all "
              "gradients concatenated), relative to its largest magnitude (it rounds the hidden before the GELU "

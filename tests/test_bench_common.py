@@ -48,6 +48,9 @@ def test_compare_impls_rates_every_implementation_and_compares_the_last_with_the
     assert [r["impl"] for r in rows] == ["slow", "fast"] and all(r["layer"] == "l0" for r in rows)
     assert rows[0]["GB/s"] == 2.0 and rows[1]["GB/s"] == 8.0 and rows[1]["TFLOP/s"] == 4.0
     assert "× slow" not in rows[0] and rows[1]["× slow"] == 4.0 and rows[1]["max_rel_diff"] == 0.25
+    # Outputs that are tuples (gradients) compare as one flat vector; no floors, no rates.
+    rows = common.compare_impls(lambda impl: (run(impl), torch.ones(2)), ("slow", "fast"), {})
+    assert rows[1]["max_rel_diff"] == 0.25 and "GB/s" not in rows[1] and "TFLOP/s" not in rows[1]
     times["broken"] = None
     rows = common.compare_impls(run, ("slow", "broken"), {}, floor_bytes=1.0)
     assert "out of memory" in rows[1]["error"] and "GB/s" not in rows[1] and "× slow" not in rows[1]

@@ -70,8 +70,7 @@ def _check_norm_arguments(x, weight, bias, eps) -> None:
     checks.same_device_dtype({"weight": weight, "bias": bias})
     if weight.device != x.device:
         raise ValueError(f"weight is on {weight.device} but x is on {x.device}")
-    if isinstance(eps, bool) or not isinstance(eps, (int, float)) or not eps > 0:
-        raise ValueError(f"eps must be a positive float, got {eps!r}")
+    checks.positive_float("eps", eps)
 
 
 def _output_dtype(out_dtype: Optional[torch.dtype], normalised: torch.dtype, weight: torch.dtype) -> torch.dtype:

@@ -43,13 +43,7 @@ def linear(x: torch.Tensor, weight: torch.Tensor, bias: Optional[torch.Tensor] =
                          f"shape {tuple(weight.shape)}")
     if bias is not None:
         checks.vector("bias", bias, n, "weight's output features")
-    if (norm_weight is None) != (norm_bias is None):
-        raise ValueError("norm_weight and norm_bias go together: pass both or neither")
-    if norm_weight is not None:
-        checks.vector("norm_weight", norm_weight, k, "x's last dimension")
-        checks.vector("norm_bias", norm_bias, k, "x's last dimension")
-        if isinstance(eps, bool) or not isinstance(eps, (int, float)) or not eps > 0:
-            raise ValueError(f"eps must be a positive float, got {eps!r}")
+    checks.norm_prologue(norm_weight, norm_bias, k, eps)
     if residual is not None:
         checks.exact_shape("residual", residual, (*x.shape[:-1], n), "[..., N]")
     checks.on_device_of("x", x, {"weight": weight, "bias": bias, "norm_weight": norm_weight, "norm_bias": norm_bias,

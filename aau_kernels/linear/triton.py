@@ -21,8 +21,7 @@ import triton
 import triton.language as tl
 
 from .. import dispatch
-from ..layer_norm.triton import normalise_rows
-from ..matmul_common import bias_relu_residual_store, norm_backward, norm_forward
+from ..matmul_common import bias_relu_residual_store, norm_backward, norm_forward, product_rows
 from ..triton_common import FusedOp, call_backward, interpreting, on_device_of
 
 INTERPRETING = interpreting()
@@ -44,16 +43,10 @@ def _linear_fwd_kernel(X, NORM_W, NORM_B, W, B, RESIDUAL, Y, M, K, N, eps,
                        NORM: tl.constexpr, HAS_BIAS: tl.constexpr, HAS_RESIDUAL: tl.constexpr,
                        PRECISION: tl.constexpr, UPCAST: tl.constexpr,
                        BLOCK_M: tl.constexpr, BLOCK_K: tl.constexpr, BLOCK_N: tl.constexpr):
-    rows = tl.program_id(0) * BLOCK_M + tl.arange(0, BLOCK_M)
+    rows = (tl.program_id(0) * BLOCK_M + tl.arange(0, BLOCK_M)).to(tl.int64)
     ks = tl.arange(0, BLOCK_K)
-    row_ok, k_ok = rows < M, ks < K
-    rows64 = rows.to(tl.int64)
-    x = tl.load(X + rows64[:, None] * K + ks[None, :], mask=row_ok[:, None] & k_ok[None, :], other=0.0)
-    if NORM:  # float32 statistics of each row; the normalised row rounded once to the product's dtype
-        x, _, _ = normalise_rows(x.to(tl.float32), ks, K, NORM_W, NORM_B, eps)
-    x = x.to(W.dtype.element_ty)
-    if UPCAST:  # the interpreter's dot takes float32 tiles
-        x = x.to(tl.float32)
+    k_ok = ks < K
+    x = product_rows(X, W, NORM_W, NORM_B, rows, ks, M, K, eps, NORM, UPCAST)
     for n0 in tl.range(0, N, BLOCK_N):
         cols = n0 + tl.arange(0, BLOCK_N)
         n_ok = cols < N
@@ -61,7 +54,7 @@ def _linear_fwd_kernel(X, NORM_W, NORM_B, W, B, RESIDUAL, Y, M, K, N, eps,
         if UPCAST:
             w = w.to(tl.float32)
         acc = tl.dot(x, w, input_precision=PRECISION)
-        bias_relu_residual_store(acc, Y, B, RESIDUAL, rows64, cols, M, N, HAS_BIAS, False, HAS_RESIDUAL)
+        bias_relu_residual_store(acc, Y, B, RESIDUAL, rows, cols, M, N, HAS_BIAS, False, HAS_RESIDUAL)
 
 
 def _empty(shape, dtype, device) -> torch.Tensor:

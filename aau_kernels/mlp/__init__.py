@@ -64,16 +64,10 @@ def mlp(x: torch.Tensor, w1: torch.Tensor, b1: Optional[torch.Tensor], w2: torch
         if bias is not None:
             params[name] = checks.vector(name, bias, size)
     checks.same_device_dtype(params)  # the parameters of two Linears: one device, one dtype
-    if (norm_weight is None) != (norm_bias is None):
-        raise ValueError("norm_weight and norm_bias go together: pass both or neither")
+    checks.norm_prologue(norm_weight, norm_bias, c, eps)
     dtype = product_dtype(x)
-    if norm_weight is not None:
-        checks.vector("norm_weight", norm_weight, c, "x's last dimension")
-        checks.vector("norm_bias", norm_bias, c, "x's last dimension")
-        if isinstance(eps, bool) or not isinstance(eps, (int, float)) or not eps > 0:
-            raise ValueError(f"eps must be a positive float, got {eps!r}")
-        if not torch.is_autocast_enabled(x.device.type):  # the norm's output dtype, as LayerNorm gives it
-            dtype = torch.promote_types(x.dtype, norm_weight.dtype)
+    if norm_weight is not None and not torch.is_autocast_enabled(x.device.type):
+        dtype = torch.promote_types(x.dtype, norm_weight.dtype)  # the norm's output dtype, as LayerNorm gives it
     if residual is not None:
         checks.exact_shape("residual", residual, (*x.shape[:-1], o), "[..., O]")
     checks.on_device_of("x", x, {"w1": w1, "norm_weight": norm_weight, "norm_bias": norm_bias, "residual": residual})

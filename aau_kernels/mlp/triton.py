@@ -19,8 +19,7 @@ import triton
 import triton.language as tl
 
 from .. import dispatch
-from ..layer_norm.triton import normalise_rows
-from ..matmul_common import bias_relu_residual_store, norm_backward, norm_forward
+from ..matmul_common import bias_relu_residual_store, norm_backward, norm_forward, product_rows
 from ..triton_common import FusedOp, call_backward, interpreting, on_device_of
 
 INTERPRETING = interpreting()
@@ -43,16 +42,10 @@ def _mlp_fwd_kernel(X, W1, B1, W2, B2, NORM_W, NORM_B, RESIDUAL, Y, M, C, H, O, 
                     PRECISION: tl.constexpr, UPCAST: tl.constexpr,
                     BLOCK_M: tl.constexpr, BLOCK_C: tl.constexpr, BLOCK_H: tl.constexpr, BLOCK_O: tl.constexpr):
     rows = (tl.program_id(0) * BLOCK_M + tl.arange(0, BLOCK_M)).to(tl.int64)
-    row_ok = rows < M
     cin = tl.arange(0, BLOCK_C)
     cout = tl.arange(0, BLOCK_O)
     cin_ok, cout_ok = cin < C, cout < O
-    x = tl.load(X + rows[:, None] * C + cin[None, :], mask=row_ok[:, None] & cin_ok[None, :], other=0.0)
-    if NORM:  # float32 statistics of each row, the normalised row rounded once to the product dtype
-        x, _, _ = normalise_rows(x.to(tl.float32), cin, C, NORM_W, NORM_B, eps)
-    x = x.to(W1.dtype.element_ty)
-    if UPCAST:  # the interpreter's dot takes float32 tiles
-        x = x.to(tl.float32)
+    x = product_rows(X, W1, NORM_W, NORM_B, rows, cin, M, C, eps, NORM, UPCAST)
     acc = tl.zeros([BLOCK_M, BLOCK_O], tl.float32)
     for start in range(0, H, BLOCK_H):
         hid = start + tl.arange(0, BLOCK_H)

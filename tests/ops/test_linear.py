@@ -17,16 +17,6 @@ DEVICES = devices(tri.INTERPRETING)
 
 
 @pytest.fixture
-def ieee_float32():
-    """float32 products in full precision, ours and cuBLAS's backward (TF32 is off by default in
-    torch, but a caller may have turned it on)."""
-    previous = torch.backends.cuda.matmul.allow_tf32
-    torch.backends.cuda.matmul.allow_tf32 = False
-    yield
-    torch.backends.cuda.matmul.allow_tf32 = previous
-
-
-@pytest.fixture
 def poisoned(monkeypatch):
     poison(monkeypatch, tri)
 

@@ -30,15 +30,6 @@ def poisoned(monkeypatch):
     poison(monkeypatch, tri)
 
 
-@pytest.fixture
-def ieee_float32():
-    """float32 products without TF32, ours and cuBLAS's (a property monkeypatch cannot restore)."""
-    saved = torch.backends.cuda.matmul.allow_tf32
-    torch.backends.cuda.matmul.allow_tf32 = False
-    yield
-    torch.backends.cuda.matmul.allow_tf32 = saved
-
-
 def formula(x, w1, b1, w2, b2, residual=None):
     """The definition in float64, the exact GELU written out with erf."""
     pre = x.double() @ w1.double().T
