@@ -17,6 +17,11 @@ next parameter; ``--rounds`` passes). Settings searched:
   conv3x3      conv3x3.triton.BLOCK_PIXELS, NUM_WARPS, STAGES: the context adjustment
                layer's residual block at 960×540 in bf16 (conv1 24 → 64 with its ReLU, then
                conv2 64 → 16 with the residual), inference: its "fwd" pass only
+  linear       linear.triton.TILE_ELEMS, BLOCK_ROWS, BLOCK_COLUMNS, NUM_WARPS: a level-0 Swin
+               block's [layer norm + qkv] then [projection + residual], bf16 autocast, inference
+  mlp          mlp.triton.LAUNCH's half-precision entry for level 0 (tokens a program, hidden
+               units a chunk, warps, stages): [layer norm + MLP + residual] on the float32
+               stream, bf16 autocast, inference
 
 Every configuration's output (forward) and gradients are compared with those of the shipped
 one (``rel_diff``: max |difference| / max |shipped|); a configuration that fails to compile or
@@ -45,16 +50,20 @@ import torch
 
 import aau_kernels as ak
 from aau_kernels.conv3x3 import triton as conv_triton
+from aau_kernels.linear import triton as linear_triton
+from aau_kernels.mlp import triton as mlp_triton
 from aau_kernels.row_attention import triton as row_triton
 from aau_kernels.sinkhorn import triton as sinkhorn_triton
 from aau_kernels.window_attention import triton as window_triton
 from bench import common
 from bench import conv3x3 as conv_bench
+from bench import linear as linear_bench
+from bench import mlp as mlp_bench
 from bench import row_attention as row_bench
 from bench import sinkhorn as sinkhorn_bench
 from bench import window_attention as window_bench
 
-KERNELS = ("window_fwd", "window_bwd", "row", "sinkhorn", "conv3x3")
+KERNELS = ("window_fwd", "window_bwd", "row", "sinkhorn", "conv3x3", "linear", "mlp")
 COLUMNS = ["kernel", "config", "shipped", "fwd graph_ms", "fwd+bwd graph_ms", "× shipped", "fwd ms", "fwd+bwd ms",
            "rel_diff", "first_s", "fwd peak_mb", "fwd+bwd peak_mb", "error"]
 
@@ -156,6 +165,59 @@ def conv3x3_case():
     return {"fwd": block}, shipped, choices, setting
 
 
+def linear_case():
+    qkv = linear_bench.case(0, linear_bench.EMBED, 3 * linear_bench.EMBED, norm=True, bias=True, residual=False)
+    proj = linear_bench.case(0, linear_bench.EMBED, linear_bench.EMBED, norm=False, bias=True, residual=True, seed=1)
+
+    @torch.no_grad()
+    def block():
+        with torch.autocast("cuda", dtype=torch.bfloat16):
+            return tuple(linear_bench.run("triton", *tensors) for tensors in (qkv, proj))
+
+    names = ("tile_elems", "block_rows", "block_columns", "num_warps")
+    shipped = {name: getattr(linear_triton, name.upper()) for name in names}
+    choices = {"tile_elems": [4096, 8192, 16384, 32768], "block_rows": [32, 64, 128, 256],
+               "block_columns": [16, 32, 64, 128], "num_warps": [2, 4, 8]}
+
+    def setting(config):
+        return common.patched(linear_triton, **{name.upper(): value for name, value in config.items()})
+
+    return {"fwd": block}, shipped, choices, setting
+
+
+def mlp_case():
+    spec = next(s for s in mlp_bench.specs() if s["preset"] == "base" and s["level"] == 0)
+    _, w1, b1, w2, b2, stream = mlp_bench.case(spec)
+    gen = torch.Generator(device=stream.device).manual_seed(1)
+    norm_weight = 1 + 0.1 * torch.randn(spec["c"], device=stream.device, generator=gen)
+    norm_bias = 0.1 * torch.randn(spec["c"], device=stream.device, generator=gen)
+
+    @torch.no_grad()
+    def block():
+        with torch.autocast("cuda", dtype=torch.bfloat16):
+            return ak.mlp(stream, w1, b1, w2, b2, norm_weight=norm_weight, norm_bias=norm_bias, residual=stream,
+                          backend="triton")
+
+    level0, *wider = mlp_triton.LAUNCH["half"]
+    if level0[0] < mlp_triton._block(spec["c"]):
+        raise RuntimeError(f"mlp.triton.LAUNCH's first half-precision entry ({level0}) does not serve level 0 "
+                           f"({spec['c']} channels)")
+    names = ("block_m", "block_h", "num_warps", "num_stages")
+    shipped = dict(zip(names, level0[1:]))
+    choices = {"block_m": [32, 64, 128, 256], "block_h": [16, 32, 64, 128], "num_warps": [2, 4, 8],
+               "num_stages": [1, 2, 3]}
+
+    def setting(config):
+        entry = (level0[0], *(config[name] for name in names))
+        return common.patched(mlp_triton, LAUNCH={**mlp_triton.LAUNCH, "half": (entry, *wider)})
+
+    return {"fwd": block}, shipped, choices, setting
+
+
+CASES = {"row": row_case, "sinkhorn": sinkhorn_case, "conv3x3": conv3x3_case, "linear": linear_case,
+         "mlp": mlp_case}
+
+
 # ---- search ----------------------------------------------------------------------------------
 
 def flat(result):
@@ -248,12 +310,8 @@ def search(kernel: str, rounds: int, budget_s: float, results: common.ResultFile
            objective_pass: Optional[str] = None) -> None:
     if kernel.startswith("window"):
         passes, shipped, choices, setting = window_case(kernel)
-    elif kernel == "row":
-        passes, shipped, choices, setting = row_case()
-    elif kernel == "conv3x3":
-        passes, shipped, choices, setting = conv3x3_case()
     else:
-        passes, shipped, choices, setting = sinkhorn_case()
+        passes, shipped, choices, setting = CASES[kernel]()
     passes = objective_first(passes, objective_pass)
     target = next(iter(passes))
     expected = flat(passes[target]())

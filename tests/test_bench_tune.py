@@ -4,9 +4,13 @@ import math
 import pytest
 import torch
 
+from aau_kernels.linear import triton as linear_triton
+from aau_kernels.mlp import triton as mlp_triton
 from aau_kernels.sinkhorn import triton as sinkhorn_triton
+from bench import linear as linear_bench
+from bench import mlp as mlp_bench
 from bench import sinkhorn as sinkhorn_bench
-from bench.tune import coordinate_search, objective, objective_first, rel_diff, sinkhorn_case
+from bench.tune import coordinate_search, linear_case, mlp_case, objective, objective_first, rel_diff, sinkhorn_case
 
 CHOICES = {"a": [0, 1, 2, 3, 4], "b": [0, 1, 2, 3, 4]}
 
@@ -110,3 +114,30 @@ def test_the_sinkhorn_search_sweeps_every_shipped_setting(monkeypatch):
     with setting(dict(shipped, forward_programs_per_sm=2)):
         assert sinkhorn_triton.FORWARD_PROGRAMS_PER_SM == 2
     assert sinkhorn_triton.FORWARD_PROGRAMS_PER_SM == shipped["forward_programs_per_sm"]
+
+
+def test_the_linear_search_reaches_the_kernels_tile_choice(monkeypatch):
+    monkeypatch.setattr(linear_bench, "case", lambda *args, **kwargs: None)  # no GPU tensors
+    _, shipped, choices, setting = linear_case()
+    assert set(shipped) == set(choices) and all(shipped[name] in choices[name] for name in choices)
+    shipped_blocks = linear_triton._blocks(48, 144, torch.bfloat16)
+    with setting(dict(shipped, tile_elems=32768, block_rows=256, block_columns=128)):
+        assert linear_triton._blocks(48, 144, torch.bfloat16) == (256, 64, 128)
+    assert linear_triton._blocks(48, 144, torch.bfloat16) == shipped_blocks
+
+
+def test_the_mlp_search_replaces_only_level_0s_half_precision_launch(monkeypatch):
+    def cpu_case(spec, seed=0):
+        c, h = spec["c"], spec["hidden"]
+        return torch.zeros(4, c), torch.zeros(h, c), torch.zeros(h), torch.zeros(c, h), torch.zeros(c), torch.zeros(4, c)
+
+    monkeypatch.setattr(mlp_bench, "case", cpu_case)
+    launch = mlp_triton.LAUNCH
+    _, shipped, choices, setting = mlp_case()
+    assert set(shipped) == set(choices) and all(shipped[name] in choices[name] for name in choices)
+    assert tuple(shipped.values()) == launch["half"][0][1:]
+    with setting(dict(shipped, block_m=256, num_warps=2)):
+        half = mlp_triton.LAUNCH["half"]
+        assert half[0] == (launch["half"][0][0], 256, shipped["block_h"], 2, shipped["num_stages"])
+        assert half[1:] == launch["half"][1:] and mlp_triton.LAUNCH["float32"] == launch["float32"]
+    assert mlp_triton.LAUNCH is launch
