@@ -216,11 +216,12 @@ def conv3x3_cases(dtypes) -> list[tuple[str, Callable]]:
 
 def linear_cases(dtypes) -> list[tuple[str, Callable]]:
     """The model's linears with their norms and residuals at 960×540, stride 2 (bench/linear.py's
-    layers), with the products in each dtype (a norm's input, the stream, float32)."""
+    layers) that the fused kernel serves, with the products in each dtype (a norm's input, the
+    stream, float32); the wider ones run the layer norm cases' kernel, then cuBLAS."""
     cases = []
     for name, level, k, n, norm, bias, residual, _ in LINEAR_LAYERS:
         tokens = LEVEL0_TOKENS // 4 ** level
-        for dtype in dtypes:
+        for dtype in filter(lambda d: linear.fuses(k, d), dtypes):
             x = torch.empty(tokens, k, dtype=torch.float32 if norm else dtype)
             w, b = torch.empty(n, k, dtype=dtype), torch.empty(n, dtype=dtype) if bias else None
             nw, nb = (torch.empty(k), torch.empty(k)) if norm else (None, None)
@@ -232,10 +233,10 @@ def linear_cases(dtypes) -> list[tuple[str, Callable]]:
 
 def mlp_cases(dtypes) -> list[tuple[str, Callable]]:
     """The Swin blocks' MLPs at 960×540, stride 2 (bench/mlp.py's shapes: every level, the three
-    presets' hidden widths), with the float32 residual stream; x in the product dtype, or the
-    stream itself with the norm in the prologue."""
+    presets' hidden widths) that the fused kernel serves, with the float32 residual stream; x in
+    the product dtype, or the stream itself with the norm in the prologue."""
     cases = []
-    for spec in mlp_specs():
+    for spec in filter(lambda spec: mlp.fuses(spec["c"], spec["c"]), mlp_specs()):
         t, c, h = spec["tokens"], spec["c"], spec["hidden"]
         params = torch.empty(h, c), torch.empty(h), torch.empty(c, h), torch.empty(c)
         residual = torch.empty(t, c)

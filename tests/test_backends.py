@@ -83,7 +83,7 @@ def test_compile_sees_custom_ops_without_graph_breaks(rng):
     targets = [str(n.target) for g in explanation.graphs for n in g.graph.nodes if n.op == "call_function"]
     assert any("aau_kernels" in t for t in targets)
     mlps = sum(isinstance(m, a.swin.Mlp) for m in model.modules())
-    assert mlps == 16 and sum("mlp_triton" in t for t in targets) == mlps  # each Swin block's MLP is one node
+    assert mlps == 16 and sum("mlp_triton" in t for t in targets) == mlps  # at these widths each MLP is one node
     with torch.no_grad():
         compiled = torch.compile(model, backend="aot_eager", fullgraph=True)
         torch.testing.assert_close(compiled(left, right, 4)["log_plan"], model(left, right, 4)["log_plan"])

@@ -25,17 +25,19 @@ from ..triton_common import FusedOp, call_backward, interpreting, on_device_of
 
 INTERPRETING = interpreting()
 # Pixels a program, its warps, and the software-pipelining stages of the tap loop (the next
-# tap's loads in flight during the current dot). Chosen by sm_90 register counts only (Triton
-# 3.9, untimed): conv1 (24 → 64) at 128 / 8 / 2 takes 127 registers without spills (two
-# programs an SM); the loop unrolled took 255 and spilled. bench/tune.py sweeps them.
+# tap's loads in flight during the current dot). 128 pixels and 8 warps by sm_90 register
+# counts (Triton 3.9: conv1, 24 → 64, at 76 registers without spills; the loop unrolled took
+# 255 and spilled); one stage timed (bench/tune.py, H100, 2026-12-24: the CAL's residual block
+# 1.10× faster than with two). The channel counts are compile-time constants: as runtime values
+# (24, 8: not multiples of 16) the input rows loaded one element at a time.
 BLOCK_PIXELS = 128
 NUM_WARPS = 8
-STAGES = 2
+STAGES = 1
 MAX_CHANNELS = 256  # the nine [C, O] weight tiles a program streams; the model's widest is 64
 
 
 @triton.jit
-def _conv3x3_fwd_kernel(X, W, B, RESIDUAL, Y, P, H, Wd, C, O,
+def _conv3x3_fwd_kernel(X, W, B, RESIDUAL, Y, P, H, Wd, C: tl.constexpr, O: tl.constexpr,
                         HAS_BIAS: tl.constexpr, RELU: tl.constexpr, HAS_RESIDUAL: tl.constexpr,
                         PRECISION: tl.constexpr, UPCAST: tl.constexpr, STAGES: tl.constexpr,
                         BLOCK_P: tl.constexpr, BLOCK_C: tl.constexpr, BLOCK_O: tl.constexpr):

@@ -6,6 +6,7 @@ blocks' qkv products at level 0: 114 µs against 24, bench/NOTES.md), with the l
 them and the residual add after them as passes of their own. The triton backend normalises a
 tile of whole rows in registers, multiplies it by every output column block in turn and adds
 the bias and the residual before its one store: the normalised tensor never reaches memory.
+Rows too wide for a tile of 64 take its layer norm kernel, then cuBLAS.
 """
 from __future__ import annotations
 

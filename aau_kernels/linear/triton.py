@@ -10,6 +10,8 @@ residual in float32 and stores once. x is read once from memory and the output w
 the floor of a memory-bound Linear, with the norm and the add for free.
 Backward: ATen's matmuls and layer norm backward (cuBLAS), the norm's output recomputed from x
 (only x is saved, not that product-sized tensor).
+Wider rows, whose tile would hold fewer than ``MIN_FUSED_ROWS`` rows, take our layer norm
+kernel, then cuBLAS, then the add (the torch backend's product and add).
 """
 from __future__ import annotations
 
@@ -21,21 +23,24 @@ import triton
 import triton.language as tl
 
 from .. import dispatch
+from ..layer_norm import triton as layer_norm_triton
 from ..matmul_common import bias_relu_residual_store, norm_backward, norm_forward, product_rows
 from ..triton_common import FusedOp, call_backward, interpreting, on_device_of
+from . import reference
 
 INTERPRETING = interpreting()
 # Half-precision elements of a program's x tile and of a weight slice (padded input channels ×
-# rows or output columns; float32 products take half as many): 128 rows and 64 columns at K ≤
-# 64, fewer for wider rows, at least 16 (tl.dot's smallest tile). Chosen by sm_90 registers and
-# shared memory (bench/sm90.py), untimed. At the 16-row floor both operands fit a block's shared
-# memory up to 2048 padded input features in half precision (192.5 KB at 1536) and 1024 in
-# float32; wider rows would need a loop over K, and go to the next backend instead.
+# rows or output columns; float32 products take half as many), at least 16 rows and columns
+# (tl.dot's smallest tile). 64 rows and 32 columns a dot, timed at level 0's [LN + qkv] then
+# [proj + residual] (bench/tune.py, H100, 2026-12-24: 1.20× the untimed 128 rows, 64 columns).
 TILE_ELEMS = 8192
-BLOCK_ROWS = 128
-BLOCK_COLUMNS = 64
+BLOCK_ROWS = 64
+BLOCK_COLUMNS = 32
 NUM_WARPS = 8
-MAX_INPUT_FEATURES = {2: 2048, 4: 1024}  # by the products' element size
+# Rows too wide for this many in a tile go to cuBLAS: at 192 to 768 input features (16 or 32
+# rows, 16 columns a dot) the fused kernel ran 1.3–10× slower than our norm then cuBLAS in bf16,
+# at 48 and 96 (128 and 64 rows) 1.1–2.7× faster (bench/linear.py, H100, 2026-12-24).
+MIN_FUSED_ROWS = 64
 
 
 @triton.jit
@@ -62,12 +67,23 @@ def _empty(shape, dtype, device) -> torch.Tensor:
     return torch.empty(shape, dtype=dtype, device=device)
 
 
+def _padded(k: int) -> int:
+    return max(16, triton.next_power_of_2(k))
+
+
+def _rows_that_fit(k: int, dtype: torch.dtype) -> int:
+    return TILE_ELEMS * 2 // (_padded(k) * dtype.itemsize)
+
+
+def fuses(k: int, dtype: torch.dtype) -> bool:
+    """Whether rows of ``k`` input features run in the fused kernel (else the norm, then cuBLAS)."""
+    return _rows_that_fit(k, dtype) >= MIN_FUSED_ROWS
+
+
 def _blocks(k: int, n: int, dtype: torch.dtype) -> tuple[int, int, int]:
     """(BLOCK_M, BLOCK_K, BLOCK_N) for products in ``dtype``."""
-    block_k = max(16, triton.next_power_of_2(k))
-    fits = TILE_ELEMS * 2 // (block_k * dtype.itemsize)
-    block_m = max(16, min(BLOCK_ROWS, fits))
-    return block_m, block_k, max(16, min(BLOCK_COLUMNS, fits, triton.next_power_of_2(n)))
+    fits = _rows_that_fit(k, dtype)
+    return max(16, min(BLOCK_ROWS, fits)), _padded(k), max(16, min(BLOCK_COLUMNS, fits, triton.next_power_of_2(n)))
 
 
 def _output_dtype(weight: torch.Tensor, residual: Optional[torch.Tensor]) -> torch.dtype:
@@ -159,7 +175,11 @@ _linear = FusedOp("LinearTriton", linear_op, _forward, _setup_context, _autograd
 
 
 def linear(x, weight, bias, norm_weight, norm_bias, residual, *, eps: float) -> torch.Tensor:
-    return _linear(x, weight, bias, norm_weight, norm_bias, residual, eps)
+    if fuses(x.shape[-1], weight.dtype):
+        return _linear(x, weight, bias, norm_weight, norm_bias, residual, eps)
+    if norm_weight is not None:
+        x = layer_norm_triton.layer_norm(x, norm_weight, norm_bias, eps=eps, out_dtype=weight.dtype)
+    return reference.linear(x, weight, bias, None, None, residual, eps=eps)
 
 
 def unsupported(x, weight, bias, norm_weight, norm_bias, residual, *, eps: float) -> Optional[str]:
@@ -168,9 +188,9 @@ def unsupported(x, weight, bias, norm_weight, norm_bias, residual, *, eps: float
     tensors = [t for t in (x, weight, bias, norm_weight, norm_bias, residual) if t is not None]
     if any(t.dtype == torch.float64 for t in tensors):
         return "float64 (float32, float16, bfloat16 only)"
-    widest = MAX_INPUT_FEATURES[weight.dtype.itemsize]
-    if triton.next_power_of_2(x.shape[-1]) > widest:
-        return f"{x.shape[-1]} input features > {widest} in {weight.dtype}"
+    if not fuses(x.shape[-1], weight.dtype):
+        return None if norm_weight is None else layer_norm_triton.unsupported(x, norm_weight, norm_bias, eps=eps,
+                                                                              out_dtype=weight.dtype)
     if max(x.numel(), x.numel() // x.shape[-1] * weight.shape[0]) >= 2 ** 31:
         return "tensors of 2**31 elements or more"
     return None

@@ -8,6 +8,9 @@ float32 accumulator of the second product with those columns of w2. The hidden n
 memory. Then the second bias, the residual, one store. Channels are padded to powers of two
 ≥ 16 in registers only (masked loads); the hidden needs no padding (its last chunk is masked).
 Backward: ATen's matmuls (cuBLAS) on the hidden recomputed from x, so only x is kept.
+Wider layers (more than ``FUSED_CHANNELS`` padded input or output channels: the model's levels
+2 and 3) take our layer norm kernel, then the torch backend's cuBLAS products: there the fused
+tile holds too few tokens for the tensor cores.
 """
 from __future__ import annotations
 
@@ -19,21 +22,24 @@ import triton
 import triton.language as tl
 
 from .. import dispatch
+from ..layer_norm import triton as layer_norm_triton
 from ..matmul_common import bias_relu_residual_store, norm_backward, norm_forward, product_rows
 from ..triton_common import FusedOp, call_backward, interpreting, on_device_of
+from . import reference
 
 INTERPRETING = interpreting()
 # (widest padded channels, tokens a program, hidden units a chunk, warps, pipeline stages) for
 # half and for float32 products: the input tile and the output accumulator a program holds grow
 # with the channels, and float32 tiles take twice the registers (and IEEE products run on the
-# FMA units). Chosen by sm_90 register counts and shared memory only (Triton 3.9, untimed;
-# bench/sm90.py): at the model's widths no spills, 102–206 registers for bf16, 80–200 for
-# IEEE float32 (≤ 166 with TF32). Level 3 (384 channels, padded to 512) gets 128 programs.
+# FMA units). Level 0's half entry was timed (bench/tune.py, H100, 2026-12-24: 1.18× the
+# untimed 64 / 64 / 4 / 2); the others are chosen by sm_90 register counts only (bench/sm90.py).
 LAUNCH = {
-    "half": ((64, 64, 64, 4, 2), (128, 64, 32, 8, 2), (256, 64, 32, 8, 2), (512, 32, 32, 8, 2)),
-    "float32": ((128, 32, 16, 4, 2), (256, 32, 16, 8, 2), (512, 32, 16, 16, 2)),
+    "half": ((64, 64, 32, 4, 1), (128, 64, 32, 8, 2)),
+    "float32": ((128, 32, 16, 4, 2),),
 }
-MAX_CHANNELS = 512
+# Past 128 padded channels the fused kernel ran 1.4–2.5× slower than cuBLAS in bf16 at the
+# model's levels 2 and 3 (bench/mlp.py, H100, 2026-12-24; 1.1–2.4× faster at levels 0 and 1).
+FUSED_CHANNELS = 128
 
 
 @triton.jit
@@ -183,10 +189,19 @@ def _autograd_backward(ctx, grad):
 _mlp = FusedOp("MlpTriton", mlp_op, _forward, _setup_context, _autograd_backward)
 
 
+def fuses(channels: int, out_channels: int) -> bool:
+    """Whether a layer of these widths runs in the fused kernel (else the norm, then cuBLAS)."""
+    return max(_block(channels), _block(out_channels)) <= FUSED_CHANNELS
+
+
 def mlp(x, w1, b1, w2, b2, norm_weight, norm_bias, residual, *, eps: float, dtype: torch.dtype,
         recompute: bool) -> torch.Tensor:
-    # the backward recomputes the hidden (and the norm) in any case
-    return _mlp(x, w1, b1, w2, b2, norm_weight, norm_bias, residual, eps, dtype)
+    if fuses(x.shape[-1], w2.shape[0]):
+        # the backward recomputes the hidden (and the norm) in any case
+        return _mlp(x, w1, b1, w2, b2, norm_weight, norm_bias, residual, eps, dtype)
+    if norm_weight is not None:
+        x = layer_norm_triton.layer_norm(x, norm_weight, norm_bias, eps=eps, out_dtype=dtype)
+    return reference.mlp(x, w1, b1, w2, b2, None, None, residual, eps=eps, dtype=dtype, recompute=recompute)
 
 
 def unsupported(x, w1, b1, w2, b2, norm_weight, norm_bias, residual, *, eps: float, dtype: torch.dtype,
@@ -195,8 +210,9 @@ def unsupported(x, w1, b1, w2, b2, norm_weight, norm_bias, residual, *, eps: flo
         return f"{x.device.type} tensors need TRITON_INTERPRET=1"
     if torch.float64 in (dtype, None if residual is None else residual.dtype):
         return "float64 (float32, float16, bfloat16 only)"
-    if max(x.shape[-1], w2.shape[0]) > MAX_CHANNELS:
-        return f"{max(x.shape[-1], w2.shape[0])} channels > {MAX_CHANNELS}"
+    if not fuses(x.shape[-1], w2.shape[0]):
+        return None if norm_weight is None else layer_norm_triton.unsupported(x, norm_weight, norm_bias, eps=eps,
+                                                                              out_dtype=dtype)
     if max(w1.numel(), w2.numel()) >= 2 ** 31:
         return "weights of 2**31 elements or more"
     return None

@@ -152,5 +152,8 @@ def test_gpu_model_shape_matches_the_formula_and_cudnn(rng):
     ours = ak.conv3x3(x, weight, b, relu=True, backend="triton")
     exact = formula(x, weight.bfloat16(), b.bfloat16(), relu=True)
     assert ((ours.double() - exact).abs() <= 2 ** -7 * exact.abs() + 1e-3).all()
+    # cuDNN rounds the convolution to bf16 before adding the bias (which may cancel it), then
+    # the ReLU: within an ulp of the convolution's magnitude of ours, not of the result's.
     cudnn = ak.conv3x3(x, weight, b, relu=True, backend="torch")
-    assert ((ours.double() - cudnn.double()).abs() <= 2 ** -6 * exact.abs() + 1e-3).all()
+    convolution = formula(x, weight.bfloat16(), None)
+    assert ((ours.double() - cudnn.double()).abs() <= 2 ** -7 * exact.abs() + 2 ** -8 * convolution.abs() + 1e-3).all()

@@ -9,7 +9,7 @@ import torch
 
 import aau_kernels as ak
 
-from .triton_cases import devices, poison
+from .triton_cases import KernelRefused, devices, poison
 
 tri = pytest.importorskip("aau_kernels.linear.triton")
 
@@ -54,9 +54,10 @@ def call(t, backend):
 
 # The model's shapes in miniature (48 → 144 qkv, 48 → 48 proj with the residual, PatchMerging's
 # 192 → 96 without a bias) and odd ones: rows not a multiple of a tile, K and N not powers of two.
+# 192 and 130 input features are too wide for the fused tile: the norm kernel, then the product.
 CASES = [((2, 5, 7), 48, 144, True, True, False), ((37,), 48, 48, True, False, True),
          ((3, 11), 192, 96, False, True, False), ((1, 9, 10), 20, 33, True, True, True),
-         ((130,), 5, 70, False, False, True)]
+         ((130,), 5, 70, False, False, True), ((2, 13), 130, 20, True, True, True)]
 
 
 @pytest.mark.parametrize("device", DEVICES)
@@ -144,13 +145,24 @@ def test_compiles_without_graph_breaks_and_matches_eager(rng):
 
 
 @pytest.mark.skipif(not tri.INTERPRETING, reason="the interpreter accepts CPU tensors")
-def test_rows_too_wide_for_shared_memory_go_to_the_next_backend():
-    """Both dot operands fit a block's shared memory up to 2048 padded input features in half
-    precision and 1024 in float32 (sm_90 compiles); wider rows are declined, not launched."""
-    def reason(k, dtype):
-        return tri.unsupported(torch.empty(3, k, dtype=dtype), torch.empty(4, k, dtype=dtype), None, None, None, None,
-                               eps=1e-5)
+def test_rows_too_wide_for_a_64_row_tile_take_the_norm_kernel_then_the_product(rng, monkeypatch):
+    """At most 128 padded input features in half precision and 64 in float32 fuse (a tile of 64
+    rows); wider rows run our layer norm, then the product and the add, and match the formula."""
+    assert tri.fuses(128, torch.bfloat16) and not tri.fuses(129, torch.bfloat16)
+    assert tri.fuses(64, torch.float32) and not tri.fuses(65, torch.float32)
+    monkeypatch.setattr(tri, "_linear_fwd_kernel", KernelRefused())
+    wide = inputs(rng, (3, 7), 65, 24, "cpu")
+    torch.testing.assert_close(call(wide, "triton").double(), formula(*wide.values()), rtol=1e-5, atol=1e-5)
+    with pytest.raises(AssertionError, match="kernel was launched"):
+        call(inputs(rng, (3, 7), 64, 24, "cpu"), "triton")
 
-    assert reason(1024, torch.float32) is None and reason(2048, torch.bfloat16) is None
-    assert "1025 input features > 1024" in reason(1025, torch.float32)
-    assert "2049 input features > 2048" in reason(2049, torch.bfloat16)
+
+@pytest.mark.skipif(not tri.INTERPRETING, reason="the interpreter accepts CPU tensors")
+def test_wide_rows_are_declined_only_where_the_norm_kernel_declines_them():
+    def reason(k, norm):
+        ones = torch.ones(k) if norm else None
+        return tri.unsupported(torch.empty(3, k), torch.empty(4, k), None, ones, None if ones is None else ones * 0,
+                               None, eps=1e-5)
+
+    assert reason(8192, True) is None and reason(9000, False) is None
+    assert "8193 channels > 8192" in reason(8193, True)

@@ -13,7 +13,7 @@ import torch.nn as nn
 
 import aau_kernels as ak
 
-from .triton_cases import devices, poison
+from .triton_cases import KernelRefused, devices, poison
 
 tri = pytest.importorskip("aau_kernels.mlp.triton")
 
@@ -65,8 +65,10 @@ def call(backend, **options):
 
 
 # (token shape, C, H, O): the model's level-0 widths over an odd token grid, more tokens than
-# a tile, odd channels and hidden units (masked lanes and a masked last hidden chunk), C ≠ O.
-CASES = [((2, 5, 7), 48, 96, 48), ((131,), 16, 32, 16), ((3, 11), 17, 45, 9), ((1, 1), 5, 70, 33)]
+# a tile, odd channels and hidden units (masked lanes and a masked last hidden chunk), C ≠ O;
+# the last too wide to fuse (the triton backend's norm, then cuBLAS).
+CASES = [((2, 5, 7), 48, 96, 48), ((131,), 16, 32, 16), ((3, 11), 17, 45, 9), ((1, 1), 5, 70, 33),
+         ((2, 3), 150, 40, 130)]
 
 
 @pytest.mark.parametrize("backend, device", BACKENDS)
@@ -150,13 +152,30 @@ def test_unsupported_calls_fall_back_to_the_next_backend(rng, monkeypatch):
     x, w1, b1, w2, b2, r = inputs(rng, (3,), 8, 16, 8, "cpu", dtype=torch.float64)
     assert "float64" in tri.unsupported(x, w1, b1, w2, b2, None, None, r, eps=1e-5, dtype=torch.float64,
                                         recompute=False)
-    wide = torch.zeros(3, 520)
-    assert "520 channels" in tri.unsupported(wide, torch.zeros(16, 520), None, torch.zeros(520, 16), None, None, None,
-                                             None, eps=1e-5, dtype=torch.float32, recompute=False)
+    wide = torch.zeros(3, 8200)
+    assert "8200 channels > 8192" in tri.unsupported(wide, torch.zeros(16, 8200), None, torch.zeros(8, 16), None,
+                                                     torch.ones(8200), torch.zeros(8200), None, eps=1e-5,
+                                                     dtype=torch.float32, recompute=False)
+    assert tri.unsupported(wide, torch.zeros(16, 8200), None, torch.zeros(8, 16), None, None, None, None, eps=1e-5,
+                           dtype=torch.float32, recompute=False) is None
     monkeypatch.setattr(tri.dispatch, "_warned", set())  # each fallback warns once a process
     with pytest.warns(RuntimeWarning, match="backend 'triton' cannot serve this call"):
         out = ak.mlp(x, w1, b1, w2, b2, residual=r, backend="triton")
     torch.testing.assert_close(out, formula(x, w1, b1, w2, b2, r))
+
+
+@pytest.mark.skipif(not tri.INTERPRETING, reason="runs the interpreter on CPU")
+def test_layers_wider_than_128_channels_take_the_norm_kernel_then_the_products(rng, monkeypatch):
+    """Up to 128 padded input and output channels fuse; a wider layer, with its norm, runs our
+    layer norm and then the torch backend's products, and matches the formula."""
+    assert tri.fuses(128, 128) and not tri.fuses(129, 16) and not tri.fuses(16, 129)
+    monkeypatch.setattr(tri, "_mlp_fwd_kernel", KernelRefused())
+    x, w1, b1, w2, b2, r = inputs(rng, (2, 7), 130, 24, 16, "cpu")
+    nw, nb = 1 + 0.2 * torch.randn(130, generator=rng), 0.2 * torch.randn(130, generator=rng)
+    out = ak.mlp(x, w1, b1, w2, b2, norm_weight=nw, norm_bias=nb, residual=r, backend="triton")
+    torch.testing.assert_close(out.double(), normed_formula(x, nw, nb, w1, b1, w2, b2, r), rtol=1e-5, atol=1e-5)
+    with pytest.raises(AssertionError, match="kernel was launched"):
+        ak.mlp(*inputs(rng, (2, 7), 128, 24, 16, "cpu")[:5], backend="triton")
 
 
 @pytest.mark.parametrize("bad, message", [
@@ -217,7 +236,7 @@ def test_compiles_as_one_node_each_way_without_graph_breaks(rng):
 
 @pytest.mark.gpu
 def test_gpu_model_shapes_match_the_formula_and_cublas(rng):
-    """The model's level 0 and level 3 (the widest, padded to 512 channels) in bf16 with the
+    """The model's level 0 (the fused kernel) and level 3 (the norm kernel, then cuBLAS) in bf16 with the
     float32 residual, against the formula and the torch backend."""
     for tokens, c in (((2, 136, 240), 48), ((2, 34, 60), 384)):
         x, w1, b1, w2, b2, r = inputs(rng, tokens, c, 2 * c, c, "cuda")
@@ -239,7 +258,7 @@ def normed_formula(x, nw, nb, *params, eps=1e-5):
 
 
 @pytest.mark.parametrize("device", devices(tri.INTERPRETING))
-@pytest.mark.parametrize("tokens, c, h, o", [((2, 5, 7), 48, 96, 48), ((3, 11), 17, 45, 9)])
+@pytest.mark.parametrize("tokens, c, h, o", [((2, 5, 7), 48, 96, 48), ((3, 11), 17, 45, 9), ((3, 5), 136, 50, 24)])
 def test_norm_prologue_matches_the_formula_with_every_gradient(device, tokens, c, h, o, rng, poisoned, ieee_float32):
     """The layer norm in the kernel's prologue, x the residual too (the model's stream), against
     the float64 formula, gradients of x, the parameters and the norm's."""

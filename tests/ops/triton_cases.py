@@ -1,4 +1,5 @@
-"""What the Triton backends' tests share: the devices they run on and NaN-poisoned outputs."""
+"""What the Triton backends' tests share: the devices they run on, NaN-poisoned outputs and a
+kernel that must not launch."""
 import pytest
 import torch
 
@@ -13,3 +14,10 @@ def poison(monkeypatch, module, memory_format: torch.memory_format = torch.conti
     """``module._empty`` allocates NaN-filled buffers from now on, so an unwritten element fails."""
     monkeypatch.setattr(module, "_empty", lambda shape, dtype, device: torch.full(
         shape, float("nan"), dtype=dtype, device=device).contiguous(memory_format=memory_format))
+
+
+class KernelRefused:
+    """Stands in for a Triton kernel that a call must not launch: launching it fails the test."""
+
+    def __getitem__(self, grid):
+        raise AssertionError("the kernel was launched")
