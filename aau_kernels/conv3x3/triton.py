@@ -26,10 +26,11 @@ from ..triton_common import FusedOp, call_backward, interpreting, on_device_of
 INTERPRETING = interpreting()
 # Pixels a program, its warps, and the software-pipelining stages of the tap loop (the next
 # tap's loads in flight during the current dot). 128 pixels and 8 warps by sm_90 register
-# counts (Triton 3.9: conv1, 24 → 64, at 76 registers without spills; the loop unrolled took
-# 255 and spilled); one stage timed (bench/tune.py, H100, 2026-12-24: the CAL's residual block
-# 1.10× faster than with two). The channel counts are compile-time constants: as runtime values
-# (24, 8: not multiples of 16) the input rows loaded one element at a time.
+# counts; one stage timed (bench/tune.py, H100, 2026-12-24: the CAL's residual block 1.10×
+# faster than with two, whose asynchronous copies bypass L1, where one stage's plain loads let
+# the nine taps share lines). Triton 3.9 unrolls the one-stage loop: conv1 (24 → 64) at 80
+# registers, no spills. The channel counts are compile-time constants: as runtime values (24,
+# 8: not multiples of 16) the input rows loaded one element at a time.
 BLOCK_PIXELS = 128
 NUM_WARPS = 8
 STAGES = 1

@@ -39,7 +39,7 @@ BLOCK_COLUMNS = 32
 NUM_WARPS = 8
 # Rows too wide for this many in a tile go to cuBLAS: at 192 to 768 input features (16 or 32
 # rows, 16 columns a dot) the fused kernel ran 1.3–10× slower than our norm then cuBLAS in bf16,
-# at 48 and 96 (128 and 64 rows) 1.1–2.7× faster (bench/linear.py, H100, 2026-12-24).
+# at 48 and 96 (then 128 and 64 rows) 1.1–2.7× faster (bench/linear.py, H100, 2026-12-24).
 MIN_FUSED_ROWS = 64
 
 
