@@ -1,11 +1,13 @@
 """What the Triton matmul kernels (``linear``, ``mlp``, ``conv3x3``) share: the input rows with
-their optional layer norm, the epilogue, and the backward's recomputed norm."""
+their optional layer norm, the epilogue, the backward's recomputed norm, and the first step of
+the routes that leave the fused kernel to cuBLAS (the norm on its own)."""
 from __future__ import annotations
 
 import torch
 import triton
 import triton.language as tl
 
+from .layer_norm import triton as layer_norm_triton
 from .layer_norm.triton import normalise_rows
 
 
@@ -57,3 +59,18 @@ def norm_backward(d_normed: torch.Tensor, stats_input: torch.Tensor, mean: torch
         d_normed.float(), stats_input, [stats_input.shape[-1]], mean, rstd, weight.float(), bias.float(),
         [True, True, True])
     return dx, d_weight.to(weight.dtype), d_bias.to(bias.dtype)
+
+
+def normalised(x: torch.Tensor, norm_weight, norm_bias, eps: float, dtype: torch.dtype) -> torch.Tensor:
+    """x through our layer norm kernel into the product's ``dtype`` (where a route leaves the
+    fused kernel for cuBLAS), or x itself without a norm."""
+    if norm_weight is None:
+        return x
+    return layer_norm_triton.layer_norm(x, norm_weight, norm_bias, eps=eps, out_dtype=dtype)
+
+
+def normalised_unsupported(x: torch.Tensor, norm_weight, norm_bias, eps: float, dtype: torch.dtype):
+    """Why :func:`normalised` cannot serve x (the layer norm kernel's reason), or None."""
+    if norm_weight is None:
+        return None
+    return layer_norm_triton.unsupported(x, norm_weight, norm_bias, eps=eps, out_dtype=dtype)

@@ -23,8 +23,8 @@ import triton
 import triton.language as tl
 
 from .. import dispatch
-from ..layer_norm import triton as layer_norm_triton
-from ..matmul_common import bias_relu_residual_store, norm_backward, norm_forward, product_rows
+from ..matmul_common import (bias_relu_residual_store, norm_backward, norm_forward, normalised,
+                             normalised_unsupported, product_rows)
 from ..triton_common import FusedOp, call_backward, interpreting, on_device_of
 from . import reference
 
@@ -177,9 +177,8 @@ _linear = FusedOp("LinearTriton", linear_op, _forward, _setup_context, _autograd
 def linear(x, weight, bias, norm_weight, norm_bias, residual, *, eps: float) -> torch.Tensor:
     if fuses(x.shape[-1], weight.dtype):
         return _linear(x, weight, bias, norm_weight, norm_bias, residual, eps)
-    if norm_weight is not None:
-        x = layer_norm_triton.layer_norm(x, norm_weight, norm_bias, eps=eps, out_dtype=weight.dtype)
-    return reference.linear(x, weight, bias, None, None, residual, eps=eps)
+    return reference.linear(normalised(x, norm_weight, norm_bias, eps, weight.dtype), weight, bias, None, None,
+                            residual, eps=eps)
 
 
 def unsupported(x, weight, bias, norm_weight, norm_bias, residual, *, eps: float) -> Optional[str]:
@@ -189,8 +188,7 @@ def unsupported(x, weight, bias, norm_weight, norm_bias, residual, *, eps: float
     if any(t.dtype == torch.float64 for t in tensors):
         return "float64 (float32, float16, bfloat16 only)"
     if not fuses(x.shape[-1], weight.dtype):
-        return None if norm_weight is None else layer_norm_triton.unsupported(x, norm_weight, norm_bias, eps=eps,
-                                                                              out_dtype=weight.dtype)
+        return normalised_unsupported(x, norm_weight, norm_bias, eps, weight.dtype)
     if max(x.numel(), x.numel() // x.shape[-1] * weight.shape[0]) >= 2 ** 31:
         return "tensors of 2**31 elements or more"
     return None

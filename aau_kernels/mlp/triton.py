@@ -22,8 +22,8 @@ import triton
 import triton.language as tl
 
 from .. import dispatch
-from ..layer_norm import triton as layer_norm_triton
-from ..matmul_common import bias_relu_residual_store, norm_backward, norm_forward, product_rows
+from ..matmul_common import (bias_relu_residual_store, norm_backward, norm_forward, normalised,
+                             normalised_unsupported, product_rows)
 from ..triton_common import FusedOp, call_backward, interpreting, on_device_of
 from . import reference
 
@@ -199,9 +199,8 @@ def mlp(x, w1, b1, w2, b2, norm_weight, norm_bias, residual, *, eps: float, dtyp
     if fuses(x.shape[-1], w2.shape[0]):
         # the backward recomputes the hidden (and the norm) in any case
         return _mlp(x, w1, b1, w2, b2, norm_weight, norm_bias, residual, eps, dtype)
-    if norm_weight is not None:
-        x = layer_norm_triton.layer_norm(x, norm_weight, norm_bias, eps=eps, out_dtype=dtype)
-    return reference.mlp(x, w1, b1, w2, b2, None, None, residual, eps=eps, dtype=dtype, recompute=recompute)
+    return reference.mlp(normalised(x, norm_weight, norm_bias, eps, dtype), w1, b1, w2, b2, None, None, residual,
+                         eps=eps, dtype=dtype, recompute=recompute)
 
 
 def unsupported(x, w1, b1, w2, b2, norm_weight, norm_bias, residual, *, eps: float, dtype: torch.dtype,
@@ -211,8 +210,7 @@ def unsupported(x, w1, b1, w2, b2, norm_weight, norm_bias, residual, *, eps: flo
     if torch.float64 in (dtype, None if residual is None else residual.dtype):
         return "float64 (float32, float16, bfloat16 only)"
     if not fuses(x.shape[-1], w2.shape[0]):
-        return None if norm_weight is None else layer_norm_triton.unsupported(x, norm_weight, norm_bias, eps=eps,
-                                                                              out_dtype=dtype)
+        return normalised_unsupported(x, norm_weight, norm_bias, eps, dtype)
     if max(w1.numel(), w2.numel()) >= 2 ** 31:
         return "weights of 2**31 elements or more"
     return None
