@@ -67,12 +67,15 @@ def aligned_conv(x: torch.Tensor, conv: nn.Conv2d, out_channels: int, out_at: in
 
 
 def fused_conv3x3(x: torch.Tensor, conv: nn.Conv2d, out_channels: int, fold_bias: bool = False, relu: bool = False,
-                  residual: Optional[torch.Tensor] = None, backend: Optional[str] = None) -> torch.Tensor:
-    """:func:`aligned_conv` of a 3×3 ``conv`` on all of ``x``'s channels through
-    ``aau_kernels.conv3x3``, then ``relu`` or ``residual + ·`` in the same kernel; in x's dtype
-    (autocast does not apply to the op: the caller casts)."""
-    weight, bias = placed_weights(conv, out_channels, x.shape[1], fold_bias=fold_bias)
-    return ak.conv3x3(x, weight, bias, relu=relu, residual=residual, backend=backend)
+                  residual: Optional[torch.Tensor] = None, lead: Optional[torch.Tensor] = None,
+                  backend: Optional[str] = None) -> torch.Tensor:
+    """:func:`aligned_conv` of a 3×3 ``conv`` on all of ``x``'s channels (after ``lead``'s,
+    which the op reads where they lie) through ``aau_kernels.conv3x3``, then ``relu`` or
+    ``residual + ·`` in the same kernel; in x's dtype (autocast does not apply to the op: the
+    caller casts)."""
+    lead_channels = 0 if lead is None else lead.shape[1]
+    weight, bias = placed_weights(conv, out_channels, lead_channels + x.shape[1], fold_bias=fold_bias)
+    return ak.conv3x3(x, weight, bias, relu=relu, residual=residual, lead=lead, backend=backend)
 
 
 def aligned_cat(tensors: list[torch.Tensor], multiple: int, ones: bool = False,

@@ -78,12 +78,12 @@ class ResBlock(nn.Module):
         and folds its bias into the ones, so that only x (not that wider tensor) is the
         residual stream: recomputation keeps one x per block, not one of its conv1 inputs.
         ``fused``: the ReLU and the residual add run in the convolutions' own kernels
-        (``aau_kernels.conv3x3``; d and x in the convolutions' dtype)."""
-        inputs = aligned_cat([d, x[:, : self.conv2.out_channels]], multiple, ones=True)
+        (``aau_kernels.conv3x3``; d and x in the convolutions' dtype), and conv1 reads d and x
+        where they lie (d as the op's lead channel, the bias in its epilogue: no [d, x, ones])."""
         if fused:
-            hidden = fused_conv3x3(inputs, self.conv1, self.conv1.out_channels, fold_bias=True, relu=True,
-                                   backend=self.backend)
+            hidden = fused_conv3x3(x, self.conv1, self.conv1.out_channels, relu=True, lead=d, backend=self.backend)
             return fused_conv3x3(hidden, self.conv2, x.shape[1], residual=x, backend=self.backend)
+        inputs = aligned_cat([d, x[:, : self.conv2.out_channels]], multiple, ones=True)
         hidden = self.act(aligned_conv(inputs, self.conv1, self.conv1.out_channels, fold_bias=True))
         return x + aligned_conv(hidden, self.conv2, x.shape[1])
 

@@ -204,13 +204,15 @@ def layer_norm_cases(dtypes) -> list[tuple[str, Callable]]:
 def conv3x3_cases(dtypes) -> list[tuple[str, Callable]]:
     """The context adjustment layer's convolutions at 960×540 (bench/conv3x3.py's layers)."""
     cases = []
-    for name, c, o, epilogue, _ in CONV_LAYERS:
+    for name, lead_c, c, o, epilogue, _ in CONV_LAYERS:
         for dtype in dtypes:
             x = torch.empty(1, c, CONV_HEIGHT, CONV_WIDTH, dtype=dtype).contiguous(memory_format=torch.channels_last)
-            w, b = torch.empty(o, c, 3, 3), torch.empty(o)
+            lead = x.new_empty(1, lead_c, CONV_HEIGHT, CONV_WIDTH) if lead_c else None
+            w, b = torch.empty(o, lead_c + c, 3, 3), torch.empty(o)
             residual = x.new_empty(1, o, CONV_HEIGHT, CONV_WIDTH) if epilogue == "residual" else None
-            cases.append((f"conv3x3 {name} {_short(dtype)}", lambda x=x, w=w, b=b, r=residual, relu=epilogue == "relu":
-                          conv3x3._forward(x, w, b, r, relu)))
+            cases.append((f"conv3x3 {name} {_short(dtype)}",
+                          lambda x=x, w=w, b=b, r=residual, lead=lead, relu=epilogue == "relu":
+                          conv3x3._forward(x, w, b, r, lead, relu)))
     return cases
 
 

@@ -15,7 +15,7 @@ next parameter; ``--rounds`` passes). Settings searched:
                FORWARD_PROGRAMS_PER_SM: forward + backward at 270×480², lower mask, 10
                iterations (forward timed too)
   conv3x3      conv3x3.triton.BLOCK_PIXELS, NUM_WARPS, STAGES: the context adjustment
-               layer's residual block at 960×540 in bf16 (conv1 24 → 64 with its ReLU, then
+               layer's residual block at 960×540 in bf16 (conv1 1 + 16 → 64 with its ReLU, then
                conv2 64 → 16 with the residual), inference: its "fwd" pass only
   linear       linear.triton.TILE_ELEMS, BLOCK_ROWS, BLOCK_COLUMNS, NUM_WARPS: a level-0 Swin
                block's [layer norm + qkv] then [projection + residual], bf16 autocast, inference
@@ -146,12 +146,12 @@ def sinkhorn_case():
 
 
 def conv3x3_case():
-    x, w1, b1, _ = conv_bench.case(24, 64, "relu")
-    _, w2, b2, residual = conv_bench.case(64, 16, "residual", seed=1)
+    x, w1, b1, _, lead = conv_bench.case(1, 16, 64, "relu")
+    _, w2, b2, residual, _ = conv_bench.case(0, 64, 16, "residual", seed=1)
 
     @torch.no_grad()
     def block():
-        hidden = ak.conv3x3(x, w1, b1, relu=True, backend="triton")
+        hidden = ak.conv3x3(x, w1, b1, relu=True, lead=lead, backend="triton")
         return ak.conv3x3(hidden, w2, b2, residual=residual, backend="triton")
 
     shipped = {"block_pixels": conv_triton.BLOCK_PIXELS, "num_warps": conv_triton.NUM_WARPS,

@@ -148,7 +148,8 @@ def test_context_adjustment_convolutions_are_channel_aligned(rng):
 @pytest.mark.parametrize("channel_multiple", [1, 8])
 def test_context_adjustment_fused_inference_matches_the_unfused_layer(rng, channel_multiple, monkeypatch):
     """On the triton backend without autograd every convolution of the context adjustment is one
-    ``conv3x3`` call with its ReLU or residual add fused, and the outputs are the unfused
+    ``conv3x3`` call with its ReLU or residual add fused (each block's conv1 reading the
+    disparity as its lead channel), and the outputs are the unfused
     layer's (float32 within rounding, bf16 autocast within bf16 rounding); under autograd the
     layer keeps the unfused path."""
     pytest.importorskip("aau_kernels.conv3x3.triton")
@@ -163,10 +164,11 @@ def test_context_adjustment_fused_inference_matches_the_unfused_layer(rng, chann
     fused.load_state_dict(unfused.state_dict())
     epilogues, conv3x3 = [], ak.conv3x3
 
-    def counted(x, weight, bias, *, relu, residual, backend):
-        epilogues.append("relu" if relu else "residual" if residual is not None else None)
+    def counted(x, weight, bias, *, relu, residual, lead=None, backend):
+        epilogue = "relu" if relu else "residual" if residual is not None else None
+        epilogues.append(epilogue if lead is None else f"lead {lead.shape[1]}, {epilogue}")
         assert backend == "triton"
-        return conv3x3(x, weight, bias, relu=relu, residual=residual, backend=backend)
+        return conv3x3(x, weight, bias, relu=relu, residual=residual, lead=lead, backend=backend)
 
     monkeypatch.setattr(conv_module.ak, "conv3x3", counted)
     disparity = torch.rand(1, 1, 11, 17, generator=rng) * 20
@@ -177,7 +179,7 @@ def test_context_adjustment_fused_inference_matches_the_unfused_layer(rng, chann
         assert epilogues == []
         got = fused(disparity, occlusion, image, channel_multiple=channel_multiple)
         # disp_in, each block's conv1 (ReLU) and conv2 (residual), disp_out, the occlusion branch
-        assert epilogues == [None] + ["relu", "residual"] * 2 + [None, None, "relu", None, "relu", None]
+        assert epilogues == [None] + ["lead 1, relu", "residual"] * 2 + [None, None, "relu", None, "relu", None]
         for g, e in zip(got, expected):
             torch.testing.assert_close(g, e, rtol=1e-4, atol=1e-4 * e.abs().max().item())
         with torch.autocast("cpu", dtype=torch.bfloat16):

@@ -5,8 +5,11 @@ full resolution, 24 → 64 and 64 → 16 channels, where cuDNN's kernels reach a
 bytes floor and leave the ReLU and the residual add to passes of their own over 64- and
 16-channel tensors (bench/results/h200/model_profile_compiled_triton_s2.md). The triton backend
 computes a tile of pixels × all output channels per program, as nine tap GEMMs on channels-last
-rows, and applies the ReLU or adds the residual before its one store. The model's context
-adjustment layer calls it in inference on the triton backend.
+rows, and applies the ReLU or adds the residual before its one store. ``lead`` channels are
+read where they lie, as if concatenated before x's: a block's conv1 reads the normalised
+disparity and the 16 features as they are, where [d, x, ones, zeros] (24 channels) would be a
+pass of its own and half again the GEMM's depth. The model's context adjustment layer calls it
+in inference on the triton backend.
 """
 from __future__ import annotations
 
@@ -23,11 +26,14 @@ dispatch.load_backends(__name__)
 
 
 def conv3x3(x: torch.Tensor, weight: torch.Tensor, bias: Optional[torch.Tensor] = None, *, relu: bool = False,
-            residual: Optional[torch.Tensor] = None, backend: Optional[str] = None) -> torch.Tensor:
+            residual: Optional[torch.Tensor] = None, lead: Optional[torch.Tensor] = None,
+            backend: Optional[str] = None) -> torch.Tensor:
     """``conv2d(x, weight, bias, padding=1)``, then ``relu`` or ``residual + ·`` (not both).
 
     x: ``[N, C, H, W]`` (channels-last is the layout the fused kernel reads without a copy);
-    weight: ``[O, C, 3, 3]``; bias: ``[O]`` or None; residual: ``[N, O, H, W]`` in x's dtype.
+    weight: ``[O, L + C, 3, 3]``; bias: ``[O]`` or None; residual: ``[N, O, H, W]`` in x's dtype;
+    lead: ``[N, L, H, W]`` in x's dtype or None (L = 0): channels convolved as if concatenated
+    before x's (``conv2d(cat([lead, x], 1), ...)``), which the fused kernel reads where they lie.
     The convolution runs in x's dtype (weight and bias cast to it, as autocast would; autocast
     itself does not apply), accumulating in float32; the result has x's dtype and is
     channels-last. The torch backend rounds the convolution's output before the add, the fused
@@ -37,9 +43,18 @@ def conv3x3(x: torch.Tensor, weight: torch.Tensor, bias: Optional[torch.Tensor] 
     checks.tensor("weight", weight, 4, "[O, C, 3, 3]")
     n, c, h, w = x.shape
     o = weight.shape[0]
-    if tuple(weight.shape[1:]) != (c, 3, 3):
-        raise ValueError(f"weight must have shape [O, C, 3, 3] = [O, {c}, 3, 3] for x of shape {tuple(x.shape)}, "
-                         f"got {tuple(weight.shape)}")
+    lead_c = 0
+    if lead is not None:
+        checks.tensor("lead", lead, 4, "[N, L, H, W]")
+        lead_c = lead.shape[1]
+        if (lead.shape[0], *lead.shape[2:]) != (n, h, w):
+            raise ValueError(f"lead must have shape [N, L, H, W] = [{n}, L, {h}, {w}] for x of shape {tuple(x.shape)}, "
+                             f"got {tuple(lead.shape)}")
+        if lead.dtype != x.dtype:
+            raise TypeError(f"lead has dtype {lead.dtype} but x has dtype {x.dtype}")
+    if tuple(weight.shape[1:]) != (lead_c + c, 3, 3):
+        layout = f"[O, L + C, 3, 3] = [O, {lead_c} + {c}, 3, 3]" if lead_c else f"[O, C, 3, 3] = [O, {c}, 3, 3]"
+        raise ValueError(f"weight must have shape {layout} for x of shape {tuple(x.shape)}, got {tuple(weight.shape)}")
     if bias is not None:
         checks.vector("bias", bias, o, "weight's output channels")
     if residual is not None:
@@ -48,8 +63,8 @@ def conv3x3(x: torch.Tensor, weight: torch.Tensor, bias: Optional[torch.Tensor] 
         checks.exact_shape("residual", residual, (n, o, h, w), "[N, O, H, W]")
         if residual.dtype != x.dtype:
             raise TypeError(f"residual has dtype {residual.dtype} but x has dtype {x.dtype}")
-    checks.on_device_of("x", x, {"weight": weight, "bias": bias, "residual": residual})
+    checks.on_device_of("x", x, {"weight": weight, "bias": bias, "residual": residual, "lead": lead})
     if not isinstance(relu, bool):
         raise TypeError(f"relu must be a bool, got {type(relu).__name__}")
-    args, kwargs = (x, weight, bias, residual), dict(relu=relu)
+    args, kwargs = (x, weight, bias, residual, lead), dict(relu=relu)
     return dispatch.resolve(OP, backend, x.device, args, kwargs)(*args, **kwargs)

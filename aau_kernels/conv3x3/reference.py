@@ -1,4 +1,5 @@
-"""The definition of ``conv3x3``: torch's convolution in x's dtype, then the ReLU or the residual add."""
+"""The definition of ``conv3x3``: torch's convolution in x's dtype (on ``cat([lead, x])`` where
+there are lead channels), then the ReLU or the residual add."""
 from __future__ import annotations
 
 from typing import Optional
@@ -7,8 +8,10 @@ import torch
 import torch.nn.functional as F
 
 
-def conv3x3(x: torch.Tensor, weight: torch.Tensor, bias: Optional[torch.Tensor], residual: Optional[torch.Tensor], *,
-            relu: bool) -> torch.Tensor:
+def conv3x3(x: torch.Tensor, weight: torch.Tensor, bias: Optional[torch.Tensor], residual: Optional[torch.Tensor],
+            lead: Optional[torch.Tensor], *, relu: bool) -> torch.Tensor:
+    if lead is not None:
+        x = torch.cat([lead, x], 1)
     with torch.autocast(x.device.type, enabled=False):
         out = F.conv2d(x, weight.to(x.dtype), None if bias is None else bias.to(x.dtype), padding=1)
     if relu:

@@ -1,15 +1,18 @@
 """Triton backend of ``conv3x3``: implicit GEMM on channels-last rows, the epilogue fused.
 
 Forward (``_conv3x3_fwd_kernel``): a program computes ``BLOCK_P`` consecutive pixels (flat over
-N·H·W, so a tile may span image rows) × all output channels. For each of the nine taps (a
-pipelined loop, not unrolled) it loads the neighbours' channel rows (``[BLOCK_P, C]``,
-contiguous in channels-last memory, zero where the neighbour falls outside its image) and
-accumulates their product with that tap's ``[C, O]`` weights in float32; the taps of one
-program read mostly the same lines, so the nine loads cost about three reads of the input from
-L2 and one from memory. Bias, then the ReLU or the residual, then one store. Channels are
-padded to powers of two ≥ 16 in registers only (masked loads).
+N·H·W, so a tile may span image rows) × all output channels. For each of the nine taps it loads
+the neighbours' channel rows (``[BLOCK_P, C]``, contiguous in channels-last memory, zero where
+the neighbour falls outside its image) and accumulates their product with that tap's ``[C, O]``
+weights in float32; the taps of one program read mostly the same lines, so the nine loads cost
+about three reads of the input from L2 and one from memory. Lead channels (a second input read
+where it lies, as if concatenated before x) are too narrow for a tap's dot: their nine taps
+each become the columns of one ``[BLOCK_P, 9·L]`` tile (im2col), multiplied once before the
+taps' dots. Bias, then the ReLU or the residual, then one store. Channels are padded to powers
+of two ≥ 16 in registers only (masked loads).
 Backward: the ReLU's or the residual's share is elementwise, the convolution's is ATen's
-``convolution_backward`` (cuDNN), so gradients match the reference's formula.
+``convolution_backward`` (cuDNN) on the concatenated input, so gradients match the reference's
+formula.
 """
 from __future__ import annotations
 
@@ -25,23 +28,27 @@ from ..triton_common import FusedOp, call_backward, interpreting, on_device_of
 
 INTERPRETING = interpreting()
 # Pixels a program, its warps, and the software-pipelining stages of the tap loop (the next
-# tap's loads in flight during the current dot). 128 pixels and 8 warps by sm_90 register
-# counts; one stage timed (bench/tune.py, H100, 2026-12-24: the CAL's residual block 1.10×
-# faster than with two, whose asynchronous copies bypass L1, where one stage's plain loads let
-# the nine taps share lines). Triton 3.9 unrolls the one-stage loop: conv1 (24 → 64) at 80
-# registers, no spills. The channel counts are compile-time constants: as runtime values (24,
+# tap's loads in flight during the current dot), by layer sweeps on the H200 (2026-12-24,
+# bench/NOTES.md): with whole channel rows (C a power of two ≥ 16) three stages of
+# asynchronous copies win (16 → 64: 0.049 against 0.059 ms with one; 64 → 16: 0.087 against
+# 0.096); with masked channel lanes one stage of plain L1-cached loads wins (24 → 64: 0.084
+# against 0.093 ms with three; 8 → 16: 0.030 against 0.041). Four warps: eight were equal or
+# slower for every layer. The channel counts are compile-time constants: as runtime values (24,
 # 8: not multiples of 16) the input rows loaded one element at a time.
 BLOCK_PIXELS = 128
-NUM_WARPS = 8
-STAGES = 1
+NUM_WARPS = 4
+STAGES = 3
+MASKED_CHANNEL_STAGES = 1
 MAX_CHANNELS = 256  # the nine [C, O] weight tiles a program streams; the model's widest is 64
+MAX_LEAD_CHANNELS = 7  # the lead tile [BLOCK_P, 9·L] at most 64 wide
 
 
 @triton.jit
-def _conv3x3_fwd_kernel(X, W, B, RESIDUAL, Y, P, H, Wd, C: tl.constexpr, O: tl.constexpr,
-                        HAS_BIAS: tl.constexpr, RELU: tl.constexpr, HAS_RESIDUAL: tl.constexpr,
-                        PRECISION: tl.constexpr, UPCAST: tl.constexpr, STAGES: tl.constexpr,
-                        BLOCK_P: tl.constexpr, BLOCK_C: tl.constexpr, BLOCK_O: tl.constexpr):
+def _conv3x3_fwd_kernel(X, LEAD, W, W_LEAD, B, RESIDUAL, Y, P, H, Wd, C: tl.constexpr, O: tl.constexpr,
+                        LEAD_C: tl.constexpr, HAS_BIAS: tl.constexpr, RELU: tl.constexpr,
+                        HAS_RESIDUAL: tl.constexpr, PRECISION: tl.constexpr, UPCAST: tl.constexpr,
+                        STAGES: tl.constexpr, BLOCK_P: tl.constexpr, BLOCK_C: tl.constexpr, BLOCK_O: tl.constexpr,
+                        BLOCK_LEAD: tl.constexpr):
     pix = tl.program_id(0) * BLOCK_P + tl.arange(0, BLOCK_P)
     pix_ok = pix < P
     col = pix % Wd
@@ -50,6 +57,26 @@ def _conv3x3_fwd_kernel(X, W, B, RESIDUAL, Y, P, H, Wd, C: tl.constexpr, O: tl.c
     cout = tl.arange(0, BLOCK_O)
     cin_ok, cout_ok = cin < C, cout < O
     acc = tl.zeros([BLOCK_P, BLOCK_O], tl.float32)
+    if LEAD_C > 0:
+        # Column j of the lead tile: lead channel j // 9 at tap j % 9 (W_LEAD's rows in that
+        # order), placed from one pixel vector a load, so the dot takes the tile from registers.
+        # Loaded as one 2-D gather instead, the tile went to shared memory pixel-major and the
+        # kernel faulted on the H200 (Triton 3.6; bench/NOTES.md).
+        j = tl.arange(0, BLOCK_LEAD)
+        lead = tl.zeros([BLOCK_P, BLOCK_LEAD], X.dtype.element_ty)
+        for lead_tap in tl.static_range(9):
+            ly = row + lead_tap // 3 - 1
+            lx = col + lead_tap % 3 - 1
+            lead_inside = pix_ok & (ly >= 0) & (ly < H) & (lx >= 0) & (lx < Wd)
+            lead_src = (pix + (lead_tap // 3 - 1) * Wd + lead_tap % 3 - 1).to(tl.int64) * LEAD_C
+            for channel in tl.static_range(LEAD_C):
+                value = tl.load(LEAD + lead_src + channel, mask=lead_inside, other=0.0)
+                lead = tl.where(j[None, :] == channel * 9 + lead_tap, value[:, None], lead)
+        lead_w = tl.load(W_LEAD + j[:, None] * O + cout[None, :], mask=(j < 9 * LEAD_C)[:, None] & cout_ok[None, :],
+                         other=0.0)
+        if UPCAST:  # the interpreter's dot takes float32 tiles
+            lead, lead_w = lead.to(tl.float32), lead_w.to(tl.float32)
+        acc = tl.dot(lead, lead_w, acc, input_precision=PRECISION)
     for tap in tl.range(0, 9, num_stages=STAGES):
         dy = tap // 3 - 1
         dx = tap % 3 - 1
@@ -59,7 +86,7 @@ def _conv3x3_fwd_kernel(X, W, B, RESIDUAL, Y, P, H, Wd, C: tl.constexpr, O: tl.c
         x = tl.load(X + src[:, None] * C + cin[None, :], mask=inside[:, None] & cin_ok[None, :], other=0.0)
         w = tl.load(W + (tap * C + cin[:, None]) * O + cout[None, :], mask=cin_ok[:, None] & cout_ok[None, :],
                     other=0.0)
-        if UPCAST:  # the interpreter's dot takes float32 tiles
+        if UPCAST:
             x, w = x.to(tl.float32), w.to(tl.float32)
         acc = tl.dot(x, w, acc, input_precision=PRECISION)
     bias_relu_residual_store(acc, Y, B, RESIDUAL, pix.to(tl.int64), cout, P, O, HAS_BIAS, RELU, HAS_RESIDUAL)
@@ -74,11 +101,17 @@ def _block(channels: int) -> int:
     return max(16, triton.next_power_of_2(channels))
 
 
-def _forward(x, weight, bias, residual, relu: bool):
+def _forward(x, weight, bias, residual, lead, relu: bool):
     n, c, h, w = x.shape
     o = weight.shape[0]
+    lead_c = 0 if lead is None else lead.shape[1]
     x = x.contiguous(memory_format=torch.channels_last)
-    taps = weight.to(x.dtype).permute(2, 3, 1, 0).contiguous()  # [3, 3, C, O]: tap-major rows of the GEMM's B
+    weight = weight.to(x.dtype)
+    taps = weight[:, lead_c:].permute(2, 3, 1, 0).contiguous()  # [3, 3, C, O]: tap-major rows of the GEMM's B
+    lead_taps = None
+    if lead is not None:
+        lead = lead.contiguous(memory_format=torch.channels_last)
+        lead_taps = weight[:, :lead_c].permute(1, 2, 3, 0).reshape(9 * lead_c, o).contiguous()  # [L·9, O]
     if bias is not None:
         bias = bias.to(x.dtype).contiguous()
     if residual is not None:
@@ -87,23 +120,25 @@ def _forward(x, weight, bias, residual, relu: bool):
     p = n * h * w
     # float32 follows cuDNN's TF32 setting; for half inputs "tf32" is ignored (as in the row kernels).
     ieee = INTERPRETING or (x.dtype == torch.float32 and not torch.backends.cudnn.allow_tf32)
+    block_c = _block(c)
     with on_device_of(x):
         _conv3x3_fwd_kernel[(triton.cdiv(p, BLOCK_PIXELS),)](
-            x, taps, bias, residual, y, p, h, w, c, o,
+            x, lead, taps, lead_taps, bias, residual, y, p, h, w, c, o, lead_c,
             HAS_BIAS=bias is not None, RELU=relu, HAS_RESIDUAL=residual is not None,
-            PRECISION="ieee" if ieee else "tf32", UPCAST=INTERPRETING, STAGES=STAGES,
-            BLOCK_P=BLOCK_PIXELS, BLOCK_C=_block(c), BLOCK_O=_block(o), num_warps=NUM_WARPS)
+            PRECISION="ieee" if ieee else "tf32", UPCAST=INTERPRETING,
+            STAGES=STAGES if block_c == c else MASKED_CHANNEL_STAGES, BLOCK_P=BLOCK_PIXELS, BLOCK_C=block_c,
+            BLOCK_O=_block(o), BLOCK_LEAD=_block(9 * lead_c), num_warps=NUM_WARPS)
     return y
 
 
 @torch.library.custom_op("aau_kernels::conv3x3_triton", mutates_args=())
 def conv3x3_op(x: torch.Tensor, weight: torch.Tensor, bias: Optional[torch.Tensor], residual: Optional[torch.Tensor],
-               relu: bool) -> torch.Tensor:
-    return _forward(x, weight, bias, residual, relu)
+               lead: Optional[torch.Tensor], relu: bool) -> torch.Tensor:
+    return _forward(x, weight, bias, residual, lead, relu)
 
 
 @conv3x3_op.register_fake
-def _(x, weight, bias, residual, relu):
+def _(x, weight, bias, residual, lead, relu):
     n, _, h, w = x.shape
     return x.new_empty((n, weight.shape[0], h, w)).contiguous(memory_format=torch.channels_last)
 
@@ -126,35 +161,40 @@ def _(grad, x, weight):
 
 
 def _setup_context(ctx, inputs, output):
-    x, weight, bias, residual, relu = inputs
-    ctx.save_for_backward(x, weight, output if relu else None)
+    x, weight, bias, residual, lead, relu = inputs
+    ctx.save_for_backward(x, weight, lead, output if relu else None)
     ctx.bias_dtype = None if bias is None else bias.dtype
     ctx.has_residual = residual is not None
 
 
 def _autograd_backward(ctx, grad):
-    x, weight, rectified = ctx.saved_tensors
+    x, weight, lead, rectified = ctx.saved_tensors
     if rectified is not None:
         grad = grad.masked_fill(rectified <= 0, 0)
-    dx, dweight, dbias = call_backward(conv3x3_bwd_op, _conv_backward, grad, x, weight)
+    inputs = x if lead is None else torch.cat([lead, x], 1).contiguous(memory_format=torch.channels_last)
+    dinputs, dweight, dbias = call_backward(conv3x3_bwd_op, _conv_backward, grad, inputs, weight)
     dbias = None if ctx.bias_dtype is None else dbias.to(ctx.bias_dtype)
-    return dx, dweight, dbias, grad if ctx.has_residual else None, None
+    dlead = None if lead is None else dinputs[:, : lead.shape[1]]
+    dx = dinputs if lead is None else dinputs[:, lead.shape[1]:]
+    return dx, dweight, dbias, grad if ctx.has_residual else None, dlead, None
 
 
 _conv3x3 = FusedOp("Conv3x3Triton", conv3x3_op, _forward, _setup_context, _autograd_backward)
 
 
-def conv3x3(x, weight, bias, residual, *, relu: bool) -> torch.Tensor:
-    return _conv3x3(x, weight, bias, residual, relu)
+def conv3x3(x, weight, bias, residual, lead, *, relu: bool) -> torch.Tensor:
+    return _conv3x3(x, weight, bias, residual, lead, relu)
 
 
-def unsupported(x, weight, bias, residual, *, relu: bool) -> Optional[str]:
+def unsupported(x, weight, bias, residual, lead, *, relu: bool) -> Optional[str]:
     if x.device.type != "cuda" and not INTERPRETING:
         return f"{x.device.type} tensors need TRITON_INTERPRET=1"
     if x.dtype == torch.float64:
         return "float64 (float32, float16, bfloat16 only)"
     if max(x.shape[1], weight.shape[0]) > MAX_CHANNELS:
         return f"{max(x.shape[1], weight.shape[0])} channels > {MAX_CHANNELS}"
+    if lead is not None and lead.shape[1] > MAX_LEAD_CHANNELS:
+        return f"{lead.shape[1]} lead channels > {MAX_LEAD_CHANNELS}"
     if x.numel() >= 2 ** 31 or x.shape[0] * weight.shape[0] * x.shape[2] * x.shape[3] >= 2 ** 31:
         return "tensors of 2**31 elements or more"
     return None

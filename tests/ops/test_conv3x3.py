@@ -1,5 +1,5 @@
 """conv3x3: every backend against a float64 convolution written out tap by tap, forward and
-gradients; argument errors; the custom op under torch.compile; the model's context adjustment.
+gradients, with and without lead channels; argument errors; the custom op under torch.compile; the model's context adjustment.
 
 The triton cases run in the interpreter on CPU-only machines and on CUDA (marked gpu) on GPU
 machines; its output is allocated NaN-poisoned so an unwritten element fails.
@@ -22,9 +22,11 @@ def poisoned(monkeypatch):
     poison(monkeypatch, tri, torch.channels_last)
 
 
-def formula(x, weight, bias, relu=False, residual=None):
-    """The definition in float64: nine shifted copies of the zero-padded input, each times its
-    tap's weights (not torch's convolution)."""
+def formula(x, weight, bias, relu=False, residual=None, lead=None):
+    """The definition in float64: nine shifted copies of the zero-padded input (lead channels
+    first), each times its tap's weights (not torch's convolution)."""
+    if lead is not None:
+        x = torch.cat([lead.double(), x.double()], 1)
     x, weight = x.double(), weight.double()
     h, w = x.shape[-2:]
     padded = F.pad(x, (1, 1, 1, 1))
@@ -78,6 +80,37 @@ def test_triton_matches_float64_formula(device, n, c, o, h, w, epilogue, bias, r
         torch.testing.assert_close(a.double(), e, rtol=1e-5, atol=1e-5 * max(1.0, e.abs().max().item()))
 
 
+# The model's conv1 (the disparity before 16 features), several lead channels, odd sizes.
+LEAD_CASES = [(2, 1, 16, 64, 5, 7, "relu"), (1, 3, 8, 20, 6, 9, "residual"), (3, 2, 5, 16, 4, 11, None),
+              (1, 7, 16, 8, 3, 5, "relu")]
+
+
+@pytest.mark.parametrize("device", DEVICES)
+@pytest.mark.parametrize("n, lead_c, c, o, h, w, epilogue", LEAD_CASES)
+def test_triton_lead_channels_match_float64_formula(device, n, lead_c, c, o, h, w, epilogue, rng, poisoned,
+                                                    monkeypatch):
+    monkeypatch.setattr(torch.backends.cudnn, "allow_tf32", False)
+    x, weight, b = inputs(rng, n, c, o, h, w, torch.float32, device)
+    lead = torch.randn(n, lead_c, h, w, generator=rng).to(device)
+    weight = torch.cat([torch.randn(o, lead_c, 3, 3, generator=rng).to(device), weight], 1)
+    residual = torch.randn(n, o, h, w, generator=rng).to(device) if epilogue == "residual" else None
+    grad = torch.randn(n, o, h, w, generator=rng).to(device)
+    relu = epilogue == "relu"
+    ours = grads_of(lambda *t: ak.conv3x3(t[0], t[1], t[2], relu=relu, residual=t[3], lead=t[4], backend="triton"),
+                    (x, weight, b, residual, lead), grad)
+    ref = grads_of(lambda *t: formula(t[0], t[1], t[2], relu, t[3], t[4]),
+                   (x.double(), weight.double(), b.double(), None if residual is None else residual.double(),
+                    lead.double()), grad.double())
+    assert ours[0].is_contiguous(memory_format=torch.channels_last)
+    for a, e in zip(ours, ref):
+        torch.testing.assert_close(a.double(), e, rtol=1e-5, atol=1e-5 * max(1.0, e.abs().max().item()))
+
+
+def test_triton_refuses_more_lead_channels_than_its_tile_holds():
+    x, weight, lead = torch.zeros(1, 4, 3, 3), torch.zeros(2, 12, 3, 3), torch.zeros(1, 8, 3, 3)
+    assert "8 lead channels > 7" in tri.unsupported(x, weight, None, None, lead, relu=False)
+
+
 @pytest.mark.parametrize("device", DEVICES)
 @pytest.mark.parametrize("dtype", [torch.bfloat16, torch.float16])
 def test_triton_half_precision_rounds_once(device, dtype, rng, poisoned):
@@ -90,15 +123,25 @@ def test_triton_half_precision_rounds_once(device, dtype, rng, poisoned):
     exact = formula(x, weight.to(dtype), b.to(dtype), residual=residual)
     ulp = {torch.bfloat16: 2 ** -7, torch.float16: 2 ** -10}[dtype]
     assert ((ours.double() - exact).abs() <= ulp * exact.abs() + 1e-3).all()
+    lead = torch.randn(1, 1, 6, 9, generator=rng).to(dtype).to(device)
+    weight = torch.randn(64, 25, 3, 3, generator=rng).to(device) / 15
+    ours = ak.conv3x3(x, weight, b, relu=True, lead=lead, backend="triton")
+    exact = formula(x, weight.to(dtype), b.to(dtype), relu=True, lead=lead)
+    assert ((ours.double() - exact).abs() <= ulp * exact.abs() + 1e-3).all()
 
 
 def test_backends_agree_with_the_formula_and_each_other(rng):
     x, weight, b = inputs(rng, 2, 16, 16, 5, 6, torch.float32, "cpu")
     residual = torch.randn(2, 16, 5, 6, generator=rng)
+    lead = torch.randn(2, 2, 5, 6, generator=rng)
+    lead_weight = torch.cat([torch.randn(16, 2, 3, 3, generator=rng), weight], 1)
     expected = formula(x, weight, b, residual=residual)
+    expected_lead = formula(x, lead_weight, b, relu=True, lead=lead)
     for backend in ak.available_backends():
         got = ak.conv3x3(x, weight, b, residual=residual, backend=backend)
         torch.testing.assert_close(got.double(), expected, rtol=1e-5, atol=1e-5)
+        got = ak.conv3x3(x, lead_weight, b, relu=True, lead=lead, backend=backend)
+        torch.testing.assert_close(got.double(), expected_lead, rtol=1e-5, atol=1e-5)
 
 
 def test_the_reference_runs_in_x_dtype_under_autocast(rng):
@@ -116,6 +159,9 @@ def test_the_reference_runs_in_x_dtype_under_autocast(rng):
     (dict(residual=torch.zeros(1, 4, 5, 6, dtype=torch.float64)), "residual has dtype torch.float64"),
     (dict(residual=torch.zeros(1, 4, 5, 6), relu=True), "relu and residual cannot be combined"),
     (dict(relu=1), "relu must be a bool"),
+    (dict(lead=torch.zeros(1, 1, 5, 5)), r"lead must have shape \[N, L, H, W\] = \[1, L, 5, 6\]"),
+    (dict(lead=torch.zeros(1, 1, 5, 6, dtype=torch.float16)), "lead has dtype torch.float16"),
+    (dict(lead=torch.zeros(1, 1, 5, 6)), r"weight must have shape \[O, L \+ C, 3, 3\] = \[O, 1 \+ 2, 3, 3\]"),
     (dict(x=torch.zeros(1, 2, 5, 6, dtype=torch.int32)), "x must have a floating dtype"),
 ])
 def test_bad_arguments_are_refused(bad, message):
@@ -147,13 +193,19 @@ def test_gpu_float32_follows_cudnn_tf32_setting(rng, monkeypatch):
 
 
 @pytest.mark.gpu
-def test_gpu_model_shape_matches_the_formula_and_cudnn(rng):
-    x, weight, b = inputs(rng, 1, 24, 64, 135, 240, torch.bfloat16, "cuda")
-    ours = ak.conv3x3(x, weight, b, relu=True, backend="triton")
-    exact = formula(x, weight.bfloat16(), b.bfloat16(), relu=True)
+@pytest.mark.parametrize("lead_c, c", [(0, 24), (1, 16)])
+def test_gpu_model_shape_matches_the_formula_and_cudnn(rng, lead_c, c):
+    """The blocks' conv1, as [d, x, ones, zeros] (24 channels) and with d as the lead channel."""
+    x, weight, b = inputs(rng, 1, c + lead_c, 64, 135, 240, torch.bfloat16, "cuda")
+    lead = None
+    if lead_c:
+        lead, x = x[:, :lead_c].contiguous(memory_format=torch.channels_last), x[:, lead_c:].contiguous(
+            memory_format=torch.channels_last)
+    ours = ak.conv3x3(x, weight, b, relu=True, lead=lead, backend="triton")
+    exact = formula(x, weight.bfloat16(), b.bfloat16(), relu=True, lead=lead)
     assert ((ours.double() - exact).abs() <= 2 ** -7 * exact.abs() + 1e-3).all()
     # cuDNN rounds the convolution to bf16 before adding the bias (which may cancel it), then
     # the ReLU: within an ulp of the convolution's magnitude of ours, not of the result's.
-    cudnn = ak.conv3x3(x, weight, b, relu=True, backend="torch")
-    convolution = formula(x, weight.bfloat16(), None)
+    cudnn = ak.conv3x3(x, weight, b, relu=True, lead=lead, backend="torch")
+    convolution = formula(x, weight.bfloat16(), None, lead=lead)
     assert ((ours.double() - cudnn.double()).abs() <= 2 ** -7 * exact.abs() + 2 ** -8 * convolution.abs() + 1e-3).all()
