@@ -7,7 +7,7 @@ residual add.
 Each op has a pure-PyTorch ``torch`` backend (the definition) and fused backends
 registered in :mod:`aau_kernels.dispatch`.
 """
-from .conv3x3 import conv3x3
+from .conv3x3 import conv3x3, tap_major as conv3x3_tap_major
 from .dispatch import available_backends, get_backend, set_backend, use_backend
 from .layer_norm import add_layer_norm, layer_norm
 from .linear import linear
@@ -25,6 +25,7 @@ __all__ = [
     "layer_norm",
     "add_layer_norm",
     "conv3x3",
+    "conv3x3_tap_major",
     "linear",
     "mlp",
     "available_backends",

@@ -75,6 +75,8 @@ def fused_conv3x3(x: torch.Tensor, conv: nn.Conv2d, out_channels: int, fold_bias
     caller casts)."""
     lead_channels = 0 if lead is None else lead.shape[1]
     weight, bias = placed_weights(conv, out_channels, lead_channels + x.shape[1], fold_bias=fold_bias)
+    # In the op's dtype and layout here, where the placement writes them, not in a copy of the op's.
+    weight, bias = ak.conv3x3_tap_major(weight, x.dtype), None if bias is None else bias.to(x.dtype)
     return ak.conv3x3(x, weight, bias, relu=relu, residual=residual, lead=lead, backend=backend)
 
 

@@ -148,6 +148,7 @@ def sinkhorn_case():
 def conv3x3_case():
     x, w1, b1, _, lead = conv_bench.case(1, 16, 64, "relu")
     _, w2, b2, residual, _ = conv_bench.case(0, 64, 16, "residual", seed=1)
+    (w1, b1), (w2, b2) = (conv_bench.prepared("triton", w, b, x.dtype) for w, b in ((w1, b1), (w2, b2)))
 
     @torch.no_grad()
     def block():

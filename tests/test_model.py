@@ -145,8 +145,8 @@ def test_context_adjustment_convolutions_are_channel_aligned(rng):
         assert cin % 8 == 0 and cout % 8 == 0 and channels_last, mode.seen
 
 
-@pytest.mark.parametrize("channel_multiple", [1, 8])
-def test_context_adjustment_fused_inference_matches_the_unfused_layer(rng, channel_multiple, monkeypatch):
+@pytest.mark.parametrize("channel_multiple, features, n", [(1, 16, 1), (8, 16, 1), (8, 12, 2)])
+def test_context_adjustment_fused_inference_matches_the_unfused_layer(rng, channel_multiple, features, n, monkeypatch):
     """On the triton backend without autograd every convolution of the context adjustment is one
     ``conv3x3`` call with its ReLU or residual add fused (each block's conv1 reading the
     disparity as its lead channel), and the outputs are the unfused
@@ -157,10 +157,10 @@ def test_context_adjustment_fused_inference_matches_the_unfused_layer(rng, chann
     from aauformer.head import ContextAdjustmentLayer
 
     torch.manual_seed(0)
-    unfused = ContextAdjustmentLayer(blocks=2, backend="torch")
+    unfused = ContextAdjustmentLayer(blocks=2, features=features, backend="torch")
     for p in unfused.parameters():
         p.data.normal_(0, 0.3)
-    fused = ContextAdjustmentLayer(blocks=2, backend="triton")
+    fused = ContextAdjustmentLayer(blocks=2, features=features, backend="triton")
     fused.load_state_dict(unfused.state_dict())
     epilogues, conv3x3 = [], ak.conv3x3
 
@@ -171,9 +171,10 @@ def test_context_adjustment_fused_inference_matches_the_unfused_layer(rng, chann
         return conv3x3(x, weight, bias, relu=relu, residual=residual, lead=lead, backend=backend)
 
     monkeypatch.setattr(conv_module.ak, "conv3x3", counted)
-    disparity = torch.rand(1, 1, 11, 17, generator=rng) * 20
-    occlusion = torch.rand(1, 1, 11, 17, generator=rng)
-    image = torch.randn(1, 3, 11, 17, generator=rng)
+    # features 12 with a multiple of 8: x carries 4 zero channels, which conv1 reads with zero weights
+    disparity = torch.rand(n, 1, 11, 17, generator=rng) * 20
+    occlusion = torch.rand(n, 1, 11, 17, generator=rng)
+    image = torch.randn(n, 3, 11, 17, generator=rng)
     with torch.no_grad():
         expected = unfused(disparity, occlusion, image, channel_multiple=channel_multiple)
         assert epilogues == []

@@ -19,10 +19,20 @@ import torch
 
 from .. import checks, dispatch
 from . import reference
+from .layout import tap_rows
 
 OP = "conv3x3"
 dispatch.register(OP, "torch", reference.conv3x3)
 dispatch.load_backends(__name__)
+
+
+def tap_major(weight: torch.Tensor, dtype: Optional[torch.dtype] = None) -> torch.Tensor:
+    """``weight`` ([O, C, 3, 3]) in ``dtype`` (default: its own), the same shape and values, laid
+    out in memory as [3, 3, C, O]: the triton backend reads it without a copy of its own. A
+    model that prepares its weights every call (weight norm, placement) can have this layout
+    written in the same pass (under torch.compile, in the same kernel)."""
+    checks.tensor("weight", weight, 4, "[O, C, 3, 3]")
+    return tap_rows(weight, dtype or weight.dtype).permute(3, 2, 0, 1)
 
 
 def conv3x3(x: torch.Tensor, weight: torch.Tensor, bias: Optional[torch.Tensor] = None, *, relu: bool = False,
@@ -35,7 +45,8 @@ def conv3x3(x: torch.Tensor, weight: torch.Tensor, bias: Optional[torch.Tensor] 
     lead: ``[N, L, H, W]`` in x's dtype or None (L = 0): channels convolved as if concatenated
     before x's (``conv2d(cat([lead, x], 1), ...)``), which the fused kernel reads where they lie.
     The convolution runs in x's dtype (weight and bias cast to it, as autocast would; autocast
-    itself does not apply), accumulating in float32; the result has x's dtype and is
+    itself does not apply; a weight from :func:`tap_major` in x's dtype is read without a copy),
+    accumulating in float32; the result has x's dtype and is
     channels-last. The torch backend rounds the convolution's output before the add, the fused
     one rounds once.
     """

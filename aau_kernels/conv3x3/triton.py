@@ -25,6 +25,7 @@ import triton.language as tl
 from .. import dispatch
 from ..matmul_common import bias_relu_residual_store
 from ..triton_common import FusedOp, call_backward, interpreting, on_device_of
+from .layout import tap_rows
 
 INTERPRETING = interpreting()
 # Pixels a program, its warps, and the software-pipelining stages of the tap loop (the next
@@ -44,7 +45,7 @@ MAX_LEAD_CHANNELS = 7  # the lead tile [BLOCK_P, 9·L] at most 64 wide
 
 
 @triton.jit
-def _conv3x3_fwd_kernel(X, LEAD, W, W_LEAD, B, RESIDUAL, Y, P, H, Wd, C: tl.constexpr, O: tl.constexpr,
+def _conv3x3_fwd_kernel(X, LEAD, W, B, RESIDUAL, Y, P, H, Wd, C: tl.constexpr, O: tl.constexpr,
                         LEAD_C: tl.constexpr, HAS_BIAS: tl.constexpr, RELU: tl.constexpr,
                         HAS_RESIDUAL: tl.constexpr, PRECISION: tl.constexpr, UPCAST: tl.constexpr,
                         STAGES: tl.constexpr, BLOCK_P: tl.constexpr, BLOCK_C: tl.constexpr, BLOCK_O: tl.constexpr,
@@ -58,8 +59,8 @@ def _conv3x3_fwd_kernel(X, LEAD, W, W_LEAD, B, RESIDUAL, Y, P, H, Wd, C: tl.cons
     cin_ok, cout_ok = cin < C, cout < O
     acc = tl.zeros([BLOCK_P, BLOCK_O], tl.float32)
     if LEAD_C > 0:
-        # Column j of the lead tile: lead channel j // 9 at tap j % 9 (W_LEAD's rows in that
-        # order), placed from one pixel vector a load, so the dot takes the tile from registers.
+        # Column j of the lead tile: lead channel j // 9 at tap j % 9, placed from one pixel
+        # vector a load, so the dot takes the tile from registers.
         # Loaded as one 2-D gather instead, the tile went to shared memory pixel-major and the
         # kernel faulted on the H200 (Triton 3.6; bench/NOTES.md).
         j = tl.arange(0, BLOCK_LEAD)
@@ -72,8 +73,8 @@ def _conv3x3_fwd_kernel(X, LEAD, W, W_LEAD, B, RESIDUAL, Y, P, H, Wd, C: tl.cons
             for channel in tl.static_range(LEAD_C):
                 value = tl.load(LEAD + lead_src + channel, mask=lead_inside, other=0.0)
                 lead = tl.where(j[None, :] == channel * 9 + lead_tap, value[:, None], lead)
-        lead_w = tl.load(W_LEAD + j[:, None] * O + cout[None, :], mask=(j < 9 * LEAD_C)[:, None] & cout_ok[None, :],
-                         other=0.0)
+        lead_w = tl.load(W + ((j % 9) * (LEAD_C + C) + j // 9)[:, None] * O + cout[None, :],
+                         mask=(j < 9 * LEAD_C)[:, None] & cout_ok[None, :], other=0.0)
         if UPCAST:  # the interpreter's dot takes float32 tiles
             lead, lead_w = lead.to(tl.float32), lead_w.to(tl.float32)
         acc = tl.dot(lead, lead_w, acc, input_precision=PRECISION)
@@ -84,8 +85,8 @@ def _conv3x3_fwd_kernel(X, LEAD, W, W_LEAD, B, RESIDUAL, Y, P, H, Wd, C: tl.cons
         inside = pix_ok & (row + dy >= 0) & (row + dy < H) & (col + dx >= 0) & (col + dx < Wd)
         src = (pix + dy * Wd + dx).to(tl.int64)
         x = tl.load(X + src[:, None] * C + cin[None, :], mask=inside[:, None] & cin_ok[None, :], other=0.0)
-        w = tl.load(W + (tap * C + cin[:, None]) * O + cout[None, :], mask=cin_ok[:, None] & cout_ok[None, :],
-                    other=0.0)
+        w = tl.load(W + (tap * (LEAD_C + C) + LEAD_C + cin[:, None]) * O + cout[None, :],
+                    mask=cin_ok[:, None] & cout_ok[None, :], other=0.0)
         if UPCAST:
             x, w = x.to(tl.float32), w.to(tl.float32)
         acc = tl.dot(x, w, acc, input_precision=PRECISION)
@@ -106,12 +107,9 @@ def _forward(x, weight, bias, residual, lead, relu: bool):
     o = weight.shape[0]
     lead_c = 0 if lead is None else lead.shape[1]
     x = x.contiguous(memory_format=torch.channels_last)
-    weight = weight.to(x.dtype)
-    taps = weight[:, lead_c:].permute(2, 3, 1, 0).contiguous()  # [3, 3, C, O]: tap-major rows of the GEMM's B
-    lead_taps = None
+    taps = tap_rows(weight, x.dtype)
     if lead is not None:
         lead = lead.contiguous(memory_format=torch.channels_last)
-        lead_taps = weight[:, :lead_c].permute(1, 2, 3, 0).reshape(9 * lead_c, o).contiguous()  # [L·9, O]
     if bias is not None:
         bias = bias.to(x.dtype).contiguous()
     if residual is not None:
@@ -123,7 +121,7 @@ def _forward(x, weight, bias, residual, lead, relu: bool):
     block_c = _block(c)
     with on_device_of(x):
         _conv3x3_fwd_kernel[(triton.cdiv(p, BLOCK_PIXELS),)](
-            x, lead, taps, lead_taps, bias, residual, y, p, h, w, c, o, lead_c,
+            x, lead, taps, bias, residual, y, p, h, w, c, o, lead_c,
             HAS_BIAS=bias is not None, RELU=relu, HAS_RESIDUAL=residual is not None,
             PRECISION="ieee" if ieee else "tf32", UPCAST=INTERPRETING,
             STAGES=STAGES if block_c == c else MASKED_CHANNEL_STAGES, BLOCK_P=BLOCK_PIXELS, BLOCK_C=block_c,

@@ -9,6 +9,7 @@ import torch
 import torch.nn.functional as F
 
 import aau_kernels as ak
+from aau_kernels.conv3x3.layout import tap_rows
 
 from .triton_cases import devices, poison
 
@@ -81,16 +82,16 @@ def test_triton_matches_float64_formula(device, n, c, o, h, w, epilogue, bias, r
 
 
 # The model's conv1 (the disparity before 16 features), several lead channels, odd sizes.
-LEAD_CASES = [(2, 1, 16, 64, 5, 7, "relu"), (1, 3, 8, 20, 6, 9, "residual"), (3, 2, 5, 16, 4, 11, None),
-              (1, 7, 16, 8, 3, 5, "relu")]
+LEAD_CASES = [(2, 1, 16, 64, 5, 7, "relu", True), (1, 3, 8, 20, 6, 9, "residual", True),
+              (3, 2, 5, 16, 4, 11, None, False), (1, 7, 16, 8, 3, 5, "relu", True), (2, 1, 16, 16, 9, 13, None, False)]
 
 
 @pytest.mark.parametrize("device", DEVICES)
-@pytest.mark.parametrize("n, lead_c, c, o, h, w, epilogue", LEAD_CASES)
-def test_triton_lead_channels_match_float64_formula(device, n, lead_c, c, o, h, w, epilogue, rng, poisoned,
+@pytest.mark.parametrize("n, lead_c, c, o, h, w, epilogue, bias", LEAD_CASES)
+def test_triton_lead_channels_match_float64_formula(device, n, lead_c, c, o, h, w, epilogue, bias, rng, poisoned,
                                                     monkeypatch):
     monkeypatch.setattr(torch.backends.cudnn, "allow_tf32", False)
-    x, weight, b = inputs(rng, n, c, o, h, w, torch.float32, device)
+    x, weight, b = inputs(rng, n, c, o, h, w, torch.float32, device, bias)
     lead = torch.randn(n, lead_c, h, w, generator=rng).to(device)
     weight = torch.cat([torch.randn(o, lead_c, 3, 3, generator=rng).to(device), weight], 1)
     residual = torch.randn(n, o, h, w, generator=rng).to(device) if epilogue == "residual" else None
@@ -99,13 +100,29 @@ def test_triton_lead_channels_match_float64_formula(device, n, lead_c, c, o, h, 
     ours = grads_of(lambda *t: ak.conv3x3(t[0], t[1], t[2], relu=relu, residual=t[3], lead=t[4], backend="triton"),
                     (x, weight, b, residual, lead), grad)
     ref = grads_of(lambda *t: formula(t[0], t[1], t[2], relu, t[3], t[4]),
-                   (x.double(), weight.double(), b.double(), None if residual is None else residual.double(),
-                    lead.double()), grad.double())
+                   (x.double(), weight.double(), None if b is None else b.double(),
+                    None if residual is None else residual.double(), lead.double()), grad.double())
     assert ours[0].is_contiguous(memory_format=torch.channels_last)
     for a, e in zip(ours, ref):
         torch.testing.assert_close(a.double(), e, rtol=1e-5, atol=1e-5 * max(1.0, e.abs().max().item()))
 
 
+@pytest.mark.parametrize("device", DEVICES)
+def test_triton_reads_a_tap_major_weight_without_a_copy(device, rng):
+    x, weight, b = inputs(rng, 2, 16, 16, 5, 6, torch.bfloat16, device)
+    lead = torch.randn(2, 1, 5, 6, generator=rng).to(torch.bfloat16).to(device)
+    weight = torch.cat([torch.randn(16, 1, 3, 3, generator=rng).to(device), weight], 1)
+    prepared = ak.conv3x3_tap_major(weight, torch.bfloat16)
+    assert prepared.shape == weight.shape and torch.equal(prepared, weight.bfloat16())
+    assert tap_rows(prepared, torch.bfloat16).data_ptr() == prepared.data_ptr()
+    for dtype in (torch.float32, torch.bfloat16):  # a copy, contiguous, whether or not the dtype changes
+        rows = tap_rows(weight, dtype)
+        assert rows.is_contiguous() and torch.equal(rows, weight.to(dtype).permute(2, 3, 1, 0))
+    torch.testing.assert_close(ak.conv3x3(x, prepared, b, lead=lead, backend="triton"),
+                               ak.conv3x3(x, weight, b, lead=lead, backend="triton"), rtol=0, atol=0)
+
+
+@pytest.mark.skipif(not tri.INTERPRETING, reason="CPU tensors reach the lead check in the interpreter only")
 def test_triton_refuses_more_lead_channels_than_its_tile_holds():
     x, weight, lead = torch.zeros(1, 4, 3, 3), torch.zeros(2, 12, 3, 3), torch.zeros(1, 8, 3, 3)
     assert "8 lead channels > 7" in tri.unsupported(x, weight, None, None, lead, relu=False)
@@ -142,6 +159,7 @@ def test_backends_agree_with_the_formula_and_each_other(rng):
         torch.testing.assert_close(got.double(), expected, rtol=1e-5, atol=1e-5)
         got = ak.conv3x3(x, lead_weight, b, relu=True, lead=lead, backend=backend)
         torch.testing.assert_close(got.double(), expected_lead, rtol=1e-5, atol=1e-5)
+        assert got.is_contiguous(memory_format=torch.channels_last), backend
 
 
 def test_the_reference_runs_in_x_dtype_under_autocast(rng):
@@ -177,6 +195,22 @@ def test_compiles_without_graph_breaks_and_matches_eager(rng):
     x, weight, b = inputs(rng, 1, 16, 16, 5, 7, torch.float32, "cpu")
     fn = torch.compile(lambda x: ak.conv3x3(x, weight, b, relu=True, backend="triton"), fullgraph=True)
     torch.testing.assert_close(fn(x), ak.conv3x3(x, weight, b, relu=True, backend="triton"))
+    lead = torch.randn(1, 1, 5, 7, generator=rng)
+    lead_weight = torch.cat([torch.randn(16, 1, 3, 3, generator=rng), weight], 1)
+    residual = torch.randn(1, 16, 5, 7, generator=rng)
+
+    def with_lead(x, lead):
+        return ak.conv3x3(x, lead_weight, b, residual=residual, lead=lead, backend="triton")
+
+    leaves = [t.clone().requires_grad_(True) for t in (x, lead)]
+    got = torch.compile(with_lead, fullgraph=True)(*leaves)
+    expected = with_lead(x, lead)
+    torch.testing.assert_close(got, expected)
+    grads = torch.autograd.grad(got.sum(), leaves)
+    reference = grads_of(lambda x, lead: formula(x, lead_weight, b, residual=residual, lead=lead), (x, lead),
+                         torch.ones_like(expected))
+    for g, e in zip(grads, reference[1:]):
+        torch.testing.assert_close(g.double(), e.double(), rtol=1e-5, atol=1e-5)
 
 
 @pytest.mark.gpu
