@@ -59,22 +59,21 @@ def _conv3x3_fwd_kernel(X, LEAD, W, B, RESIDUAL, Y, P, H, Wd, C: tl.constexpr, O
     cin_ok, cout_ok = cin < C, cout < O
     acc = tl.zeros([BLOCK_P, BLOCK_O], tl.float32)
     if LEAD_C > 0:
-        # Column j of the lead tile: lead channel j // 9 at tap j % 9, placed from one pixel
-        # vector a load, so the dot takes the tile from registers.
-        # Loaded as one 2-D gather instead, the tile went to shared memory pixel-major and the
-        # kernel faulted on the H200 (Triton 3.6; bench/NOTES.md).
+        # Column j of the lead tile: lead channel j // 9 at tap j % 9, one 2-D gather. The
+        # select keeps the dot's A operand in registers: as a plain load result Triton (3.6)
+        # stages it in shared memory pixel-major (a transposed wgmma operand), and that kernel
+        # faulted on the H200 (bench/NOTES.md, fifteenth session).
         j = tl.arange(0, BLOCK_LEAD)
-        lead = tl.zeros([BLOCK_P, BLOCK_LEAD], X.dtype.element_ty)
-        for lead_tap in tl.static_range(9):
-            ly = row + lead_tap // 3 - 1
-            lx = col + lead_tap % 3 - 1
-            lead_inside = pix_ok & (ly >= 0) & (ly < H) & (lx >= 0) & (lx < Wd)
-            lead_src = (pix + (lead_tap // 3 - 1) * Wd + lead_tap % 3 - 1).to(tl.int64) * LEAD_C
-            for channel in tl.static_range(LEAD_C):
-                value = tl.load(LEAD + lead_src + channel, mask=lead_inside, other=0.0)
-                lead = tl.where(j[None, :] == channel * 9 + lead_tap, value[:, None], lead)
+        j_ok = j < 9 * LEAD_C
+        j_dy = (j % 9) // 3 - 1
+        j_dx = j % 3 - 1
+        j_row = row[:, None] + j_dy[None, :]
+        j_col = col[:, None] + j_dx[None, :]
+        j_inside = (pix_ok[:, None] & j_ok[None, :]) & (j_row >= 0) & (j_row < H) & (j_col >= 0) & (j_col < Wd)
+        j_src = (pix[:, None] + (j_dy * Wd + j_dx)[None, :]).to(tl.int64) * LEAD_C + (j // 9)[None, :]
+        lead = tl.where(j_ok[None, :], tl.load(LEAD + j_src, mask=j_inside, other=0.0), 0.0)
         lead_w = tl.load(W + ((j % 9) * (LEAD_C + C) + j // 9)[:, None] * O + cout[None, :],
-                         mask=(j < 9 * LEAD_C)[:, None] & cout_ok[None, :], other=0.0)
+                         mask=j_ok[:, None] & cout_ok[None, :], other=0.0)
         if UPCAST:  # the interpreter's dot takes float32 tiles
             lead, lead_w = lead.to(tl.float32), lead_w.to(tl.float32)
         acc = tl.dot(lead, lead_w, acc, input_precision=PRECISION)
