@@ -46,9 +46,8 @@ def conv3x3(x: torch.Tensor, weight: torch.Tensor, bias: Optional[torch.Tensor] 
     before x's (``conv2d(cat([lead, x], 1), ...)``), which the fused kernel reads where they lie.
     The convolution runs in x's dtype (weight and bias cast to it, as autocast would; autocast
     itself does not apply; a weight from :func:`tap_major` in x's dtype is read without a copy),
-    accumulating in float32; the result has x's dtype and is
-    channels-last. The torch backend rounds the convolution's output before the add, the fused
-    one rounds once.
+    accumulating in float32; the result has x's dtype and is channels-last. The torch backend
+    rounds the convolution's output before the add, the fused one rounds once.
     """
     checks.tensor("x", x, 4, "[N, C, H, W]")
     checks.tensor("weight", weight, 4, "[O, C, 3, 3]")

@@ -8,8 +8,10 @@ weights in float32; the taps of one program read mostly the same lines, so the n
 about three reads of the input from L2 and one from memory. Lead channels (a second input read
 where it lies, as if concatenated before x) are too narrow for a tap's dot: their nine taps
 each become the columns of one ``[BLOCK_P, 9·L]`` tile (im2col), multiplied once before the
-taps' dots. Bias, then the ReLU or the residual, then one store. Channels are padded to powers
-of two ≥ 16 in registers only (masked loads).
+taps' dots. The weight is read as ``[3, 3, L + C, O]`` rows (each tap's lead rows, then its
+``[C, O]`` block), in place where it comes laid out so (``conv3x3.tap_major``). Bias, then the
+ReLU or the residual, then one store. Channels are padded to powers of two ≥ 16 in registers
+only (masked loads).
 Backward: the ReLU's or the residual's share is elementwise, the convolution's is ATen's
 ``convolution_backward`` (cuDNN) on the concatenated input, so gradients match the reference's
 formula.
