@@ -11,6 +11,11 @@ from .layer_norm import triton as layer_norm_triton
 from .layer_norm.triton import normalise_rows
 
 
+def dot_width(channels: int) -> int:
+    """A channel count padded for a tile: a power of two, at least 16 (tl.dot's smallest)."""
+    return max(16, triton.next_power_of_2(channels))
+
+
 @triton.jit
 def product_rows(X, W, NORM_W, NORM_B, rows, cols, M, K, eps, NORM: tl.constexpr, UPCAST: tl.constexpr):
     """The ``[rows, cols]`` tile of the row-major ``[M, K]`` input X (rows int64, padding 0),

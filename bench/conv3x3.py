@@ -11,15 +11,12 @@ over (contiguous; in the kernel's layout for triton). Median ms (do_bench) and i
 peak extra memory; floors: bytes = one read of the input (and the residual) and one write of
 the output, FLOPs = 2·pixels·9·(L + C)·O; ``GB/s`` is floor bytes over graph time.
 
-Run from the repository root: ``python -m bench.conv3x3 --out DIR`` (under a minute).
-``--sweep``: instead, every layer under each launch of ``SWEEP`` (pixels a program, warps, tap
-loop stages; ``STAGES`` and ``MASKED_CHANNEL_STAGES`` both set), CUDA-graph ms against the
-shipped launch's, to ``conv3x3_sweep.json/.md`` (one to two minutes).
+Run from the repository root: ``python -m bench.conv3x3 --out DIR`` (under a minute). The
+launch search of the block's layers is ``bench.tune``'s (``--kernels conv3x3_conv1,conv3x3_conv2``).
 """
 from __future__ import annotations
 
 import argparse
-import itertools
 import sys
 from pathlib import Path
 
@@ -29,15 +26,13 @@ if __package__ in (None, ""):  # run as a script: make the repository importable
 import torch
 
 import aau_kernels as ak
-from bench.common import compare_impls, patched, try_measure, write_results
+from bench.common import compare_impls, write_results
 
 HEIGHT, WIDTH = 540, 960
 # (name, lead channels, input channels, output channels, epilogue, calls in one forward)
 LAYERS = [("disp_in, occ 8→16", 0, 8, 16, None, 2), ("block conv1", 1, 16, 64, "relu", 8),
           ("block conv2", 0, 64, 16, "residual", 8), ("occ 16→16", 0, 16, 16, None, 1),
           ("occ 16→16 relu", 0, 16, 16, "relu", 2), ("out 16→8", 0, 16, 8, None, 2)]
-SWEEP = {"block_pixels": (128, 256), "num_warps": (4, 8), "stages": (1, 3)}
-SWEEP_COLUMNS = ["layer", "C→O", "block_pixels", "num_warps", "stages", "shipped", "graph_ms", "× shipped", "error"]
 COLUMNS = ["layer", "C→O", "epilogue", "calls", "impl", "ms", "graph_ms", "host_ms", "peak_mb", "GB/s", "TFLOP/s",
            "× torch", "max_rel_diff", "error"]
 
@@ -69,59 +64,17 @@ def run(impl, x, weight, bias, residual, lead, epilogue):
     return ak.conv3x3(x, weight, bias, relu=epilogue == "relu", residual=residual, lead=lead, backend=impl)
 
 
-def _channels(lead_c: int, c: int, o: int) -> str:
-    return f"{lead_c} + {c}→{o}" if lead_c else f"{c}→{o}"
-
-
-def sweep(out_dir) -> None:
-    """Each layer's triton call under every launch of SWEEP, graph-replay ms (the file rewritten
-    after each layer: a launch that faults leaves the CUDA context unusable)."""
-    from aau_kernels.conv3x3 import triton as conv_triton
-
-    shipped = (conv_triton.BLOCK_PIXELS, conv_triton.NUM_WARPS)
-    notes = (f"{HEIGHT}×{WIDTH}, batch 1, bf16, channels-last: each layer's triton call at every launch of "
-             f"{SWEEP} (stages: the tap loop's, for whole and masked channel rows alike); × shipped: the shipped "
-             "launch's graph ms over this one's.")
-    rows = []
-    for name, lead_c, c, o, epilogue, _ in LAYERS:
-        x, weight, bias, residual, lead = case(lead_c, c, o, epilogue)
-        weight, bias = prepared("triton", weight, bias, x.dtype)
-        masked = conv_triton._block(c) != c
-        shipped_stages = conv_triton.MASKED_CHANNEL_STAGES if masked else conv_triton.STAGES
-        layer_rows = []
-        for pixels, warps, stages in itertools.product(*SWEEP.values()):
-            row = {"layer": name, "C→O": _channels(lead_c, c, o), "block_pixels": pixels, "num_warps": warps,
-                   "stages": stages, "shipped": (pixels, warps, stages) == (*shipped, shipped_stages)}
-            with patched(conv_triton, BLOCK_PIXELS=pixels, NUM_WARPS=warps, STAGES=stages,
-                         MASKED_CHANNEL_STAGES=stages), torch.no_grad():
-                result = try_measure(lambda: run("triton", x, weight, bias, residual, lead, epilogue),
-                                     warmup_ms=25, rep_ms=100, host_calls=0, graph=True)
-            row.update({k: v for k, v in result.items() if k in ("graph_ms", "error")})
-            layer_rows.append(row)
-        base = next((r.get("graph_ms") for r in layer_rows if r["shipped"]), None)
-        for row in layer_rows:
-            if base and row.get("graph_ms"):
-                row["× shipped"] = base / row["graph_ms"]
-        print(*layer_rows, sep="\n", flush=True)
-        rows += layer_rows
-        write_results("conv3x3_sweep", rows, SWEEP_COLUMNS, out_dir, notes)
-
-
 def main(argv=None) -> None:
     parser = argparse.ArgumentParser()
     parser.add_argument("--out", default=None)
-    parser.add_argument("--sweep", action="store_true", help="time every layer at every launch of SWEEP instead")
     args = parser.parse_args(argv)
-    if args.sweep:
-        sweep(Path(args.out) if args.out else None)
-        return
     rows = []
     for name, lead_c, c, o, epilogue, calls in LAYERS:
         x, weight, bias, residual, lead = case(lead_c, c, o, epilogue)
         pixels = x.shape[0] * HEIGHT * WIDTH
         floor_bytes = pixels * (lead_c + c + o + (o if residual is not None else 0)) * x.element_size()
         flops = 2 * pixels * 9 * (lead_c + c) * o
-        channels = _channels(lead_c, c, o)
+        channels = f"{lead_c} + {c}→{o}" if lead_c else f"{c}→{o}"
         weights = {impl: prepared(impl, weight, bias, x.dtype) for impl in ("torch", "triton")}
         rows += compare_impls(
             lambda impl: run(impl, x, *weights[impl], residual, lead, epilogue),

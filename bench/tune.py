@@ -14,9 +14,12 @@ next parameter; ``--rounds`` passes). Settings searched:
   sinkhorn     sinkhorn.triton.STRIP_STAGES, STRIP_ELEMS, ELEMS_PER_THREAD, SCORE_TILE,
                FORWARD_PROGRAMS_PER_SM: forward + backward at 270×480², lower mask, 10
                iterations (forward timed too)
-  conv3x3      conv3x3.triton.BLOCK_PIXELS, NUM_WARPS, STAGES: the context adjustment
-               layer's residual block at 960×540 in bf16 (conv1 1 + 16 → 64 with its ReLU, then
-               conv2 64 → 16 with the residual), inference: its "fwd" pass only
+  conv3x3      conv3x3.triton.BLOCK_PIXELS, NUM_WARPS, STAGES (and MASKED_CHANNEL_STAGES,
+               set alike): the context adjustment layer's residual block at 960×540 in bf16
+               (conv1 1 + 16 → 64 with its ReLU, then conv2 64 → 16 with the residual),
+               inference: its "fwd" pass only
+  conv3x3_conv1, conv3x3_conv2
+               the same settings for one of the block's two convolutions alone
   linear       linear.triton.TILE_ELEMS, BLOCK_ROWS, BLOCK_COLUMNS, NUM_WARPS: a level-0 Swin
                block's [layer norm + qkv] then [projection + residual], bf16 autocast, inference
   mlp          mlp.triton.LAUNCH's half-precision entry for level 0 (tokens a program, hidden
@@ -51,6 +54,7 @@ import torch
 import aau_kernels as ak
 from aau_kernels.conv3x3 import triton as conv_triton
 from aau_kernels.linear import triton as linear_triton
+from aau_kernels.matmul_common import dot_width
 from aau_kernels.mlp import triton as mlp_triton
 from aau_kernels.row_attention import triton as row_triton
 from aau_kernels.sinkhorn import triton as sinkhorn_triton
@@ -63,7 +67,8 @@ from bench import row_attention as row_bench
 from bench import sinkhorn as sinkhorn_bench
 from bench import window_attention as window_bench
 
-KERNELS = ("window_fwd", "window_bwd", "row", "sinkhorn", "conv3x3", "linear", "mlp")
+KERNELS = ("window_fwd", "window_bwd", "row", "sinkhorn", "conv3x3", "conv3x3_conv1", "conv3x3_conv2", "linear",
+           "mlp")
 COLUMNS = ["kernel", "config", "shipped", "fwd graph_ms", "fwd+bwd graph_ms", "× shipped", "fwd ms", "fwd+bwd ms",
            "rel_diff", "first_s", "fwd peak_mb", "fwd+bwd peak_mb", "error"]
 
@@ -145,25 +150,27 @@ def sinkhorn_case():
     return {"fwd+bwd": closures["fwd+bwd"], "fwd": closures["fwd"]}, shipped, choices, setting
 
 
-def conv3x3_case():
-    x, w1, b1, _, lead = conv_bench.case(1, 16, 64, "relu")
-    _, w2, b2, residual, _ = conv_bench.case(0, 64, 16, "residual", seed=1)
-    (w1, b1), (w2, b2) = (conv_bench.prepared("triton", w, b, x.dtype) for w, b in ((w1, b1), (w2, b2)))
+def conv3x3_case(layers=("block conv1", "block conv2")):
+    """bench.conv3x3's ``layers`` (by name) one after the other, each on its own inputs."""
+    calls = []
+    for seed, (name, lead_c, c, o, epilogue, _) in enumerate(layer for layer in conv_bench.LAYERS
+                                                            if layer[0] in layers):
+        x, weight, bias, residual, lead = conv_bench.case(lead_c, c, o, epilogue, seed=seed)
+        calls.append((x, *conv_bench.prepared("triton", weight, bias, x.dtype), residual, lead, epilogue))
 
     @torch.no_grad()
-    def block():
-        hidden = ak.conv3x3(x, w1, b1, relu=True, lead=lead, backend="triton")
-        return ak.conv3x3(hidden, w2, b2, residual=residual, backend="triton")
+    def run():
+        return [conv_bench.run("triton", *call) for call in calls]
 
     shipped = {"block_pixels": conv_triton.BLOCK_PIXELS, "num_warps": conv_triton.NUM_WARPS,
-               "stages": conv_triton.STAGES}
+               "stages": conv_triton.stages(calls[0][0].shape[1])}
     choices = {"block_pixels": [32, 64, 128, 256], "num_warps": [2, 4, 8], "stages": [1, 2, 3, 4]}
 
     def setting(config):
         return common.patched(conv_triton, BLOCK_PIXELS=config["block_pixels"], NUM_WARPS=config["num_warps"],
-                              STAGES=config["stages"])
+                              STAGES=config["stages"], MASKED_CHANNEL_STAGES=config["stages"])
 
-    return {"fwd": block}, shipped, choices, setting
+    return {"fwd": run}, shipped, choices, setting
 
 
 def linear_case():
@@ -200,7 +207,7 @@ def mlp_case():
                           backend="triton")
 
     level0, *wider = mlp_triton.LAUNCH["half"]
-    if level0[0] < mlp_triton._block(spec["c"]):
+    if level0[0] < dot_width(spec["c"]):
         raise RuntimeError(f"mlp.triton.LAUNCH's first half-precision entry ({level0}) does not serve level 0 "
                            f"({spec['c']} channels)")
     names = ("block_m", "block_h", "num_warps", "num_stages")
@@ -215,8 +222,9 @@ def mlp_case():
     return {"fwd": block}, shipped, choices, setting
 
 
-CASES = {"row": row_case, "sinkhorn": sinkhorn_case, "conv3x3": conv3x3_case, "linear": linear_case,
-         "mlp": mlp_case}
+CASES = {"row": row_case, "sinkhorn": sinkhorn_case, "conv3x3": conv3x3_case,
+         "conv3x3_conv1": lambda: conv3x3_case(("block conv1",)), "conv3x3_conv2": lambda: conv3x3_case(("block conv2",)),
+         "linear": linear_case, "mlp": mlp_case}
 
 
 # ---- search ----------------------------------------------------------------------------------

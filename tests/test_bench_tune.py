@@ -4,13 +4,16 @@ import math
 import pytest
 import torch
 
+from aau_kernels.conv3x3 import triton as conv_triton
 from aau_kernels.linear import triton as linear_triton
 from aau_kernels.mlp import triton as mlp_triton
 from aau_kernels.sinkhorn import triton as sinkhorn_triton
+from bench import conv3x3 as conv_bench
 from bench import linear as linear_bench
 from bench import mlp as mlp_bench
 from bench import sinkhorn as sinkhorn_bench
-from bench.tune import coordinate_search, linear_case, mlp_case, objective, objective_first, rel_diff, sinkhorn_case
+from bench.tune import (CASES, coordinate_search, linear_case, mlp_case, objective, objective_first,
+                        rel_diff, sinkhorn_case)
 
 CHOICES = {"a": [0, 1, 2, 3, 4], "b": [0, 1, 2, 3, 4]}
 
@@ -141,3 +144,18 @@ def test_the_mlp_search_replaces_only_level_0s_half_precision_launch(monkeypatch
         assert half[0] == (launch["half"][0][0], 256, shipped["block_h"], 2, shipped["num_stages"])
         assert half[1:] == launch["half"][1:] and mlp_triton.LAUNCH["float32"] == launch["float32"]
     assert mlp_triton.LAUNCH is launch
+
+
+def test_the_conv3x3_searches_set_the_stages_of_whole_and_masked_channel_rows(monkeypatch):
+    def cpu_case(lead_c, c, o, epilogue, seed=0):
+        return torch.zeros(1, c, 3, 4), torch.zeros(o, lead_c + c, 3, 3), torch.zeros(o), None, None
+
+    monkeypatch.setattr(conv_bench, "case", cpu_case)
+    shipped_stages = (conv_triton.stages(16), conv_triton.stages(8))
+    for kernel in ("conv3x3", "conv3x3_conv1", "conv3x3_conv2"):
+        _, shipped, choices, setting = CASES[kernel]()
+        assert set(shipped) == set(choices) and all(shipped[name] in choices[name] for name in choices)
+        assert shipped["stages"] == conv_triton.stages(16)  # the block's layers have whole channel rows
+        with setting(dict(shipped, block_pixels=32, stages=4)):
+            assert conv_triton.BLOCK_PIXELS == 32 and (conv_triton.stages(16), conv_triton.stages(8)) == (4, 4)
+        assert (conv_triton.stages(16), conv_triton.stages(8)) == shipped_stages

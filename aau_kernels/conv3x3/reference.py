@@ -8,11 +8,18 @@ import torch
 import torch.nn.functional as F
 
 
+def with_lead(x: torch.Tensor, lead: Optional[torch.Tensor]) -> torch.Tensor:
+    """``cat([lead, x], 1)`` in x's memory layout (cat keeps channels-last only where its first
+    input has it as its own), or x without lead channels."""
+    if lead is None:
+        return x
+    layout = torch.channels_last if x.is_contiguous(memory_format=torch.channels_last) else torch.contiguous_format
+    return torch.cat([lead, x], 1).contiguous(memory_format=layout)
+
+
 def conv3x3(x: torch.Tensor, weight: torch.Tensor, bias: Optional[torch.Tensor], residual: Optional[torch.Tensor],
             lead: Optional[torch.Tensor], *, relu: bool) -> torch.Tensor:
-    if lead is not None:  # (cat keeps channels-last only where its first input has it as its own)
-        layout = torch.channels_last if x.is_contiguous(memory_format=torch.channels_last) else torch.contiguous_format
-        x = torch.cat([lead, x], 1).contiguous(memory_format=layout)
+    x = with_lead(x, lead)
     with torch.autocast(x.device.type, enabled=False):
         out = F.conv2d(x, weight.to(x.dtype), None if bias is None else bias.to(x.dtype), padding=1)
     if relu:

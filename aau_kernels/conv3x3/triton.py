@@ -25,9 +25,10 @@ import triton
 import triton.language as tl
 
 from .. import dispatch
-from ..matmul_common import bias_relu_residual_store
+from ..matmul_common import bias_relu_residual_store, dot_width
 from ..triton_common import FusedOp, call_backward, interpreting, on_device_of
 from .layout import tap_rows
+from .reference import with_lead
 
 INTERPRETING = interpreting()
 # Pixels a program, its warps, and the software-pipelining stages of the tap loop (the next
@@ -99,8 +100,9 @@ def _empty(shape, dtype, device) -> torch.Tensor:
     return torch.empty(shape, dtype=dtype, device=device, memory_format=torch.channels_last)
 
 
-def _block(channels: int) -> int:
-    return max(16, triton.next_power_of_2(channels))
+def stages(channels: int) -> int:
+    """The tap loop's pipelining stages for ``channels`` input channels (see STAGES)."""
+    return STAGES if dot_width(channels) == channels else MASKED_CHANNEL_STAGES
 
 
 def _forward(x, weight, bias, residual, lead, relu: bool):
@@ -119,14 +121,13 @@ def _forward(x, weight, bias, residual, lead, relu: bool):
     p = n * h * w
     # float32 follows cuDNN's TF32 setting; for half inputs "tf32" is ignored (as in the row kernels).
     ieee = INTERPRETING or (x.dtype == torch.float32 and not torch.backends.cudnn.allow_tf32)
-    block_c = _block(c)
     with on_device_of(x):
         _conv3x3_fwd_kernel[(triton.cdiv(p, BLOCK_PIXELS),)](
             x, lead, taps, bias, residual, y, p, h, w, c, o, lead_c,
             HAS_BIAS=bias is not None, RELU=relu, HAS_RESIDUAL=residual is not None,
             PRECISION="ieee" if ieee else "tf32", UPCAST=INTERPRETING,
-            STAGES=STAGES if block_c == c else MASKED_CHANNEL_STAGES, BLOCK_P=BLOCK_PIXELS, BLOCK_C=block_c,
-            BLOCK_O=_block(o), BLOCK_LEAD=_block(9 * lead_c), num_warps=NUM_WARPS)
+            STAGES=stages(c), BLOCK_P=BLOCK_PIXELS, BLOCK_C=dot_width(c), BLOCK_O=dot_width(o),
+            BLOCK_LEAD=dot_width(9 * lead_c), num_warps=NUM_WARPS)
     return y
 
 
@@ -170,8 +171,7 @@ def _autograd_backward(ctx, grad):
     x, weight, lead, rectified = ctx.saved_tensors
     if rectified is not None:
         grad = grad.masked_fill(rectified <= 0, 0)
-    inputs = x if lead is None else torch.cat([lead, x], 1).contiguous(memory_format=torch.channels_last)
-    dinputs, dweight, dbias = call_backward(conv3x3_bwd_op, _conv_backward, grad, inputs, weight)
+    dinputs, dweight, dbias = call_backward(conv3x3_bwd_op, _conv_backward, grad, with_lead(x, lead), weight)
     dbias = None if ctx.bias_dtype is None else dbias.to(ctx.bias_dtype)
     dlead = None if lead is None else dinputs[:, : lead.shape[1]]
     dx = dinputs if lead is None else dinputs[:, lead.shape[1]:]

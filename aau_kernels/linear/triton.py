@@ -23,7 +23,7 @@ import triton
 import triton.language as tl
 
 from .. import dispatch
-from ..matmul_common import (bias_relu_residual_store, norm_backward, norm_forward, normalised,
+from ..matmul_common import (bias_relu_residual_store, dot_width, norm_backward, norm_forward, normalised,
                              normalised_unsupported, product_rows)
 from ..triton_common import FusedOp, call_backward, interpreting, on_device_of
 from . import reference
@@ -67,12 +67,8 @@ def _empty(shape, dtype, device) -> torch.Tensor:
     return torch.empty(shape, dtype=dtype, device=device)
 
 
-def _padded(k: int) -> int:
-    return max(16, triton.next_power_of_2(k))
-
-
 def _rows_that_fit(k: int, dtype: torch.dtype) -> int:
-    return TILE_ELEMS * 2 // (_padded(k) * dtype.itemsize)
+    return TILE_ELEMS * 2 // (dot_width(k) * dtype.itemsize)
 
 
 def fuses(k: int, dtype: torch.dtype) -> bool:
@@ -83,7 +79,7 @@ def fuses(k: int, dtype: torch.dtype) -> bool:
 def _blocks(k: int, n: int, dtype: torch.dtype) -> tuple[int, int, int]:
     """(BLOCK_M, BLOCK_K, BLOCK_N) for products in ``dtype``."""
     fits = _rows_that_fit(k, dtype)
-    return max(16, min(BLOCK_ROWS, fits)), _padded(k), max(16, min(BLOCK_COLUMNS, fits, triton.next_power_of_2(n)))
+    return max(16, min(BLOCK_ROWS, fits)), dot_width(k), max(16, min(BLOCK_COLUMNS, fits, triton.next_power_of_2(n)))
 
 
 def _output_dtype(weight: torch.Tensor, residual: Optional[torch.Tensor]) -> torch.dtype:

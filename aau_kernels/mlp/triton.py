@@ -22,7 +22,7 @@ import triton
 import triton.language as tl
 
 from .. import dispatch
-from ..matmul_common import (bias_relu_residual_store, norm_backward, norm_forward, normalised,
+from ..matmul_common import (bias_relu_residual_store, dot_width, norm_backward, norm_forward, normalised,
                              normalised_unsupported, product_rows)
 from ..triton_common import FusedOp, call_backward, interpreting, on_device_of
 from . import reference
@@ -78,10 +78,6 @@ def _empty(shape, dtype, device) -> torch.Tensor:
     return torch.empty(shape, dtype=dtype, device=device)
 
 
-def _block(channels: int) -> int:
-    return max(16, triton.next_power_of_2(channels))
-
-
 def _cast(t: Optional[torch.Tensor], dtype: torch.dtype) -> Optional[torch.Tensor]:
     return None if t is None else t.to(dtype).contiguous()
 
@@ -98,7 +94,7 @@ def _forward(x, w1, b1, w2, b2, norm_weight, norm_bias, residual, eps: float, dt
     if residual is not None:
         residual = residual.reshape(m, o).contiguous()
     y = _empty((m, o), _out_dtype(residual, dtype), x.device)
-    block_c, block_o = _block(c), _block(o)
+    block_c, block_o = dot_width(c), dot_width(o)
     # float32 follows cuBLAS's TF32 setting (nn.Linear's); for half inputs "tf32" is ignored.
     ieee = dtype == torch.float32 and not torch.backends.cuda.matmul.allow_tf32
     table = LAUNCH["float32" if dtype == torch.float32 else "half"]
@@ -191,7 +187,7 @@ _mlp = FusedOp("MlpTriton", mlp_op, _forward, _setup_context, _autograd_backward
 
 def fuses(channels: int, out_channels: int) -> bool:
     """Whether a layer of these widths runs in the fused kernel (else the norm, then cuBLAS)."""
-    return max(_block(channels), _block(out_channels)) <= FUSED_CHANNELS
+    return max(dot_width(channels), dot_width(out_channels)) <= FUSED_CHANNELS
 
 
 def mlp(x, w1, b1, w2, b2, norm_weight, norm_bias, residual, *, eps: float, dtype: torch.dtype,
