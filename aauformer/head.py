@@ -15,16 +15,18 @@ from .recompute import recomputed
 MASS_EPS = 1e-6
 
 
-def raw_regression(log_plan: torch.Tensor, stride: int) -> tuple[torch.Tensor, torch.Tensor]:
+def raw_regression(log_plan: torch.Tensor, stride: int,
+                   best: Optional[torch.Tensor] = None) -> tuple[torch.Tensor, torch.Tensor]:
     """Disparity and occlusion per left pixel from a log transport plan log T [..., n+1, m+1].
 
-    Takes the 3 columns around argmax_j T[i, j<m], renormalises their mass m_i (guarded by
-    ``MASS_EPS``), and returns d = stride · Σ_J T_ij/m_i · max(i − j, 0) and occlusion 1 − m_i.
+    Takes the 3 columns around argmax_j T[i, j<m] (``best`` [..., n] if the transport found
+    it), renormalises their mass m_i (guarded by ``MASS_EPS``), and returns
+    d = stride · Σ_J T_ij/m_i · max(i − j, 0) and occlusion 1 − m_i.
     Only the taps are exponentiated: T itself (as large as the scores) is never formed.
     """
     match = log_plan[..., :-1, :-1]
     n, m = match.shape[-2:]
-    best = match.argmax(dim=-1, keepdim=True)
+    best = match.argmax(dim=-1, keepdim=True) if best is None else best.unsqueeze(-1)
     cols = best + torch.arange(-1, 2, device=log_plan.device)  # [..., n, 3]
     inside = (cols >= 0) & (cols < m)
     taps = match.gather(-1, cols.clamp(0, m - 1)).exp() * inside
@@ -184,15 +186,18 @@ class RegressionHead(nn.Module):
         precision (float32 under autocast too)."""
         return ak.sinkhorn(scores.to(self.phi.dtype), self.phi, iters=self.iters, backend=self.backend)
 
-    def transport_(self, plan: torch.Tensor) -> torch.Tensor:
+    def transport_(self, plan: torch.Tensor, best: Optional[torch.Tensor] = None) -> torch.Tensor:
         """:meth:`transport` without autograd, in place: ``plan`` [R, w+1, w+1] holds the scores
-        in ``plan[:, :w, :w]`` and is overwritten with the log plan."""
-        return ak.sinkhorn_(plan, self.phi, iters=self.iters, backend=self.backend)
+        in ``plan[:, :w, :w]`` and is overwritten with the log plan, ``best`` [R, w] with the
+        argmax of its rows (see ``aau_kernels.sinkhorn_``)."""
+        return ak.sinkhorn_(plan, self.phi, iters=self.iters, best=best, backend=self.backend)
 
-    def forward(self, log_plan: torch.Tensor, image: torch.Tensor, stride: int) -> dict:
-        """log_plan: [N, h, w+1, w+1] of the valid low-res grid; image: [N, 3, H, W]. The raw
-        regression runs at the plan's precision, the context adjustment under the caller's
-        autocast (its full-resolution convolutions are the head's main cost)."""
+    def forward(self, log_plan: torch.Tensor, image: torch.Tensor, stride: int,
+                best: Optional[torch.Tensor] = None) -> dict:
+        """log_plan: [N, h, w+1, w+1] of the valid low-res grid; image: [N, 3, H, W]; best:
+        [N, h, w] argmax of the plan's rows if known. The raw regression runs at the plan's
+        precision, the context adjustment under the caller's autocast (its full-resolution
+        convolutions are the head's main cost)."""
         if log_plan.requires_grad:
             log_plan = PlanGradients.apply(log_plan)
         n, h, w = log_plan.shape[0], log_plan.shape[1], log_plan.shape[2] - 1
@@ -201,7 +206,7 @@ class RegressionHead(nn.Module):
         with torch.autocast(device_type=log_plan.device.type, enabled=False):
             # On the 4-D plan itself (no flattened view): the head's plan gradient is then a
             # tensor of its own, into which autograd adds the loss's sparse one in place.
-            disp_low, occ_low = raw_regression(log_plan, stride)
+            disp_low, occ_low = raw_regression(log_plan, stride, best)
         disp_low, occ_low = disp_low.unsqueeze(1), occ_low.unsqueeze(1)
 
         def upsample(t):

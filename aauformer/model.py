@@ -162,19 +162,23 @@ class AAUformer(nn.Module):
             if level > 0:
                 x = stage.cross(x, *cross_args(level))
         cross = self.decoder[-1].cross  # Cross 7 gives the matching scores of the valid grid
+        best = None
         if torch.is_grad_enabled():
             scores, plan = cross.matching_scores(x, s, valid_h, valid_w), None  # [N·h, w, w]
-        else:  # the log plan will overwrite the scores: one [N·h, w+1, w+1] buffer, not two
+        else:  # the log plan will overwrite the scores: one [N·h, w+1, w+1] buffer, not two,
+            # and the transport finds the rows' argmax as it writes them
             # Rows padded to 16 elements, so that the kernels' row starts stay 64-byte aligned
             # (vector loads and stores; w+1 columns alone would misalign every row).
             pitch = -(-(valid_w + 1) // 16) * 16
             plan = x.new_empty(n * valid_h, valid_w + 1, pitch, dtype=torch.promote_types(x.dtype, torch.float32))
             plan = plan[..., : valid_w + 1]
             cross.matching_scores(x, s, valid_h, valid_w, out=plan[:, :-1, :-1])
+            best = torch.empty(n * valid_h, valid_w, dtype=torch.int64, device=x.device)
         with torch.autocast(device_type=left.device.type, enabled=False):  # transport in float32
-            log_plan = self.head.transport(scores) if plan is None else self.head.transport_(plan)
+            log_plan = self.head.transport(scores) if plan is None else self.head.transport_(plan, best)
         scores = None  # the transport keeps only its plan: the scores need not live through the head
-        return self.head(log_plan.view(n, valid_h, valid_w + 1, valid_w + 1), left, s)
+        best = None if best is None else best.view(n, valid_h, valid_w)
+        return self.head(log_plan.view(n, valid_h, valid_w + 1, valid_w + 1), left, s, best)
 
     @torch.no_grad()
     def predict(self, left, right, stride: Optional[int] = None,

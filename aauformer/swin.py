@@ -47,9 +47,15 @@ class PatchEmbed(nn.Module):
 
     def forward(self, image: torch.Tensor, stride: int) -> torch.Tensor:
         weight = self.weight if stride == self.kernel else self.weight @ getattr(self, f"resize_{stride}")
-        weight = weight.reshape(weight.shape[0], weight.shape[1], stride, stride)
-        x = F.conv2d(image, weight, self.bias, stride=stride)
-        return self.norm(x.permute(0, 2, 3, 1))
+        # The patches as rows [N, H/s, W/s, C·s²] in (channel, row, column) order, the weight's:
+        # the product is channels-last, the layout of the norm and of every layer after it (a
+        # strided convolution would give channels-first, and a copy to undo it).
+        n, c, h, w = image.shape
+        if h % stride or w % stride:
+            raise ValueError(f"image size {h}×{w} is not a multiple of the stride {stride}")
+        patches = image.view(n, c, h // stride, stride, w // stride, stride).permute(0, 2, 4, 1, 3, 5)
+        patches = patches.reshape(n, h // stride, w // stride, c * stride * stride)
+        return self.norm(F.linear(patches, weight.reshape(weight.shape[0], -1), self.bias))
 
 
 class WindowAttention(nn.Module):

@@ -534,3 +534,33 @@ def test_raw_regression_matches_a_per_pixel_loop(rng):
             assert occlusion[k, i].item() == pytest.approx(min(max(1 - mass, 0.0), 1.0), abs=1e-12)
     disparity.sum().backward()
     assert torch.isfinite(log_plan.grad).all() and log_plan.grad[:, -1].abs().sum() == 0  # dustbin row unused
+
+
+@pytest.mark.parametrize("kernel", [2, 3])
+@pytest.mark.parametrize("stride", [1, 2, 3, 4])
+def test_patch_embedding_is_the_strided_convolution_then_the_norm(rng, kernel, stride):
+    """The patches-as-rows product against the strided convolution of the (resized) kernel, in
+    float64, on an odd-sized image of whole patches; gradients too."""
+    import torch.nn.functional as F
+    from aauformer.swin import PatchEmbed
+
+    embed = PatchEmbed(3, 8, kernel, backend="torch").double()
+    with torch.no_grad():
+        embed.norm.weight.normal_(generator=rng)
+        embed.norm.bias.normal_(generator=rng)
+        embed.bias.normal_(generator=rng)
+    image = torch.randn(2, 3, 5 * stride, 7 * stride, generator=rng, dtype=torch.float64, requires_grad=True)
+    out = embed(image, stride)
+    weight = embed.weight if stride == kernel else embed.weight @ getattr(embed, f"resize_{stride}").double()
+    conv = F.conv2d(image, weight.reshape(8, 3, stride, stride), embed.bias, stride=stride).permute(0, 2, 3, 1)
+    expected = F.layer_norm(conv, (8,), embed.norm.weight, embed.norm.bias, embed.norm.eps)
+    assert out.shape == (2, 5, 7, 8) and out.is_contiguous()
+    torch.testing.assert_close(out, expected, rtol=1e-10, atol=1e-10)
+    grad = torch.randn(out.shape, generator=rng, dtype=torch.float64)
+    ours = torch.autograd.grad(out, (image, embed.weight), grad)
+    theirs = torch.autograd.grad(expected, (image, embed.weight), grad)
+    for a_, b_ in zip(ours, theirs):
+        torch.testing.assert_close(a_, b_, rtol=1e-10, atol=1e-10)
+    if stride > 1:
+        with pytest.raises(ValueError, match="multiple of the stride"):
+            embed(image[..., :-1], stride)

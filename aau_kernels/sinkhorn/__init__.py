@@ -27,13 +27,18 @@ def sinkhorn(scores: torch.Tensor, phi: torch.Tensor, *, iters: int = 10, backen
     return dispatch.resolve(OP, backend, scores.device, args, kwargs)(*args, **kwargs)
 
 
-def sinkhorn_(plan: torch.Tensor, phi: torch.Tensor, *, iters: int = 10, backend: Optional[str] = None) -> torch.Tensor:
+def sinkhorn_(plan: torch.Tensor, phi: torch.Tensor, *, iters: int = 10, best: Optional[torch.Tensor] = None,
+              backend: Optional[str] = None) -> torch.Tensor:
     """In-place :func:`sinkhorn`: ``plan`` ``[R, n+1, m+1]`` holds the scores in ``plan[:, :n, :m]``
     (its last row and column are not read) and is overwritten with their log transport plan.
 
     For inference: one buffer instead of scores plus plan (the fused backend writes into the
     scores' memory; the others compute out of place and copy). Records no gradient.
     ``plan`` is float32, or float64 (torch and cpp backends).
+
+    ``best``: a contiguous int64 ``[R, n]`` tensor, overwritten with
+    ``plan[:, :n, :m].argmax(-1)`` of the result (the first of equal maxima); the fused backend
+    finds it in its last pass, without reading the plan again. Scores must then hold no NaN.
     """
     checks.tensor("plan", plan, 3, "[R, n+1, m+1]")
     if plan.dtype not in (torch.float32, torch.float64):
@@ -46,7 +51,16 @@ def sinkhorn_(plan: torch.Tensor, phi: torch.Tensor, *, iters: int = 10, backend
         raise RuntimeError("sinkhorn_ overwrites its input and records no gradient: call it under torch.no_grad(), "
                            "or use sinkhorn")
     iters = checks.positive_int("iters", iters, minimum=0)
-    args, kwargs = (plan, phi), dict(iters=iters)
+    if best is not None:
+        if not isinstance(best, torch.Tensor) or best.dtype != torch.int64 or not best.is_contiguous():
+            got = f"{best.dtype} with strides {best.stride()}" if isinstance(best, torch.Tensor) else type(best).__name__
+            raise TypeError(f"best must be a contiguous int64 tensor, got {got}")
+        if tuple(best.shape) != (plan.shape[0], plan.shape[1] - 1):
+            raise ValueError(f"best must have shape [R, n] = {[plan.shape[0], plan.shape[1] - 1]}, got {tuple(best.shape)}")
+        if best.device != plan.device:
+            raise ValueError(f"best is on {best.device} but the plan is on {plan.device}")
+        checks.writable("best", best, {"plan": plan, "phi": phi})
+    args, kwargs = (plan, phi), dict(iters=iters, best=best)
     return dispatch.resolve(OP + "_", backend, plan.device, args, kwargs)(*args, **kwargs)
 
 

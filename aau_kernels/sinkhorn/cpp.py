@@ -96,7 +96,7 @@ def sinkhorn(scores: torch.Tensor, phi: torch.Tensor, *, iters: int) -> torch.Te
     return _forward(scores, phi, iters)[0]
 
 
-def unsupported(scores: torch.Tensor, phi: torch.Tensor, *, iters: int) -> Optional[str]:
+def unsupported(scores: torch.Tensor, phi: torch.Tensor, *, iters: int, best=None) -> Optional[str]:
     return None if scores.device.type == "cpu" else f"the cpp backend runs on CPU tensors, got {scores.device.type}"
 
 

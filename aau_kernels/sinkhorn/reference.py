@@ -45,9 +45,12 @@ def sinkhorn(scores: torch.Tensor, phi: torch.Tensor, *, iters: int) -> torch.Te
 
 def copying(impl):
     """``sinkhorn_`` from an out-of-place ``impl``: log T of ``plan[:, :n, :m]`` computed, then
-    copied over ``plan`` (same values as in place, no memory saved)."""
+    copied over ``plan`` (same values as in place, no memory saved), and its rows' argmax."""
 
-    def sinkhorn_(plan: torch.Tensor, phi: torch.Tensor, *, iters: int) -> torch.Tensor:
-        return plan.copy_(impl(plan[:, :-1, :-1], phi, iters=iters))
+    def sinkhorn_(plan: torch.Tensor, phi: torch.Tensor, *, iters: int, best=None) -> torch.Tensor:
+        plan.copy_(impl(plan[:, :-1, :-1], phi, iters=iters))
+        if best is not None:
+            best.copy_(plan[:, :-1, :-1].argmax(dim=-1))
+        return plan
 
     return sinkhorn_

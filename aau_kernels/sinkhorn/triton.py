@@ -141,10 +141,17 @@ def _live_columns(live_row, rows, n, m):
 
 
 @triton.jit
-def _store_log_plan(out_row, stride_oi, stride_oj, z, u, v, rows, cols, n, m, log_nm):
-    """log T = Z + u_i + v_j + log(n+m) on rows × cols (padding masked)."""
-    tl.store(out_row + rows[:, None] * stride_oi + cols[None, :] * stride_oj, z + u[:, None] + v[None, :] + log_nm,
+def _store_log_plan(out_row, stride_oi, stride_oj, z, u, v, rows, cols, n, m, log_nm, best_row,
+                    WRITE_BEST: tl.constexpr):
+    """log T = Z + u_i + v_j + log(n+m) on rows × cols (padding masked); with ``WRITE_BEST``
+    also each score row's argmax over the score columns j < m (first of equal maxima), from
+    the registers just stored: the regression head's argmax without a second read of log T."""
+    log_plan = z + u[:, None] + v[None, :] + log_nm
+    tl.store(out_row + rows[:, None] * stride_oi + cols[None, :] * stride_oj, log_plan,
              mask=(rows <= n)[:, None] & (cols <= m)[None, :])
+    if WRITE_BEST:
+        best = tl.argmax(tl.where((cols < m)[None, :], log_plan, float("-inf")), 1, tie_break_left=True)
+        tl.store(best_row + rows, best.to(tl.int64), mask=rows < n)
 
 
 @triton.jit
@@ -173,10 +180,10 @@ def _program_strips(strips_per_program, n, BLOCK_I: tl.constexpr):
 
 @triton.jit
 def _sinkhorn_fwd_first_kernel(
-    s_ptr, phi_ptr, out_ptr, u_ptr, v_ptr, live_ptr, part_ptr,
+    s_ptr, phi_ptr, out_ptr, u_ptr, v_ptr, live_ptr, part_ptr, best_ptr,
     n, m, iters, strips_per_program, log_nm,
     stride_sr, stride_si, stride_sj, stride_or, stride_oi, stride_oj,
-    BLOCK_I: tl.constexpr, BLOCK_J: tl.constexpr, STAGES: tl.constexpr,
+    BLOCK_I: tl.constexpr, BLOCK_J: tl.constexpr, STAGES: tl.constexpr, WRITE_BEST: tl.constexpr,
 ):
     """Pass 0 (u_0 = v_0 = 0) on program p's strips of problem r: the live column range of
     each score row, u_0 and the partial column LSE of Z (running max, rescaled sum) into
@@ -185,6 +192,7 @@ def _sinkhorn_fwd_first_kernel(
     p = tl.program_id(1)
     s_row = s_ptr + r * stride_sr
     out_row = out_ptr + r * stride_or
+    best_row = best_ptr + r * n
     u_row, v_row, live_row, phi, strip, cols, col_ok = _problem_state(u_ptr, v_ptr, live_ptr, phi_ptr, r, n, m, iters,
                                                                       BLOCK_I, BLOCK_J)
     first, last = _program_strips(strips_per_program, n, BLOCK_I)
@@ -205,7 +213,7 @@ def _sinkhorn_fwd_first_kernel(
         u = tl.zeros([BLOCK_I], tl.float32)
         tl.store(u_row + rows, u, mask=rows <= n)
         if iters == 0:
-            _store_log_plan(out_row, stride_oi, stride_oj, z, u, v, rows, cols, n, m, log_nm)
+            _store_log_plan(out_row, stride_oi, stride_oj, z, u, v, rows, cols, n, m, log_nm, best_row, WRITE_BEST)
         else:
             new_max = tl.maximum(col_max, tl.max(z, 0))
             col_sum = (col_sum * tl.exp2((col_max - new_max) * LOG2E)
@@ -219,10 +227,11 @@ def _sinkhorn_fwd_first_kernel(
 
 @triton.jit
 def _sinkhorn_fwd_pass_kernel(
-    s_ptr, phi_ptr, out_ptr, u_ptr, v_ptr, live_ptr, part_ptr,
+    s_ptr, phi_ptr, out_ptr, u_ptr, v_ptr, live_ptr, part_ptr, best_ptr,
     n, m, iters, t, strips_per_program, log_n, log_m, log_nm,
     stride_sr, stride_si, stride_sj, stride_or, stride_oi, stride_oj,
     BLOCK_I: tl.constexpr, BLOCK_J: tl.constexpr, STAGES: tl.constexpr, LAST: tl.constexpr,
+    WRITE_BEST: tl.constexpr,
 ):
     """Pass t ≥ 1 on program p's strips of problem r: v_t from the last pass's column partials
     of all the problem's programs, then per strip the row update u_t and either the partial
@@ -232,6 +241,7 @@ def _sinkhorn_fwd_pass_kernel(
     programs = tl.num_programs(1)
     s_row = s_ptr + r * stride_sr
     out_row = out_ptr + r * stride_or
+    best_row = best_ptr + r * n
     u_row, v_row, live_row, phi, strip, cols, col_ok = _problem_state(u_ptr, v_ptr, live_ptr, phi_ptr, r, n, m, iters,
                                                                       BLOCK_I, BLOCK_J)
     log_nu = _log_marginal(cols, m, log_n, log_nm)
@@ -289,7 +299,7 @@ def _sinkhorn_fwd_pass_kernel(
         u = u_prev + step2 * LN2
         tl.store(u_row + t * (n + 1) + rows, u, mask=row_ok)
         if LAST:
-            _store_log_plan(out_row, stride_oi, stride_oj, z, u, v, rows, cols, n, m, log_nm)
+            _store_log_plan(out_row, stride_oi, stride_oj, z, u, v, rows, cols, n, m, log_nm, best_row, WRITE_BEST)
         else:
             col_acc += e * tl.where(row_ok, tl.exp2(step2), 0.0)[:, None]  # e · μ_i / row_mass
     if not LAST:
@@ -447,10 +457,11 @@ def _logs(n: int, m: int) -> tuple[float, float, float]:
     return math.log(n), math.log(m), math.log(n + m)
 
 
-def _forward_into(scores: torch.Tensor, phi: torch.Tensor, log_plan: torch.Tensor,
-                  iters: int) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+def _forward_into(scores: torch.Tensor, phi: torch.Tensor, log_plan: torch.Tensor, iters: int,
+                  best: Optional[torch.Tensor] = None) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
     """Writes log T of ``scores`` into ``log_plan`` (which may be the scores' own buffer, see
-    ``sinkhorn_inplace``); returns the potentials and live ranges the backward needs."""
+    ``sinkhorn_inplace``), and into ``best`` (contiguous int64 [R, n]) each score row's argmax;
+    returns the potentials and live ranges the backward needs."""
     r, n, m = scores.shape
     device = scores.device
     with on_device_of(scores):
@@ -462,9 +473,10 @@ def _forward_into(scores: torch.Tensor, phi: torch.Tensor, log_plan: torch.Tenso
         strips = _strips_per_program(r, num_strips, device)
         grid = (r, triton.cdiv(num_strips, strips))  # no program without strips
         partials = _empty((2, *grid, 2, m + 1), torch.float32, device)
-        tensors = (scores, phi, log_plan, u, v, live, partials)
+        tensors = (scores, phi, log_plan, u, v, live, partials, live if best is None else best)
         strides = (*scores.stride(), *log_plan.stride())
-        blocks = dict(BLOCK_I=block_i, BLOCK_J=block_j, STAGES=STRIP_STAGES, num_warps=num_warps)
+        blocks = dict(BLOCK_I=block_i, BLOCK_J=block_j, STAGES=STRIP_STAGES, WRITE_BEST=best is not None,
+                      num_warps=num_warps)
         _sinkhorn_fwd_first_kernel[grid](*tensors, n, m, iters, strips, math.log(n + m), *strides, **blocks)
         for t in range(1, iters + 1):  # a launch a pass: each reads the column partials of all the last's programs
             _sinkhorn_fwd_pass_kernel[grid](*tensors, n, m, iters, t, strips, *_logs(n, m), *strides,
@@ -486,16 +498,17 @@ def sinkhorn_fwd(scores: torch.Tensor, phi: torch.Tensor,
     return _forward(scores, phi, iters)
 
 
-@torch.library.custom_op("aau_kernels::sinkhorn_triton_inplace", mutates_args=("plan",))
-def sinkhorn_inplace(plan: torch.Tensor, phi: torch.Tensor, iters: int) -> None:
+@torch.library.custom_op("aau_kernels::sinkhorn_triton_inplace", mutates_args=("plan", "best"))
+def sinkhorn_inplace(plan: torch.Tensor, phi: torch.Tensor, iters: int, best: Optional[torch.Tensor] = None) -> None:
     """``plan`` [R, n+1, m+1] float32 holds the scores in ``plan[:, :n, :m]``; overwritten with
-    log T. Safe in place: the forward's last pass reads each strip of scores once, then
-    writes that strip of log T in the same program, and no other program reads the strip."""
-    _forward_into(plan[:, :-1, :-1], phi, plan, iters)
+    log T (and ``best`` with the rows' argmax). Safe in place: the forward's last pass reads
+    each strip of scores once, then writes that strip of log T in the same program, and no
+    other program reads the strip."""
+    _forward_into(plan[:, :-1, :-1], phi, plan, iters, best)
 
 
 @sinkhorn_inplace.register_fake
-def _(plan, phi, iters):
+def _(plan, phi, iters, best=None):
     return None
 
 
@@ -566,12 +579,14 @@ def sinkhorn(scores: torch.Tensor, phi: torch.Tensor, *, iters: int) -> torch.Te
     return _sinkhorn(scores, phi, iters)[0]
 
 
-def sinkhorn_(plan: torch.Tensor, phi: torch.Tensor, *, iters: int) -> torch.Tensor:
-    if direct_launch(plan, phi):
-        _forward_into(plan[:, :-1, :-1], phi, plan, iters)
-        torch.autograd.graph.increment_version(plan)  # as the op would: autograd sees the overwrite
+def sinkhorn_(plan: torch.Tensor, phi: torch.Tensor, *, iters: int, best: Optional[torch.Tensor] = None) -> torch.Tensor:
+    written = (plan,) if best is None else (plan, best)
+    if direct_launch(phi, *written):
+        _forward_into(plan[:, :-1, :-1], phi, plan, iters, best)
+        for t in written:
+            torch.autograd.graph.increment_version(t)  # as the op would: autograd sees the overwrite
     else:
-        sinkhorn_inplace(plan, phi, iters)
+        sinkhorn_inplace(plan, phi, iters, best)
     return plan
 
 
@@ -588,7 +603,8 @@ def unsupported(scores: torch.Tensor, phi: torch.Tensor, *, iters: int) -> Optio
     return None
 
 
-def unsupported_in_place(plan: torch.Tensor, phi: torch.Tensor, *, iters: int) -> Optional[str]:
+def unsupported_in_place(plan: torch.Tensor, phi: torch.Tensor, *, iters: int,
+                         best: Optional[torch.Tensor] = None) -> Optional[str]:
     if plan.dtype != torch.float32:
         return f"{plan.dtype} plan (the kernels write float32)"
     n, m = plan.shape[1] - 1, plan.shape[2] - 1

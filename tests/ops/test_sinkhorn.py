@@ -88,11 +88,14 @@ def test_in_place_matches_naive(rng, backend, dtype):
     scores = scores.masked_fill(torch.ones(6, 5, dtype=torch.bool).triu(1), float("-inf"))
     phi = torch.tensor(0.4, dtype=dtype)
     plan = plan_buffer(scores.to(dtype))
+    best = torch.full((3, 6), -7)
     with torch.no_grad():
-        out = ak.sinkhorn_(plan, phi, iters=7, backend=backend)
+        out = ak.sinkhorn_(plan, phi, iters=7, best=best, backend=backend)
     assert out is plan and plan.dtype == dtype
     tol = 1e-10 if dtype == torch.float64 else 1e-5
-    torch.testing.assert_close(plan.double(), naive_sinkhorn(scores, phi.double(), 7), rtol=tol, atol=tol)
+    expected = naive_sinkhorn(scores, phi.double(), 7)
+    torch.testing.assert_close(plan.double(), expected, rtol=tol, atol=tol)
+    assert torch.equal(best, expected[:, :6, :5].argmax(-1))
 
 
 def test_in_place_bad_arguments():
@@ -107,6 +110,15 @@ def test_in_place_bad_arguments():
         ak.sinkhorn_(plan, torch.tensor(0.0, requires_grad=True))
     with torch.no_grad():
         ak.sinkhorn_(plan, torch.tensor(0.0, requires_grad=True), iters=1)  # fine without autograd
+        with pytest.raises(ValueError, match=r"best must have shape \[R, n\] = \[2, 3\]"):
+            ak.sinkhorn_(plan, torch.tensor(0.0), best=torch.zeros(2, 4, dtype=torch.int64))
+        with pytest.raises(TypeError, match="best must be a contiguous int64"):
+            ak.sinkhorn_(plan, torch.tensor(0.0), best=torch.zeros(2, 3, dtype=torch.int32))
+        with pytest.raises(TypeError, match="best must be a contiguous int64"):
+            ak.sinkhorn_(plan, torch.tensor(0.0), best=torch.zeros(3, 2, dtype=torch.int64).T)
+        with pytest.raises(ValueError, match="best shares memory with plan"):
+            alias = torch.tensor([], dtype=torch.int64).set_(plan.untyped_storage(), 0, (2, 3), (3, 1))
+            ak.sinkhorn_(plan, torch.tensor(0.0), best=alias)
 
 
 def test_in_place_refuses_overlapping_or_shared_memory():

@@ -225,7 +225,8 @@ def test_registration_opcheck_and_compile(rng, device):
 @pytest.mark.parametrize("r,n,m,iters,mask,phi,tiles", [CASES[0], CASES[4], CASES[5], CASES[7]])
 def test_in_place_matches_reference(rng, poisoned, monkeypatch, device, r, n, m, iters, mask, phi, tiles):
     """sinkhorn_ on a plan whose last row and column are NaN (not read), contiguous and as a
-    strided view of a larger buffer."""
+    strided view of a larger buffer; the rows' argmax, into a poisoned buffer, equal to
+    torch's of the written plan (dead rows, all −inf, included: the first column)."""
     for name, value in tiles.items():
         monkeypatch.setattr(tri, name, value)
     scores = masked_scores(rng, r, n, m, mask)
@@ -234,9 +235,11 @@ def test_in_place_matches_reference(rng, poisoned, monkeypatch, device, r, n, m,
     big = torch.full((r, n + 3, m + 4), float("nan"), device=device)
     for plan in (torch.full((r, n + 1, m + 1), float("nan"), device=device), big[:, 1 : n + 2, 2 : m + 3]):
         plan[:, :n, :m] = scores.float().to(device)
+        best = torch.full((r, n), -7, dtype=torch.int64, device=device)
         with torch.no_grad():
-            assert ak.sinkhorn_(plan, phi.to(device), iters=iters, backend="triton") is plan
+            assert ak.sinkhorn_(plan, phi.to(device), iters=iters, best=best, backend="triton") is plan
         torch.testing.assert_close(plan.cpu().double(), expected, rtol=1e-5, atol=1e-4)
+        assert torch.equal(best, plan[:, :n, :m].argmax(-1))
     assert torch.isnan(big[:, 0]).all() and torch.isnan(big[:, :, :2]).all() and torch.isnan(big[:, :, -1]).all()
 
 
@@ -268,10 +271,12 @@ def test_forward_split_over_programs(rng, poisoned, monkeypatch, device, r, n, m
         log_plan, *saved[strips] = tri.sinkhorn_fwd(scores.float().to(device), phi, iters)
         plan = torch.full((r, n + 1, m + 1), float("nan"), device=device)
         plan[:, :n, :m] = scores.float().to(device)
+        best = torch.full((r, n), -7, dtype=torch.int64, device=device)
         with torch.no_grad():
-            ak.sinkhorn_(plan, phi, iters=iters, backend="triton")
+            ak.sinkhorn_(plan, phi, iters=iters, best=best, backend="triton")
         for out in (log_plan, plan):
             torch.testing.assert_close(out.cpu().double(), expected, rtol=1e-5, atol=1e-4)
+        assert torch.equal(best, plan[:, :n, :m].argmax(-1))
     u, v, live = saved[num_strips]
     for split_u, split_v, split_live in saved.values():
         torch.testing.assert_close(split_u, u, rtol=1e-6, atol=1e-5)
@@ -296,11 +301,14 @@ def test_in_place_opcheck_and_compile(rng, device):
     plan[:, :4, :5] = scores
     phi = torch.tensor(0.1, device=device)
     torch.library.opcheck(tri.sinkhorn_inplace, (plan.clone(), phi, 2))
+    torch.library.opcheck(tri.sinkhorn_inplace, (plan.clone(), phi, 2, torch.zeros(2, 4, dtype=torch.int64,
+                                                                                       device=device)))
 
     def transport(s, p):
         buffer = s.new_zeros(s.shape[0], s.shape[1] + 1, s.shape[2] + 1)
         buffer[:, :-1, :-1] = s * 1.5
-        return ak.sinkhorn_(buffer, p, iters=2, backend="triton").exp()
+        best = torch.empty(s.shape[:2], dtype=torch.int64, device=s.device)
+        return ak.sinkhorn_(buffer, p, iters=2, best=best, backend="triton").exp(), best
 
     with torch.no_grad():
         compiled = torch.compile(transport, backend="aot_eager", fullgraph=True)
