@@ -499,16 +499,17 @@ def sinkhorn_fwd(scores: torch.Tensor, phi: torch.Tensor,
 
 
 @torch.library.custom_op("aau_kernels::sinkhorn_triton_inplace", mutates_args=("plan", "best"))
-def sinkhorn_inplace(plan: torch.Tensor, phi: torch.Tensor, iters: int, best: Optional[torch.Tensor] = None) -> None:
+def sinkhorn_inplace(plan: torch.Tensor, phi: torch.Tensor, iters: int, best: Optional[torch.Tensor]) -> None:
     """``plan`` [R, n+1, m+1] float32 holds the scores in ``plan[:, :n, :m]``; overwritten with
-    log T (and ``best`` with the rows' argmax). Safe in place: the forward's last pass reads
-    each strip of scores once, then writes that strip of log T in the same program, and no
-    other program reads the strip."""
+    log T (and ``best``, if not None, with the rows' argmax). Safe in place: the forward's last
+    pass reads each strip of scores once, then writes that strip of log T in the same program,
+    and no other program reads the strip. ``best`` has no default: torch 2.10–2.11 index the
+    arguments of a mutated one that was left out (pytorch/pytorch#176078)."""
     _forward_into(plan[:, :-1, :-1], phi, plan, iters, best)
 
 
 @sinkhorn_inplace.register_fake
-def _(plan, phi, iters, best=None):
+def _(plan, phi, iters, best):
     return None
 
 

@@ -300,7 +300,7 @@ def test_in_place_opcheck_and_compile(rng, device):
     plan = torch.zeros(2, 5, 6, device=device)
     plan[:, :4, :5] = scores
     phi = torch.tensor(0.1, device=device)
-    torch.library.opcheck(tri.sinkhorn_inplace, (plan.clone(), phi, 2))
+    torch.library.opcheck(tri.sinkhorn_inplace, (plan.clone(), phi, 2, None))
     torch.library.opcheck(tri.sinkhorn_inplace, (plan.clone(), phi, 2, torch.zeros(2, 4, dtype=torch.int64,
                                                                                        device=device)))
 
