@@ -550,11 +550,14 @@ def test_patch_embedding_is_the_strided_convolution_then_the_norm(rng, kernel, s
         embed.norm.bias.normal_(generator=rng)
         embed.bias.normal_(generator=rng)
     image = torch.randn(2, 3, 5 * stride, 7 * stride, generator=rng, dtype=torch.float64, requires_grad=True)
+    norm_inputs = []
+    embed.norm.register_forward_pre_hook(lambda module, args: norm_inputs.append(args[0]))
     out = embed(image, stride)
+    assert norm_inputs[0].is_contiguous()  # channels-last as the product leaves it: no copy in the norm
     weight = embed.weight if stride == kernel else embed.weight @ getattr(embed, f"resize_{stride}").double()
     conv = F.conv2d(image, weight.reshape(8, 3, stride, stride), embed.bias, stride=stride).permute(0, 2, 3, 1)
     expected = F.layer_norm(conv, (8,), embed.norm.weight, embed.norm.bias, embed.norm.eps)
-    assert out.shape == (2, 5, 7, 8) and out.is_contiguous()
+    assert out.shape == (2, 5, 7, 8)
     torch.testing.assert_close(out, expected, rtol=1e-10, atol=1e-10)
     grad = torch.randn(out.shape, generator=rng, dtype=torch.float64)
     ours = torch.autograd.grad(out, (image, embed.weight), grad)

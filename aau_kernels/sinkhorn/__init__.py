@@ -38,7 +38,8 @@ def sinkhorn_(plan: torch.Tensor, phi: torch.Tensor, *, iters: int = 10, best: O
 
     ``best``: a contiguous int64 ``[R, n]`` tensor, overwritten with
     ``plan[:, :n, :m].argmax(-1)`` of the result (the first of equal maxima); the fused backend
-    finds it in its last pass, without reading the plan again. Scores must then hold no NaN.
+    finds it in its last pass, without reading the plan again. The scores must then be finite
+    or −inf and phi finite (a NaN in the plan has no defined argmax there).
     """
     checks.tensor("plan", plan, 3, "[R, n+1, m+1]")
     if plan.dtype not in (torch.float32, torch.float64):
@@ -52,11 +53,12 @@ def sinkhorn_(plan: torch.Tensor, phi: torch.Tensor, *, iters: int = 10, best: O
                            "or use sinkhorn")
     iters = checks.positive_int("iters", iters, minimum=0)
     if best is not None:
-        if not isinstance(best, torch.Tensor) or best.dtype != torch.int64 or not best.is_contiguous():
-            got = f"{best.dtype} with strides {best.stride()}" if isinstance(best, torch.Tensor) else type(best).__name__
-            raise TypeError(f"best must be a contiguous int64 tensor, got {got}")
+        if not isinstance(best, torch.Tensor) or best.dtype != torch.int64:
+            raise TypeError(f"best must be an int64 tensor, got {getattr(best, 'dtype', type(best).__name__)}")
         if tuple(best.shape) != (plan.shape[0], plan.shape[1] - 1):
             raise ValueError(f"best must have shape [R, n] = {[plan.shape[0], plan.shape[1] - 1]}, got {tuple(best.shape)}")
+        if not best.is_contiguous():
+            raise ValueError(f"best must be contiguous, got strides {best.stride()}")
         if best.device != plan.device:
             raise ValueError(f"best is on {best.device} but the plan is on {plan.device}")
         checks.writable("best", best, {"plan": plan, "phi": phi})

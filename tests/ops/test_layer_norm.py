@@ -89,7 +89,7 @@ def test_reference_backends_match_formula(backend, rng):
 @pytest.mark.parametrize("device", DEVICES)
 def test_non_contiguous_input(device, rng, poisoned):
     x, weight, bias = inputs(rng, (2, 6, 5, 16), torch.float32, device)
-    x = x.permute(0, 3, 1, 2).contiguous().permute(0, 2, 3, 1)  # channels last of a channels-first map (PatchEmbed's)
+    x = x.permute(0, 3, 1, 2).contiguous().permute(0, 2, 3, 1)  # channels last of a channels-first map
     assert not x.is_contiguous()
     out = ak.layer_norm(x, weight, bias, backend="triton")
     torch.testing.assert_close(out.double(), formula(x, weight, bias, 1e-5), rtol=1e-5, atol=1e-5)

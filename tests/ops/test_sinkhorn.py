@@ -112,9 +112,9 @@ def test_in_place_bad_arguments():
         ak.sinkhorn_(plan, torch.tensor(0.0, requires_grad=True), iters=1)  # fine without autograd
         with pytest.raises(ValueError, match=r"best must have shape \[R, n\] = \[2, 3\]"):
             ak.sinkhorn_(plan, torch.tensor(0.0), best=torch.zeros(2, 4, dtype=torch.int64))
-        with pytest.raises(TypeError, match="best must be a contiguous int64"):
+        with pytest.raises(TypeError, match="best must be an int64 tensor, got torch.int32"):
             ak.sinkhorn_(plan, torch.tensor(0.0), best=torch.zeros(2, 3, dtype=torch.int32))
-        with pytest.raises(TypeError, match="best must be a contiguous int64"):
+        with pytest.raises(ValueError, match="best must be contiguous"):
             ak.sinkhorn_(plan, torch.tensor(0.0), best=torch.zeros(3, 2, dtype=torch.int64).T)
         with pytest.raises(ValueError, match="best shares memory with plan"):
             alias = torch.tensor([], dtype=torch.int64).set_(plan.untyped_storage(), 0, (2, 3), (3, 1))
@@ -139,7 +139,10 @@ def test_in_place_bumps_the_version_counter(backend):
     x = torch.randn(3, requires_grad=True)
     plan = torch.randn(2, 4, 5)
     y = (plan * x.sum()).sum()  # saves plan
+    best = torch.zeros(2, 3, dtype=torch.int64)
+    version = best._version
     with torch.no_grad():
-        ak.sinkhorn_(plan, torch.tensor(0.1), iters=2, backend=backend)
+        ak.sinkhorn_(plan, torch.tensor(0.1), iters=2, best=best, backend=backend)
+    assert best._version > version
     with pytest.raises(RuntimeError, match="modified by an inplace operation"):
         y.backward()

@@ -226,7 +226,8 @@ def test_registration_opcheck_and_compile(rng, device):
 def test_in_place_matches_reference(rng, poisoned, monkeypatch, device, r, n, m, iters, mask, phi, tiles):
     """sinkhorn_ on a plan whose last row and column are NaN (not read), contiguous and as a
     strided view of a larger buffer; the rows' argmax, into a poisoned buffer, equal to
-    torch's of the written plan (dead rows, all −inf, included: the first column)."""
+    torch's of the written plan (dead rows, all −inf, included: the first column), nothing
+    written past it."""
     for name, value in tiles.items():
         monkeypatch.setattr(tri, name, value)
     scores = masked_scores(rng, r, n, m, mask)
@@ -235,11 +236,12 @@ def test_in_place_matches_reference(rng, poisoned, monkeypatch, device, r, n, m,
     big = torch.full((r, n + 3, m + 4), float("nan"), device=device)
     for plan in (torch.full((r, n + 1, m + 1), float("nan"), device=device), big[:, 1 : n + 2, 2 : m + 3]):
         plan[:, :n, :m] = scores.float().to(device)
-        best = torch.full((r, n), -7, dtype=torch.int64, device=device)
+        guarded = torch.full((r * n + 8,), -7, dtype=torch.int64, device=device)
+        best = guarded[: r * n].view(r, n)
         with torch.no_grad():
             assert ak.sinkhorn_(plan, phi.to(device), iters=iters, best=best, backend="triton") is plan
         torch.testing.assert_close(plan.cpu().double(), expected, rtol=1e-5, atol=1e-4)
-        assert torch.equal(best, plan[:, :n, :m].argmax(-1))
+        assert torch.equal(best, plan[:, :n, :m].argmax(-1)) and (guarded[r * n :] == -7).all()
     assert torch.isnan(big[:, 0]).all() and torch.isnan(big[:, :, :2]).all() and torch.isnan(big[:, :, -1]).all()
 
 
@@ -271,12 +273,13 @@ def test_forward_split_over_programs(rng, poisoned, monkeypatch, device, r, n, m
         log_plan, *saved[strips] = tri.sinkhorn_fwd(scores.float().to(device), phi, iters)
         plan = torch.full((r, n + 1, m + 1), float("nan"), device=device)
         plan[:, :n, :m] = scores.float().to(device)
-        best = torch.full((r, n), -7, dtype=torch.int64, device=device)
+        guarded = torch.full((r * n + 8,), -7, dtype=torch.int64, device=device)
+        best = guarded[: r * n].view(r, n)
         with torch.no_grad():
             ak.sinkhorn_(plan, phi, iters=iters, best=best, backend="triton")
         for out in (log_plan, plan):
             torch.testing.assert_close(out.cpu().double(), expected, rtol=1e-5, atol=1e-4)
-        assert torch.equal(best, plan[:, :n, :m].argmax(-1))
+        assert torch.equal(best, plan[:, :n, :m].argmax(-1)) and (guarded[r * n :] == -7).all()
     u, v, live = saved[num_strips]
     for split_u, split_v, split_live in saved.values():
         torch.testing.assert_close(split_u, u, rtol=1e-6, atol=1e-5)
