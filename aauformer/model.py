@@ -173,11 +173,11 @@ class AAUformer(nn.Module):
             plan = x.new_empty(n * valid_h, valid_w + 1, pitch, dtype=torch.promote_types(x.dtype, torch.float32))
             plan = plan[..., : valid_w + 1]
             cross.matching_scores(x, s, valid_h, valid_w, out=plan[:, :-1, :-1])
-            best = torch.empty(n * valid_h, valid_w, dtype=torch.int64, device=x.device)
+            best = torch.empty(n, valid_h, valid_w, dtype=torch.int64, device=x.device)
         with torch.autocast(device_type=left.device.type, enabled=False):  # transport in float32
-            log_plan = self.head.transport(scores) if plan is None else self.head.transport_(plan, best)
+            log_plan = (self.head.transport(scores) if plan is None
+                        else self.head.transport_(plan, best.view(n * valid_h, valid_w)))
         scores = None  # the transport keeps only its plan: the scores need not live through the head
-        best = None if best is None else best.view(n, valid_h, valid_w)
         return self.head(log_plan.view(n, valid_h, valid_w + 1, valid_w + 1), left, s, best)
 
     @torch.no_grad()

@@ -464,9 +464,6 @@ def _forward_into(scores: torch.Tensor, phi: torch.Tensor, log_plan: torch.Tenso
     returns the potentials and live ranges the backward needs."""
     r, n, m = scores.shape
     device = scores.device
-    if best is not None and (best.dtype != torch.int64 or tuple(best.shape) != (r, n) or not best.is_contiguous()):
-        raise ValueError(f"best must be a contiguous int64 [R, n] = {[r, n]} tensor, got {best.dtype} "
-                         f"{tuple(best.shape)} with strides {best.stride()}")  # the kernels write it at r·n + i
     with on_device_of(scores):
         u = _empty((r, iters + 1, n + 1), torch.float32, device)
         v = _empty((r, iters + 1, m + 1), torch.float32, device)
