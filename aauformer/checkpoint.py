@@ -51,7 +51,11 @@ def read_checkpoint(path: Union[str, os.PathLike]) -> tuple[AAUformerConfig, dic
         raise ValueError(f"{path} is not a readable safetensors checkpoint: {err}") from err
     if CONFIG_KEY not in meta:
         raise ValueError(f"{path} has no AAUformer config in its metadata (not written by save_checkpoint)")
-    return AAUformerConfig.from_dict(json.loads(meta[CONFIG_KEY])), state, meta
+    try:
+        cfg = AAUformerConfig.from_dict(json.loads(meta[CONFIG_KEY]))
+    except (ValueError, TypeError) as err:  # json.JSONDecodeError is a ValueError
+        raise ValueError(f"{path} has an unreadable AAUformer config: {err}") from err
+    return cfg, state, meta
 
 
 def load_checkpoint(path: Union[str, os.PathLike], map_location: Union[str, torch.device] = "cpu", **overrides):
@@ -70,6 +74,9 @@ def load_checkpoint(path: Union[str, os.PathLike], map_location: Union[str, torc
         model.load_state_dict(state)
     except RuntimeError as err:
         changed = {k: v for k, v in overrides.items() if getattr(cfg, k) != v}
+        if not changed:
+            raise ValueError(f"{path}: its weights do not match the model its own config describes: "
+                             f"{str(err).splitlines()[-1].strip()}") from err
         raise ValueError(f"{path}: the override(s) {changed} change the model's weights; only settings that keep "
                          f"them (e.g. backend, sinkhorn_iters) can change a checkpoint's model") from err
     return model.to(map_location)

@@ -5,7 +5,9 @@ from __future__ import annotations
 import argparse
 import ast
 import importlib
+import os
 import sys
+from pathlib import Path
 
 COMMANDS = {
     "train": ("train", "train on a data set (synthetic needs no files); torchrun for several GPUs"),
@@ -43,6 +45,22 @@ def parse_override(text: str) -> tuple[str, object]:
         return key, ast.literal_eval(value)
     except (ValueError, SyntaxError):
         return key, value
+
+
+def check_output_file(path: Path, overwrite: bool) -> None:
+    """Refuse, before any work, an output file that could not be written or would replace one
+    without ``overwrite``."""
+    if path.is_dir():
+        raise ValueError(f"{path} is a folder; give a file name")
+    if path.exists() and not overwrite:
+        raise ValueError(f"{path} exists; pass --overwrite to replace it")
+    folder = path.absolute().parent
+    while not folder.exists():
+        folder = folder.parent
+    if not folder.is_dir():
+        raise ValueError(f"cannot write {path}: {folder} is a file")
+    if not os.access(folder, os.W_OK):
+        raise ValueError(f"cannot write {path}: {folder} is not writable")
 
 
 def main(argv=None) -> int:

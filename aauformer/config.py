@@ -2,6 +2,7 @@
 from __future__ import annotations
 
 import dataclasses
+import numbers
 from dataclasses import dataclass
 from typing import Optional
 
@@ -49,10 +50,7 @@ class AAUformerConfig:
 
     def __post_init__(self):
         for field in dataclasses.fields(self):
-            if field.type in (bool, "bool") and not isinstance(getattr(self, field.name), bool):
-                raise ValueError(f"{field.name} must be True or False, got {getattr(self, field.name)!r}")
-        self.num_heads = tuple(int(h) for h in self.num_heads)
-        self.ape_grid = tuple(int(g) for g in self.ape_grid)
+            setattr(self, field.name, _checked_type(field.name, field.type, getattr(self, field.name)))
         if len(self.num_heads) != LEVELS:
             raise ValueError(f"num_heads needs one entry per level ({LEVELS}), got {self.num_heads}")
         for level, heads in enumerate(self.num_heads):
@@ -63,6 +61,12 @@ class AAUformerConfig:
             raise ValueError(f"embed_dim must be even (sin/cos pairs), got {self.embed_dim}")
         if self.blocks_per_rstb < 1 or self.window < 1:
             raise ValueError("blocks_per_rstb and window must be >= 1")
+        if len(self.ape_grid) != 2 or min(self.ape_grid) < 1:
+            raise ValueError(f"ape_grid must be two sizes >= 1 (rows, columns), got {self.ape_grid}")
+        if not (self.mlp_ratio > 0 and self.temperature > 0):
+            raise ValueError(f"mlp_ratio and temperature must be > 0, got {self.mlp_ratio} and {self.temperature}")
+        if self.sinkhorn_iters < 0 or self.cal_blocks < 0 or self.cal_features < 1 or self.cal_expansion < 1:
+            raise ValueError("sinkhorn_iters and cal_blocks must be >= 0, cal_features and cal_expansion >= 1")
         if self.rstb_conv not in RSTB_CONVS:
             raise ValueError(f"rstb_conv must be one of {RSTB_CONVS}, got {self.rstb_conv!r}")
         if not 0 <= self.skips <= 3:
@@ -82,6 +86,28 @@ class AAUformerConfig:
         if unknown:
             raise ValueError(f"unknown AAUformerConfig fields: {sorted(unknown)}")
         return cls(**values)
+
+
+def _checked_type(name: str, annotation: str, value):
+    """``value`` as field ``name`` of type ``annotation`` holds it (ints as floats, sequences as
+    tuples), or a ValueError naming the field and the type it needs."""
+    if annotation == "Optional[str]" and value is None:
+        return value
+    expected = {"bool": "True or False", "int": "an integer", "float": "a number", "str": "a string",
+                "Optional[str]": "a string or None", "tuple": "a sequence of integers"}[annotation]
+    integer = isinstance(value, numbers.Integral) and not isinstance(value, bool)
+    if annotation == "bool" and isinstance(value, bool):
+        return value
+    if annotation == "int" and integer:
+        return int(value)
+    if annotation == "float" and (integer or isinstance(value, numbers.Real) and not isinstance(value, bool)):
+        return float(value)
+    if annotation in ("str", "Optional[str]") and isinstance(value, str):
+        return value
+    if annotation == "tuple" and isinstance(value, (tuple, list)) and all(
+            isinstance(v, numbers.Integral) and not isinstance(v, bool) for v in value):
+        return tuple(int(v) for v in value)
+    raise ValueError(f"{name} must be {expected}, got {value!r}")
 
 
 PRESETS = {

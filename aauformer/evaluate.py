@@ -19,9 +19,9 @@ import torch
 
 from aau_kernels.dispatch import backend_for
 
-from .cli import command_main, parse_range, parse_size
+from .cli import check_output_file, command_main, parse_range, parse_size
 from .config import STRIDES
-from .data import DATASETS, SyntheticConfig, build_dataset
+from .data import DATASETS, SyntheticConfig, build_dataset, pairs_with_ground_truth
 from .data.motorcycle import MotorcycleDataset
 from .inference import BACKENDS, PRECISIONS, add_size_arguments, load_model, predictor_from_args, resolve_device
 from .metrics import MetricAccumulator
@@ -52,7 +52,7 @@ COLUMNS = ("images", "density", "epe", "bad1", "bad2", "bad3", "d1")
 
 def mask_descriptions(dataset: str, max_disp: Optional[float]) -> dict:
     all_text, noc_text, _ = ALL_NOC[dataset]
-    limit = f" and GT < {max_disp:g} px" if max_disp else ""
+    limit = f" and GT < {max_disp:g} px" if max_disp is not None else ""
     masks = {"all": all_text + limit}
     if noc_text:
         masks["noc"] = noc_text + limit
@@ -61,6 +61,8 @@ def mask_descriptions(dataset: str, max_disp: Optional[float]) -> dict:
 
 def _dataset(args):
     if args.dataset == "motorcycle":
+        if args.split is not None:
+            raise ValueError(f"the motorcycle pair has no splits (got --split {args.split})")
         return MotorcycleDataset()
     synthetic = SyntheticConfig(*args.synthetic_size, *args.synthetic_disparity)
     return build_dataset(args.dataset, args.data_root, train=False, split=args.split, synthetic=synthetic,
@@ -108,11 +110,17 @@ def score_images(dataset, indices: Sequence[int], masks: dict, max_disp: Optiona
 def evaluate(args: argparse.Namespace) -> dict:
     if args.limit is not None and args.limit < 1:
         raise ValueError(f"--limit must be at least 1, got {args.limit}")
+    if args.max_disp is not None and not args.max_disp > 0:
+        raise ValueError(f"--max_disp must be > 0, got {args.max_disp:g}")
     dataset = _dataset(args)
     count = len(dataset) if args.limit is None else min(args.limit, len(dataset))
+    split = args.split or (DATASETS[args.dataset][2] if args.dataset in DATASETS else None)
+    if pairs_with_ground_truth(dataset, count) == 0:
+        where = f"split {split} of {args.dataset}" if split else args.dataset
+        raise ValueError(f"{where}: none of its {count} pairs has a ground-truth disparity file, so there is "
+                         "nothing to score (predict writes disparities for pairs without ground truth)")
     max_disp = args.max_disp if args.max_disp is not None else DEFAULT_MAX_DISP.get(args.dataset)
     masks = mask_descriptions(args.dataset, max_disp)
-    split = args.split or (DATASETS[args.dataset][2] if args.dataset in DATASETS else None)
     info = {"dataset": args.dataset, "data_root": args.data_root, "split": split, "images": count,
             "method": args.method, "masks": masks, "max_disp": max_disp}
     if args.method == "aauformer":
@@ -216,8 +224,8 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
 
 
 def run(args: argparse.Namespace) -> int:
-    if args.json and Path(args.json).exists() and not args.overwrite:
-        raise ValueError(f"{args.json} exists; pass --overwrite to replace it")
+    if args.json:
+        check_output_file(Path(args.json), args.overwrite)
     result = evaluate(args)
     print(format_table(result))
     if args.json:

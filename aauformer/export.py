@@ -20,7 +20,7 @@ from pathlib import Path
 import numpy as np
 import torch
 
-from .cli import command_main, parse_size
+from .cli import check_output_file, command_main, parse_size
 from .config import STRIDES
 from .imaging import normalize
 from .inference import load_model
@@ -91,8 +91,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
 def run(args: argparse.Namespace) -> int:
     path = Path(args.output)
     height, width = args.size
-    if path.exists() and not args.overwrite:
-        raise ValueError(f"{path} exists; pass --overwrite to replace it")
+    check_output_file(path, args.overwrite)
     if min(height, width) < 16 or args.batch < 1:
         raise ValueError(f"need H, W >= 16 and --batch >= 1, got {height}x{width}, batch {args.batch}")
     model, trained = load_model(args.checkpoint, torch.device("cpu"), "torch", args.model)

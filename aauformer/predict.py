@@ -184,6 +184,9 @@ def run(args: argparse.Namespace) -> int:
     outputs = list(args.save or (*DEFAULT_OUTPUTS, *(NEEDS_CALIBRATION if calib_source.given else ())))
     if any(o in NEEDS_CALIBRATION for o in outputs) and not calib_source.given:
         raise ValueError("depth and ply outputs need --calib or --focal/--baseline")
+    for name in ("max_disp", "max_depth"):
+        if getattr(args, name) is not None and not getattr(args, name) > 0:
+            raise ValueError(f"--{name} must be > 0, got {getattr(args, name):g}")
     pairs = pair_inputs(args.left, args.right)
     out_dir = Path(args.output_dir)
     check_output_folder(out_dir)
@@ -194,7 +197,6 @@ def run(args: argparse.Namespace) -> int:
     if existing and not args.overwrite:
         raise ValueError(f"{len(existing)} output files exist in {out_dir} (first: {existing[0].name}); "
                          "pass --overwrite to replace them or choose another --output_dir")
-    out_dir.mkdir(parents=True, exist_ok=True)
     device = resolve_device(args.device)
     model, trained = load_model(args.checkpoint, device, args.backend, args.model)
     predictor = predictor_from_args(model, args)

@@ -32,7 +32,7 @@ class SGBMParams:
         if self.num_disparities <= 0 or self.num_disparities % 16:
             raise ValueError(f"num_disparities must be a positive multiple of 16, got {self.num_disparities}")
         if self.block_size < 1 or self.block_size % 2 == 0:
-            raise ValueError(f"block_size must be odd, got {self.block_size}")
+            raise ValueError(f"block_size must be a positive odd number, got {self.block_size}")
         if self.mode not in MODES:
             raise ValueError(f"mode must be one of {tuple(MODES)}, got {self.mode!r}")
 

@@ -34,9 +34,8 @@ from torch.utils.data import DataLoader, Sampler, default_collate
 from .checkpoint import load_checkpoint, save_checkpoint
 from .cli import command_main, parse_override, parse_range, parse_size
 from .config import STRIDES
-from .data import (ColorJitter, Compose, RandomCrop, RightImageJitter, StereoSubset, SyntheticConfig, ViewSwap,
-                   build_dataset, holdout_indices)
-from .data.datasets import DATASETS
+from .data import (DATASETS, ColorJitter, Compose, RandomCrop, RightImageJitter, StereoSubset, SyntheticConfig,
+                   ViewSwap, build_dataset, holdout_indices, pairs_with_ground_truth)
 from .evaluate import DEFAULT_MAX_DISP, mask_descriptions, score_images
 from .metrics import image_means
 from .graphs import CudaGraphTrainStep
@@ -233,6 +232,9 @@ def _step_of(weights: Path) -> int:
 def _find_checkpoint(resume: str) -> Path:
     path = Path(resume)
     if path.is_file():
+        if not path.name.endswith(".safetensors") or ".state." in path.name:
+            raise ValueError(f"{path} is not a checkpoint to resume: give a run folder or its "
+                             "checkpoints/step_N.safetensors")
         if not _state_path(path).is_file():
             raise FileNotFoundError(f"{path} has no training state {_state_path(path).name} next to it; "
                                     "use it with --init_checkpoint to fine-tune instead")
@@ -244,11 +246,25 @@ def _find_checkpoint(resume: str) -> Path:
     return found[-1]
 
 
+def _read_state(path: Path) -> tuple[dict, dict]:
+    """(metadata, tensors) of the training state saved next to checkpoint ``path``."""
+    state = _state_path(path)
+    try:
+        with safe_open(str(state), framework="pt") as f:
+            meta = f.metadata() or {}
+            tensors = {k: f.get_tensor(k) for k in f.keys()}
+    except Exception as err:  # safetensors raises its own error types for corrupt headers
+        raise ValueError(f"{state} is not a readable training state: {err}") from err
+    missing = [key for key in ("step", "param_groups", "train_config") if key not in meta]
+    if missing or "rng.torch" not in tensors:
+        raise ValueError(f"{state} is not a training state written by aauformer train "
+                         f"(missing {', '.join(missing) or 'rng.torch'})")
+    return meta, tensors
+
+
 def load_training_state(path: Path, optimizer: torch.optim.Optimizer) -> int:
     """Restore the optimizer and RNG states saved next to checkpoint ``path``; returns its step."""
-    with safe_open(str(_state_path(path)), framework="pt") as f:
-        meta = f.metadata()
-        tensors = {k: f.get_tensor(k) for k in f.keys()}
+    meta, tensors = _read_state(path)
     groups = json.loads(meta["param_groups"])
     current = optimizer.state_dict()["param_groups"]
     if [g["names"] for g in groups] != [g["names"] for g in current]:
@@ -272,8 +288,8 @@ def load_training_state(path: Path, optimizer: torch.optim.Optimizer) -> int:
 
 def saved_train_config(resume: str) -> dict:
     """The training settings stored with the checkpoint a ``resume`` path refers to."""
-    with safe_open(str(_state_path(_find_checkpoint(resume))), framework="pt") as f:
-        return json.loads(f.metadata()["train_config"])
+    meta, _ = _read_state(_find_checkpoint(resume))
+    return json.loads(meta["train_config"])
 
 
 def _run_folder(cfg: TrainConfig) -> Path:
@@ -318,6 +334,9 @@ def _datasets(cfg: TrainConfig):
     """(training set, validation set or None). A held-out validation set is drawn from the
     training set with the run's seed, so a resumed run holds out the same pairs."""
     train_set = _dataset(cfg)
+    if pairs_with_ground_truth(train_set) == 0:
+        raise ValueError(f"the training split of {cfg.dataset} has no ground truth (no pair has a disparity file): "
+                         "pass a --split with ground truth")
     if not cfg.val_every:
         return train_set, None
     if cfg.val_holdout:
@@ -330,9 +349,9 @@ def _datasets(cfg: TrainConfig):
         raise ValueError(f"the validation split of {cfg.dataset} shares {len(shared)} of its {len(val_set)} pairs with "
                          "the training split: pass --val_holdout N to leave N training pairs out (the paper holds out "
                          "20 KITTI pairs) or a disjoint --val_split")
-    if not val_set[0]["valid"].any():
-        raise ValueError(f"the validation split of {cfg.dataset} has no ground truth (its first pair has none): "
-                         "pass a split with ground truth or --val_holdout N")
+    if pairs_with_ground_truth(val_set) == 0 or not val_set[0]["valid"].any():
+        raise ValueError(f"the validation split of {cfg.dataset} has no ground truth (no disparity files, or none "
+                         "in its first pair): pass a split with ground truth or --val_holdout N")
     if len(val_set) > cfg.val_limit:
         val_set = StereoSubset(val_set, [i * len(val_set) // cfg.val_limit for i in range(cfg.val_limit)])
     return train_set, val_set
@@ -421,11 +440,17 @@ def _train(cfg: TrainConfig, proc: _Process) -> dict:
     backend = None if cfg.backend == "auto" else cfg.backend
     out = _run_folder(cfg)
     ckpt_dir = out / "checkpoints"
-    if cfg.resume is None and any(ckpt_dir.glob("step_*.safetensors")):
+    if out.exists() and not out.is_dir():
+        raise FileExistsError(f"run folder {out} is an existing file; choose another --out")
+    resume_from = _find_checkpoint(cfg.resume) if cfg.resume is not None else None
+    if resume_from is None and any(ckpt_dir.glob("step_*.safetensors")):
         raise FileExistsError(f"{out} already holds checkpoints; pass --resume {out} or another --out")
+    if resume_from is not None and resume_from.parent.resolve() != ckpt_dir.resolve() and (
+            any(ckpt_dir.glob("step_*.safetensors")) or (out / "log.csv").exists()):
+        raise FileExistsError(f"{out} holds another run (checkpoints or log.csv) than the resumed {resume_from}: "
+                              "resuming there would mix two histories; pass a new --out to branch off")
 
     torch.manual_seed(cfg.seed)
-    resume_from = _find_checkpoint(cfg.resume) if cfg.resume is not None else None
     if resume_from or cfg.init_checkpoint:
         model = load_checkpoint(resume_from or cfg.init_checkpoint, **{**cfg.model_overrides, "backend": backend})
     else:
@@ -622,6 +647,9 @@ def config_from_args(args: argparse.Namespace) -> TrainConfig:
     given = {f.name: getattr(args, f.name) for f in dataclasses.fields(TrainConfig) if hasattr(args, f.name)}
     if "model_overrides" in given:
         given["model_overrides"] = dict(given["model_overrides"])
+    if "init_checkpoint" in given and "resume" in given:
+        raise ValueError("--init_checkpoint with --resume: a resumed run continues from its own checkpoint "
+                         "(use --init_checkpoint to start a new run from other weights)")
     for source in ("init_checkpoint", "resume"):
         if source in given and "model" in given:
             raise ValueError(f"--model with --{source}: the checkpoint's config defines the model "

@@ -1,6 +1,10 @@
 """safetensors checkpoints: round trip, no silent overwrite, clear errors."""
+import json
+
 import pytest
 import torch
+from safetensors import safe_open
+from safetensors.torch import load_file, save_file
 
 import aauformer as a
 
@@ -33,3 +37,25 @@ def test_load_errors(tmp_path):
     with pytest.raises(ValueError, match="unknown AAUformerConfig field"):
         a.load_checkpoint(a.save_checkpoint(a.build_model("base", embed_dim=16, num_heads=(1, 2, 4, 8)),
                                             tmp_path / "ok.safetensors"), colour="red")
+
+
+def test_a_checkpoint_inconsistent_with_itself_is_named_as_such(tmp_path):
+    """Weights that do not fit the file's own config, or a config that does not parse, are the
+    file's fault: the error names the file and says so (not an override, none was given)."""
+    path = a.save_checkpoint(a.build_model("base", embed_dim=16, num_heads=(1, 2, 4, 8)), tmp_path / "ok.safetensors")
+    tensors = load_file(path)
+    with safe_open(path, framework="pt") as f:
+        meta = f.metadata()
+    tensors.pop(sorted(tensors)[0])
+    save_file(tensors, tmp_path / "missing.safetensors", metadata=meta)
+    with pytest.raises(ValueError, match="missing.safetensors: its weights do not match the model its own config "
+                                         "describes: .*Missing key"):
+        a.load_checkpoint(tmp_path / "missing.safetensors")
+    save_file(load_file(path), tmp_path / "json.safetensors", metadata={**meta, "aauformer_config": "{embed_dim: 16"})
+    with pytest.raises(ValueError, match="json.safetensors has an unreadable AAUformer config"):
+        a.load_checkpoint(tmp_path / "json.safetensors")
+    config = json.loads(meta["aauformer_config"]) | {"embed_dim": "16"}
+    save_file(load_file(path), tmp_path / "type.safetensors", metadata={**meta, "aauformer_config": json.dumps(config)})
+    with pytest.raises(ValueError, match="type.safetensors has an unreadable AAUformer config: embed_dim must be an "
+                                         "integer, got '16'"):
+        a.load_checkpoint(tmp_path / "type.safetensors")

@@ -142,6 +142,10 @@ def test_predict_argument_errors(tmp_path, checkpoint, capsys):
     assert "unknown device 'gpu'; use auto, cpu, cuda or cuda:N" in capsys.readouterr().err
     assert main([*args, "--cuda_graph"]) == 2
     assert "CUDA graphs need a model on a CUDA device, this one is on cpu" in capsys.readouterr().err
+    for option in ("--max_disp", "--max_depth"):
+        assert main([*args, option, "0"]) == 2
+        assert f"error: {option} must be > 0, got 0" in capsys.readouterr().err
+    assert not (tmp_path / "o").exists()  # no run above left an output folder behind
 
 
 class ConstantModel(torch.nn.Module):
@@ -361,6 +365,34 @@ def test_evaluate_records_the_tiling(tmp_path, checkpoint, capsys):
 def test_evaluate_limit_must_be_positive(capsys):
     assert main(["evaluate", "--dataset", "synthetic", "--synthetic_size", "32x64", "--limit", "0"]) == 2
     assert "--limit must be at least 1" in capsys.readouterr().err
+
+
+def test_evaluate_refuses_what_it_could_not_score_before_scoring(tmp_path, capsys):
+    """No ground truth, an empty GT range, a split the data set does not have, or a --json it
+    could not write: each an error before the first pair is scored (the JSON after a long run
+    would be lost)."""
+    for i in range(2):
+        p = pair(i)
+        write_png(tmp_path / "K" / "testing" / "image_2" / f"00000{i}_10.png", p["left"])
+        write_png(tmp_path / "K" / "testing" / "image_3" / f"00000{i}_10.png", p["right"])
+    sgbm = ["--method", "sgbm", "--sgbm_disparities", "16"]
+    assert main(["evaluate", "--dataset", "kitti15", "--data_root", str(tmp_path / "K"), "--split", "testing",
+                 *sgbm]) == 2
+    assert "split testing of kitti15: none of its 2 pairs has a ground-truth disparity file" in capsys.readouterr().err
+    synthetic = ["evaluate", "--dataset", "synthetic", "--synthetic_size", "32x64", "--synthetic_length", "1", *sgbm]
+    for value in ("0", "-5"):
+        assert main([*synthetic, "--max_disp", value]) == 2
+        assert f"error: --max_disp must be > 0, got {value}" in capsys.readouterr().err
+    assert main([*synthetic, "--split", "bogus"]) == 2
+    assert "the synthetic data set has no splits (got split 'bogus')" in capsys.readouterr().err
+    assert main(["evaluate", "--dataset", "motorcycle", "--split", "bogus", *sgbm]) == 2
+    assert "the motorcycle pair has no splits" in capsys.readouterr().err
+    (tmp_path / "file").write_text("")
+    for target, message in ((tmp_path, "is a folder; give a file name"),
+                            (tmp_path / "file" / "r.json", f"{tmp_path / 'file'} is a file")):
+        assert main([*synthetic, "--json", str(target), "--overwrite"]) == 2
+        captured = capsys.readouterr()
+        assert message in captured.err and not captured.out  # refused before any table
 
 
 def test_every_data_set_states_what_its_masks_score():

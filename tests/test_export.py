@@ -1,4 +1,6 @@
 """ONNX export: the graph reproduces the PyTorch model in onnxruntime; the command refuses bad input."""
+import re
+
 import numpy as np
 import pytest
 import torch
@@ -51,3 +53,9 @@ def test_export_refuses_bad_sizes_and_missing_checkpoints(tmp_path, capsys):
                  "-o", str(tmp_path / "b.onnx")]) == 2
     assert "does not exist" in capsys.readouterr().err
     assert not any(tmp_path.iterdir())
+    (tmp_path / "dir.onnx").mkdir()
+    (tmp_path / "file").write_text("")
+    for output, message in ((tmp_path / "dir.onnx", "dir.onnx is a folder; give a file name"),
+                            (tmp_path / "file" / "c.onnx", f"cannot write .*c.onnx: {tmp_path / 'file'} is a file")):
+        assert main(["export", "--size", "32x64", "-o", str(output), "--overwrite"]) == 2
+        assert re.search(message, capsys.readouterr().err)

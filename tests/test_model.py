@@ -513,6 +513,32 @@ def test_unknown_config_field_is_a_clear_error():
         a.build_model("base", embed_dims=16)
 
 
+@pytest.mark.parametrize("field,value,message", [
+    ("embed_dim", "abc", "embed_dim must be an integer, got 'abc'"),
+    ("embed_dim", 16.0, "embed_dim must be an integer, got 16.0"),
+    ("embed_dim", True, "embed_dim must be an integer, got True"),
+    ("num_heads", 3, "num_heads must be a sequence of integers, got 3"),
+    ("num_heads", (1, 2, 4.5, 8), r"num_heads must be a sequence of integers, got \(1, 2, 4.5, 8\)"),
+    ("mlp_ratio", "x", "mlp_ratio must be a number, got 'x'"),
+    ("mlp_ratio", 0, "mlp_ratio and temperature must be > 0"),
+    ("rpe", 1, "rpe must be True or False, got 1"),
+    ("rstb_conv", 3, "rstb_conv must be a string, got 3"),
+    ("backend", 1, "backend must be a string or None, got 1"),
+    ("ape_grid", (32,), r"ape_grid must be two sizes >= 1 \(rows, columns\), got \(32,\)"),
+    ("sinkhorn_iters", -1, "sinkhorn_iters and cal_blocks must be >= 0"),
+    ("cal_features", 0, "cal_features and cal_expansion >= 1"),
+])
+def test_config_values_of_the_wrong_type_or_range_are_clear_errors(field, value, message):
+    with pytest.raises(ValueError, match=message):
+        a.AAUformerConfig(**{field: value})
+
+
+def test_config_takes_lists_and_integer_ratios_in_their_canonical_types():
+    cfg = a.AAUformerConfig(num_heads=[1, 2, 4, 8], ape_grid=[4, 8], mlp_ratio=3, embed_dim=np.int64(16))
+    assert (cfg.num_heads, cfg.ape_grid, cfg.mlp_ratio, cfg.embed_dim) == ((1, 2, 4, 8), (4, 8), 3.0, 16)
+    assert type(cfg.mlp_ratio) is float and type(cfg.embed_dim) is int
+
+
 def test_raw_regression_matches_a_per_pixel_loop(rng):
     """Three taps around the argmax (cut at the edges), renormalised; log-plan in, float64 loop out."""
     from aauformer.head import raw_regression

@@ -118,7 +118,14 @@ def test_command_line_errors_are_one_line(tmp_path, capsys):
     assert "error: crop must be at least 16x16, got 16x8" in capsys.readouterr().err
     assert cli_main(["train", "--cuda_graph", "--device", "cpu", "--out", str(tmp_path / "run")]) == 2
     assert "error: --cuda_graph runs on one CUDA device in one process, this run has device cpu" in capsys.readouterr().err
+    for override, message in (("embed_dim=abc", "embed_dim must be an integer, got 'abc'"),
+                              ("num_heads=3", "num_heads must be a sequence of integers, got 3")):
+        assert cli_main(["train", "--set", override, "--device", "cpu", "--out", str(tmp_path / "run")]) == 2
+        assert f"error: {message}" in capsys.readouterr().err
     assert not (tmp_path / "run").exists()
+    (tmp_path / "file").write_text("")
+    assert cli_main(["train", "--out", str(tmp_path / "file")]) == 2
+    assert f"error: run folder {tmp_path / 'file'} is an existing file" in capsys.readouterr().err
 
 
 def test_event_files_open_in_tensorboard(tmp_path):
@@ -193,6 +200,29 @@ def test_resuming_an_older_checkpoint_does_not_mix_histories(tmp_path):
     branch = tr.train(tiny(tmp_path / "b", resume=str(older), steps=3, keep_checkpoints=1))
     assert branch["checkpoint"] == tmp_path / "b" / "checkpoints" / "step_0000003.safetensors"
     assert branch["checkpoint"].is_file()
+
+
+def test_resume_refuses_what_is_not_this_run(tmp_path, capsys):
+    """A file that is no run's checkpoint, a corrupt training state, --init_checkpoint beside
+    --resume, and a --out holding another run: each one error line, nothing written."""
+    run_a = tr.train(tiny(tmp_path / "a", steps=2))["checkpoint"]
+    tr.train(tiny(tmp_path / "c", steps=2, seed=1))
+    log_c = (tmp_path / "c" / "log.csv").read_text()
+    assert cli_main(["train", "--resume", str(tmp_path / "a"), "--out", str(tmp_path / "c"), "--steps", "4"]) == 2
+    assert "holds another run (checkpoints or log.csv) than the resumed" in capsys.readouterr().err
+    assert (tmp_path / "c" / "log.csv").read_text() == log_c
+    assert cli_main(["train", "--resume", str(tmp_path / "a"), "--init_checkpoint", str(run_a), "--steps", "4"]) == 2
+    assert "error: --init_checkpoint with --resume" in capsys.readouterr().err
+    (tmp_path / "image.png").write_bytes(b"\x89PNG")
+    for path in (tmp_path / "image.png", tr._state_path(run_a)):
+        assert cli_main(["train", "--resume", str(path), "--steps", "4"]) == 2
+        assert f"error: {path} is not a checkpoint to resume" in capsys.readouterr().err
+    state = tr._state_path(run_a)
+    state.write_bytes(state.read_bytes()[:1000])
+    assert cli_main(["train", "--resume", str(tmp_path / "a"), "--steps", "4"]) == 2
+    assert f"error: {state} is not a readable training state" in capsys.readouterr().err
+    assert sorted(p.name for p in (tmp_path / "a" / "checkpoints").iterdir()) == [
+        "step_0000002.safetensors", "step_0000002.state.safetensors"]
 
 
 def test_cuda_graph_train_step_needs_cuda_parameters():
@@ -289,6 +319,8 @@ def test_validation_holdout_and_split_choice(tmp_path):
         tr._datasets(tiny(tmp_path, dataset="folder", data_root=str(folder), val_every=2))
     with pytest.raises(ValueError, match="has no ground truth"):
         tr._datasets(tiny(tmp_path, dataset="folder", data_root=str(folder), val_every=2, val_split="nogt"))
+    with pytest.raises(ValueError, match="the training split of folder has no ground truth .*--split"):
+        tr._datasets(tiny(tmp_path, dataset="folder", data_root=str(folder), split="nogt"))
     kept, held = tr._datasets(tiny(tmp_path, dataset="folder", data_root=str(folder), val_every=2, val_holdout=1))
     assert (len(kept), len(held)) == (2, 1)
     with pytest.raises(ValueError, match="cannot hold out 3 of 3"):

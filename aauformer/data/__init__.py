@@ -6,7 +6,7 @@ from .augment import (ColorJitter, Compose, RandomCrop, RightImageJitter, ViewSw
 from .datasets import (DATASETS, ETH3D, FileStereoDataset, FlyingThings3D, FlyingThings3DSubset, FolderStereo,
                        Kitti2012, Kitti2015, MiddEval3, Middlebury2014, PairFiles, Scared, SceneFlowFrames, Sintel,
                        StereoConcat, StereoDataset, StereoSubset, SyntheticStereo, build_dataset, expand_paths,
-                       holdout_indices)
+                       holdout_indices, pairs_with_ground_truth)
 from .synthetic import SyntheticConfig, synthetic_pair
 
 __all__ = [
@@ -14,5 +14,5 @@ __all__ = [
     "FolderStereo", "Kitti2012", "Kitti2015", "MiddEval3", "Middlebury2014", "PairFiles", "RandomCrop",
     "RightImageJitter", "Scared", "SceneFlowFrames", "Sintel", "StereoConcat", "StereoDataset", "StereoSubset",
     "SyntheticConfig", "SyntheticStereo", "ViewSwap", "build_dataset", "expand_paths", "holdout_indices",
-    "mark_out_of_frame", "sttr_augmentation", "synthetic_pair",
+    "mark_out_of_frame", "pairs_with_ground_truth", "sttr_augmentation", "synthetic_pair",
 ]

@@ -110,6 +110,23 @@ class StereoSubset(StereoDataset):
         return self.base.load(self.indices[index], right_view)
 
 
+def pairs_with_ground_truth(dataset: StereoDataset, count: Optional[int] = None) -> Optional[int]:
+    """How many of the first ``count`` samples (default all) have a disparity file; None where
+    the set is not made of files (synthetic pairs: exact ground truth everywhere)."""
+    flags = _ground_truth_flags(dataset)
+    return None if flags is None else sum(flags[:count])
+
+
+def _ground_truth_flags(dataset: StereoDataset) -> Optional[list[bool]]:
+    if isinstance(dataset, StereoSubset):
+        base = _ground_truth_flags(dataset.base)
+        return None if base is None else [base[i] for i in dataset.indices]
+    pairs = getattr(dataset, "pairs", None)
+    if pairs is None or len(pairs) != len(dataset):
+        return None
+    return [pair.disp is not None for pair in pairs]
+
+
 def holdout_indices(size: int, count: int, seed: int) -> tuple[list[int], list[int]]:
     """(kept, held out): ``count`` of ``range(size)`` drawn with ``seed``, both sorted."""
     if not 0 < count < size:
@@ -593,6 +610,8 @@ def build_dataset(name: str, root: Optional[PathLike] = None, *, train: bool, sp
     (``train``). ``folder``: ``root`` is a list file or a folder with ``left/``, ``right/`` and
     optional ``disparity/``, ``occlusion/``, ``disparity_right/`` subfolders (or ``split``/ those)."""
     if name == "synthetic":
+        if split is not None:
+            raise ValueError(f"the synthetic data set has no splits (got split {split!r})")
         return SyntheticStereo(length, synthetic, seed + (0 if train else EVAL_SEED_OFFSET), transform)
     if name not in DATASETS:
         raise ValueError(f"unknown data set {name!r}; choose from {['synthetic', *DATASETS]}")
