@@ -73,10 +73,15 @@ def load_checkpoint(path: Union[str, os.PathLike], map_location: Union[str, torc
     try:
         model.load_state_dict(state)
     except RuntimeError as err:
-        changed = {k: v for k, v in overrides.items() if getattr(cfg, k) != v}
-        if not changed:
+        def shapes(config: AAUformerConfig) -> dict:
+            return {k: v.shape for k, v in AAUformer(config).state_dict().items()}
+
+        own = shapes(cfg)
+        if own != {k: v.shape for k, v in state.items()}:
             raise ValueError(f"{path}: its weights do not match the model its own config describes: "
                              f"{str(err).splitlines()[-1].strip()}") from err
+        changed = {k: v for k, v in overrides.items()
+                   if getattr(cfg, k) != v and shapes(dataclasses.replace(cfg, **{k: v})) != own}
         raise ValueError(f"{path}: the override(s) {changed} change the model's weights; only settings that keep "
                          f"them (e.g. backend, sinkhorn_iters) can change a checkpoint's model") from err
     return model.to(map_location)

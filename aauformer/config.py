@@ -3,6 +3,7 @@ from __future__ import annotations
 
 import dataclasses
 import numbers
+from collections.abc import Iterable
 from dataclasses import dataclass
 from typing import Optional
 
@@ -104,9 +105,10 @@ def _checked_type(name: str, annotation: str, value):
         return float(value)
     if annotation in ("str", "Optional[str]") and isinstance(value, str):
         return value
-    if annotation == "tuple" and isinstance(value, (tuple, list)) and all(
-            isinstance(v, numbers.Integral) and not isinstance(v, bool) for v in value):
-        return tuple(int(v) for v in value)
+    if annotation == "tuple" and isinstance(value, Iterable) and not isinstance(value, (str, bytes)):
+        items = tuple(value)
+        if all(isinstance(v, numbers.Integral) and not isinstance(v, bool) for v in items):
+            return tuple(int(v) for v in items)
     raise ValueError(f"{name} must be {expected}, got {value!r}")
 
 

@@ -301,6 +301,18 @@ def _run_folder(cfg: TrainConfig) -> Path:
     return Path("runs/train")
 
 
+def _logs_another_run(out: Path, resume: str) -> bool:
+    """Whether ``out`` has a log of a run that did not branch from ``resume`` (an interrupted
+    attempt at this same branch, before its first checkpoint, may be run again)."""
+    if not (out / "log.csv").exists():
+        return False
+    try:
+        saved = json.loads((out / "config.json").read_text()).get("resume")
+    except (OSError, ValueError):
+        return True
+    return saved is None or Path(saved).resolve() != Path(resume).resolve()
+
+
 def _prune(folder: Path, keep: int) -> None:
     weights = _checkpoints(folder)
     for old in weights[:-keep] if keep else []:
@@ -446,9 +458,9 @@ def _train(cfg: TrainConfig, proc: _Process) -> dict:
     if resume_from is None and any(ckpt_dir.glob("step_*.safetensors")):
         raise FileExistsError(f"{out} already holds checkpoints; pass --resume {out} or another --out")
     if resume_from is not None and resume_from.parent.resolve() != ckpt_dir.resolve() and (
-            any(ckpt_dir.glob("step_*.safetensors")) or (out / "log.csv").exists()):
-        raise FileExistsError(f"{out} holds another run (checkpoints or log.csv) than the resumed {resume_from}: "
-                              "resuming there would mix two histories; pass a new --out to branch off")
+            any(ckpt_dir.glob("step_*.safetensors")) or _logs_another_run(out, cfg.resume)):
+        raise FileExistsError(f"{out} holds another run than the one resumed from {resume_from}: resuming there "
+                              "would mix two histories; pass a new --out to branch off")
 
     torch.manual_seed(cfg.seed)
     if resume_from or cfg.init_checkpoint:

@@ -42,15 +42,19 @@ def test_load_errors(tmp_path):
 def test_a_checkpoint_inconsistent_with_itself_is_named_as_such(tmp_path):
     """Weights that do not fit the file's own config, or a config that does not parse, are the
     file's fault: the error names the file and says so (not an override, none was given)."""
-    path = a.save_checkpoint(a.build_model("base", embed_dim=16, num_heads=(1, 2, 4, 8)), tmp_path / "ok.safetensors")
+    model = a.build_model("base", embed_dim=16, num_heads=(1, 2, 4, 8), backend="torch")
+    path = a.save_checkpoint(model, tmp_path / "ok.safetensors")
     tensors = load_file(path)
     with safe_open(path, framework="pt") as f:
         meta = f.metadata()
     tensors.pop(sorted(tensors)[0])
     save_file(tensors, tmp_path / "missing.safetensors", metadata=meta)
-    with pytest.raises(ValueError, match="missing.safetensors: its weights do not match the model its own config "
-                                         "describes: .*Missing key"):
-        a.load_checkpoint(tmp_path / "missing.safetensors")
+    for overrides in ({}, {"backend": None}):  # the tools always pass a backend
+        with pytest.raises(ValueError, match="missing.safetensors: its weights do not match the model its own "
+                                             "config describes: .*Missing key"):
+            a.load_checkpoint(tmp_path / "missing.safetensors", **overrides)
+    with pytest.raises(ValueError, match=r"the override\(s\) \{'embed_dim': 32\} change the model's weights"):
+        a.load_checkpoint(path, embed_dim=32, backend=None)
     save_file(load_file(path), tmp_path / "json.safetensors", metadata={**meta, "aauformer_config": "{embed_dim: 16"})
     with pytest.raises(ValueError, match="json.safetensors has an unreadable AAUformer config"):
         a.load_checkpoint(tmp_path / "json.safetensors")

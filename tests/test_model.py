@@ -525,8 +525,12 @@ def test_unknown_config_field_is_a_clear_error():
     ("rstb_conv", 3, "rstb_conv must be a string, got 3"),
     ("backend", 1, "backend must be a string or None, got 1"),
     ("ape_grid", (32,), r"ape_grid must be two sizes >= 1 \(rows, columns\), got \(32,\)"),
+    ("ape_grid", (0, 4), r"ape_grid must be two sizes >= 1 \(rows, columns\), got \(0, 4\)"),
+    ("temperature", 0.0, "mlp_ratio and temperature must be > 0, got 2.0 and 0.0"),
     ("sinkhorn_iters", -1, "sinkhorn_iters and cal_blocks must be >= 0"),
+    ("cal_blocks", -1, "sinkhorn_iters and cal_blocks must be >= 0"),
     ("cal_features", 0, "cal_features and cal_expansion >= 1"),
+    ("cal_expansion", 0, "cal_features and cal_expansion >= 1"),
 ])
 def test_config_values_of_the_wrong_type_or_range_are_clear_errors(field, value, message):
     with pytest.raises(ValueError, match=message):
@@ -534,8 +538,9 @@ def test_config_values_of_the_wrong_type_or_range_are_clear_errors(field, value,
 
 
 def test_config_takes_lists_and_integer_ratios_in_their_canonical_types():
-    cfg = a.AAUformerConfig(num_heads=[1, 2, 4, 8], ape_grid=[4, 8], mlp_ratio=3, embed_dim=np.int64(16))
+    cfg = a.AAUformerConfig(num_heads=[1, 2, 4, 8], ape_grid=np.array([4, 8]), mlp_ratio=3, embed_dim=np.int64(16))
     assert (cfg.num_heads, cfg.ape_grid, cfg.mlp_ratio, cfg.embed_dim) == ((1, 2, 4, 8), (4, 8), 3.0, 16)
+    assert a.AAUformerConfig(num_heads=range(1, 5), embed_dim=12).num_heads == (1, 2, 3, 4)
     assert type(cfg.mlp_ratio) is float and type(cfg.embed_dim) is int
 
 

@@ -13,7 +13,7 @@ import numpy as np
 import pytest
 import torch
 from safetensors import safe_open
-from safetensors.torch import load_file
+from safetensors.torch import load_file, save_file
 
 import aauformer
 from aauformer import evaluate, train as tr
@@ -208,9 +208,15 @@ def test_resume_refuses_what_is_not_this_run(tmp_path, capsys):
     run_a = tr.train(tiny(tmp_path / "a", steps=2))["checkpoint"]
     tr.train(tiny(tmp_path / "c", steps=2, seed=1))
     log_c = (tmp_path / "c" / "log.csv").read_text()
-    assert cli_main(["train", "--resume", str(tmp_path / "a"), "--out", str(tmp_path / "c"), "--steps", "4"]) == 2
-    assert "holds another run (checkpoints or log.csv) than the resumed" in capsys.readouterr().err
-    assert (tmp_path / "c" / "log.csv").read_text() == log_c
+    for _ in range(2):  # with its checkpoints, then with its log alone
+        assert cli_main(["train", "--resume", str(tmp_path / "a"), "--out", str(tmp_path / "c"), "--steps", "4"]) == 2
+        assert "holds another run than the one resumed from" in capsys.readouterr().err
+        assert (tmp_path / "c" / "log.csv").read_text() == log_c
+        shutil.rmtree(tmp_path / "c" / "checkpoints", ignore_errors=True)
+    # A branch stopped before its first checkpoint runs again in its folder.
+    tr.train(tiny(tmp_path / "b", resume=str(tmp_path / "a"), steps=3))
+    shutil.rmtree(tmp_path / "b" / "checkpoints")
+    assert tr.train(tiny(tmp_path / "b", resume=str(tmp_path / "a"), steps=3))["checkpoint"].is_file()
     assert cli_main(["train", "--resume", str(tmp_path / "a"), "--init_checkpoint", str(run_a), "--steps", "4"]) == 2
     assert "error: --init_checkpoint with --resume" in capsys.readouterr().err
     (tmp_path / "image.png").write_bytes(b"\x89PNG")
@@ -218,9 +224,14 @@ def test_resume_refuses_what_is_not_this_run(tmp_path, capsys):
         assert cli_main(["train", "--resume", str(path), "--steps", "4"]) == 2
         assert f"error: {path} is not a checkpoint to resume" in capsys.readouterr().err
     state = tr._state_path(run_a)
-    state.write_bytes(state.read_bytes()[:1000])
+    saved = state.read_bytes()
+    state.write_bytes(saved[:1000])
     assert cli_main(["train", "--resume", str(tmp_path / "a"), "--steps", "4"]) == 2
     assert f"error: {state} is not a readable training state" in capsys.readouterr().err
+    save_file({"x": torch.zeros(1)}, state)
+    assert cli_main(["train", "--resume", str(tmp_path / "a"), "--steps", "4"]) == 2
+    assert f"error: {state} is not a training state written by aauformer train (missing step" in capsys.readouterr().err
+    state.write_bytes(saved)
     assert sorted(p.name for p in (tmp_path / "a" / "checkpoints").iterdir()) == [
         "step_0000002.safetensors", "step_0000002.state.safetensors"]
 
