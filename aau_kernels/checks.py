@@ -21,6 +21,13 @@ def tensor(name: str, t, ndim: int, layout: str) -> torch.Tensor:
     return t
 
 
+def rows(name: str, t, features: str) -> torch.Tensor:
+    """``t`` as a ``[..., features]`` tensor: any number of leading dims, the last one the features."""
+    if isinstance(t, torch.Tensor) and t.dim() == 0:
+        raise ValueError(f"{name} must have a {features} dimension ([..., {features}]), got a 0-dimensional tensor")
+    return tensor(name, t, t.dim() if isinstance(t, torch.Tensor) else 1, f"[..., {features}]")
+
+
 def vector(name: str, t, size: int, source: str = "") -> torch.Tensor:
     """``t`` as a ``[size]`` tensor; ``source`` says where the size comes from (for the message)."""
     tensor(name, t, 1, f"[{size}]")

@@ -32,6 +32,10 @@ def tap_major(weight: torch.Tensor, dtype: Optional[torch.dtype] = None) -> torc
     model that prepares its weights every call (weight norm, placement) can have this layout
     written in the same pass (under torch.compile, in the same kernel)."""
     checks.tensor("weight", weight, 4, "[O, C, 3, 3]")
+    if weight.shape[2:] != (3, 3):
+        raise ValueError(f"weight must have shape [O, C, 3, 3], got {tuple(weight.shape)}")
+    if dtype is not None and dtype not in checks.FLOAT_DTYPES:
+        raise TypeError(f"dtype must be one of {checks.FLOAT_DTYPES}, got {dtype!r}")
     return tap_rows(weight, dtype or weight.dtype).permute(3, 2, 0, 1)
 
 

@@ -58,9 +58,7 @@ def add_layer_norm(x: torch.Tensor, residual: torch.Tensor, weight: torch.Tensor
 
 
 def _check_norm_arguments(x, weight, bias, eps) -> None:
-    checks.tensor("x", x, x.dim() if isinstance(x, torch.Tensor) else 1, "[..., C]")
-    if x.dim() == 0:
-        raise ValueError("x must have a channel dimension ([..., C]), got a 0-dimensional tensor")
+    checks.rows("x", x, "C")
     c = x.shape[-1]
     checks.tensor("weight", weight, 1, f"[{c}]")
     checks.tensor("bias", bias, 1, f"[{c}]")

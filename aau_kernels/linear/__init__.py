@@ -36,7 +36,7 @@ def linear(x: torch.Tensor, weight: torch.Tensor, bias: Optional[torch.Tensor] =
     the promotion of both (the float32 residual stream stays float32 under autocast); the torch
     backend rounds the product before the add, the fused one rounds once.
     """
-    checks.tensor("x", x, max(x.dim(), 1), "[..., K]")  # any number of leading dims, at least one dim
+    checks.rows("x", x, "K")
     checks.tensor("weight", weight, 2, "[N, K]")
     n, k = weight.shape
     if x.shape[-1] != k:

@@ -51,7 +51,7 @@ def mlp(x: torch.Tensor, w1: torch.Tensor, b1: Optional[torch.Tensor], w2: torch
     recompute the hidden in the backward (the torch and cpp backends checkpoint their Linears
     and GELU; the triton backend always does it). Gradients reach every input, in its own dtype.
     """
-    checks.tensor("x", x, max(x.dim(), 1), "[..., C]")  # any number of leading dims, at least one dim
+    checks.rows("x", x, "C")
     checks.tensor("w1", w1, 2, "[H, C]")
     checks.tensor("w2", w2, 2, "[O, H]")
     c, (h, o) = x.shape[-1], (w1.shape[0], w2.shape[0])

@@ -190,6 +190,18 @@ def test_bad_arguments_are_refused(bad, message):
         ak.conv3x3(x, weight, bias, **args)
 
 
+@pytest.mark.parametrize("weight, dtype, error, message", [
+    (torch.zeros(4, 2, 5, 5), None, ValueError, r"weight must have shape \[O, C, 3, 3\], got \(4, 2, 5, 5\)"),
+    (torch.zeros(4, 2, 3, 1), None, ValueError, r"weight must have shape \[O, C, 3, 3\], got \(4, 2, 3, 1\)"),
+    (torch.zeros(4, 2, 3), None, ValueError, r"weight must have shape \[O, C, 3, 3\] \(4 dims\)"),
+    (torch.zeros(4, 2, 3, 3), torch.int32, TypeError, "dtype must be one of"),
+    (torch.zeros(4, 2, 3, 3), "float16", TypeError, "dtype must be one of"),
+])
+def test_tap_major_refuses_what_is_not_a_3x3_float_weight(weight, dtype, error, message):
+    with pytest.raises(error, match=message):
+        ak.conv3x3_tap_major(weight, dtype)
+
+
 @pytest.mark.skipif(not tri.INTERPRETING, reason="compiles the interpreter's path on CPU")
 def test_compiles_without_graph_breaks_and_matches_eager(rng):
     x, weight, b = inputs(rng, 1, 16, 16, 5, 7, torch.float32, "cpu")

@@ -137,7 +137,7 @@ def test_argument_errors():
         ak.layer_norm(x, w, torch.zeros(8), eps=0.0)
     with pytest.raises(TypeError, match="floating dtype"):
         ak.layer_norm(torch.ones(3, 8, dtype=torch.int32), w, torch.zeros(8))
-    with pytest.raises(ValueError, match="x must have a channel dimension"):
+    with pytest.raises(ValueError, match=r"x must have a C dimension \(\[\.\.\., C\]\), got a 0-dimensional"):
         ak.layer_norm(torch.tensor(1.0), w[:1], torch.zeros(1))
     with pytest.raises(TypeError, match="x must be a torch.Tensor"):
         ak.layer_norm([1.0, 2.0], w[:2], torch.zeros(2))

@@ -128,6 +128,8 @@ def test_the_torch_backend_is_the_layer_norm_then_the_linear(rng):
     (dict(residual=torch.zeros(3, 4, device="meta")), "residual is on meta but x is on cpu"),
     (dict(weight=torch.zeros(4, 6, dtype=torch.float64)), "must have one dtype"),
     (dict(x=torch.zeros(3, 6, dtype=torch.int32)), "x must have a floating dtype"),
+    (dict(x=[0.0] * 6), "x must be a torch.Tensor, got list"),
+    (dict(x=torch.zeros(())), r"x must have a K dimension \(\[\.\.\., K\]\), got a 0-dimensional tensor"),
 ])
 def test_bad_arguments_are_refused(bad, message):
     args = dict(x=torch.zeros(3, 6), weight=torch.zeros(4, 6), bias=torch.zeros(4))

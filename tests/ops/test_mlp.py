@@ -179,7 +179,8 @@ def test_layers_wider_than_128_channels_take_the_norm_kernel_then_the_products(r
 
 
 @pytest.mark.parametrize("bad, message", [
-    (dict(x=torch.zeros(())), r"x must have shape \[\.\.\., C\]"),
+    (dict(x=torch.zeros(())), r"x must have a C dimension \(\[\.\.\., C\]\), got a 0-dimensional tensor"),
+    (dict(x=None), "x must be a torch.Tensor, got NoneType"),
     (dict(w1=torch.zeros(6, 5)), r"w1 must have shape \[H, C\] = \[H, 4\]"),
     (dict(w1=torch.zeros(6, 4, 1)), r"w1 must have shape \[H, C\] \(2 dims\)"),
     (dict(w2=torch.zeros(3, 5)), r"w2 must have shape \[O, H\] = \[O, 6\]"),
