@@ -3,6 +3,7 @@ from __future__ import annotations
 
 import dataclasses
 import numbers
+import operator
 from collections.abc import Iterable
 from dataclasses import dataclass
 from typing import Optional
@@ -87,6 +88,17 @@ class AAUformerConfig:
         if unknown:
             raise ValueError(f"unknown AAUformerConfig fields: {sorted(unknown)}")
         return cls(**values)
+
+
+def checked_stride(stride) -> int:
+    """``stride`` as an int of :data:`STRIDES` (integers of any kind, not bools or floats)."""
+    try:
+        value = None if isinstance(stride, bool) else operator.index(stride)
+    except TypeError:
+        value = None
+    if value not in STRIDES:
+        raise ValueError(f"stride must be one of {STRIDES}, got {stride!r}")
+    return value
 
 
 def _checked_type(name: str, annotation: str, value):

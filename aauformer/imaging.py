@@ -1,7 +1,9 @@
 """Conversion of user images (numpy, PIL, tensors in [0, 255]) to normalised model input."""
 from __future__ import annotations
 
+import sys
 import warnings
+from pathlib import Path
 
 import numpy as np
 import torch
@@ -17,19 +19,54 @@ def normalize(images: torch.Tensor) -> torch.Tensor:
     return (images.float() - mean) / std
 
 
-def _check_pixels(name: str, dtype, kind: str, maximum) -> None:
-    """Pixels are integers or floats in [0, 255]. ``kind`` is numpy's dtype kind; ``maximum()``
-    gives the largest value: above 255 an integer image is 16-bit, at most 1 a float one is
-    most likely in [0, 1]."""
+# PIL modes read as they are: gray, RGB(A) and single-channel integer or float pixels.
+PIL_MODES_AS_IS = ("L", "RGB", "RGBA", "I", "I;16", "F")
+_INTERNAL = (str(Path(__file__).parent), str(Path(torch.__file__).parent))
+
+
+def _caller_stacklevel() -> int:
+    """``warnings.warn``'s stacklevel, from the caller of this function, of the first frame
+    outside this package and torch (whose decorators add frames): the user's line."""
+    frame, level = sys._getframe(1), 1
+    while frame.f_back is not None and frame.f_code.co_filename.startswith(_INTERNAL):
+        frame, level = frame.f_back, level + 1
+    return level
+
+
+def _check_pixels(name: str, dtype, kind: str, extremes) -> None:
+    """Pixels are finite integers or floats in [0, 255]. ``kind`` is numpy's dtype kind;
+    ``extremes()`` gives (smallest, largest, all finite): above 255 an image is most likely
+    16-bit, below 0 normalised, and a float one at most 1 in [0, 1]."""
     if kind not in "uif":
         raise TypeError(f"{name} has {dtype} pixels; expected uint8 or float values in [0, 255]")
-    largest = maximum()
-    if kind in "ui" and largest > 255:
-        raise ValueError(f"{name} has values up to {largest}, not 0..255: convert 16-bit images to 8 bits "
+    smallest, largest, finite = extremes()
+    if not finite:
+        raise ValueError(f"{name} has NaN or infinite pixels")
+    if largest > 255:
+        raise ValueError(f"{name} has values up to {largest:g}, not 0..255: convert 16-bit images to 8 bits "
                          "(aauformer.io.read_image does)")
+    if smallest < 0:
+        raise ValueError(f"{name} has values down to {smallest:g}, not 0..255: pass images here; normalised "
+                         "tensors go to the model's forward")
     if kind == "f" and 0 < largest <= 1:
         warnings.warn(f"{name} is a float image with values up to {largest:g}: pixels are expected in "
-                      "[0, 255]; multiply [0, 1] images by 255", stacklevel=4)
+                      "[0, 255]; multiply [0, 1] images by 255", stacklevel=_caller_stacklevel())
+
+
+def _tensor_extremes(t: torch.Tensor) -> tuple:
+    if not t.numel():
+        return 0, 0, True
+    if not t.is_floating_point():
+        return t.min().item(), t.max().item(), True
+    finite = bool(torch.isfinite(t).all())
+    return (t.min().item(), t.max().item(), True) if finite else (0, 0, False)
+
+
+def _array_extremes(a: np.ndarray) -> tuple:
+    if not a.size:
+        return 0, 0, True
+    finite = a.dtype.kind != "f" or bool(np.isfinite(a).all())
+    return (a.min().item(), a.max().item(), True) if finite else (0, 0, False)
 
 
 def to_batch(image, name: str = "image") -> tuple[torch.Tensor, bool]:
@@ -41,7 +78,7 @@ def to_batch(image, name: str = "image") -> tuple[torch.Tensor, bool]:
     if isinstance(image, torch.Tensor):
         t = image.detach()
         kind = "f" if t.is_floating_point() else "c" if t.is_complex() else "b" if t.dtype == torch.bool else "i"
-        _check_pixels(name, t.dtype, kind, lambda: t.max().item() if t.numel() else 0)
+        _check_pixels(name, t.dtype, kind, lambda: _tensor_extremes(t))
         if t.dim() == 3:
             t, single = t[None], True
         elif t.dim() == 4:
@@ -53,10 +90,12 @@ def to_batch(image, name: str = "image") -> tuple[torch.Tensor, bool]:
         if t.shape[1] != 3:
             raise ValueError(f"{name} tensor must have 1 or 3 channels, got shape {tuple(t.shape)}")
         return t.float(), single
+    if type(image).__module__.startswith("PIL.") and getattr(image, "mode", None) not in PIL_MODES_AS_IS:
+        image = image.convert("RGB")  # palette, CMYK, YCbCr, LA, 1-bit...: their arrays are not RGB pixels
     array = np.asarray(image)
     if array.dtype == object or array.ndim not in (2, 3, 4):
         raise ValueError(f"{name} must be an image array HW, HWC or NHWC, got shape {array.shape}")
-    _check_pixels(name, array.dtype, array.dtype.kind, lambda: array.max().item() if array.size else 0)
+    _check_pixels(name, array.dtype, array.dtype.kind, lambda: _array_extremes(array))
     single = array.ndim in (2, 3)
     if array.ndim == 2:
         array = array[..., None]

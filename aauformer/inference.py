@@ -15,6 +15,7 @@ import torch.nn as nn
 from torch.nn.utils import parametrize
 
 from .checkpoint import load_checkpoint
+from .config import checked_stride
 from .graphs import CudaGraphForward
 from .model import MIN_SIZE, AAUformer, Prediction, build_model
 from .swin import PatchEmbed
@@ -191,7 +192,7 @@ class Predictor:
     def __init__(self, model: AAUformer, stride: int = 3, precision: str = "fp32",
                  scale: Optional[float] = None, max_size: Optional[int] = None,
                  tile: Optional[int] = None, tile_overlap: Optional[int] = None, cuda_graph: bool = False):
-        self.model, self.stride, self.precision = model, stride, precision
+        self.model, self.stride, self.precision = model, checked_stride(stride), precision
         self.scale, self.max_size = scale, max_size
         if tile is None and tile_overlap is not None:
             raise ValueError("tile_overlap needs tile")

@@ -118,8 +118,12 @@ class AAUformerLoss(nn.Module):
                 valid: Optional[torch.Tensor] = None) -> dict:
         """outputs: the model's dict; disp [N, H, W] ground truth (invalid: ≤ 0 or non-finite);
         occ [N, H, W] occlusion (derived from ``disp`` when None); valid: extra mask."""
-        if disp.shape != outputs["disp"].shape:
-            raise ValueError(f"disp must have shape {tuple(outputs['disp'].shape)}, got {tuple(disp.shape)}")
+        for name, mask in (("disp", disp), ("occ", occ), ("valid", valid)):
+            if mask is not None and mask.shape != outputs["disp"].shape:
+                raise ValueError(f"{name} must have shape {tuple(outputs['disp'].shape)}, got {tuple(mask.shape)}")
+        if occ is not None and occ.is_floating_point():
+            raise TypeError("occ must be a boolean (or integer 0/1) mask, got floating values: threshold "
+                            "occlusion probabilities first")
         disp = disp.float()
         is_valid = valid_disparity(disp) if valid is None else valid_disparity(disp) & valid.bool()
         occ = occlusion_from_disparity(disp) if occ is None else occ.bool()

@@ -10,7 +10,7 @@ import torch
 import torch.nn as nn
 import torch.nn.functional as F
 
-from .config import LEVELS, STRIDES, AAUformerConfig, preset
+from .config import LEVELS, AAUformerConfig, checked_stride, preset
 from .cross import CrossAttention
 from .head import RegressionHead
 from .imaging import normalize, to_batch
@@ -77,7 +77,7 @@ class AAUformer(nn.Module):
         if self.ape is not None:
             nn.init.trunc_normal_(self.ape, std=0.02)
 
-    def _check_inputs(self, left, right, stride):
+    def _check_inputs(self, left, right):
         for name, t in (("left", left), ("right", right)):
             if not isinstance(t, torch.Tensor) or t.dim() != 4 or t.shape[1] != 3:
                 shape = tuple(t.shape) if isinstance(t, torch.Tensor) else type(t).__name__
@@ -95,8 +95,6 @@ class AAUformer(nn.Module):
                                 "images or the model, or run under torch.autocast")
         if min(left.shape[-2:]) < MIN_SIZE:
             raise ValueError(f"images must be at least {MIN_SIZE}×{MIN_SIZE}, got {tuple(left.shape[-2:])}")
-        if stride not in STRIDES:
-            raise ValueError(f"stride must be one of {STRIDES}, got {stride!r}")
 
     @staticmethod
     def _check_image_rows(image_rows: Optional[tuple[int, int]], h: int, s: int) -> tuple[int, int]:
@@ -126,8 +124,8 @@ class AAUformer(nn.Module):
         ``image_rows=(top, height)``: the inputs are rows ``top..top+H`` of images ``height``
         rows tall (a band of a tiled run; ``top`` a multiple of the stride), and take the
         position embedding those rows have in the whole image."""
-        s = self.cfg.stride if stride is None else stride
-        self._check_inputs(left, right, s)
+        s = self.cfg.stride if stride is None else checked_stride(stride)
+        self._check_inputs(left, right)
         n, _, h, w = left.shape
         top, height = self._check_image_rows(image_rows, h, s)
         unit = s * 2 ** (LEVELS - 1)  # pad so every level has whole pixels
@@ -194,12 +192,13 @@ class AAUformer(nn.Module):
         device = next(self.parameters()).device
         left_t, single = to_batch(left, "left")
         right_t, _ = to_batch(right, "right")
-        was_training = self.training
+        modes = {module: module.training for module in self.modules()}
         self.eval()
         try:
             out = (forward or self)(normalize(left_t.to(device)), normalize(right_t.to(device)), stride, image_rows)
         finally:
-            self.train(was_training)
+            for module, training in modes.items():
+                module.training = training
         disp, occ = out["disp"].float().clamp_min(0).cpu().numpy(), out["occ"].float().cpu().numpy()
         return Prediction(disp[0], occ[0]) if single else Prediction(disp, occ)
 

@@ -211,6 +211,12 @@ def test_row_bands_refuse_tilings_that_cannot_work(tile, overlap, align, message
         Predictor(ConstantModel(), stride=align, tile=tile, tile_overlap=overlap)
 
 
+@pytest.mark.parametrize("stride", [7, 0, 2.0, True, "2"])
+def test_predictor_refuses_a_stride_before_any_image(stride):
+    with pytest.raises(ValueError, match="stride must be one of"):
+        Predictor(ConstantModel(), stride=stride)
+
+
 class BandModel(ConstantModel):
     """Predicts, for its k-th call, disparity k and occlusion k / 10 everywhere; records the
     rows it was told it sees, and the rows of the left image it was given."""

@@ -251,3 +251,43 @@ def test_points_and_ply_round_trip(tmp_path):
     read_points, read_colors = io.read_ply(path)
     np.testing.assert_array_equal(read_points, points)
     np.testing.assert_array_equal(read_colors, colors)
+    with pytest.raises(TypeError, match="colors must be uint8 RGB"):
+        io.write_ply(tmp_path / "f.ply", points, colors / 255.0)
+
+
+def test_read_ply_refuses_what_is_not_a_whole_ply(tmp_path):
+    """A text file, a binary file, a cut header and cut vertices: each a ValueError (reading
+    past the end once looped forever)."""
+    whole = io.write_ply(tmp_path / "whole.ply", np.zeros((4, 3), np.float32), np.zeros((4, 3), np.uint8)).read_bytes()
+    header_end = whole.index(b"end_header")
+    cases = {"text": (b"hello\nworld\n", "is not a PLY file"),
+             "binary": (b"\x89PNG\r\n\x1a\n" + bytes(range(256)), "is not a PLY file"),
+             "header": (whole[:header_end - 5], "header ends before end_header"),
+             "count": (whole.replace(b"element vertex 4", b"element vertex x"), "no readable vertex count"),
+             "vertices": (whole[:-7], "holds 53 bytes of vertices, its header 4 vertices of 15 bytes")}
+    for name, (content, message) in cases.items():
+        (tmp_path / f"{name}.ply").write_bytes(content)
+        with pytest.raises(ValueError, match=message):
+            io.read_ply(tmp_path / f"{name}.ply")
+
+
+def test_writers_refuse_what_they_would_write_wrongly(tmp_path, rng_np):
+    """RGBA images keep their channel order; float images and disparity maps that are not
+    [H, W] are refused (they were written as files the readers then refused, or mangled)."""
+    rgba = rng_np.integers(0, 256, (5, 7, 4), dtype=np.uint8)
+    io.write_image(tmp_path / "rgba.png", rgba)
+    np.testing.assert_array_equal(cv2.imread(str(tmp_path / "rgba.png"), cv2.IMREAD_UNCHANGED)[..., [2, 1, 0, 3]], rgba)
+    with pytest.raises(TypeError, match="uint8 or uint16 pixels, got float64"):
+        io.write_image(tmp_path / "f.png", rgba / 255.0)
+    with pytest.raises(ValueError, match=r"\[H, W\], \[H, W, 3\] or \[H, W, 4\] images, got shape \(5, 7, 2\)"):
+        io.write_image(tmp_path / "two.png", rgba[..., :2])
+    disp = rng_np.uniform(1, 100, (5, 7)).astype(np.float32)
+    io.write_disparity(tmp_path / "one.png", disp[..., None])
+    np.testing.assert_array_equal(io.read_disparity(tmp_path / "one.png"), np.round(disp * 256) / 256)
+    for suffix in (".png", ".pfm", ".npy", ".tiff"):
+        for bad in (np.stack([disp] * 3, -1), disp[None].repeat(2, 0)):
+            with pytest.raises(ValueError, match="a disparity map must have shape \\[H, W\\]"):
+                io.write_disparity(tmp_path / f"bad{suffix}", bad)
+    with pytest.raises(ValueError, match="a disparity map must have shape"):
+        io.write_disparity_png(tmp_path / "bad.png", disp[None].repeat(2, 0))
+    assert not list(tmp_path.glob("bad*"))

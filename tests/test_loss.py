@@ -1,5 +1,6 @@
 """Loss terms and occlusion derivation."""
 import math
+import re
 import warnings
 
 import pytest
@@ -89,6 +90,13 @@ def test_shape_mismatch_is_reported():
     out = fake_outputs()
     with pytest.raises(ValueError, match="disp must have shape"):
         a.AAUformerLoss()(out, torch.zeros(1, 5, 5))
+    gt = torch.zeros(out["disp"].shape)
+    for name in ("occ", "valid"):
+        for shape in (gt.shape[1:], (*gt.shape[:-1], gt.shape[-1] + 1)):
+            with pytest.raises(ValueError, match=re.escape(f"{name} must have shape {tuple(gt.shape)}, got")):
+                a.AAUformerLoss()(out, gt, **{name: torch.zeros(shape, dtype=torch.bool)})
+    with pytest.raises(TypeError, match="occ must be a boolean .*threshold occlusion probabilities"):
+        a.AAUformerLoss()(out, gt, occ=torch.full(gt.shape, 0.3))
 
 
 def test_overfits_a_synthetic_pair():

@@ -426,8 +426,9 @@ def test_bad_inputs(base):
         base(x, torch.zeros(1, 3, 32, 40))
     with pytest.raises(ValueError, match="at least 16"):
         base(torch.zeros(1, 3, 8, 32), torch.zeros(1, 3, 8, 32))
-    with pytest.raises(ValueError, match="stride must be one of"):
-        base(x, x, stride=5)
+    for stride in (5, 2.0, True):
+        with pytest.raises(ValueError, match="stride must be one of"):
+            base(x, x, stride=stride)
     with pytest.raises(ValueError, match=r"\[N, 3, H, W\]"):
         base(torch.zeros(1, 1, 32, 32), torch.zeros(1, 1, 32, 32))
     with pytest.raises(TypeError, match="left is torch.float64 but the model's weights are torch.float32"):
@@ -491,6 +492,50 @@ def test_predict_rejects_pixels_outside_0_255():
     for unit in (image / 255.0, torch.from_numpy(image / 255.0).permute(2, 0, 1).float()):
         with pytest.warns(UserWarning, match=r"values up to 0.784.*multiply \[0, 1\] images by 255"):
             to_batch(unit, "left")
+    for big in (image * 257.0, torch.from_numpy(image * 257.0).permute(2, 0, 1)):
+        with pytest.raises(ValueError, match="left has values up to 51400, not 0..255"):
+            to_batch(big, "left")
+    for normalised in (image / 100.0 - 3, torch.from_numpy(image / 100.0 - 3).permute(2, 0, 1)):
+        with pytest.raises(ValueError, match="left has values down to -1, not 0..255: pass images here"):
+            to_batch(normalised, "left")
+    holed = image / 1.0
+    holed[3, 4, 1] = np.nan
+    for bad in (holed, torch.from_numpy(holed).permute(2, 0, 1), np.where(holed > 0, np.inf, 0)):
+        with pytest.raises(ValueError, match="right has NaN or infinite pixels"):
+            to_batch(bad, "right")
+
+
+def test_the_0_1_warning_names_the_callers_line(tmp_path):
+    """``predict``'s no_grad decorator adds frames: the warning still points at the user's call."""
+    model = a.build_model("base", embed_dim=16, num_heads=(1, 2, 4, 8), cal_blocks=1)
+    image = np.full((16, 16, 3), 0.5)
+    with pytest.warns(UserWarning, match=r"multiply \[0, 1\] images by 255") as caught:
+        model.predict(image, image, stride=4)
+    assert {w.filename for w in caught} == {__file__}
+
+
+def test_pil_images_are_read_as_rgb_whatever_their_mode(rng):
+    """Palette, CMYK and YCbCr images are converted to RGB (their arrays are palette indices or
+    other colour spaces); gray and RGB(A) images are read as they are."""
+    from PIL import Image
+
+    rgb = Image.fromarray(torch.randint(0, 256, (16, 20, 3), generator=rng, dtype=torch.uint8).numpy())
+    for mode in ("P", "CMYK", "YCbCr", "LA", "1"):
+        converted = rgb.convert(mode)
+        expected = np.asarray(converted.convert("RGB"), np.float32)
+        np.testing.assert_array_equal(to_batch(converted)[0][0].permute(1, 2, 0).numpy(), expected)
+    gray = rgb.convert("L")
+    np.testing.assert_array_equal(to_batch(gray)[0][0, 0].numpy(), np.asarray(gray, np.float32))
+
+
+def test_predict_restores_every_modules_own_mode(rng):
+    model = a.build_model("base", embed_dim=16, num_heads=(1, 2, 4, 8), cal_blocks=1)
+    model.train()
+    model.head.eval()
+    image = np.full((16, 16, 3), 100, np.uint8)
+    model.predict(image, image, stride=4)
+    assert model.training and not model.head.training and not model.head.cal.training
+    assert all(m.training for m in model.encoder.modules())
 
 
 def test_predict_never_returns_negative_disparity(rng):

@@ -147,7 +147,10 @@ def write_ply(path: PathLike, points: np.ndarray, colors: Optional[np.ndarray] =
     points = np.asarray(points, np.float32).reshape(-1, 3)
     fields = [("x", "<f4"), ("y", "<f4"), ("z", "<f4")]
     if colors is not None:
-        colors = np.asarray(colors, np.uint8).reshape(-1, 3)
+        colors = np.asarray(colors)
+        if colors.dtype != np.uint8:
+            raise TypeError(f"colors must be uint8 RGB (0..255), got {colors.dtype}")
+        colors = colors.reshape(-1, 3)
         if len(colors) != len(points):
             raise ValueError(f"{len(points)} points but {len(colors)} colours")
         fields += [("red", "u1"), ("green", "u1"), ("blue", "u1")]
@@ -167,13 +170,26 @@ def write_ply(path: PathLike, points: np.ndarray, colors: Optional[np.ndarray] =
 def read_ply(path: PathLike) -> tuple[np.ndarray, Optional[np.ndarray]]:
     """Points (and colours) of a PLY written by :func:`write_ply`."""
     with open(path, "rb") as f:
-        header = []
-        while not header or header[-1] != "end_header":
-            header.append(f.readline().decode("ascii").strip())
-        count = int(next(line.split()[2] for line in header if line.startswith("element vertex")))
+        if f.readline().strip() != b"ply":
+            raise ValueError(f"{path} is not a PLY file")
+        header = [b"ply"]
+        while header[-1] != b"end_header":
+            line = f.readline()
+            if not line:
+                raise ValueError(f"{path}: the PLY header ends before end_header (truncated?)")
+            header.append(line.strip())
+        try:
+            header = [line.decode("ascii") for line in header]
+            count = int(next(line.split()[2] for line in header if line.startswith("element vertex")))
+        except (UnicodeDecodeError, StopIteration, IndexError, ValueError) as err:
+            raise ValueError(f"{path} has no readable vertex count in its PLY header") from err
         names = [line.split()[2] for line in header if line.startswith("property")]
-        dtype = [(n, "<f4") if n in ("x", "y", "z") else (n, "u1") for n in names]
-        vertices = np.frombuffer(f.read(count * np.dtype(dtype).itemsize), dtype=dtype)
+        dtype = np.dtype([(n, "<f4") if n in ("x", "y", "z") else (n, "u1") for n in names])
+        data = f.read(count * dtype.itemsize)
+        if len(data) != count * dtype.itemsize:
+            raise ValueError(f"{path} holds {len(data)} bytes of vertices, its header {count} vertices of "
+                             f"{dtype.itemsize} bytes (truncated?)")
+        vertices = np.frombuffer(data, dtype=dtype)
     points = np.stack([vertices[c] for c in "xyz"], axis=1)
     colors = np.stack([vertices[c] for c in ("red", "green", "blue")], axis=1) if "red" in names else None
     return points, colors

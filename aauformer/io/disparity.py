@@ -48,13 +48,23 @@ def read_disparity_png(path: PathLike, scale: float = KITTI_SCALE) -> np.ndarray
     return _read_png(path, np.uint16, 1, "a 16-bit single-channel disparity PNG").astype(np.float32) / scale
 
 
+def _disparity_map(disparity) -> np.ndarray:
+    """``disparity`` as a float [H, W] array ([H, W, 1] is taken as [H, W])."""
+    d = np.asarray(disparity)
+    if d.ndim == 3 and d.shape[-1] == 1:
+        d = d[..., 0]
+    if d.ndim != 2:
+        raise ValueError(f"a disparity map must have shape [H, W], got {d.shape}")
+    return d
+
+
 def write_disparity_png(path: PathLike, disparity: np.ndarray, scale: float = KITTI_SCALE) -> Path:
     """KITTI format: round(d · ``scale``) as uint16; invalid pixels (≤ 0 or non-finite) -> 0.
 
     Valid disparities are kept ≥ 1/scale (so they stay valid) and clipped at 65535/scale.
     """
     path = Path(path)
-    d = np.asarray(disparity, np.float64)
+    d = _disparity_map(disparity).astype(np.float64)
     valid = np.isfinite(d) & (d > 0)
     values = np.clip(np.round(np.where(valid, d, 0) * scale), 1, 65535)
     if not cv2.imwrite(str(path), np.where(valid, values, 0).astype(np.uint16)):
@@ -114,7 +124,7 @@ def write_disparity(path: PathLike, disparity: np.ndarray) -> Path:
     """Write by extension: ``.pfm``, ``.png`` (KITTI 16-bit), ``.tif``/``.tiff`` (float32) or ``.npy``."""
     path = Path(path)
     suffix = path.suffix.lower()
-    disp = np.asarray(disparity, np.float32)
+    disp = _disparity_map(disparity).astype(np.float32)
     if suffix == ".pfm":
         return write_pfm(path, disp)
     if suffix == ".png":

@@ -51,10 +51,15 @@ def read_stereo_pair(left: PathLike, right: PathLike, min_size: int = 16) -> tup
 
 
 def write_image(path: PathLike, image: np.ndarray) -> Path:
-    """Write uint8/uint16 gray [H, W] or RGB [H, W, 3] (lossless for PNG)."""
+    """Write uint8/uint16 gray [H, W], RGB [H, W, 3] or RGBA [H, W, 4] (lossless for PNG)."""
     path = Path(path)
     image = np.asarray(image)
-    data = np.ascontiguousarray(image[..., ::-1]) if image.ndim == 3 else image
+    if image.dtype not in (np.uint8, np.uint16):
+        raise TypeError(f"write_image takes uint8 or uint16 pixels, got {image.dtype} (scale and cast floats first)")
+    if not (image.ndim == 2 or image.ndim == 3 and image.shape[-1] in (1, 3, 4)):
+        raise ValueError(f"write_image takes [H, W], [H, W, 3] or [H, W, 4] images, got shape {image.shape}")
+    order = {3: [2, 1, 0], 4: [2, 1, 0, 3]}.get(image.shape[-1] if image.ndim == 3 else 1)  # OpenCV is BGR(A)
+    data = np.ascontiguousarray(image[..., order]) if order else image
     if not cv2.imwrite(str(path), data):
         raise OSError(f"could not write {path}")
     return path
