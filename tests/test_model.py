@@ -186,7 +186,10 @@ def test_context_adjustment_fused_inference_matches_the_unfused_layer(rng, chann
         with torch.autocast("cpu", dtype=torch.bfloat16):
             got_bf16 = fused(disparity, occlusion, image, channel_multiple=channel_multiple)
             expected_bf16 = unfused(disparity, occlusion, image, channel_multiple=channel_multiple)
-    for g, e, tolerance in zip(got_bf16, expected_bf16, (0.05 * expected[0].std().item(), 0.03)):
+    # Triton's interpreter rounds float32 to bf16 toward zero (3.6 and 3.9; a GPU rounds to
+    # nearest), which doubles the fused layers' rounding error here: 0.05·std was exceeded on
+    # about one seed in fifty (at most 1.5× it in 180 seeds), 0.1·std leaves that margin twice.
+    for g, e, tolerance in zip(got_bf16, expected_bf16, (0.1 * expected[0].std().item(), 0.03)):
         assert g.dtype == torch.float32
         torch.testing.assert_close(g, e, rtol=0, atol=tolerance)
     epilogues.clear()
