@@ -168,6 +168,25 @@ def test_kitti_2012_and_2015_together_keep_their_names_apart(tmp_path):
         data.StereoConcat([ds], prefixes=("a", "b"))
 
 
+def test_pairs_with_ground_truth_counts_through_subsets_and_concatenations(tmp_path):
+    """Files with a disparity map count, synthetic pairs always do; concatenations and subsets
+    of those are counted through; a set of another kind is None (not checked)."""
+    write_kitti(tmp_path, 2015, 10)  # two training pairs with ground truth, two testing pairs without
+    training, testing = data.Kitti2015(tmp_path, "training"), data.Kitti2015(tmp_path, "testing")
+    synthetic = data.SyntheticStereo(3)
+    mixed = data.StereoConcat([testing, data.StereoSubset(data.StereoConcat([training, synthetic]), [1, 2, 4])])
+    assert [data.pairs_with_ground_truth(d) for d in (training, testing, synthetic, mixed)] == [2, 0, 3, 3]
+    assert data.pairs_with_ground_truth(mixed, 3) == 1 and data.pairs_with_ground_truth(mixed, 2) == 0
+    assert data.pairs_with_ground_truth(data.StereoSubset(testing, [1])) == 0
+
+    class Procedural(data.StereoDataset):
+        def __len__(self):
+            return 1
+
+    assert data.pairs_with_ground_truth(Procedural()) is None
+    assert data.pairs_with_ground_truth(data.StereoConcat([training, Procedural()])) is None
+
+
 @pytest.mark.parametrize("image_pass", ["final", "clean"])
 def test_sintel_decodes_rgb_disparity_and_joins_both_masks(tmp_path, image_pass):
     base = tmp_path / "training"

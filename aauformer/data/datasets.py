@@ -111,8 +111,8 @@ class StereoSubset(StereoDataset):
 
 
 def pairs_with_ground_truth(dataset: StereoDataset, count: Optional[int] = None) -> Optional[int]:
-    """How many of the first ``count`` samples (default all) have a disparity file; None where
-    the set is not made of files (synthetic pairs: exact ground truth everywhere)."""
+    """How many of the first ``count`` samples (default all) have ground truth: a disparity
+    file, or synthetic pairs' exact disparity; None for a set of another kind."""
     flags = _ground_truth_flags(dataset)
     return None if flags is None else sum(flags[:count])
 
@@ -121,10 +121,14 @@ def _ground_truth_flags(dataset: StereoDataset) -> Optional[list[bool]]:
     if isinstance(dataset, StereoSubset):
         base = _ground_truth_flags(dataset.base)
         return None if base is None else [base[i] for i in dataset.indices]
-    pairs = getattr(dataset, "pairs", None)
-    if pairs is None or len(pairs) != len(dataset):
-        return None
-    return [pair.disp is not None for pair in pairs]
+    if isinstance(dataset, StereoConcat):
+        parts = [_ground_truth_flags(part) for part in dataset.parts]
+        return None if None in parts else [flag for part in parts for flag in part]
+    if isinstance(dataset, FileStereoDataset):
+        return [pair.disp is not None for pair in dataset.pairs]
+    if isinstance(dataset, SyntheticStereo):
+        return [True] * len(dataset)
+    return None
 
 
 def holdout_indices(size: int, count: int, seed: int) -> tuple[list[int], list[int]]:
