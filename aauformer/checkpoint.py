@@ -38,17 +38,22 @@ def save_checkpoint(model: torch.nn.Module, path: Union[str, os.PathLike], overw
     return path
 
 
+def read_safetensors(path: Path, what: str) -> tuple[dict, dict]:
+    """(metadata, tensors) of a safetensors file; a ValueError naming ``what`` it should be
+    where it is not readable."""
+    try:
+        with safe_open(str(path), framework="pt") as f:
+            return f.metadata() or {}, {k: f.get_tensor(k) for k in f.keys()}
+    except Exception as err:  # safetensors raises its own error types for corrupt headers
+        raise ValueError(f"{path} is not a readable {what}: {err}") from err
+
+
 def read_checkpoint(path: Union[str, os.PathLike]) -> tuple[AAUformerConfig, dict, dict]:
     """(config, state_dict, metadata) of a checkpoint written by :func:`save_checkpoint`."""
     path = Path(path)
     if not path.is_file():
         raise FileNotFoundError(f"checkpoint {path} does not exist")
-    try:
-        with safe_open(str(path), framework="pt") as f:
-            meta = f.metadata() or {}
-            state = {k: f.get_tensor(k) for k in f.keys()}
-    except Exception as err:  # safetensors raises its own error types for corrupt headers
-        raise ValueError(f"{path} is not a readable safetensors checkpoint: {err}") from err
+    meta, state = read_safetensors(path, "safetensors checkpoint")
     if CONFIG_KEY not in meta:
         raise ValueError(f"{path} has no AAUformer config in its metadata (not written by save_checkpoint)")
     try:

@@ -1,6 +1,7 @@
 """Conversion of user images (numpy, PIL, tensors in [0, 255]) to normalised model input."""
 from __future__ import annotations
 
+import math
 import sys
 import warnings
 from pathlib import Path
@@ -33,14 +34,14 @@ def _caller_stacklevel() -> int:
     return level
 
 
-def _check_pixels(name: str, dtype, kind: str, extremes) -> None:
-    """Pixels are finite integers or floats in [0, 255]. ``kind`` is numpy's dtype kind;
-    ``extremes()`` gives (smallest, largest, all finite): above 255 an image is most likely
-    16-bit, below 0 normalised, and a float one at most 1 in [0, 1]."""
+def _check_pixels(name: str, pixels, kind: str) -> None:
+    """Pixels (an array or a tensor) are finite integers or floats in [0, 255]. ``kind`` is
+    numpy's dtype kind. Above 255 an image is most likely 16-bit, below 0 normalised, and a
+    float one at most 1 in [0, 1]; NaN or infinite pixels show in the extremes."""
     if kind not in "uif":
-        raise TypeError(f"{name} has {dtype} pixels; expected uint8 or float values in [0, 255]")
-    smallest, largest, finite = extremes()
-    if not finite:
+        raise TypeError(f"{name} has {pixels.dtype} pixels; expected uint8 or float values in [0, 255]")
+    smallest, largest = (0, 0) if 0 in pixels.shape else (pixels.min().item(), pixels.max().item())
+    if not (math.isfinite(smallest) and math.isfinite(largest)):
         raise ValueError(f"{name} has NaN or infinite pixels")
     if largest > 255:
         raise ValueError(f"{name} has values up to {largest:g}, not 0..255: convert 16-bit images to 8 bits "
@@ -53,22 +54,6 @@ def _check_pixels(name: str, dtype, kind: str, extremes) -> None:
                       "[0, 255]; multiply [0, 1] images by 255", stacklevel=_caller_stacklevel())
 
 
-def _tensor_extremes(t: torch.Tensor) -> tuple:
-    if not t.numel():
-        return 0, 0, True
-    if not t.is_floating_point():
-        return t.min().item(), t.max().item(), True
-    finite = bool(torch.isfinite(t).all())
-    return (t.min().item(), t.max().item(), True) if finite else (0, 0, False)
-
-
-def _array_extremes(a: np.ndarray) -> tuple:
-    if not a.size:
-        return 0, 0, True
-    finite = a.dtype.kind != "f" or bool(np.isfinite(a).all())
-    return (a.min().item(), a.max().item(), True) if finite else (0, 0, False)
-
-
 def to_batch(image, name: str = "image") -> tuple[torch.Tensor, bool]:
     """A float [N, 3, H, W] tensor in [0, 255] and whether the input was a single image.
 
@@ -78,7 +63,7 @@ def to_batch(image, name: str = "image") -> tuple[torch.Tensor, bool]:
     if isinstance(image, torch.Tensor):
         t = image.detach()
         kind = "f" if t.is_floating_point() else "c" if t.is_complex() else "b" if t.dtype == torch.bool else "i"
-        _check_pixels(name, t.dtype, kind, lambda: _tensor_extremes(t))
+        _check_pixels(name, t, kind)
         if t.dim() == 3:
             t, single = t[None], True
         elif t.dim() == 4:
@@ -95,7 +80,7 @@ def to_batch(image, name: str = "image") -> tuple[torch.Tensor, bool]:
     array = np.asarray(image)
     if array.dtype == object or array.ndim not in (2, 3, 4):
         raise ValueError(f"{name} must be an image array HW, HWC or NHWC, got shape {array.shape}")
-    _check_pixels(name, array.dtype, array.dtype.kind, lambda: _array_extremes(array))
+    _check_pixels(name, array, array.dtype.kind)
     single = array.ndim in (2, 3)
     if array.ndim == 2:
         array = array[..., None]

@@ -184,9 +184,9 @@ def run(args: argparse.Namespace) -> int:
     outputs = list(args.save or (*DEFAULT_OUTPUTS, *(NEEDS_CALIBRATION if calib_source.given else ())))
     if any(o in NEEDS_CALIBRATION for o in outputs) and not calib_source.given:
         raise ValueError("depth and ply outputs need --calib or --focal/--baseline")
-    for name in ("max_disp", "max_depth"):
-        if getattr(args, name) is not None and not getattr(args, name) > 0:
-            raise ValueError(f"--{name} must be > 0, got {getattr(args, name):g}")
+    for name, value in (("max_disp", args.max_disp), ("max_depth", args.max_depth)):
+        if value is not None and not value > 0:
+            raise ValueError(f"--{name} must be > 0, got {value:g}")
     pairs = pair_inputs(args.left, args.right)
     out_dir = Path(args.output_dir)
     check_output_folder(out_dir)

@@ -31,7 +31,7 @@ from safetensors import safe_open
 from safetensors.torch import save_file
 from torch.utils.data import DataLoader, Sampler, default_collate
 
-from .checkpoint import load_checkpoint, save_checkpoint
+from .checkpoint import load_checkpoint, read_safetensors, save_checkpoint
 from .cli import command_main, parse_override, parse_range, parse_size
 from .config import STRIDES
 from .data import (DATASETS, ColorJitter, Compose, RandomCrop, RightImageJitter, StereoSubset, SyntheticConfig,
@@ -249,12 +249,7 @@ def _find_checkpoint(resume: str) -> Path:
 def _read_state(path: Path) -> tuple[dict, dict]:
     """(metadata, tensors) of the training state saved next to checkpoint ``path``."""
     state = _state_path(path)
-    try:
-        with safe_open(str(state), framework="pt") as f:
-            meta = f.metadata() or {}
-            tensors = {k: f.get_tensor(k) for k in f.keys()}
-    except Exception as err:  # safetensors raises its own error types for corrupt headers
-        raise ValueError(f"{state} is not a readable training state: {err}") from err
+    meta, tensors = read_safetensors(state, "training state")
     missing = [key for key in ("step", "param_groups", "train_config") if key not in meta]
     if missing or "rng.torch" not in tensors:
         raise ValueError(f"{state} is not a training state written by aauformer train "
