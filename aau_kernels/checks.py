@@ -21,6 +21,13 @@ def tensor(name: str, t, ndim: int, layout: str) -> torch.Tensor:
     return t
 
 
+def float_dtype(name: str, dtype) -> torch.dtype:
+    """``dtype``, a dtype argument (not a tensor's), if it is one of :data:`FLOAT_DTYPES`."""
+    if dtype not in FLOAT_DTYPES:
+        raise TypeError(f"{name} must be one of {FLOAT_DTYPES}, got {dtype!r}")
+    return dtype
+
+
 def rows(name: str, t, features: str) -> torch.Tensor:
     """``t`` as a ``[..., features]`` tensor: any number of leading dims, the last one the features."""
     if isinstance(t, torch.Tensor) and t.dim() == 0:

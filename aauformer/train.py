@@ -450,10 +450,11 @@ def _train(cfg: TrainConfig, proc: _Process) -> dict:
     if out.exists() and not out.is_dir():
         raise FileExistsError(f"run folder {out} is an existing file; choose another --out")
     resume_from = _find_checkpoint(cfg.resume) if cfg.resume is not None else None
-    if resume_from is None and any(ckpt_dir.glob("step_*.safetensors")):
+    holds_checkpoints = any(ckpt_dir.glob("step_*.safetensors"))
+    if resume_from is None and holds_checkpoints:
         raise FileExistsError(f"{out} already holds checkpoints; pass --resume {out} or another --out")
     if resume_from is not None and resume_from.parent.resolve() != ckpt_dir.resolve() and (
-            any(ckpt_dir.glob("step_*.safetensors")) or _logs_another_run(out, cfg.resume)):
+            holds_checkpoints or _logs_another_run(out, cfg.resume)):
         raise FileExistsError(f"{out} holds another run than the one resumed from {resume_from}: resuming there "
                               "would mix two histories; pass a new --out to branch off")
 

@@ -34,9 +34,8 @@ def tap_major(weight: torch.Tensor, dtype: Optional[torch.dtype] = None) -> torc
     checks.tensor("weight", weight, 4, "[O, C, 3, 3]")
     if weight.shape[2:] != (3, 3):
         raise ValueError(f"weight must have shape [O, C, 3, 3], got {tuple(weight.shape)}")
-    if dtype is not None and dtype not in checks.FLOAT_DTYPES:
-        raise TypeError(f"dtype must be one of {checks.FLOAT_DTYPES}, got {dtype!r}")
-    return tap_rows(weight, dtype or weight.dtype).permute(3, 2, 0, 1)
+    dtype = weight.dtype if dtype is None else checks.float_dtype("dtype", dtype)
+    return tap_rows(weight, dtype).permute(3, 2, 0, 1)
 
 
 def conv3x3(x: torch.Tensor, weight: torch.Tensor, bias: Optional[torch.Tensor] = None, *, relu: bool = False,

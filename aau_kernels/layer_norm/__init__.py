@@ -74,6 +74,4 @@ def _check_norm_arguments(x, weight, bias, eps) -> None:
 def _output_dtype(out_dtype: Optional[torch.dtype], normalised: torch.dtype, weight: torch.dtype) -> torch.dtype:
     if out_dtype is None:
         return torch.promote_types(normalised, weight)
-    if out_dtype not in checks.FLOAT_DTYPES:
-        raise TypeError(f"out_dtype must be one of {checks.FLOAT_DTYPES}, got {out_dtype}")
-    return out_dtype
+    return checks.float_dtype("out_dtype", out_dtype)
